@@ -1,0 +1,147 @@
+"""Self-supervised losses of CamLessMonoDepth (METHOD.md section 3)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+ALPHA = 0.85
+AUTOMASK_NOISE = 1e-5
+SIGMA_MIN = 1e-2  # uncertainty clamp: the loss is minimal at sqrt(2L), so this only bites for L < 5e-5
+
+
+def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(1 - SSIM)/2 per pixel and channel [B,C,H,W], 3x3 windows, reflection padding, clamped to [0, 1]."""
+    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x = F.avg_pool2d(x, 3, 1)
+    mu_y = F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    den = (mu_x**2 + mu_y**2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    return torch.clamp((1 - num / den) / 2, 0, 1)
+
+
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = ALPHA) -> torch.Tensor:
+    """pe = alpha (1-SSIM)/2 + (1-alpha) |a-b|, both averaged over channels: [B,C,H,W] -> [B,1,H,W]."""
+    l1 = (pred - target).abs().mean(1, keepdim=True)
+    ssim = ssim_dissimilarity(pred, target).mean(1, keepdim=True)
+    return alpha * ssim + (1 - alpha) * l1
+
+
+def min_reprojection(
+    reprojection: torch.Tensor, identity: torch.Tensor | None = None, noise: float = AUTOMASK_NOISE,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel minimum over sources and the auto-mask.
+
+    reprojection [B,S,H,W]: pe(I_t, I_{s->t}); identity [B,S,H,W]: pe(I_t, I_s) or None (no auto-mask).
+    Returns (min_s pe(I_t, I_{s->t}) [B,1,H,W], mask mu [B,1,H,W] as float, 1 where the warp beats identity).
+    Noise of std `noise` is added to the identity errors only, to break ties.
+    """
+    min_reproj = reprojection.min(1, keepdim=True).values
+    if identity is None:
+        return min_reproj, torch.ones_like(min_reproj)
+    ident = identity + noise * torch.randn(identity.shape, generator=generator, device=identity.device, dtype=identity.dtype)
+    min_ident = ident.min(1, keepdim=True).values
+    return min_reproj, (min_ident > min_reproj).to(min_reproj.dtype)
+
+
+def uncertainty_loss(min_pe: torch.Tensor, sigma: torch.Tensor, sigma_min: float = SIGMA_MIN) -> torch.Tensor:
+    """Eq. 3: L* = L/(2 Sigma^2) + 0.5 log(Sigma) + 1.5, per pixel; minimal at Sigma = sqrt(2 L)."""
+    s = sigma.clamp_min(sigma_min)
+    return min_pe / (2 * s * s) + 0.5 * torch.log(s) + 1.5
+
+
+def _dx(t: torch.Tensor) -> torch.Tensor:
+    return t[..., :, 1:] - t[..., :, :-1]
+
+
+def _dy(t: torch.Tensor) -> torch.Tensor:
+    return t[..., 1:, :] - t[..., :-1, :]
+
+
+def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, second_order: bool = True) -> torch.Tensor:
+    """Eq. 5 on mean-normalised disparity, edge-aware with exp(-0.5 |grad I|) (image gradients averaged over channels).
+
+    disp [B,1,H,W], image [B,3,H,W] at the same size. First order: dx, dy; second order: dxx, dxy, dyx, dyy.
+    Each term is averaged over its own valid pixels and the terms are summed. Returns a scalar.
+    """
+    d = disp / (disp.mean(dim=(2, 3), keepdim=True) + 1e-7)
+    terms = []
+    gx, gy = _dx(image), _dy(image)
+    dd = [(_dx(d), gx), (_dy(d), gy)]
+    if second_order:
+        dd += [(_dx(_dx(d)), _dx(gx)), (_dy(_dx(d)), _dy(gx)), (_dx(_dy(d)), _dx(gy)), (_dy(_dy(d)), _dy(gy))]
+    for dgrad, igrad in dd:
+        w = torch.exp(-0.5 * igrad.abs().mean(1, keepdim=True))
+        terms.append((dgrad.abs() * w).mean())
+    return torch.stack(terms).sum()
+
+
+@dataclass
+class LossOptions:
+    uncertainty: bool = True
+    automask: bool = True
+    second_order: bool = True
+    smoothness_weight: float = 1e-3
+    sigma_min: float = SIGMA_MIN
+
+
+@dataclass
+class LossOutput:
+    total: torch.Tensor
+    per_scale: list[dict[str, torch.Tensor]]
+    mask: torch.Tensor  # auto-mask at scale 0 [B,1,H,W], for logging
+
+
+def total_loss(
+    target: torch.Tensor,
+    sources: dict[int, torch.Tensor],
+    warped: list[dict[int, torch.Tensor]],
+    disps: list[torch.Tensor],
+    uncertainties: list[torch.Tensor | None],
+    options: LossOptions = LossOptions(),
+    generator: torch.Generator | None = None,
+) -> LossOutput:
+    """Multi-scale total: per scale s, mean(mu * L_p*) + (lambda / 2^s) L_s; summed and divided by the number of scales.
+
+    target [B,3,H,W] (un-augmented I_t); sources {offset: [B,3,H,W]}; warped[s] {offset: I_{s->t} at full size}
+    from the disparity of scale s upsampled to the input size; disps[s] [B,1,h_s,w_s] at the decoder's own size;
+    uncertainties[s] likewise, or None.
+    """
+    identity = None
+    if options.automask:
+        identity = torch.cat([photometric_error(sources[k], target) for k in sorted(sources)], 1)
+    per_scale = []
+    total = target.new_zeros(())
+    mask0 = None
+    n = len(disps)
+    for s in range(n):
+        reproj = torch.cat([photometric_error(warped[s][k], target) for k in sorted(warped[s])], 1)
+        min_pe, mask = min_reprojection(reproj, identity, generator=generator)
+        if mask0 is None:
+            mask0 = mask
+        sigma = uncertainties[s] if options.uncertainty else None
+        if sigma is not None:
+            if sigma.shape[-2:] != target.shape[-2:]:
+                sigma = F.interpolate(sigma, size=target.shape[-2:], mode="bilinear", align_corners=False)
+            pix = uncertainty_loss(min_pe, sigma, options.sigma_min)
+        else:
+            pix = min_pe
+        photo = (mask * pix).mean()
+        disp = disps[s]
+        img = target if disp.shape[-2:] == target.shape[-2:] else F.interpolate(target, size=disp.shape[-2:], mode="area")
+        smooth = smoothness_loss(disp, img, options.second_order)
+        weight = options.smoothness_weight / (2**s)
+        scale_total = photo + weight * smooth
+        per_scale.append({"photometric": photo.detach(), "smoothness": smooth.detach(), "total": scale_total.detach(),
+                          "automask_fraction": mask.mean().detach()})
+        total = total + scale_total
+    return LossOutput(total=total / n, per_scale=per_scale, mask=mask0)

@@ -1,0 +1,146 @@
+"""CamLessModel: depth net, pose net and camera net, wired for self-supervised training."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from camless_wild import geometry
+from camless_wild.errors import ConfigError
+from camless_wild.losses import LossOptions, LossOutput, total_loss
+from camless_wild.networks.camera_net import CameraNet
+from camless_wild.networks.depth_decoder import DepthDecoder
+from camless_wild.networks.encoders import ResnetEncoder, check_encoder_name
+from camless_wild.networks.pose_decoder import PoseDecoder
+
+SOURCE_OFFSETS = (-1, 1)
+
+
+@dataclass
+class ModelOptions:
+    encoder: str = "resnext50_32x4d"
+    pose_encoder: str = "resnet50"
+    pretrained: str = "none"  # none | imagenet | path to a torchvision state dict (both encoders)
+    upsample: str = "espcn"  # espcn | nearest
+    uncertainty: bool = True
+    intrinsics: str = "learned"  # learned | given (batch["K_norm"])
+    pose: str = "learned"  # learned | given (batch["T"]); given is for debugging data that has poses
+    per_pair_intrinsics: bool = False  # keep one K per pair instead of averaging over the sample
+    min_depth: float = geometry.MIN_DEPTH
+    max_depth: float = geometry.MAX_DEPTH
+    align_corners: bool = True
+
+    def validate(self) -> None:
+        check_encoder_name(self.encoder)
+        check_encoder_name(self.pose_encoder)
+        for name, value, allowed in [("upsample", self.upsample, ("espcn", "nearest")),
+                                     ("intrinsics", self.intrinsics, ("learned", "given")),
+                                     ("pose", self.pose, ("learned", "given"))]:
+            if value not in allowed:
+                raise ConfigError(f"{name} must be one of {', '.join(allowed)}, not '{value}'")
+        if not 0 < self.min_depth < self.max_depth:
+            raise ConfigError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+
+
+class DepthNet(nn.Module):
+    """image [B,3,H,W] in [0,1] -> {"disp": 4 x [B,1,H/2^s,W/2^s], "uncertainty": same or None}."""
+
+    def __init__(self, encoder: str, pretrained: str, upsample: str, uncertainty: bool):
+        super().__init__()
+        self.encoder = ResnetEncoder(encoder, pretrained, num_input_images=1)
+        self.decoder = DepthDecoder(self.encoder.num_ch_enc, upsample=upsample, uncertainty=uncertainty)
+
+    def forward(self, image: torch.Tensor) -> dict[str, list[torch.Tensor] | None]:
+        return self.decoder(self.encoder(image))
+
+
+class PoseCameraNet(nn.Module):
+    """pair [B,6,H,W] (earlier frame first) -> (axis-angle [B,3], translation [B,3], normalised K [B,4])."""
+
+    def __init__(self, encoder: str, pretrained: str):
+        super().__init__()
+        self.encoder = ResnetEncoder(encoder, pretrained, num_input_images=2)
+        ch = self.encoder.num_ch_enc[-1]
+        self.pose = PoseDecoder(ch)
+        self.camera = CameraNet(ch)
+
+    def forward(self, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        feat = self.encoder(pair)[-1]
+        axisangle, translation = self.pose(feat)
+        return axisangle, translation, self.camera(feat)
+
+
+class CamLessModel(nn.Module):
+    """The one call the trainer makes.
+
+    batch: "color_aug" {-1,0,1: [B,3,H,W]} (network input), "color" {same, un-augmented, used for warping};
+    optional "K_norm" [B,4] (intrinsics given) and "T" {-1,1: [B,4,4]} target->source (pose given).
+    Returns "disp"/"uncertainty" (4 scales, decoder sizes, finest first), "depth" (4 scales at input size),
+    "warped" (4 scales of {offset: [B,3,H,W]}), "axisangle"/"translation"/"T" per offset, "K_norm" [B,4],
+    "K" [B,3,3] at input size and "K_pairs" {offset: [B,4]}.
+    """
+
+    def __init__(self, options: ModelOptions = ModelOptions()):
+        super().__init__()
+        options.validate()
+        self.options = options
+        self.depth = DepthNet(options.encoder, options.pretrained, options.upsample, options.uncertainty)
+        self.pose_camera = PoseCameraNet(options.pose_encoder, options.pretrained)
+
+    def predict_pose(self, color_aug: dict[int, torch.Tensor]) -> dict[str, dict[int, torch.Tensor]]:
+        """Pairs in temporal order ([I_-1, I_t], [I_t, I_+1]); the earlier pair's transform is inverted."""
+        out: dict[str, dict[int, torch.Tensor]] = {"axisangle": {}, "translation": {}, "T": {}, "K_pairs": {}}
+        for k in SOURCE_OFFSETS:
+            if k not in color_aug:
+                continue
+            pair = [color_aug[k], color_aug[0]] if k < 0 else [color_aug[0], color_aug[k]]
+            aa, tr, kn = self.pose_camera(torch.cat(pair, 1))
+            out["axisangle"][k] = aa
+            out["translation"][k] = tr
+            out["T"][k] = geometry.transformation_from_parameters(aa, tr, invert=k < 0)
+            out["K_pairs"][k] = kn
+        return out
+
+    def forward(self, batch: dict) -> dict:
+        color_aug, color = batch["color_aug"], batch["color"]
+        target = color[0]
+        b, _, h, w = target.shape
+        out: dict = dict(self.depth(color_aug[0]))
+        out.update(self.predict_pose(color_aug))
+        sources = [k for k in SOURCE_OFFSETS if k in color]
+        if self.options.pose == "given":
+            out["T"] = {k: batch["T"][k] for k in sources}
+        if self.options.intrinsics == "given":
+            k_norm = batch["K_norm"]
+            out["K_norm"] = k_norm
+            k_per = {k: k_norm for k in sources}
+        elif self.options.per_pair_intrinsics:
+            k_per = out["K_pairs"]
+            out["K_norm"] = torch.stack([k_per[k] for k in sources]).mean(0)
+        else:
+            k_norm = torch.stack([out["K_pairs"][k] for k in sources]).mean(0)
+            out["K_norm"] = k_norm
+            k_per = {k: k_norm for k in sources}
+        out["K"] = geometry.intrinsics_matrix(out["K_norm"], h, w)
+        Ks = {k: geometry.intrinsics_matrix(k_per[k], h, w) for k in sources}
+        inv_Ks = {k: geometry.inverse_intrinsics_matrix(k_per[k], h, w) for k in sources}
+        out["depth"], out["warped"] = [], []
+        for disp in out["disp"]:
+            d = disp if disp.shape[-2:] == (h, w) else F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False)
+            depth = geometry.disp_to_depth(d, self.options.min_depth, self.options.max_depth)
+            out["depth"].append(depth)
+            out["warped"].append({k: geometry.warp(color[k], depth, out["T"][k], Ks[k], inv_Ks[k], self.options.align_corners)
+                                  for k in sources})
+        return out
+
+    def loss(self, batch: dict, outputs: dict, options: LossOptions | None = None,
+             generator: torch.Generator | None = None) -> LossOutput:
+        """The multi-scale self-supervised loss on the un-augmented frames."""
+        opts = options or LossOptions(uncertainty=self.options.uncertainty)
+        color = batch["color"]
+        sources = {k: color[k] for k in SOURCE_OFFSETS if k in color}
+        uncert = outputs["uncertainty"] if outputs["uncertainty"] is not None else [None] * len(outputs["disp"])
+        return total_loss(color[0], sources, outputs["warped"], outputs["disp"], uncert, opts, generator)

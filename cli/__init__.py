@@ -1,0 +1,1 @@
+"""The camless command line (Typer). Parses, validates, calls camless_wild, prints."""

@@ -1,0 +1,66 @@
+"""`camless`: the Typer application and its entry point."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+from rich.console import Console
+
+from camless_wild import CamlessError, __version__
+
+app = typer.Typer(
+    name="camless",
+    help="Learn monocular depth, pose, uncertainty and camera intrinsics from videos in the wild (CamLessMonoDepth).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+console = Console(stderr=True)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"camless {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    version: bool = typer.Option(False, "--version", "-V", callback=_version, is_eager=True, help="Print the version and exit."),
+) -> None:
+    """camless: videos from the internet -> a depth model, no camera calibration needed."""
+
+
+from camless_cli import info as _info  # noqa: E402,F401  (registers commands)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: a CamlessError becomes one line on stderr and exit status 2."""
+    try:
+        app(args=argv, standalone_mode=False, prog_name="camless")
+    except CamlessError as e:
+        msg = " ".join(str(e).split())
+        console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted[/]: work finished so far is kept; rerun the same command to resume")
+        sys.exit(130)
+    except typer.Exit as e:
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        sys.exit(1)
+    except Exception as e:  # click usage errors and the like
+        import click
+
+        if isinstance(e, click.exceptions.ClickException):
+            e.show()
+            sys.exit(e.exit_code)
+        if isinstance(e, click.exceptions.Exit):
+            sys.exit(e.exit_code)
+        raise
+
+
+if __name__ == "__main__":
+    main()
