@@ -30,7 +30,7 @@ def depth_to_disp(depth: torch.Tensor, min_depth: float = MIN_DEPTH, max_depth: 
     return (1.0 / depth - b) / a
 
 
-def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
+def pixel_grid(height: int, width: int, device=None, dtype: torch.dtype | None = None) -> torch.Tensor:
     """Homogeneous pixel coordinates [3, H*W]: rows u, v, 1 with pixel centres at integers."""
     v, u = torch.meshgrid(
         torch.arange(height, device=device, dtype=dtype),

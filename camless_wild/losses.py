@@ -80,6 +80,8 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, second_order: bool 
     if second_order:
         dd += [(_dx(_dx(d)), _dx(gx)), (_dy(_dx(d)), _dy(gx)), (_dx(_dy(d)), _dx(gy)), (_dy(_dy(d)), _dy(gy))]
     for dgrad, igrad in dd:
+        if dgrad.numel() == 0:  # images too small for this difference
+            continue
         w = torch.exp(-0.5 * igrad.abs().mean(1, keepdim=True))
         terms.append((dgrad.abs() * w).mean())
     return torch.stack(terms).sum()

@@ -39,27 +39,11 @@ from camless_cli import info as _info  # noqa: E402,F401  (registers commands)
 def main(argv: list[str] | None = None) -> None:
     """Entry point: a CamlessError becomes one line on stderr and exit status 2."""
     try:
-        app(args=argv, standalone_mode=False, prog_name="camless")
+        app(args=argv, prog_name="camless")
     except CamlessError as e:
         msg = " ".join(str(e).split())
         console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
         sys.exit(2)
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted[/]: work finished so far is kept; rerun the same command to resume")
-        sys.exit(130)
-    except typer.Exit as e:
-        sys.exit(e.exit_code)
-    except typer.Abort:
-        sys.exit(1)
-    except Exception as e:  # click usage errors and the like
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
-            e.show()
-            sys.exit(e.exit_code)
-        if isinstance(e, click.exceptions.Exit):
-            sys.exit(e.exit_code)
-        raise
 
 
 if __name__ == "__main__":

@@ -1,0 +1,88 @@
+"""Forward+backward time and peak memory of one training step of the model (no data loading).
+
+    python benchmarks/model_step.py [--size 640x192] [--batch 2] [--repeats 5] [--device cpu]
+
+(a) the monodepth2-shaped model: ResNet-18 depth + ResNet-18 pose, nearest upsampling, no uncertainty, given K;
+(b) the paper's configuration: ResNeXt-50 depth + ResNet-50 pose, ESPCN, uncertainty, learned K.
+Each configuration runs in its own process so that peak RSS is its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+CONFIGS = {
+    "monodepth2-shaped (R18/R18, nearest, no unc., given K)": dict(
+        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, intrinsics="given"),
+    "paper (RX50/R50, ESPCN, uncertainty, learned K)": dict(
+        encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True, intrinsics="learned"),
+}
+
+
+def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device: str) -> dict:
+    import torch
+
+    from camless_wild.networks import CamLessModel, ModelOptions
+
+    torch.manual_seed(0)
+    model = CamLessModel(ModelOptions(**cfg)).to(device)
+    color = {k: torch.rand(batch, 3, height, width, device=device) for k in (-1, 0, 1)}
+    b = {"color": color, "color_aug": color, "K_norm": torch.tensor([[0.58, 1.92, 0.5, 0.5]] * batch, device=device)}
+    opt = torch.optim.Adam(model.parameters(), 1e-4)
+    times = []
+    for i in range(repeats + 2):  # 2 warm-up steps
+        if device == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        out = model(b)
+        loss = model.loss(b, out).total
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if device == "cuda":
+            torch.cuda.synchronize()
+        if i >= 2:
+            times.append(time.perf_counter() - t0)
+    n_params = sum(p.numel() for p in model.parameters())
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MiB (Linux reports KiB)
+    gpu_peak = torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None
+    return {"median_s": statistics.median(times), "min_s": min(times), "params_m": n_params / 1e6,
+            "peak_rss_mib": peak, "gpu_peak_mib": gpu_peak, "threads": torch.get_num_threads()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", default="640x192")
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    w, h = map(int, a.size.lower().split("x"))
+    if a.child:
+        print(json.dumps(measure(CONFIGS[a.child], w, h, a.batch, a.repeats, a.device)))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"model step (forward+backward+Adam), {a.size}, batch {a.batch}, {a.device}, {platform.processor() or platform.machine()}")
+    for col in ("configuration", "params (M)", "median s/step", "min s/step", "images/s", "peak RSS MiB", "GPU peak MiB"):
+        t.add_column(col)
+    for name in CONFIGS:
+        r = subprocess.run([sys.executable, __file__, "--child", name, "--size", a.size, "--batch", str(a.batch),
+                            "--repeats", str(a.repeats), "--device", a.device], capture_output=True, text=True, check=True)
+        m = json.loads(r.stdout.strip().splitlines()[-1])
+        t.add_row(name, f"{m['params_m']:.1f}", f"{m['median_s']:.2f}", f"{m['min_s']:.2f}", f"{a.batch / m['median_s']:.2f}",
+                  f"{m['peak_rss_mib']:.0f}", "-" if m["gpu_peak_mib"] is None else f"{m['gpu_peak_mib']:.0f}")
+    Console(width=160).print(t)
+
+
+if __name__ == "__main__":
+    main()

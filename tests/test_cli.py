@@ -1,0 +1,47 @@
+"""The installed `camless` command: version, help, and the one-line error contract."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+from camless_wild import __version__
+
+CAMLESS = str(Path(sys.executable).with_name("camless"))
+
+
+def run(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([CAMLESS, *args], capture_output=True, text=True, timeout=120, **kw)
+
+
+def test_version_and_help():
+    r = run("--version")
+    assert r.returncode == 0 and r.stdout.strip() == f"camless {__version__}"
+    r = run("--help")
+    assert r.returncode == 0 and "Usage" in r.stdout and "info" in r.stdout
+
+
+def test_info_lists_engines():
+    r = run("info")
+    assert r.returncode == 0, r.stderr
+    assert "torch" in r.stdout and "resnext50_32x4d" in r.stdout
+
+
+def test_unknown_command_is_a_usage_error():
+    r = run("no-such-command")
+    assert r.returncode == 2 and "No such command" in r.stderr
+
+
+def test_camless_error_is_one_line_and_exit_2():
+    code = (
+        "from camless_cli.app import app, main\n"
+        "from camless_wild.errors import DataError\n"
+        "@app.command()\n"
+        "def boom():\n"
+        "    raise DataError('shard x.h5 is corrupt; delete it and rerun ingest')\n"
+        "main(['boom'])\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert lines == ["error: shard x.h5 is corrupt; delete it and rerun ingest"], r.stderr
+    assert "Traceback" not in r.stderr

@@ -1,0 +1,155 @@
+"""Geometry against independent derivations: closed forms, matrix exponential, ray casting a textured plane."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from camless_wild import geometry as g
+from camless_wild.losses import photometric_error
+
+torch.set_default_dtype(torch.float64)
+
+
+def teardown_module(module):
+    torch.set_default_dtype(torch.float32)
+
+
+def test_disp_depth_range_and_round_trip():
+    disp = torch.tensor([0.0, 1.0, 0.5])
+    depth = g.disp_to_depth(disp, 0.1, 100.0)
+    assert depth[0].item() == pytest.approx(100.0)
+    assert depth[1].item() == pytest.approx(0.1)
+    # hand: a = 1/0.1 - 1/100 = 9.99, b = 0.01 -> 1/(9.99*0.5 + 0.01) = 1/5.005
+    assert depth[2].item() == pytest.approx(1 / 5.005)
+    assert torch.allclose(g.depth_to_disp(depth, 0.1, 100.0), disp)
+
+
+@pytest.mark.parametrize("size", [(192, 640), (64, 192), (375, 1242)])
+def test_intrinsics_and_closed_form_inverse(size):
+    h, w = size
+    norm = torch.tensor([[0.58, 1.92, 0.5, 0.5], [0.7, 2.1, 0.48, 0.52]])
+    K = g.intrinsics_matrix(norm, h, w)
+    assert K[0, 0, 0].item() == pytest.approx(0.58 * w)
+    assert K[0, 1, 1].item() == pytest.approx(1.92 * h)
+    assert K[1, 0, 2].item() == pytest.approx(0.48 * w)
+    assert K[1, 1, 2].item() == pytest.approx(0.52 * h)
+    assert K[0, 2].tolist() == [0, 0, 1]
+    inv = g.inverse_intrinsics_matrix(norm, h, w)
+    assert torch.allclose(inv, torch.linalg.inv(K), atol=1e-12)
+
+
+def test_rodrigues_matches_matrix_exponential():
+    torch.manual_seed(0)
+    vecs = torch.cat([torch.randn(20, 3), torch.zeros(1, 3), 1e-6 * torch.randn(3, 3)])
+    R = g.axis_angle_to_matrix(vecs)
+    R_exp = torch.linalg.matrix_exp(g._skew(vecs))
+    assert torch.allclose(R, R_exp, atol=1e-10)
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3).expand_as(R), atol=1e-10)
+    # hand example: 90 degrees about z maps x to y
+    Rz = g.axis_angle_to_matrix(torch.tensor([0.0, 0.0, math.pi / 2]))
+    assert torch.allclose(Rz @ torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 1, 0]), atol=1e-12)
+
+
+def test_axis_angle_round_trip_including_zero_and_pi():
+    torch.manual_seed(1)
+    axes = F.normalize(torch.randn(30, 3), dim=-1)
+    angles = torch.cat([torch.rand(26) * 3.0, torch.tensor([0.0, 1e-7, math.pi - 1e-6, math.pi])])
+    vecs = axes * angles[:, None]
+    back = g.matrix_to_axis_angle(g.axis_angle_to_matrix(vecs))
+    assert torch.allclose(g.axis_angle_to_matrix(back), g.axis_angle_to_matrix(vecs), atol=1e-6)
+    assert torch.allclose(back[:26], vecs[:26], atol=1e-8)
+
+
+def test_transformation_and_its_inverse():
+    torch.manual_seed(2)
+    aa, t = 0.3 * torch.randn(4, 3), torch.randn(4, 3)
+    T = g.transformation_from_parameters(aa, t)
+    Tinv = g.transformation_from_parameters(aa, t, invert=True)
+    eye = torch.eye(4).expand(4, 4, 4)
+    assert torch.allclose(Tinv @ T, eye, atol=1e-12)
+    assert torch.allclose(g.invert_transformation(T), Tinv, atol=1e-12)
+    x = torch.randn(3)
+    assert torch.allclose(T[0, :3, :3] @ x + T[0, :3, 3], g.axis_angle_to_matrix(aa[0]) @ x + t[0])
+
+
+def test_backproject_project_identity_returns_pixel_grid():
+    h, w = 6, 9
+    norm = torch.tensor([[0.6, 1.5, 0.47, 0.52]])
+    depth = 1 + torch.rand(1, 1, h, w)
+    pts = g.backproject(depth, g.inverse_intrinsics_matrix(norm, h, w))
+    uv, z = g.project(pts, g.intrinsics_matrix(norm, h, w), torch.eye(4)[None])
+    assert torch.allclose(uv, g.pixel_grid(h, w)[:2][None], atol=1e-9)
+    assert torch.allclose(z.reshape(1, 1, h, w), depth)
+
+
+# --- a textured plane seen from two known cameras, rendered by ray casting -------------------------
+
+PLANE_N = torch.tensor([0.1, -0.2, 1.0])  # plane n.X = d in the target camera frame
+PLANE_D = 6.0
+
+
+def texture(X: torch.Tensor) -> torch.Tensor:
+    """Smooth colour on 3D points [..., 3] -> [..., 3] in [0, 1]."""
+    x, y = X[..., 0], X[..., 1]
+    return torch.stack([0.5 + 0.4 * torch.sin(1.3 * x + 0.4 * y), 0.5 + 0.4 * torch.cos(0.9 * y - 0.5 * x),
+                        0.5 + 0.3 * torch.sin(0.7 * x + 1.1 * y)], -1)
+
+
+def render(K: torch.Tensor, T_cam_from_target: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Image [1,3,H,W] and depth [1,1,H,W] of the plane seen by a camera at T_cam_from_target."""
+    T_target_from_cam = torch.linalg.inv(T_cam_from_target)
+    rays = torch.linalg.inv(K) @ g.pixel_grid(h, w)  # [3, N], z = 1
+    R, c = T_target_from_cam[:3, :3], T_target_from_cam[:3, 3]
+    dirs = R @ rays
+    lam = (PLANE_D - PLANE_N @ c) / (PLANE_N @ dirs)  # ray c + lam * dirs hits the plane; lam = depth (z = 1 rays)
+    X = c[:, None] + lam * dirs
+    img = texture(X.T).T.reshape(1, 3, h, w)
+    return img, lam.reshape(1, 1, h, w)
+
+
+@pytest.mark.parametrize("align_corners", [True, False])
+def test_warp_reproduces_textured_plane(align_corners):
+    h, w = 96, 160
+    K = g.intrinsics_matrix(torch.tensor([0.7, 1.4, 0.5, 0.48]), h, w)
+    T = g.transformation_from_parameters(torch.tensor([[0.01, -0.03, 0.005]]), torch.tensor([[0.2, -0.05, -0.4]]))[0]
+    target, depth = render(K, torch.eye(4), h, w)
+    source, _ = render(K, T, h, w)
+    warped = g.warp(source, depth, T[None], K[None], align_corners=align_corners)
+    uv, z = g.project(g.backproject(depth, torch.linalg.inv(K)[None]), K[None], T[None])
+    inside = ((uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1) & (z[:, 0] > 0)).reshape(1, 1, h, w)
+    assert inside.float().mean() > 0.6
+    pe = photometric_error(warped, target)
+    assert pe[inside].mean().item() < 1e-3
+    # the trap: normalising for one align_corners and sampling with the other misplaces pixels
+    grid = g.pixels_to_grid(uv, h, w, align_corners)
+    wrong = F.grid_sample(source, grid, padding_mode="border", align_corners=not align_corners)
+    assert photometric_error(wrong, target)[inside].mean().item() > 3 * pe[inside].mean().item()
+
+
+def test_warp_with_identity_pose_returns_source():
+    h, w = 24, 40
+    src = torch.rand(2, 3, h, w)
+    depth = 0.5 + 10 * torch.rand(2, 1, h, w)
+    K = g.intrinsics_matrix(torch.tensor([[0.6, 1.9, 0.5, 0.5]] * 2), h, w)
+    for ac in (True, False):
+        out = g.warp(src, depth, torch.eye(4).expand(2, 4, 4), K, align_corners=ac)
+        assert torch.allclose(out, src, atol=1e-5)  # the 1e-7 in the perspective division
+
+
+def test_adjust_intrinsics_hand_computation():
+    # 1242x375 resized by 640/1242 then cropped (0, y0=(193.2-192)/2 ...) -> a hand computation
+    fx, fy, cx, cy = 721.5377, 721.5377, 609.5593, 172.854
+    w0, h0 = 1242, 375
+    s = 640 / 1242
+    hr = 375 * s  # 193.24
+    y0 = 0
+    out = g.adjust_intrinsics((fx / w0, fy / h0, cx / w0, cy / h0), (w0, h0), s, (0, y0, 640, 192))
+    assert out[0] == pytest.approx(fx * s / 640)
+    assert out[1] == pytest.approx(fy * s / 192)
+    assert out[2] == pytest.approx(cx * s / 640)
+    assert out[3] == pytest.approx(cy * s / 192)
+    out2 = g.adjust_intrinsics((0.5, 0.5, 0.5, 0.5), (100, 50), (2.0, 4.0), (10, 20, 180, 160))
+    assert out2 == pytest.approx((100 / 180, 100 / 160, 90 / 180, 80 / 160))
+    assert hr > 192
