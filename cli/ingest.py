@@ -1,0 +1,106 @@
+"""`camless ingest`: videos from the internet or disk -> static-filtered HDF5 shards."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from camless_cli.app import app
+
+EXAMPLE = """
+Examples:
+
+  camless ingest urls.txt --out data/wild
+
+  camless ingest clips/ https://example.com/drive.mp4 --out data/wild --workers 4
+
+  camless ingest urls.csv --out data/wild --executor dask --scheduler tcp://10.0.0.5:8786
+"""
+
+
+@app.command(epilog=EXAMPLE)
+def ingest(
+    sources: List[str] = typer.Argument(..., help="URL lists (.txt one per line, .csv with a url column), URLs, video files or folders."),
+    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder: shards/, manifest.csv, stats.json."),
+    fps: float = typer.Option(10.0, help="Frames per second to sample, by timestamp."),
+    size: str = typer.Option("640x192", help="Stored frame size WxH (resize to the width, centre crop)."),
+    min_motion: float = typer.Option(1.0, help="Keep a frame when the median flow from the last kept one reaches this (px at --size)."),
+    workers: int = typer.Option(1, min=1, help="Parallel worker processes (or Dask workers of a local cluster)."),
+    executor: str = typer.Option("local", help="local (process pool) or dask."),
+    scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address, e.g. tcp://HOST:8786; without it a local cluster."),
+    retry_failed: bool = typer.Option(False, "--retry-failed", help="Process sources that failed in an earlier run again."),
+    force: bool = typer.Option(False, "--force", help="Redo every source, even finished ones."),
+    cookies: Optional[Path] = typer.Option(None, help="Netscape cookies file for yt-dlp (sites with bot checks)."),
+    max_height: int = typer.Option(720, help="Download the best single-file video up to this height."),
+    keep_raw: bool = typer.Option(False, "--keep-raw/--delete-raw", help="Keep downloaded videos in OUT/raw/."),
+    sleep: float = typer.Option(0.0, help="Polite pause (s) between requests to a site."),
+    rate_limit: Optional[str] = typer.Option(None, help="Download rate limit, e.g. 2M (bytes/s)."),
+) -> None:
+    """Download and ingest videos: decode, subsample, resize+crop, drop static frames, write one HDF5 shard per source.
+
+    Resumable: rerunning the same command skips finished sources. Failed sources get a status and a one-line reason in
+    OUT/manifest.csv.
+    """
+    from dataclasses import replace
+
+    from camless_wild.data.download import DownloadOptions
+    from camless_wild.data.frames import parse_size
+    from camless_wild.data.ingest import IngestOptions, ingest as run
+    from camless_wild.data.motion import MotionOptions
+    from camless_wild.data.sources import expand_sources
+    from camless_wild.errors import ConfigError
+
+    w, h = parse_size(size)
+    if fps <= 0:
+        raise ConfigError(f"--fps must be positive, not {fps}")
+    if executor not in ("local", "dask"):
+        raise ConfigError(f"--executor must be local or dask, not '{executor}'")
+    if cookies is not None and not cookies.is_file():
+        raise ConfigError(f"cookies file {cookies} does not exist; export your browser cookies in Netscape format")
+    srcs = expand_sources(sources)
+    options = IngestOptions(fps=fps, width=w, height=h, motion=replace(MotionOptions(), min_motion=min_motion),
+                            download=DownloadOptions(max_height=max_height, cookies=str(cookies) if cookies else None,
+                                                     sleep_s=sleep, rate_limit=rate_limit),
+                            keep_raw=keep_raw)
+    console = Console(stderr=True)
+    state = {"frames": 0, "t0": time.time()}
+    progress = Progress(TextColumn("[bold]ingest"), BarColumn(), MofNCompleteColumn(), TextColumn("sources"),
+                        TextColumn("{task.fields[fps]:>7.1f} frames/s"), TimeElapsedColumn(), TextColumn("ETA"),
+                        TimeRemainingColumn(), console=console, transient=False)
+    task = progress.add_task("ingest", total=0, fps=0.0)
+
+    def on_plan(plan) -> None:
+        progress.update(task, total=len(plan.todo))
+        skipped = plan.skipped_ok + plan.skipped_failed + plan.adopted
+        if skipped:
+            console.print(f"resuming: {plan.skipped_ok + plan.adopted} sources already done, {plan.skipped_failed} failed earlier "
+                          f"(--retry-failed to redo them), {len(plan.todo)} to process")
+
+    def on_frames(n: int) -> None:
+        state["frames"] += n
+        progress.update(task, fps=state["frames"] / max(1e-6, time.time() - state["t0"]))
+
+    def on_done(row) -> None:
+        progress.advance(task)
+        if row.status != "ok":
+            progress.console.print(f"[yellow]{row.status}[/] {escape(row.source)}: {escape(row.error)}", highlight=False, soft_wrap=True)
+
+    with progress:
+        rows, stats = run(srcs, out, options, workers=workers, executor=executor, scheduler=scheduler,
+                          retry_failed=retry_failed, force=force, on_plan=on_plan, on_done=on_done, on_frames=on_frames)
+    t = Table(title=f"ingest summary: {out}")
+    for c in ("status", "sources", "frames kept", "segments"):
+        t.add_column(c, justify="right" if c != "status" else "left")
+    for status, n in stats["by_status"].items():
+        if n:
+            mine = [r for r in rows if r.status == status]
+            t.add_row(status, str(n), str(sum(r.n_kept for r in mine)), str(sum(r.n_segments for r in mine)))
+    Console().print(t)
+    Console().print(f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; manifest: {out / 'manifest.csv'}")
