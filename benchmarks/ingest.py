@@ -1,0 +1,129 @@
+"""Ingest throughput against the decode limit of the video.
+
+    python benchmarks/ingest.py [--video PATH] [--min-frames 1000]
+
+Loops a real 1280x720 H.264 clip (packets remuxed, no re-encode) to >= --min-frames frames, then prints source
+frames/s for: pure PyAV decode with rgb24 conversion (the floor), decode of reference frames only (skip_frame NONREF,
+a way to decode fewer frames), and `camless ingest` (download excluded: local files) with 1 and 2 workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import av
+
+HERE = Path(__file__).resolve().parent
+DEFAULT = HERE.parent.parent / "shared" / "data" / "videos" / "udacity_vehicle_detection_test_video.mp4"
+
+
+def loop_video(src: Path, dst: Path, min_frames: int) -> int:
+    """Concatenate the packets of src until >= min_frames frames, shifting timestamps; returns the frame count."""
+    with av.open(str(src)) as inp:
+        s = inp.streams.video[0]
+        packets = [p for p in inp.demux(s) if p.size]
+        n_src = len(packets)
+        dur = max(p.pts for p in packets) - min(p.pts for p in packets) + (packets[1].pts - packets[0].pts if n_src > 1 else 1)
+        dur = int(round(float(s.frames and (s.duration or 0)) or dur))
+        loops = -(-min_frames // n_src)
+        with av.open(str(dst), "w") as out:
+            o = out.add_stream_from_template(s)
+            for k in range(loops):
+                for p in packets:
+                    q = av.Packet(bytes(p))
+                    q.pts, q.dts = p.pts + k * dur, p.dts + k * dur
+                    q.time_base = p.time_base
+                    q.is_keyframe = p.is_keyframe
+                    q.stream = o
+                    out.mux(q)
+    return loops * n_src
+
+
+def pure_decode(path: Path, threads: int, skip_nonref: bool = False) -> tuple[int, float]:
+    t0 = time.perf_counter()
+    n = 0
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        s.codec_context.thread_count = threads
+        if skip_nonref:
+            s.codec_context.skip_frame = "NONREF"
+        for f in c.decode(s):
+            f.to_ndarray(format="rgb24")
+            n += 1
+    return n, time.perf_counter() - t0
+
+
+def best(fn, repeats: int) -> tuple[int, float]:
+    """The fastest of `repeats` runs (the machine is shared; the minimum is the least disturbed)."""
+    runs = [fn() for _ in range(repeats)]
+    return min(runs, key=lambda r: r[1])
+
+
+def run_ingest(paths: list[Path], out: Path, workers: int, threads: int, prefetch: bool = True) -> tuple[int, float]:
+    from camless_wild.data.ingest import IngestOptions, ingest
+    from camless_wild.data.sources import expand_sources
+
+    srcs = expand_sources([str(p) for p in paths])
+    t0 = time.perf_counter()
+    rows, _ = ingest(srcs, out, IngestOptions(decode_threads=threads, prefetch=prefetch), workers=workers, force=True)  # 0 = auto
+    dt = time.perf_counter() - t0
+    assert all(r.status == "ok" for r in rows), [(r.status, r.error) for r in rows]
+    return sum(r.n_decoded for r in rows), dt
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--video", type=Path, default=DEFAULT)
+    ap.add_argument("--min-frames", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args()
+    from rich.console import Console
+    from rich.table import Table
+
+    tmp = Path(tempfile.mkdtemp(prefix="camless-bench-"))
+    try:
+        clip = tmp / "loop.mp4"
+        n = loop_video(a.video, clip, a.min_frames)
+        clip2 = tmp / "loop2.mp4"
+        shutil.copy(clip, clip2)
+        with av.open(str(clip)) as c:
+            s = c.streams.video[0]
+            desc = f"{s.codec_context.name} {s.width}x{s.height} {float(s.average_rate):g} fps, {n} frames"
+        cores = os.cpu_count() or 1
+        rows = []
+        r = a.repeats
+        for threads in (cores, 1):
+            k, dt = best(lambda: pure_decode(clip, threads), r)
+            rows.append((f"pure decode + rgb24 ({threads} thread{'s' * (threads > 1)})", 1, k, dt))
+        k, dt = best(lambda: pure_decode(clip, cores, skip_nonref=True), r)
+        rows.append((f"decode reference frames only (NONREF, {cores} threads)", 1, k, dt))
+        k, dt = best(lambda: run_ingest([clip], tmp / "o1", 1, 0), r)
+        rows.append((f"camless ingest, 1 worker (auto: {cores} decoder threads + prefetch thread)", 1, k, dt))
+        k, dt = best(lambda: run_ingest([clip], tmp / "o1s", 1, 1, prefetch=False), r)
+        rows.append(("camless ingest, 1 worker confined to 1 thread (1 decoder thread, no prefetch)", 1, k, dt))
+        k, dt = best(lambda: run_ingest([clip, clip2], tmp / "o2", 2, 0), r)
+        rows.append((f"camless ingest, 2 workers, 2 sources (auto: {max(1, cores // 2)} decoder thread each)", 2, k, dt))
+        floor = rows[0][2] / rows[0][3]
+        floor1 = rows[1][2] / rows[1][3]
+        t = Table(title=f"ingest throughput: {a.video.name} looped ({desc}), 10 fps sampling, 640x192, "
+                        f"{cores} cores {platform.machine()}")
+        for col in ("what", "workers", "frames decoded", "seconds", "source frames/s", "x floor (auto threads)", "x floor (1 thread)"):
+            t.add_column(col)
+        for name, w, k, dt in rows:
+            fps = k / dt
+            t.add_row(name, str(w), str(k), f"{dt:.2f}", f"{fps:.0f}", f"{fps / floor:.2f}", f"{fps / floor1:.2f}")
+        Console(width=200).print(t)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
