@@ -1,0 +1,45 @@
+"""`camless synth`: render the procedural driving world to an mp4 plus its ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from camless_cli.app import app
+
+
+@app.command(epilog="Examples:\n\n  camless synth --out data/synth --frames 200 --size 192x64 --seed 0\n\n"
+                    "  camless ingest data/synth --out data/synthetic --size 192x64")
+def synth(
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for <name>.mp4 and <name>.npz."),
+    frames: int = typer.Option(100, min=3, help="Number of frames."),
+    size: str = typer.Option("192x64", help="Frame size WxH."),
+    seed: int = typer.Option(0, help="World and trajectory seed: the same seed gives the same world."),
+    fps: float = typer.Option(10.0, help="Frame rate of the video."),
+    fx: float = typer.Option(0.70, help="Focal length fx/W (fy follows with square pixels)."),
+    cx: float = typer.Option(0.52, help="Principal point cx/W."),
+    cy: float = typer.Option(0.46, help="Principal point cy/H."),
+    name: str = typer.Option(None, help="File stem (default synth_s<seed>_<W>x<H>_<N>)."),
+) -> None:
+    """Render a synthetic driving sequence (known camera, depth and poses) as H.264 mp4 + npz ground truth."""
+    from camless_wild.data.synth import SynthConfig, write_synthetic
+    from camless_wild.errors import ConfigError
+
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size must look like WIDTHxHEIGHT, not '{size}'") from None
+    if w < 16 or h < 16 or w % 2 or h % 2:
+        raise ConfigError(f"--size {size}: width and height must be even and at least 16 (H.264 with 4:2:0 chroma)")
+    cfg = SynthConfig(width=w, height=h, frames=frames, seed=seed, fps=fps, fx_norm=fx, cx_norm=cx, cy_norm=cy)
+    p = Progress(TextColumn("[bold]synth"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("ETA"),
+                 TimeRemainingColumn(), console=Console(stderr=True))
+    task = p.add_task("synth", total=frames)
+    with p:
+        mp4, npz = write_synthetic(out, cfg, name, progress=lambda k: p.advance(task, k))
+    fxn, fyn, cxn, cyn = cfg.K_norm
+    Console().print(f"{frames} frames {w}x{h} -> {mp4}\nground truth (depth, poses, K) -> {npz}\n"
+                    f"camera: fx/W {fxn:.4f}  fy/H {fyn:.4f}  cx/W {cxn:.4f}  cy/H {cyn:.4f}")

@@ -1,0 +1,184 @@
+"""KITTI: the Eigen ground truth on the real frame, intrinsics, split lists, and `kitti prepare` on a built tree."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import av
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from camless_wild.data import kitti
+from camless_wild.errors import CamlessError
+from conftest import shared_data
+
+CAMLESS = str(Path(sys.executable).with_name("camless"))
+DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
+FX, FY, CX, CY = 721.5377, 721.5377, 609.5593, 172.854  # P_rect_02 of 2011_09_26
+
+
+def camless(*args):
+    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def sample() -> Path:
+    return shared_data("kitti_raw_sample")
+
+
+def test_eigen_ground_truth_and_the_two_depth_conventions(sample):
+    k = kitti.KittiRaw(sample)
+    ln = kitti.SplitLine(DRIVE, 5, 2)
+    gt = kitti.velodyne_depth(k.calib_dir(ln), k.velodyne(ln), 2)  # depth = velodyne x (the published protocol)
+    assert gt.shape == (375, 1242)
+    assert int((gt > 0).sum()) == 19180
+    z = kitti.velodyne_depth(k.calib_dir(ln), k.velodyne(ln), 2, depth="camera_z")
+    ann = kitti.read_depth_png(k.annotated(ln))
+    both = (z > 0) & (ann > 0)
+    rel_z = np.median(np.abs(z[both] - ann[both]) / ann[both])
+    both_x = (gt > 0) & (ann > 0)
+    rel_x = np.median(np.abs(gt[both_x] - ann[both_x]) / ann[both_x])
+    assert rel_z < 0.01  # 0.62 %: the annotated ground truth uses camera z
+    assert 0.012 < rel_x < 0.025  # 1.7 %: velodyne x is a different quantity
+    assert rel_x > 2 * rel_z
+
+
+def test_intrinsics_from_calib_and_after_resize(sample):
+    K, size = kitti.raw_intrinsics(sample / "2011_09_26", 2)
+    assert size == (1242, 375)
+    n = kitti.normalise_K(K, size)
+    assert n == pytest.approx((0.581, 1.924, 0.491, 0.461), abs=5e-4)
+    from camless_wild.geometry import adjust_intrinsics
+
+    crop = kitti.make_plan("crop", 1242, 375, 640, 192)
+    s = 640 / 1242
+    assert (crop.resized_w, crop.resized_h, crop.y0) == (640, 193, 0)  # round(375 * 640/1242) = 193, centre crop 0..191
+    got = adjust_intrinsics(n, size, crop.scale, crop.crop)
+    assert got == pytest.approx((FX * s / 640, FY * (193 / 375) / 192, CX * s / 640, CY * (193 / 375) / 192), rel=1e-6)
+    direct = kitti.make_plan("direct", 1242, 375, 640, 192)
+    got_d = adjust_intrinsics(n, size, direct.scale, direct.crop)
+    assert got_d == pytest.approx((FX / 1242, FY / 375, CX / 1242, CY / 375), rel=1e-6)  # stretching keeps normalised K
+
+
+def test_split_lists_are_packaged_and_parsed():
+    eigen = kitti.read_split("eigen")
+    assert len(eigen) == 697 and eigen[0] == kitti.SplitLine("2011_09_26/2011_09_26_drive_0002_sync", 69, 2)
+    assert len(kitti.read_split("eigen_benchmark")) == 652
+    assert len(kitti.read_split("eigen_zhou")) == 39810 and len(kitti.read_split("eigen_zhou_val")) == 4424
+    odom = kitti.read_split("odom_09")
+    assert len(odom) == 1590 and odom[0] == kitti.SplitLine("09", 0, 2)
+    assert len(kitti.read_split("odom_10")) == 1200
+    with pytest.raises(CamlessError, match="neither a known split"):
+        kitti.read_split("eigen_typo")
+
+
+def test_export_gt_cli_and_missing_files(sample, tmp_path):
+    split = tmp_path / "split.txt"
+    split.write_text(f"{DRIVE} 0000000005 l\n")
+    r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt.npz")
+    assert r.returncode == 0, r.stderr
+    depths, files = kitti.load_gt(tmp_path / "gt.npz")
+    assert len(depths) == 1 and int((depths[0] > 0).sum()) == 19180 and files == [f"{DRIVE} 0000000005 l"]
+    r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "ann.npz", "--source", "annotated")
+    assert r.returncode == 0
+    ann, _ = kitti.load_gt(tmp_path / "ann.npz")
+    assert int((ann[0] > 0).sum()) == 90839
+    split.write_text(f"{DRIVE} 0000000005 l\n{DRIVE} 0000000006 l\n{DRIVE} 0000000007 l\n")
+    r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt2.npz")
+    assert r.returncode == 2 and "2 of 3 split frames have no velodyne ground truth" in r.stderr and "0000000006.bin" in r.stderr
+    r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt2.npz", "--skip-missing")
+    assert r.returncode == 0 and "2 skipped" in r.stdout
+    assert len(kitti.load_gt(tmp_path / "gt2.npz")[0]) == 1
+
+
+def _real_frames(n: int) -> list[np.ndarray]:
+    """n frames of a real driving video, resized and cropped to KITTI's 1242x375 (BGR)."""
+    out = []
+    with av.open(str(shared_data("videos", "udacity_lanelines_solidWhiteRight.mp4"))) as c:
+        for f in c.decode(video=0):
+            img = f.to_ndarray(format="bgr24")  # 960x540
+            img = cv2.resize(img, (1242, 699), interpolation=cv2.INTER_LINEAR)[160:535]
+            out.append(img)
+            if len(out) == n:
+                break
+    return out
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory, sample) -> Path:
+    """KITTI raw layout with the real calib files and real video frames at 1242x375."""
+    root = tmp_path_factory.mktemp("kitti")
+    (root / "2011_09_26").mkdir()
+    for f in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
+        shutil.copy(sample / "2011_09_26" / f, root / "2011_09_26" / f)
+    frames = _real_frames(12)
+    for drive, idx in (("2011_09_26_drive_0001_sync", range(10)), ("2011_09_26_drive_0002_sync", [0, 1, 2, 4, 5])):
+        for cam in (2, 3):
+            d = root / "2011_09_26" / drive / f"image_0{cam}" / "data"
+            d.mkdir(parents=True)
+            for i in idx:
+                cv2.imwrite(str(d / f"{i:010d}.png"), frames[i])
+    return root
+
+
+def test_kitti_prepare_on_a_built_tree(tree, tmp_path):
+    split = tmp_path / "split.txt"
+    split.write_text("\n".join([
+        "2011_09_26/2011_09_26_drive_0001_sync 0 l",   # no t-1: skipped
+        "2011_09_26/2011_09_26_drive_0001_sync 3 l",
+        "2011_09_26/2011_09_26_drive_0001_sync 4 l",
+        "2011_09_26/2011_09_26_drive_0001_sync 8 l",
+        "2011_09_26/2011_09_26_drive_0001_sync 9 l",   # no t+1: skipped
+        "2011_09_26/2011_09_26_drive_0001_sync 5 r",
+        "2011_09_26/2011_09_26_drive_0002_sync 1 l",
+        "2011_09_26/2011_09_26_drive_0002_sync 2 l",   # frame 3 missing: skipped
+    ]) + "\n")
+    out = tmp_path / "kitti"
+    r = camless("kitti", "prepare", tree, "--split", split, "--out", out, "--size", "320x96")
+    assert r.returncode == 0, r.stderr
+    assert "3 of 8 targets skipped" in r.stdout
+    shards = {p.stem: p for p in (out / "shards").glob("*.h5")}
+    assert set(shards) == {"2011_09_26_drive_0001_sync_02", "2011_09_26_drive_0001_sync_03", "2011_09_26_drive_0002_sync_02"}
+    expect = {"2011_09_26_drive_0001_sync_02": ([2, 3, 4, 5, 7, 8, 9], [0, 0, 0, 0, 1, 1, 1], [0, 1, 1, 0, 0, 1, 0], 2),
+              "2011_09_26_drive_0001_sync_03": ([4, 5, 6], [0, 0, 0], [0, 1, 0], 0),
+              "2011_09_26_drive_0002_sync_02": ([0, 1, 2], [0, 0, 0], [0, 1, 0], 1)}
+    for name, (idx, seg, tgt, skipped) in expect.items():
+        with h5py.File(shards[name], "r") as f:
+            assert f["source_index"][:].tolist() == idx
+            assert f["segment"][:].tolist() == seg
+            assert f["is_target"][:].tolist() == tgt
+            assert f.attrs["kind"] == "kitti" and f.attrs["n_skipped_targets"] == skipped
+            img = cv2.imdecode(np.asarray(f["frames"][0]), cv2.IMREAD_COLOR)
+            assert img.shape == (96, 320, 3)
+            s = 320 / 1242
+            rh = round(375 * s)  # 97
+            y0 = (rh - 96) // 2
+            fx, fy, cx, cy = f.attrs["intrinsics_normalized"]
+            assert (fx, fy, cx, cy) == pytest.approx((FX * s / 320, FY * (rh / 375) / 96, CX * s / 320, (CY * rh / 375 - y0) / 96), rel=1e-6)
+            assert np.all(np.diff(f["timestamp"][:]) > 0)
+    # the stored frame is the real frame, resized and cropped
+    with h5py.File(shards["2011_09_26_drive_0002_sync_02"], "r") as f:
+        got = cv2.imdecode(np.asarray(f["frames"][1]), cv2.IMREAD_COLOR).astype(np.float32)
+    src = cv2.imread(str(tree / "2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000001.png"))
+    ref = cv2.resize(src, (320, 97), interpolation=cv2.INTER_AREA)[0:96].astype(np.float32)
+    assert np.abs(got - ref).mean() < 2.0
+    # direct resize: stretched, intrinsics normalised as in the source
+    r = camless("kitti", "prepare", tree, "--split", split, "--out", tmp_path / "direct", "--size", "320x96", "--resize", "direct")
+    assert r.returncode == 0, r.stderr
+    with h5py.File(tmp_path / "direct" / "shards" / "2011_09_26_drive_0002_sync_02.h5", "r") as f:
+        assert tuple(f.attrs["intrinsics_normalized"]) == pytest.approx((FX / 1242, FY / 375, CX / 1242, CY / 375), rel=1e-6)
+
+
+def test_kitti_prepare_clear_errors(tree, tmp_path):
+    split = tmp_path / "split.txt"
+    split.write_text("2011_09_26/2011_09_26_drive_0001_sync 3 l\n2011_09_28/2011_09_28_drive_0001_sync 3 l\n"
+                     "2011_09_26/2011_09_26_drive_0099_sync 3 l\n")
+    r = camless("kitti", "prepare", tree, "--split", split, "--out", tmp_path / "o")
+    assert r.returncode == 2
+    assert "2 of 3 drives named by the split are missing" in r.stderr
+    assert "2011_09_26/2011_09_26_drive_0099_sync" in r.stderr and "2011_09_28/2011_09_28_drive_0001_sync" in r.stderr
+    r = camless("kitti", "prepare", tmp_path / "nowhere", "--split", split, "--out", tmp_path / "o")
+    assert r.returncode == 2 and "KITTI root" in r.stderr and "does not exist" in r.stderr

@@ -1,0 +1,127 @@
+"""The synthetic world: analytic road depth, consistent poses (library warping), faithful mp4, seeds, and ingest with ground truth."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import av
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from camless_wild import geometry as g
+from camless_wild.data import sidecar
+from camless_wild.data.frames import decode_jpeg, plan_width_crop
+from camless_wild.data.synth import CAM_HEIGHT, GROUND, SKY, Renderer, SynthConfig, write_synthetic
+from camless_wild.losses import photometric_error
+
+CAMLESS = str(Path(sys.executable).with_name("camless"))
+
+
+def test_road_depth_is_the_analytic_plane_intersection():
+    # a level camera (no yaw, pitch, roll): on the road, depth = (h - y_cam) * fy / (v - cy), whatever the column
+    cfg = SynthConfig(width=160, height=64, frames=3, seed=2, yaw_amplitude=0, pitch_amplitude=0, roll_amplitude=0)
+    r = Renderer(cfg)
+    _, depth, kind = r.render(1)
+    fy, cy = cfg.K[1, 1], cfg.K[1, 2]
+    h = CAM_HEIGHT - r.poses[1, 1, 3]
+    v = np.arange(cfg.height)[:, None].repeat(cfg.width, 1)
+    road = kind == GROUND
+    assert road.sum() > 1000
+    assert np.allclose(depth[road], h * fy / (v[road] - cy), rtol=1e-5)
+    assert (depth[kind == SKY] == 0).all() and (kind == SKY).any()
+    # a turning, pitching, rolling camera: the ray-plane intersection for every road pixel
+    cfg2 = SynthConfig(width=160, height=64, frames=30, seed=2)
+    r2 = Renderer(cfg2)
+    _, depth2, kind2 = r2.render(17)
+    R, c = r2.poses[17, :3, :3], r2.poses[17, :3, 3]
+    u = np.arange(cfg2.width)[None, :].repeat(cfg2.height, 0)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cfg2.K).T
+    dy = (rays @ R.T)[..., 1]
+    m = kind2 == GROUND
+    assert np.allclose(depth2[m], (CAM_HEIGHT - c[1]) / dy[m], rtol=1e-6)
+
+
+def test_poses_depth_and_K_are_consistent_under_the_library_warp():
+    cfg = SynthConfig(width=192, height=64, frames=8, seed=1)
+    r = Renderer(cfg)
+    K = torch.tensor(cfg.K)[None]
+    for i in (1, 5):
+        tgt_img, tgt_depth, _ = r.render(i + 1)
+        src_img, src_depth, _ = r.render(i)
+        T = torch.tensor(np.linalg.inv(r.poses[i]) @ r.poses[i + 1])[None]  # target (t+1) -> source (t)
+        tgt = torch.tensor(tgt_img).permute(2, 0, 1)[None].double() / 255
+        src = torch.tensor(src_img).permute(2, 0, 1)[None].double() / 255
+        depth = torch.tensor(tgt_depth).double()[None, None]
+        warped = g.warp(src, depth.clamp_min(1e-3), T, K, align_corners=True)
+        pts = g.backproject(depth.clamp_min(1e-3), torch.linalg.inv(K))
+        uv, z = g.project(pts, K, T)
+        grid = g.pixels_to_grid(uv, 64, 192, True)
+        seen = torch.nn.functional.grid_sample(torch.tensor(src_depth).double()[None, None], grid, mode="nearest", align_corners=True)
+        z = z.reshape(1, 1, 64, 192)
+        inside = ((uv[:, 0] >= 0) & (uv[:, 0] <= 191) & (uv[:, 1] >= 0) & (uv[:, 1] <= 63)).reshape(1, 1, 64, 192)
+        visible = inside & (depth > 0) & ((seen - z).abs() < 0.05 * z)  # not occluded in the source
+        assert visible.float().mean() > 0.7
+        # geometry: the source camera's own ray through the projected point hits the same 3D point
+        Ps = (T[0, :3, :3] @ pts[0] + T[0, :3, 3:]).numpy().T
+        vv = visible.reshape(-1).numpy()
+        t, _, _, _ = r.world.intersect(r.poses[i][:3, 3], (Ps / Ps[:, 2:3]) @ r.poses[i][:3, :3].T)
+        assert np.mean(np.abs(t[vv] - Ps[vv, 2]) < 1e-5 * Ps[vv, 2]) > 0.995
+        # photometry: the warp reproduces the target up to texture resampling
+        pe, ident = photometric_error(warped, tgt), photometric_error(src, tgt)
+        assert pe[visible].median() < 0.04
+        assert pe[visible].mean() < 0.4 * ident[visible].mean()
+
+
+def test_mp4_round_trip_and_seeds(tmp_path):
+    cfg = SynthConfig(width=128, height=64, frames=6, seed=5)
+    mp4, npz = write_synthetic(tmp_path, cfg)
+    r = Renderer(cfg)
+    with av.open(str(mp4)) as c:
+        decoded = [f.to_ndarray(format="rgb24").astype(np.float32) for f in c.decode(video=0)]
+    assert len(decoded) == 6
+    for i, d in enumerate(decoded):
+        ref = r.render(i)[0].astype(np.float32)
+        mse = ((d - ref) ** 2).mean()
+        assert 10 * np.log10(255**2 / mse) > 35  # PSNR: H.264 4:4:4 at crf 12 (39 dB measured)
+    z = np.load(npz)
+    assert z["depth"].shape == (6, 64, 128) and z["poses"].shape == (6, 4, 4)
+    assert np.allclose(z["K_normalized"], cfg.K_norm) and np.allclose(z["depth"][3], r.render(3)[1])
+    same = Renderer(SynthConfig(width=128, height=64, frames=6, seed=5))
+    other = Renderer(SynthConfig(width=128, height=64, frames=6, seed=6))
+    assert np.array_equal(same.render(4)[0], r.render(4)[0]) and np.array_equal(same.poses, r.poses)
+    assert not np.array_equal(other.render(4)[0], r.render(4)[0])
+
+
+def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
+    r = subprocess.run([CAMLESS, "synth", "--out", str(tmp_path / "video"), "--frames", "14", "--size", "256x96", "--seed", "4"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([CAMLESS, "ingest", str(tmp_path / "video"), "--out", str(tmp_path / "data"), "--size", "192x64"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    shard = next((tmp_path / "data" / "shards").glob("*.h5"))
+    cfg = SynthConfig(width=256, height=96, frames=14, seed=4)
+    rend = Renderer(cfg)
+    with h5py.File(shard, "r") as f:
+        assert f.attrs["kind"] == "synthetic"
+        # hand: width 256 -> 192 (s = 0.75), 96 rows -> 72, centre crop from row 4
+        fx, fy, cx, cy = cfg.K_norm
+        assert tuple(f.attrs["intrinsics_normalized"]) == pytest.approx(
+            (fx * 256 * 0.75 / 192, fy * 96 * 0.75 / 64, cx * 256 * 0.75 / 192, (cy * 96 * 0.75 - 4) / 64), rel=1e-9)
+        idx = f["source_index"][:]
+        assert len(idx) >= 10
+        plan = plan_width_crop(256, 96, 192, 64)
+        for k in (0, len(idx) // 2, len(idx) - 1):
+            img, depth, _ = rend.render(int(idx[k]))
+            assert np.array_equal(f["depth"][k], sidecar.crop_depth(depth, plan))
+            assert np.allclose(f["pose"][k], rend.poses[idx[k]])
+            stored = decode_jpeg(f["frames"][k]).astype(np.float32)
+            from camless_wild.data.frames import apply_plan
+            assert np.abs(stored - apply_plan(img, plan).astype(np.float32)).mean() < 6.0
+
+
+def test_synth_cli_errors(tmp_path):
+    r = subprocess.run([CAMLESS, "synth", "--out", str(tmp_path), "--size", "15x9"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "even and at least 16" in r.stderr
