@@ -1,0 +1,1 @@
+"""Training: configuration, the trainer loop, checkpoints and distributed helpers."""

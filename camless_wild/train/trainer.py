@@ -1,0 +1,313 @@
+"""The training loop: mixed shard data, the CamLess model and losses, exact resume, logging, DDP."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix, resolve_data
+from camless_wild.errors import CamlessError, ConfigError, DataError
+from camless_wild.geometry import disp_to_depth
+from camless_wild.losses import LossOptions
+from camless_wild.networks.model import CamLessModel, ModelOptions
+from camless_wild.train import checkpoint as ckpt
+from camless_wild.train import distributed as D
+from camless_wild.train.config import TrainConfig
+
+MODEL_KEYS = ("encoder", "pose_encoder", "upsample", "uncertainty", "intrinsics", "pose", "per_pair_intrinsics", "width", "height")
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, dict):
+            out[k] = {kk: vv.to(device, non_blocking=True) for kk, vv in v.items()}
+        elif isinstance(v, torch.Tensor):
+            out[k] = v.to(device, non_blocking=True)
+        else:
+            out[k] = v
+    return out
+
+
+def load_datasets(specs: list[str], mix: str | None):
+    paths = resolve_data(specs)
+    if mix is None:
+        names = list(paths)
+        weights = None
+    else:
+        m = parse_mix(mix, list(paths))
+        names = list(m)
+        weights = None if None in m.values() else [m[n] for n in names]
+    return [open_dataset(n, paths[n]) for n in names], weights
+
+
+def depth_metrics_on(model: CamLessModel, datasets, cfg: TrainConfig, device: torch.device, max_images: int = 64) -> dict | None:
+    """Median-scaled depth metrics on validation frames with ground truth (no crop; 0 < gt < 80)."""
+    from camless_wild.eval.depth import evaluate_depth
+
+    ds = [d for d in datasets if d.has_depth]
+    if not ds:
+        return None
+    data = TripletDataset(ds, cfg.width, cfg.height, augment_on=False)
+    n = len(data)
+    idx = np.linspace(0, n - 1, min(n, max_images)).round().astype(int)
+    gts, preds = [], []
+    model.eval()
+    with torch.no_grad():
+        for s in range(0, len(idx), 8):
+            items = [data[int(i)] for i in idx[s:s + 8]]
+            img = torch.stack([it["color"][0] for it in items]).to(device)
+            disp = model.depth(img)["disp"][0]
+            depth = disp_to_depth(disp, model.options.min_depth, model.options.max_depth)
+            for it, d in zip(items, depth):
+                gts.append(it["depth"][0].numpy())
+                preds.append(d[0].float().cpu().numpy())
+    model.train()
+    try:
+        return evaluate_depth(gts, preds, median_scaling=True, garg_crop=False)
+    except ValueError:
+        return None
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, run: Path, resume: bool = False, device: str | None = None,
+                 on_event: Callable[[str, dict], None] | None = None):
+        self.info = D.setup(device)
+        self.run = Path(run)
+        self.on_event = on_event or (lambda kind, d: None)
+        cfg.validate()
+        self.cfg = cfg
+        existing = ckpt.latest(self.run)
+        if existing is not None and not resume:
+            raise ConfigError(f"{self.run} already holds a training run (checkpoints/); pass --resume to continue it, "
+                              f"or choose another --out")
+        self.resume_from = existing if resume else None
+        self.datasets, self.weights = load_datasets(cfg.data, cfg.mix)
+        if cfg.intrinsics == "given":
+            lacking = [d.name for d in self.datasets if not d.has_intrinsics]
+            if lacking:
+                raise DataError(f"--intrinsics given, but dataset(s) {', '.join(lacking)} carry no intrinsics (in-the-wild video "
+                                f"never does); use --intrinsics learned, or mix only kitti / synthetic shards")
+        if cfg.pose == "given":
+            lacking = [d.name for d in self.datasets if not d.has_pose]
+            if lacking:
+                raise DataError(f"--pose given, but dataset(s) {', '.join(lacking)} carry no poses; only synthetic shards do")
+        self.val_datasets = load_datasets(cfg.val_data, None)[0] if cfg.val_data else []
+        torch.manual_seed(cfg.seed)
+        if cfg.deterministic:
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        self.model = CamLessModel(cfg.model_options()).to(self.info.device)
+        self.core = self.model
+        if self.info.world > 1:
+            unused = cfg.intrinsics == "given" or cfg.pose == "given"
+            self.model = torch.nn.parallel.DistributedDataParallel(
+                self.core, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None, find_unused_parameters=unused)
+        self.optimizer = torch.optim.Adam(self.core.parameters(), lr=cfg.lr)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
+        self.amp_dtype = None
+        if cfg.amp:
+            if self.info.device.type == "cuda":
+                self.amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+            else:
+                self.amp_dtype = torch.bfloat16
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+        self.loss_options = LossOptions(uncertainty=cfg.uncertainty, automask=cfg.automask, second_order=cfg.second_order,
+                                        smoothness_weight=cfg.smoothness_weight)
+        self.dataset = TripletDataset(self.datasets, cfg.width, cfg.height, augment_on=cfg.augment)
+        self.sampler = MixSampler([len(d) for d in self.datasets], self.weights, cfg.seed, cfg.epoch_length,
+                                  self.info.rank, self.info.world)
+        self.per_epoch = (self.sampler.epoch_length // self.info.world) // cfg.batch_size
+        if self.per_epoch < 1:
+            raise DataError(f"{self.sampler.epoch_length} training triplets cannot fill one batch of {cfg.batch_size} per process; "
+                            f"use a smaller --batch-size or more data")
+        self.total_steps = cfg.steps if cfg.steps is not None else cfg.epochs * self.per_epoch
+        self.step = 0
+        self.nonfinite = 0
+        self.nonfinite_run = 0
+        self.stop_requested = False
+        if self.resume_from is not None:
+            self._load(self.resume_from)
+        if self.info.main:
+            self.run.mkdir(parents=True, exist_ok=True)
+            (self.run / "config.json").write_text(cfg.to_json())
+        self.tb = None
+
+    # --- checkpoints -------------------------------------------------------------------------
+    def _payload(self) -> dict:
+        return {"model": self.core.state_dict(), "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict(), "step": self.step, "epoch": self.step // self.per_epoch,
+                "nonfinite": self.nonfinite, "config": asdict(self.cfg), "model_options": asdict(self.core.options),
+                "rng": ckpt.rng_state()}
+
+    def save(self) -> Path | None:
+        if not self.info.main:
+            return None
+        p = ckpt.save(self.run / "checkpoints" / f"step_{self.step:08d}.pt", self._payload())
+        ckpt.prune(self.run, self.cfg.keep_checkpoints)
+        self.on_event("checkpoint", {"path": str(p), "step": self.step})
+        return p
+
+    def _load(self, path: Path) -> None:
+        ck = ckpt.load(path)
+        saved = ck.get("config", {})
+        changed = [k for k in MODEL_KEYS if k in saved and saved[k] != getattr(self.cfg, k)]
+        if changed:
+            raise ConfigError(f"--resume: {', '.join(f'{k} {saved[k]!r} -> {getattr(self.cfg, k)!r}' for k in changed)} differ from "
+                              f"the run being resumed; keep them or start a new --out")
+        try:
+            self.core.load_state_dict(ck["model"])
+        except RuntimeError as e:
+            raise CamlessError(f"checkpoint {path} does not fit this model ({str(e).splitlines()[0]})") from None
+        self.optimizer.load_state_dict(ck["optimizer"])
+        self.scheduler.load_state_dict(ck["scheduler"])
+        self.scaler.load_state_dict(ck["scaler"])
+        self.step = int(ck["step"])
+        self.nonfinite = int(ck.get("nonfinite", 0))
+        ckpt.set_rng_state(ck["rng"])
+        if self.info.main:
+            self._truncate_metrics(self.step)
+
+    def _truncate_metrics(self, step: int) -> None:
+        """Lines logged after the checkpoint by the interrupted run would be duplicated by the resumed one."""
+        p = self.run / "metrics.jsonl"
+        if not p.exists():
+            return
+        keep = []
+        for line in p.read_text().splitlines():
+            try:
+                if json.loads(line).get("step", 0) <= step:
+                    keep.append(line)
+            except ValueError:
+                continue  # a half-written last line
+        p.write_text("".join(x + "\n" for x in keep))
+
+    # --- logging -------------------------------------------------------------------------------
+    def _log(self, record: dict) -> None:
+        if not self.info.main:
+            return
+        with open(self.run / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self.tb is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and k not in ("step", "epoch"):
+                    self.tb.add_scalar(k, v, record["step"])
+
+    def _log_images(self, batch: dict, out: dict) -> None:
+        if self.tb is None:
+            return
+        from camless_wild import viz
+
+        disp = out["disp"][0][0, 0].detach().float().cpu().numpy()
+        self.tb.add_image("disparity", viz.colorize(disp), self.step, dataformats="HWC")
+        if out["uncertainty"] is not None:
+            self.tb.add_image("uncertainty", viz.gray(out["uncertainty"][0][0, 0].detach().float().cpu().numpy()), self.step,
+                              dataformats="HWC")
+        self.tb.add_image("input", batch["color"][0][0].cpu(), self.step)
+
+    # --- the loop -------------------------------------------------------------------------------
+    def _handle_signal(self, signum, frame) -> None:
+        self.stop_requested = True
+
+    def train_step(self, batch: dict) -> tuple[float | None, dict]:
+        cfg = self.cfg
+        gen = torch.Generator(device=self.info.device).manual_seed(cfg.seed * 7919 + self.step)
+        with torch.autocast(self.info.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
+            out = self.model(batch)
+            loss = self.core.loss(batch, out, self.loss_options, generator=gen)
+        finite = D.all_true(bool(torch.isfinite(loss.total)), self.info)
+        self.optimizer.zero_grad(set_to_none=True)
+        if not finite:
+            self.nonfinite += 1
+            self.nonfinite_run += 1
+            if self.nonfinite_run >= cfg.max_nonfinite:
+                raise CamlessError(f"training diverged: {self.nonfinite_run} non-finite losses in a row at step {self.step}; "
+                                   f"lower --lr, or try --no-amp; --resume restarts from the last checkpoint")
+            return None, out
+        self.nonfinite_run = 0
+        self.scaler.scale(loss.total).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        return float(loss.total.detach()), {"out": out, "loss": loss}
+
+    def fit(self) -> dict:
+        cfg = self.cfg
+        if self.info.main:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(self.run / "tb"), purge_step=self.step if self.step else None)
+        old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        for s in old:
+            signal.signal(s, self._handle_signal)
+        last: dict = {}
+        t_log, n_log = time.time(), 0
+        self.on_event("start", {"step": self.step, "total": self.total_steps, "per_epoch": self.per_epoch})
+        loader = DataLoader(self.dataset, batch_size=cfg.batch_size, sampler=self.sampler, num_workers=cfg.workers,
+                            drop_last=True, pin_memory=self.info.device.type == "cuda", persistent_workers=cfg.workers > 0,
+                            multiprocessing_context="spawn" if cfg.workers else None, prefetch_factor=4 if cfg.workers else None,
+                            generator=torch.Generator().manual_seed(cfg.seed))
+        try:
+            while self.step < self.total_steps and not self.stop_requested:
+                epoch, b0 = divmod(self.step, self.per_epoch)
+                self.sampler.set_epoch(epoch, b0 * cfg.batch_size)  # read when the loader starts its next pass
+                for batch in loader:
+                    batch = to_device(batch, self.info.device)
+                    value, extra = self.train_step(batch)
+                    self.step += 1
+                    n_log += cfg.batch_size * self.info.world
+                    end_of_epoch = self.step % self.per_epoch == 0
+                    if value is not None and (self.step % cfg.log_every == 0 or self.step == self.total_steps or end_of_epoch):
+                        dt = time.time() - t_log
+                        k = extra["out"]["K_norm"].detach().float().mean(0).tolist()
+                        rec = {"step": self.step, "epoch": epoch, "loss": value, "lr": self.optimizer.param_groups[0]["lr"],
+                               "images_per_s": n_log / max(dt, 1e-9), "fx": k[0], "fy": k[1], "cx": k[2], "cy": k[3],
+                               "nonfinite_skipped": self.nonfinite}
+                        for s, ps in enumerate(extra["loss"].per_scale):
+                            rec[f"loss/photometric_{s}"] = float(ps["photometric"])
+                            rec[f"loss/smoothness_{s}"] = float(ps["smoothness"])
+                            rec[f"automask_{s}"] = float(ps["automask_fraction"])
+                        self._log(rec)
+                        last = rec
+                        t_log, n_log = time.time(), 0
+                    if value is not None and self.info.main and cfg.image_every and self.step % cfg.image_every == 0:
+                        self._log_images(batch, extra["out"])
+                    self.on_event("step", {"step": self.step, "loss": value, "epoch": epoch})
+                    if end_of_epoch:
+                        self.scheduler.step()  # at the END of the epoch
+                        self._validate(epoch)
+                        self.save()
+                    elif self.step % cfg.save_every == 0:
+                        self.save()
+                    if self.step >= self.total_steps or self.stop_requested:
+                        break
+            if self.step % self.per_epoch != 0 or self.stop_requested:
+                if not self.stop_requested:
+                    self._validate(self.step // self.per_epoch)
+                self.save()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            if self.tb is not None:
+                self.tb.close()
+            D.barrier(self.info)
+        result = {"step": self.step, "total_steps": self.total_steps, "interrupted": self.stop_requested, "last": last,
+                  "nonfinite_skipped": self.nonfinite}
+        self.on_event("end", result)
+        return result
+
+    def _validate(self, epoch: int) -> None:
+        if not self.val_datasets or not self.info.main:
+            return
+        m = depth_metrics_on(self.core, self.val_datasets, self.cfg, self.info.device)
+        if m is not None:
+            rec = {"step": self.step, "epoch": epoch, **{f"val/{k}": v for k, v in m.items() if isinstance(v, (int, float))}}
+            self._log(rec)
+            self.on_event("val", rec)

@@ -1,0 +1,120 @@
+"""`camless train`: the intrinsics-free trainer on mixed shard datasets."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from camless_cli.app import app
+
+EXAMPLE = """
+Examples:
+
+  camless train --mix kitti,wild --data data --out runs/camless
+
+  camless train --data data --mix kitti:0.7,wild:0.3 --out runs/mix --epochs 25
+
+  camless train --data data --mix wild --size 192x64 --batch-size 2 --encoder resnet18 --pose-encoder resnet18 --pretrained none --steps 100 --out runs/smoke
+
+  torchrun --nproc_per_node 4 -m camless_cli.app train --data data --mix kitti,wild --out runs/ddp
+"""
+
+
+@app.command(epilog=EXAMPLE)
+def train(
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.json, checkpoints/, metrics.jsonl, tb/."),
+    data: Optional[List[str]] = typer.Option(None, help="DIR with one sub-folder per dataset, or name=PATH (repeatable)."),
+    mix: Optional[str] = typer.Option(None, help="kitti,wild (by size) or kitti:0.7,wild:0.3 (probabilities)."),
+    config: Optional[Path] = typer.Option(None, help="Start from this config.json; flags override it."),
+    epochs: Optional[int] = typer.Option(None, help="Epochs (paper: 25)."),
+    steps: Optional[int] = typer.Option(None, help="Stop after this many optimizer steps in total (smoke runs)."),
+    size: Optional[str] = typer.Option(None, help="Training size WxH (paper: 640x192)."),
+    batch_size: Optional[int] = typer.Option(None, help="Batch size per process (paper: 12)."),
+    encoder: Optional[str] = typer.Option(None, help="Depth encoder (resnext50_32x4d, resnet18, ...)."),
+    pose_encoder: Optional[str] = typer.Option(None, help="Pose encoder (resnet50, resnet18, ...)."),
+    pretrained: Optional[str] = typer.Option(None, help="none | imagenet | PATH to a torchvision state dict."),
+    upsample: Optional[str] = typer.Option(None, help="espcn (paper) or nearest (monodepth2 ablation)."),
+    uncertainty: Optional[bool] = typer.Option(None, "--uncertainty/--no-uncertainty", help="Uncertainty head and loss (eq. 3)."),
+    intrinsics: Optional[str] = typer.Option(None, help="learned (camless) or given (from shard metadata)."),
+    pose: Optional[str] = typer.Option(None, help="learned, or given (true poses of synthetic shards; for debugging data)."),
+    lr: Optional[float] = typer.Option(None, help="Learning rate (paper: 1e-4, x0.1 after 15 epochs)."),
+    seed: Optional[int] = typer.Option(None, help="Seed of initialisation, data order and augmentation."),
+    workers: Optional[int] = typer.Option(None, help="DataLoader worker processes."),
+    amp: Optional[bool] = typer.Option(None, "--amp/--no-amp", help="Mixed precision (bf16, or fp16 with loss scaling)."),
+    val: Optional[List[str]] = typer.Option(None, help="Validation data with ground truth (name=PATH or DIR), evaluated each epoch."),
+    save_every: Optional[int] = typer.Option(None, help="Checkpoint every N steps (and at every epoch end)."),
+    log_every: Optional[int] = typer.Option(None, help="Log every N steps."),
+    epoch_length: Optional[int] = typer.Option(None, help="Samples per epoch (default: the mixed datasets' size)."),
+    deterministic: Optional[bool] = typer.Option(None, "--deterministic/--nondeterministic", help="Deterministic kernels."),
+    device: Optional[str] = typer.Option(None, help="cpu or cuda (default: cuda when available)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
+) -> None:
+    """Train depth, pose, uncertainty and camera intrinsics from shards (METHOD.md section 4 recipe by default)."""
+    from camless_wild.data.frames import parse_size
+    from camless_wild.train.config import TrainConfig
+    from camless_wild.train.trainer import Trainer
+
+    if resume and config is None and (out / "config.json").is_file():
+        cfg = TrainConfig.load(out / "config.json")
+    elif config is not None:
+        cfg = TrainConfig.load(config)
+    else:
+        cfg = TrainConfig()
+    overrides = {"data": data, "mix": mix, "epochs": epochs, "steps": steps, "batch_size": batch_size, "encoder": encoder,
+                 "pose_encoder": pose_encoder, "pretrained": pretrained, "upsample": upsample, "uncertainty": uncertainty,
+                 "intrinsics": intrinsics, "pose": pose, "lr": lr, "seed": seed, "workers": workers, "amp": amp, "val_data": val,
+                 "save_every": save_every, "log_every": log_every, "epoch_length": epoch_length, "deterministic": deterministic}
+    for k, v in overrides.items():
+        if v is not None and v != []:
+            setattr(cfg, k, list(v) if isinstance(v, (list, tuple)) else v)
+    if size is not None:
+        cfg.width, cfg.height = parse_size(size)
+    console = Console(stderr=True)
+    progress = Progress(TextColumn("[bold]train"), TextColumn("epoch {task.fields[epoch]}"), BarColumn(),
+                        TextColumn("step {task.completed}/{task.total}"), TextColumn("{task.fields[ips]:.1f} img/s"),
+                        TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                        console=console)
+    task = progress.add_task("train", total=1, epoch=0, ips=0.0, loss="-")
+    state = {"t": time.time(), "n": 0}
+
+    def on_event(kind: str, d: dict) -> None:
+        if kind == "start":
+            progress.update(task, total=d["total"], completed=d["step"])
+            if d["step"]:
+                console.print(f"resuming at step {d['step']} of {d['total']}")
+        elif kind == "step":
+            state["n"] += cfg.batch_size
+            ips = state["n"] / max(1e-9, time.time() - state["t"])
+            progress.update(task, completed=d["step"], epoch=d["epoch"], ips=ips,
+                            loss="-" if d["loss"] is None else f"{d['loss']:.4f}")
+        elif kind == "val":
+            console.print(f"validation at step {d['step']}: abs_rel {d.get('val/abs_rel', float('nan')):.4f}  "
+                          f"delta1 {d.get('val/delta1', float('nan')):.3f}")
+
+    trainer = Trainer(cfg, out, resume=resume, device=device, on_event=on_event)
+    if not trainer.info.main:
+        progress.disable = True
+    with progress:
+        result = trainer.fit()
+    if not trainer.info.main:
+        return
+    last = result["last"]
+    t = Table(title=f"camless train: {out}")
+    t.add_column("quantity")
+    t.add_column("value", justify="right")
+    t.add_row("steps", f"{result['step']} / {result['total_steps']}")
+    if last:
+        t.add_row("loss", f"{last['loss']:.4f}")
+        t.add_row("learned fx/W  fy/H", f"{last['fx']:.4f}  {last['fy']:.4f}")
+        t.add_row("learned cx/W  cy/H", f"{last['cx']:.4f}  {last['cy']:.4f}")
+    t.add_row("non-finite steps skipped", str(result["nonfinite_skipped"]))
+    Console().print(t)
+    if result["interrupted"]:
+        console.print(f"[yellow]interrupted[/]: checkpoint saved at step {result['step']}; rerun with --resume to continue")
+        raise typer.Exit(130)
