@@ -58,3 +58,42 @@ def encode_mp4(path: Path, frames: list[np.ndarray], fps: int = 25, faststart: b
         for p in s.encode():
             c.mux(p)
     return path
+
+
+def real_frames_1242x375(video: Path, n: int) -> list[np.ndarray]:
+    """n frames of a real driving video, resized and cropped to KITTI's 1242x375 (BGR)."""
+    import cv2
+
+    out = []
+    with av.open(str(video)) as c:
+        for f in c.decode(video=0):
+            img = f.to_ndarray(format="bgr24")
+            h = int(round(img.shape[0] * 1242 / img.shape[1]))
+            img = cv2.resize(img, (1242, h), interpolation=cv2.INTER_AREA)
+            y0 = (h - 375) // 2
+            out.append(np.ascontiguousarray(img[y0:y0 + 375]))
+            if len(out) == n:
+                break
+    return out
+
+
+def build_kitti_tree(root: Path, sample: Path, video: Path) -> Path:
+    """KITTI raw layout with the real calib files of the sample and real video frames at 1242x375.
+
+    drive_0001: frames 0..9 (image_02 and image_03); drive_0002: frames 0, 1, 2, 4, 5 (3 is missing).
+    """
+    import shutil
+
+    import cv2
+
+    (root / "2011_09_26").mkdir(parents=True, exist_ok=True)
+    for f in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
+        shutil.copy(sample / "2011_09_26" / f, root / "2011_09_26" / f)
+    frames = real_frames_1242x375(video, 12)
+    for drive, idx in (("2011_09_26_drive_0001_sync", range(10)), ("2011_09_26_drive_0002_sync", [0, 1, 2, 4, 5])):
+        for cam in (2, 3):
+            d = root / "2011_09_26" / drive / f"image_0{cam}" / "data"
+            d.mkdir(parents=True, exist_ok=True)
+            for i in idx:
+                cv2.imwrite(str(d / f"{i:010d}.png"), frames[i])
+    return root

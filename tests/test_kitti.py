@@ -14,6 +14,7 @@ import pytest
 from camless_wild.data import kitti
 from camless_wild.errors import CamlessError
 from conftest import shared_data
+from helpers import build_kitti_tree
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
@@ -94,34 +95,9 @@ def test_export_gt_cli_and_missing_files(sample, tmp_path):
     assert len(kitti.load_gt(tmp_path / "gt2.npz")[0]) == 1
 
 
-def _real_frames(n: int) -> list[np.ndarray]:
-    """n frames of a real driving video, resized and cropped to KITTI's 1242x375 (BGR)."""
-    out = []
-    with av.open(str(shared_data("videos", "udacity_lanelines_solidWhiteRight.mp4"))) as c:
-        for f in c.decode(video=0):
-            img = f.to_ndarray(format="bgr24")  # 960x540
-            img = cv2.resize(img, (1242, 699), interpolation=cv2.INTER_LINEAR)[160:535]
-            out.append(img)
-            if len(out) == n:
-                break
-    return out
-
-
 @pytest.fixture(scope="module")
 def tree(tmp_path_factory, sample) -> Path:
-    """KITTI raw layout with the real calib files and real video frames at 1242x375."""
-    root = tmp_path_factory.mktemp("kitti")
-    (root / "2011_09_26").mkdir()
-    for f in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
-        shutil.copy(sample / "2011_09_26" / f, root / "2011_09_26" / f)
-    frames = _real_frames(12)
-    for drive, idx in (("2011_09_26_drive_0001_sync", range(10)), ("2011_09_26_drive_0002_sync", [0, 1, 2, 4, 5])):
-        for cam in (2, 3):
-            d = root / "2011_09_26" / drive / f"image_0{cam}" / "data"
-            d.mkdir(parents=True)
-            for i in idx:
-                cv2.imwrite(str(d / f"{i:010d}.png"), frames[i])
-    return root
+    return build_kitti_tree(tmp_path_factory.mktemp("kitti"), sample, shared_data("videos", "udacity_lanelines_solidWhiteRight.mp4"))
 
 
 def test_kitti_prepare_on_a_built_tree(tree, tmp_path):

@@ -63,7 +63,7 @@ class DepthDecoder(nn.Module):
     disp_uncert_i 3x3 -> sigmoid at levels 4..1. Output s in 0..3 has size input/2^s.
     """
 
-    def __init__(self, num_ch_enc: list[int], upsample: str = "espcn", uncertainty: bool = True):
+    def __init__(self, num_ch_enc: list[int], upsample: str = "espcn", uncertainty: bool = True, init_disp: float | None = None):
         super().__init__()
         if upsample not in ("espcn", "nearest"):
             raise ValueError(f"upsample must be espcn or nearest, not {upsample}")
@@ -84,6 +84,9 @@ class DepthDecoder(nn.Module):
             self.iconv[str(i)] = conv(ch + skip, ch, 3)
             if i in OUTPUT_LEVELS:
                 self.head[str(i)] = conv(ch, n_out, 3)
+                if init_disp is not None:  # start at a chosen depth instead of sigmoid(0) = mid-range disparity
+                    with torch.no_grad():
+                        self.head[str(i)].bias[0] = float(torch.logit(torch.tensor(init_disp)))
 
     def forward(self, features: list[torch.Tensor]) -> dict[str, list[torch.Tensor] | None]:
         x = features[4]

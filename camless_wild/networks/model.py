@@ -32,6 +32,7 @@ class ModelOptions:
     min_depth: float = geometry.MIN_DEPTH
     max_depth: float = geometry.MAX_DEPTH
     align_corners: bool = True
+    init_depth: float | None = None  # start the depth net at this depth (m); None: sigmoid(0), i.e. ~0.2 m
 
     def validate(self) -> None:
         check_encoder_name(self.encoder)
@@ -41,6 +42,8 @@ class ModelOptions:
                                      ("pose", self.pose, ("learned", "given"))]:
             if value not in allowed:
                 raise ConfigError(f"{name} must be one of {', '.join(allowed)}, not '{value}'")
+        if self.init_depth is not None and not self.min_depth < self.init_depth < self.max_depth:
+            raise ConfigError(f"init_depth must lie inside the depth range ({self.min_depth}, {self.max_depth})")
         if not 0 < self.min_depth < self.max_depth:
             raise ConfigError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
 
@@ -48,10 +51,10 @@ class ModelOptions:
 class DepthNet(nn.Module):
     """image [B,3,H,W] in [0,1] -> {"disp": 4 x [B,1,H/2^s,W/2^s], "uncertainty": same or None}."""
 
-    def __init__(self, encoder: str, pretrained: str, upsample: str, uncertainty: bool):
+    def __init__(self, encoder: str, pretrained: str, upsample: str, uncertainty: bool, init_disp: float | None = None):
         super().__init__()
         self.encoder = ResnetEncoder(encoder, pretrained, num_input_images=1)
-        self.decoder = DepthDecoder(self.encoder.num_ch_enc, upsample=upsample, uncertainty=uncertainty)
+        self.decoder = DepthDecoder(self.encoder.num_ch_enc, upsample=upsample, uncertainty=uncertainty, init_disp=init_disp)
 
     def forward(self, image: torch.Tensor) -> dict[str, list[torch.Tensor] | None]:
         return self.decoder(self.encoder(image))
@@ -87,7 +90,10 @@ class CamLessModel(nn.Module):
         super().__init__()
         options.validate()
         self.options = options
-        self.depth = DepthNet(options.encoder, options.pretrained, options.upsample, options.uncertainty)
+        init_disp = None
+        if options.init_depth is not None:
+            init_disp = float(geometry.depth_to_disp(torch.tensor(options.init_depth), options.min_depth, options.max_depth))
+        self.depth = DepthNet(options.encoder, options.pretrained, options.upsample, options.uncertainty, init_disp)
         self.pose_camera = PoseCameraNet(options.pose_encoder, options.pretrained)
 
     def predict_pose(self, color_aug: dict[int, torch.Tensor]) -> dict[str, dict[int, torch.Tensor]]:

@@ -30,6 +30,7 @@ class TrainConfig:
     intrinsics: str = "learned"  # learned | given
     pose: str = "learned"  # learned | given (from shards with poses, e.g. synthetic)
     per_pair_intrinsics: bool = False
+    init_depth: float | None = None  # initial depth (m) of the depth net; None: 0.2 m (sigmoid 0), or 10 m with --pose given
     # loss
     smoothness_weight: float = 1e-3
     second_order: bool = True
@@ -56,7 +57,8 @@ class TrainConfig:
     def model_options(self) -> ModelOptions:
         return ModelOptions(encoder=self.encoder, pose_encoder=self.pose_encoder, pretrained=self.pretrained,
                             upsample=self.upsample, uncertainty=self.uncertainty, intrinsics=self.intrinsics, pose=self.pose,
-                            per_pair_intrinsics=self.per_pair_intrinsics)
+                            per_pair_intrinsics=self.per_pair_intrinsics,
+                            init_depth=self.init_depth if self.init_depth is not None else (10.0 if self.pose == "given" else None))
 
     def validate(self) -> None:
         if self.width % 32 or self.height % 32 or self.width <= 0 or self.height <= 0:

@@ -23,7 +23,7 @@ from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed as D
 from camless_wild.train.config import TrainConfig
 
-MODEL_KEYS = ("encoder", "pose_encoder", "upsample", "uncertainty", "intrinsics", "pose", "per_pair_intrinsics", "width", "height")
+MODEL_KEYS = ("encoder", "pose_encoder", "upsample", "uncertainty", "intrinsics", "pose", "per_pair_intrinsics", "init_depth", "width", "height")
 
 
 def to_device(batch: dict, device: torch.device) -> dict:

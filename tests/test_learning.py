@@ -1,0 +1,84 @@
+"""Learning on the synthetic world (192x64): with the true pose and K fed the depth net must beat the best constant depth
+on held-out frames by >= 30%; with everything learned (pose, K) a short run's loss must fall."""
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from camless_wild.data.ingest import IngestOptions, ingest
+from camless_wild.data.sources import expand_sources
+from camless_wild.data.synth import SynthConfig, write_synthetic
+from camless_wild.eval.depth import evaluate_depth
+from camless_wild.train.config import TrainConfig
+from camless_wild.train.trainer import Trainer
+
+
+def best_constant_abs_rel(gts: list[np.ndarray]) -> float:
+    """The best constant depth per image under median scaling (the median) or at all (weighted median, weights 1/gt)."""
+    med = evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]
+    best = []
+    for g in gts:
+        v = np.sort(g[(g > 1e-3) & (g < 80)])
+        w = np.cumsum(1 / v)
+        c = v[np.searchsorted(w, w[-1] / 2)]
+        best.append(np.mean(np.abs(v - c) / v))
+    return min(med, float(np.mean(best)))
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("world")
+    write_synthetic(root / "train_video", SynthConfig(width=192, height=64, frames=100, seed=0))
+    write_synthetic(root / "val_video", SynthConfig(width=192, height=64, frames=30, seed=100))
+    opts = IngestOptions(width=192, height=64)
+    ingest(expand_sources([str(root / "train_video")]), root / "data" / "synthetic", opts)
+    ingest(expand_sources([str(root / "val_video")]), root / "val" / "held_out", opts)
+    return root
+
+
+def _cfg(world: Path, **kw) -> TrainConfig:
+    base = dict(data=[f"synthetic={world / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={world / 'val' / 'held_out'}"],
+                width=192, height=64, batch_size=4, encoder="resnet18", pose_encoder="resnet18", pretrained="none", workers=0,
+                log_every=5)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_true_pose_and_K_fed_beat_constant_depth_by_30_percent(world, tmp_path):
+    with h5py.File(next((world / "val" / "held_out" / "shards").glob("*.h5")), "r") as f:
+        gts = list(f["depth"][:])
+    constant = best_constant_abs_rel(gts)
+    t = Trainer(_cfg(world, pose="given", intrinsics="given", steps=150), tmp_path / "run")
+    t.fit()
+    val = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if "val/abs_rel" in x]
+    final = val[-1]["val/abs_rel"]
+    assert final <= 0.7 * constant, (final, constant, [v["val/abs_rel"] for v in val])
+
+
+def test_everything_learned_short_run_loss_falls(world, tmp_path):
+    import torch
+
+    from camless_wild.data.datasets import TripletDataset
+
+    t = Trainer(_cfg(world, steps=60, val_data=[]), tmp_path / "run")
+    fixed = TripletDataset(t.datasets, 192, 64, augment_on=False)
+    items = [fixed[i] for i in range(0, len(fixed), len(fixed) // 8)][:8]
+    batch = {"color": {k: torch.stack([it["color"][k] for it in items]) for k in (-1, 0, 1)}}
+    batch["color_aug"] = batch["color"]
+
+    def loss() -> float:
+        t.core.eval()
+        with torch.no_grad():
+            v = t.core.loss(batch, t.core(batch), t.loss_options, torch.Generator().manual_seed(0)).total.item()
+        t.core.train()
+        return v
+
+    before = loss()
+    t.fit()
+    after = loss()
+    assert after < 0.9 * before, (before, after)
+    k = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()][-1]
+    assert k["fx"] > 0 and k["fy"] > 0

@@ -1,0 +1,127 @@
+"""camless train end to end: real ingested video + KITTI-layout shards, overfitting, exact resume, torchrun DDP, learning."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from camless_wild.data.datasets import TripletDataset, open_dataset
+from camless_wild.data.ingest import ingest
+from camless_wild.data.kitti import prepare
+from camless_wild.data.sources import expand_sources
+from camless_wild.networks import CamLessModel, ModelOptions
+from camless_wild.train import checkpoint as ckpt
+from conftest import shared_data
+from helpers import build_kitti_tree
+
+CAMLESS = str(Path(sys.executable).with_name("camless"))
+SMALL = ["--size", "192x64", "--batch-size", "2", "--encoder", "resnet18", "--pose-encoder", "resnet18", "--pretrained", "none",
+         "--workers", "0"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    """DIR/wild from the real videos (ingested at 320x96) and DIR/kitti from a KITTI-layout tree of real frames."""
+    root = tmp_path_factory.mktemp("data")
+    vids = [str(shared_data("videos", v)) for v in ("udacity_vehicle_detection_test_video.mp4", "udacity_lanelines_solidWhiteRight.mp4")]
+    from camless_wild.data.ingest import IngestOptions
+
+    ingest(expand_sources(vids), root / "wild", IngestOptions(width=320, height=96))
+    tree = build_kitti_tree(root / "kitti_raw", shared_data("kitti_raw_sample"), Path(vids[1]))
+    split = root / "split.txt"
+    split.write_text("".join(f"2011_09_26/2011_09_26_drive_0001_sync {i} l\n" for i in range(1, 9)))
+    prepare(tree, str(split), root / "kitti", size=(320, 96))
+    return root
+
+
+def camless(*args, **kw):
+    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=600, **kw)
+
+
+def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
+    run = tmp_path / "run"
+    r = camless("train", "--data", data, "--mix", "kitti,wild", *SMALL, "--steps", "3", "--out", run, "--log-every", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["mix"] == "kitti,wild" and cfg["intrinsics"] == "learned" and cfg["width"] == 192
+    assert ckpt.latest(run).name == "step_00000003.pt"
+    assert list((run / "tb").glob("events.out.tfevents.*"))
+    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in recs] == [1, 2, 3]
+    assert all(np.isfinite(x["loss"]) and 0 < x["fx"] for x in recs)
+    ck = ckpt.load(ckpt.latest(run))
+    assert ck["step"] == 3 and ck["model_options"]["intrinsics"] == "learned"
+
+
+def test_fifty_steps_on_one_batch_reduce_the_loss(data):
+    torch.manual_seed(0)
+    ds = TripletDataset([open_dataset("wild", data / "wild")], 192, 64, augment_on=False)
+    items = [ds[i] for i in (0, 7)]
+    batch = {"color": {k: torch.stack([it["color"][k] for it in items]) for k in (-1, 0, 1)}}
+    batch["color_aug"] = batch["color"]
+    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18"))
+    opt = torch.optim.Adam(model.parameters(), 1e-4)
+    losses = []
+    for step in range(50):
+        g = torch.Generator().manual_seed(step)
+        loss = model.loss(batch, model(batch), generator=g).total
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] <= 0.7 * losses[0], (losses[0], losses[-1])
+
+
+def _weights(run: Path) -> dict:
+    return ckpt.load(ckpt.latest(run))["model"]
+
+
+def test_resume_after_a_real_kill_gives_the_same_weights(data, tmp_path):
+    args = ["--data", data, "--mix", "kitti,wild", *SMALL, "--steps", "12", "--save-every", "4", "--deterministic", "--seed", "5"]
+    straight = tmp_path / "straight"
+    assert camless("train", *args, "--out", straight).returncode == 0
+    run = tmp_path / "interrupted"
+    p = subprocess.Popen([CAMLESS, "train", *map(str, args), "--out", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (run / "checkpoints" / "step_00000004.pt").exists():
+        time.sleep(0.02)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    got = ckpt.latest(run)
+    assert got is not None and ckpt.load(got)["step"] < 12, "the kill must land before the end"
+    r = camless("train", *args, "--out", run, "--resume")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "resuming at step" in r.stderr
+    a, b = _weights(straight), _weights(run)
+    diff = max((a[k].double() - b[k].double()).abs().max().item() for k in a if a[k].is_floating_point())
+    assert diff < 1e-5, diff
+    steps = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines() if "loss" in json.loads(x)]
+    assert steps == sorted(set(steps)), "metrics duplicated after resume"
+
+
+def test_torchrun_two_processes_keep_identical_parameters(data, tmp_path):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    torchrun = str(Path(sys.executable).with_name("torchrun"))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([torchrun, "--nproc_per_node", "2", "--master_addr", "127.0.0.1", "--master_port", str(port),
+                        str(Path(__file__).with_name("ddp_train.py")), str(data / "wild"), str(tmp_path)],
+                       capture_output=True, text=True, timeout=600, env=env, cwd=str(Path(__file__).parent))
+    assert r.returncode == 0, r.stderr[-3000:]
+    a, b = torch.load(tmp_path / "rank0.pt", weights_only=True), torch.load(tmp_path / "rank1.pt", weights_only=True)
+    torch.manual_seed(0)
+    init = dict(CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18")).named_parameters())
+    assert set(a) == set(init) and all(torch.equal(a[k], b[k]) for k in a)
+    assert sum(not torch.equal(a[k], init[k]) for k in a) > 0.9 * len(a)  # they did train
+    recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in recs] == [1, 2, 3]  # rank 0 alone writes

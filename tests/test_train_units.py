@@ -1,0 +1,150 @@
+"""Training data pieces: mixing fractions, augmentation sharing, triplets, the config file, clear errors before training."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from camless_wild.data import augment
+from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix
+from camless_wild.data.synth import SynthConfig, write_synthetic
+from camless_wild.data.ingest import ingest
+from camless_wild.data.sources import expand_sources
+from camless_wild.errors import CamlessError
+from camless_wild.train.config import TrainConfig
+
+CAMLESS = str(Path(sys.executable).with_name("camless"))
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("syn")
+    write_synthetic(root / "video", SynthConfig(width=192, height=64, frames=16, seed=7))
+    ingest(expand_sources([str(root / "video")]), root / "data" / "synthetic")
+    return root / "data"
+
+
+def test_mix_with_weights_draws_the_requested_fractions():
+    s = MixSampler([100, 5000], [0.7, 0.3], seed=3, epoch_length=2000)
+    draws = s.draws(0)
+    frac = np.mean([d == 0 for d, _, _ in draws])
+    assert len(draws) == 2000 and abs(frac - 0.7) < 0.03
+    assert all(0 <= i < [100, 5000][d] for d, i, _ in draws)
+    # proportional: every sample exactly once per epoch, in an order that changes with the epoch
+    p = MixSampler([30, 70], None, seed=3)
+    e0, e1 = p.draws(0), p.draws(1)
+    assert sorted((d, i) for d, i, _ in e0) == [(0, i) for i in range(30)] + [(1, i) for i in range(70)]
+    assert e0 != e1 and e0 == p.draws(0)
+    # ranks get disjoint shares of the same epoch; a resume start skips what was consumed
+    r0, r1 = MixSampler([30, 70], None, 3, rank=0, world=2).draws(0), MixSampler([30, 70], None, 3, rank=1, world=2).draws(0)
+    assert len(r0) == len(r1) == 50 and not set(r0) & set(r1)
+    p.set_epoch(1, start=40)
+    assert list(p) == e1[40:]
+
+
+def test_mix_spec_parsing():
+    assert parse_mix("kitti,wild", ["kitti", "wild"]) == {"kitti": None, "wild": None}
+    assert parse_mix("kitti:7,wild:3", ["kitti", "wild"]) == pytest.approx({"kitti": 0.7, "wild": 0.3})
+    with pytest.raises(CamlessError, match="not among the datasets found: kitti"):
+        parse_mix("kitti,wild", ["kitti"])
+    with pytest.raises(CamlessError, match="for all datasets"):
+        parse_mix("kitti:0.5,wild", ["kitti", "wild"])
+
+
+def test_augmentation_shares_one_draw_and_loss_frames_stay_unjittered(synthetic):
+    ds = TripletDataset([open_dataset("synthetic", synthetic / "synthetic")], 192, 64)
+    plain = ds[(0, 2, -1)]
+    flipped = 0
+    for seed in range(12):
+        s = ds[(0, 2, seed)]
+        p = augment.draw(torch.Generator().manual_seed(seed))
+        ref = {k: v.flip(-1) if p.flip else v for k, v in plain["color"].items()}
+        for k in (-1, 0, 1):
+            assert torch.equal(s["color"][k], ref[k])  # the loss sees un-jittered frames (flipped with the sample)
+            assert torch.allclose(s["color_aug"][k], augment.jitter(ref[k], p), atol=1e-6)  # the same jitter on all three
+        assert bool(s["flipped"]) == p.flip
+        if p.flip:
+            flipped += 1
+            assert s["K_norm"][2].item() == pytest.approx(1 - plain["K_norm"][2].item())
+            assert torch.equal(s["depth"], plain["depth"].flip(-1))
+            t0, t1 = plain["T"][1].double(), s["T"][1].double()
+            assert t1[0, 3].item() == pytest.approx(-t0[0, 3].item(), abs=1e-6)  # mirrored translation
+        jit = (s["color_aug"][0] - s["color"][0]).abs().mean().item()
+        assert jit > 1e-3  # the network input really is jittered
+    assert 0 < flipped < 12
+
+
+def test_triplets_stay_inside_segments(tmp_path):
+    from camless_wild.data.shards import ShardWriter
+    from camless_wild.data.frames import encode_jpeg
+
+    w = ShardWriter(tmp_path / "s" / "shards" / "x.h5", {"kind": "wild", "crop": [0, 0, 64, 32]})
+    img = encode_jpeg(np.zeros((32, 64, 3), np.uint8))
+    w.add_segment([img] * 4, [0, 1, 2, 3], [0, 1, 2, 3], [0] * 4)
+    w.add_segment([img] * 3, [5, 6, 7], [5, 6, 7], [0] * 3)
+    w.commit()
+    ds = open_dataset("x", tmp_path / "s")
+    assert ds.shards[0].centres.tolist() == [1, 2, 5]
+
+
+def test_config_round_trip_and_bad_config(tmp_path):
+    c = TrainConfig(encoder="resnet18", steps=5)
+    p = tmp_path / "c.json"
+    p.write_text(c.to_json())
+    assert TrainConfig.load(p) == c
+    p.write_text("{not json")
+    with pytest.raises(CamlessError, match="not valid JSON"):
+        TrainConfig.load(p)
+    p.write_text(json.dumps({"encoderr": "resnet18"}))
+    with pytest.raises(CamlessError, match="unknown configuration keys: encoderr"):
+        TrainConfig.load(p)
+    d = TrainConfig()
+    assert (d.encoder, d.pose_encoder, d.upsample, d.uncertainty, d.intrinsics, d.batch_size, d.epochs, d.lr, d.lr_step_epochs,
+            d.width, d.height) == ("resnext50_32x4d", "resnet50", "espcn", True, "learned", 12, 25, 1e-4, 15, 640, 192)
+
+
+def _train(*args) -> subprocess.CompletedProcess:
+    base = ["train", "--size", "192x64", "--batch-size", "2", "--encoder", "resnet18", "--pose-encoder", "resnet18",
+            "--pretrained", "none", "--steps", "2", "--workers", "0"]
+    return subprocess.run([CAMLESS, *base, *map(str, args)], capture_output=True, text=True, timeout=300)
+
+
+def test_errors_stop_before_training(synthetic, tmp_path):
+    wild = tmp_path / "d" / "wild"
+    (wild / "shards").mkdir(parents=True)
+    for f in (synthetic / "synthetic" / "shards").glob("*.h5"):
+        with h5py.File(f, "r") as src, h5py.File(wild / "shards" / f.name, "w") as dst:  # the same frames, no intrinsics
+            for k in ("frames", "timestamp", "source_index", "segment", "motion"):
+                src.copy(k, dst)
+            for k, v in src.attrs.items():
+                if k not in ("intrinsics_normalized", "kind"):
+                    dst.attrs[k] = v
+            dst.attrs["kind"] = "wild"
+    cases = [
+        ((["--data", tmp_path / "d", "--mix", "wild", "--intrinsics", "given"]), "carry no intrinsics"),
+        ((["--data", tmp_path / "nowhere", "--mix", "wild"]), "does not exist"),
+        ((["--data", tmp_path / "d", "--mix", "kitti,wild"]), "'kitti', which is not among the datasets found: wild"),
+        ((["--data", tmp_path / "d", "--mix", "wild", "--config", tmp_path / "missing.json"]), "config file"),
+    ]
+    empty = tmp_path / "e" / "wild" / "shards"
+    empty.mkdir(parents=True)
+    cases.append(((["--data", f"wild={empty.parent}", "--mix", "wild"]), "has no shards"))
+    bad = tmp_path / "b" / "wild" / "shards"
+    bad.mkdir(parents=True)
+    (bad / "broken.h5").write_bytes(b"\x89HDF\r\n not really")
+    cases.append(((["--data", tmp_path / "b", "--mix", "wild"]), "corrupt or incomplete"))
+    for i, (args, msg) in enumerate(cases):
+        r = _train(*args, "--out", tmp_path / f"run{i}")
+        assert r.returncode == 2, (args, r.stderr[-500:])
+        assert msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr[-500:])
+        assert not (tmp_path / f"run{i}" / "checkpoints").exists()
+    # an existing run is not overwritten without --resume
+    assert _train("--data", tmp_path / "d", "--mix", "wild", "--out", tmp_path / "ok").returncode == 0
+    r = _train("--data", tmp_path / "d", "--mix", "wild", "--out", tmp_path / "ok")
+    assert r.returncode == 2 and "--resume" in r.stderr
