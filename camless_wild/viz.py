@@ -48,3 +48,49 @@ def stack(rows: list[np.ndarray], pad: int = 2) -> np.ndarray:
             r = cv2.resize(r, (w, int(round(r.shape[0] * w / r.shape[1]))), interpolation=cv2.INTER_NEAREST)
         out += [r, np.full((pad, w, 3), 255, np.uint8)]
     return np.concatenate(out[:-1], 0)
+
+
+def plot_curves(path: Path, series: dict[str, tuple[list[float], list[float]]], title: str = "", size: tuple[int, int] = (720, 300),
+                hlines: dict[str, float] | None = None, ylabel: str = "") -> Path:
+    """A small line plot drawn with OpenCV (no plotting library needed): {label: (x, y)} on shared axes."""
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    ml, mr, mt, mb = 60, 160, 28, 36
+    xs = [v for x, _ in series.values() for v in x]
+    ys = [v for _, y in series.values() for v in y if np.isfinite(v)] + list((hlines or {}).values())
+    if not xs or not ys:
+        return save_png(path, img)
+    x0, x1 = min(xs), max(xs) if max(xs) > min(xs) else min(xs) + 1
+    y0, y1 = min(ys), max(ys)
+    pad = 0.05 * (y1 - y0 or 1)
+    y0, y1 = y0 - pad, y1 + pad
+    X = lambda v: int(ml + (v - x0) / (x1 - x0) * (w - ml - mr))  # noqa: E731
+    Y = lambda v: int(h - mb - (v - y0) / (y1 - y0) * (h - mt - mb))  # noqa: E731
+    cv2.rectangle(img, (ml, mt), (w - mr, h - mb), (0, 0, 0), 1)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for i in range(5):
+        yv = y0 + (y1 - y0) * i / 4
+        cv2.putText(img, f"{yv:.3g}", (4, Y(yv) + 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+        xv = x0 + (x1 - x0) * i / 4
+        cv2.putText(img, f"{xv:.0f}", (X(xv) - 10, h - mb + 14), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207)]
+    items = list(series.items()) + [(k, None) for k in (hlines or {})]
+    for i, (label, xy) in enumerate(items):
+        c = colours[i % len(colours)]
+        bgr = (c[2], c[1], c[0])
+        if xy is None:
+            yv = hlines[label]
+            for xx in range(ml, w - mr, 8):
+                cv2.line(img, (xx, Y(yv)), (min(xx + 4, w - mr), Y(yv)), bgr, 1)
+        else:
+            pts = np.array([[X(a), Y(b)] for a, b in zip(*xy) if np.isfinite(b)], np.int32)
+            if len(pts) > 1:
+                cv2.polylines(img, [pts], False, bgr, 2, cv2.LINE_AA)
+            elif len(pts) == 1:
+                cv2.circle(img, tuple(pts[0]), 3, bgr, -1)
+        cv2.putText(img, label, (w - mr + 8, mt + 14 + 16 * i), font, 0.4, bgr, 1, cv2.LINE_AA)
+    cv2.putText(img, title, (ml, 18), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    if ylabel:
+        cv2.putText(img, ylabel, (ml + 4, mt + 14), font, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
+    cv2.putText(img, "step", (w - mr - 30, h - 6), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    return save_png(path, img[..., ::-1].copy())  # drawn in BGR

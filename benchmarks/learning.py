@@ -1,0 +1,112 @@
+"""Does the full camless model learn depth, pose and K from scratch? On the synthetic world, at a small size.
+
+    python benchmarks/learning.py [--steps 2000] [--size 192x64] [--batch 4] [--out bench_learning] [--quick]
+
+Renders a training street (seed 0) and a held-out one (seed 100), ingests both through the real ingest path, trains the
+paper's model (RX50 depth, R50 pose, ESPCN + ICNR, uncertainty, learned K) from scratch with --pretrained none, and
+evaluates median-scaled depth on the held-out frames every --val-every steps. Prints a table, writes the curves
+(loss, abs_rel, learned fx/W fy/H) as PNG and the numbers as JSON into --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+
+def best_constant(gts: list[np.ndarray]) -> float:
+    from camless_wild.eval.depth import evaluate_depth
+
+    return evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--size", default="192x64")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--val-every", type=int, default=100)
+    ap.add_argument("--encoder", default="resnext50_32x4d")
+    ap.add_argument("--pose-encoder", default="resnet50")
+    ap.add_argument("--intrinsics", default="learned")
+    ap.add_argument("--pose", default="learned")
+    ap.add_argument("--out", type=Path, default=Path("bench_learning"))
+    ap.add_argument("--workers", type=int, default=1)
+    a = ap.parse_args()
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from camless_wild import viz
+    from camless_wild.data.frames import parse_size
+    from camless_wild.data.ingest import IngestOptions, ingest
+    from camless_wild.data.sources import expand_sources
+    from camless_wild.data.synth import SynthConfig, write_synthetic
+    from camless_wild.train.config import TrainConfig
+    from camless_wild.train.trainer import Trainer
+
+    w, h = parse_size(a.size)
+    out = a.out
+    t0 = time.time()
+    truth = SynthConfig(width=w, height=h).K_norm
+    if not (out / "data" / "synthetic" / "stats.json").exists():
+        write_synthetic(out / "video_train", SynthConfig(width=w, height=h, frames=a.frames, seed=0))
+        write_synthetic(out / "video_val", SynthConfig(width=w, height=h, frames=40, seed=100))
+        ingest(expand_sources([str(out / "video_train")]), out / "data" / "synthetic", IngestOptions(width=w, height=h))
+        ingest(expand_sources([str(out / "video_val")]), out / "val" / "held_out", IngestOptions(width=w, height=h))
+    with h5py.File(next((out / "val" / "held_out" / "shards").glob("*.h5")), "r") as f:
+        constant = best_constant(list(f["depth"][:]))
+    run = out / f"run_{a.encoder}_{a.pose}_{a.intrinsics}_lr{a.lr:g}"
+    cfg = TrainConfig(data=[f"synthetic={out / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={out / 'val' / 'held_out'}"],
+                      width=w, height=h, batch_size=a.batch, encoder=a.encoder, pose_encoder=a.pose_encoder, pretrained="none",
+                      intrinsics=a.intrinsics, pose=a.pose, lr=a.lr, steps=a.steps, workers=a.workers, log_every=10,
+                      epoch_length=a.val_every * a.batch, lr_step_epochs=10**9, save_every=500)
+    trainer = Trainer(cfg, run, resume=(run / "checkpoints").exists())
+    console = Console()
+
+    def on_event(kind, d):
+        if kind == "val":
+            console.print(f"step {d['step']:5d}  abs_rel {d['val/abs_rel']:.4f}  (constant {constant:.4f})  "
+                          f"[{time.time() - t0:.0f} s]")
+
+    trainer.on_event = on_event
+    trainer.fit()
+    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    tr = [r for r in recs if "loss" in r]
+    va = [r for r in recs if "val/abs_rel" in r]
+    viz.plot_curves(out / "learning_loss.png", {"training loss": ([r["step"] for r in tr], [r["loss"] for r in tr])},
+                    title=f"training loss, {a.encoder} / {a.pose_encoder}, {a.size}, batch {a.batch}")
+    viz.plot_curves(out / "learning_abs_rel.png", {"held-out abs_rel": ([r["step"] for r in va], [r["val/abs_rel"] for r in va])},
+                    hlines={"best constant": constant, "30% better": 0.7 * constant}, title="depth abs_rel (median scaled), held-out street")
+    viz.plot_curves(out / "learning_intrinsics.png", {"fx/W": ([r["step"] for r in tr], [r["fx"] for r in tr]),
+                                                        "fy/H": ([r["step"] for r in tr], [r["fy"] for r in tr])},
+                    hlines={"true fx/W": truth[0], "true fy/H": truth[1]}, title="learned focal lengths")
+    last, best = va[-1], min(va, key=lambda r: r["val/abs_rel"])
+    k = tr[-1]
+    res = {"steps": trainer.step, "seconds": time.time() - t0, "constant_abs_rel": constant, "final_abs_rel": last["val/abs_rel"],
+           "best_abs_rel": best["val/abs_rel"], "best_step": best["step"], "fx": k["fx"], "fy": k["fy"], "cx": k["cx"], "cy": k["cy"],
+           "truth": truth, "init": [0.5, 0.5, 0.5, 0.5], "config": cfg.__dict__}
+    (out / "learning.json").write_text(json.dumps(res, indent=2, default=str))
+    t = Table(title=f"learning on the synthetic world: {a.encoder}/{a.pose_encoder}, pose {a.pose}, K {a.intrinsics}, {a.size}")
+    for c in ("quantity", "value"):
+        t.add_column(c)
+    t.add_row("steps / wall time", f"{trainer.step} / {res['seconds'] / 60:.1f} min")
+    t.add_row("held-out abs_rel: best constant", f"{constant:.4f}")
+    t.add_row("held-out abs_rel: final (best, step)", f"{last['val/abs_rel']:.4f} ({best['val/abs_rel']:.4f}, {best['step']})")
+    t.add_row("improvement over constant", f"{100 * (1 - last['val/abs_rel'] / constant):.1f} %")
+    for i, name in enumerate(("fx/W", "fy/H", "cx/W", "cy/H")):
+        t.add_row(f"{name}: init -> learned (truth)", f"0.5 -> {[k['fx'], k['fy'], k['cx'], k['cy']][i]:.4f} ({truth[i]:.4f})")
+    console.print(t)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""The camera of a video nobody calibrated: the camera net's K over frame pairs, mapped back to the original frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from camless_wild.data.video import DecodeStats, check_geometry, iter_subsampled, probe
+from camless_wild.errors import DataError
+from camless_wild.eval.inference import Loaded, describe, predict_pairs
+from camless_wild.eval.protocols import intrinsics_summary
+
+
+def crop_to_source(k: np.ndarray, src_size: tuple[int, int], scale: tuple[float, float], crop: tuple[int, int, int, int]) -> np.ndarray:
+    """Normalised K of the stored crop [N,4] -> normalised K of the original frame (the inverse of geometry.adjust_intrinsics)."""
+    w0, h0 = src_size
+    sx, sy = scale
+    x0, y0, w, h = crop
+    fx, fy, cx, cy = k[:, 0] * w, k[:, 1] * h, k[:, 2] * w, k[:, 3] * h
+    return np.stack([fx / sx / w0, fy / sy / h0, (cx + x0) / sx / w0, (cy + y0) / sy / h0], 1)
+
+
+def calibrate_video(loaded: Loaded, video: Path, fps: float | None = None, max_pairs: int = 2000,
+                    reference: tuple[float, float, float, float] | None = None) -> dict:
+    """Frames sampled like training (resize to the train width, centre crop), K per consecutive pair, back to the original."""
+    from camless_wild.errors import SourceError
+
+    video = Path(video)
+    if not video.is_file():
+        raise DataError(f"video {video} does not exist")
+    w, h = loaded.size
+    try:
+        info = probe(video)
+        plan = check_geometry(info, video.name, w, h)
+    except SourceError as e:
+        raise DataError(str(e)) from None
+    stats = DecodeStats()
+    rate = fps or 10.0
+    frames = []
+    for _, _, bgr in iter_subsampled(video, rate, plan, stats, info.rotation):
+        frames.append(bgr[..., ::-1].copy())
+        if len(frames) > max_pairs:
+            break
+    if len(frames) < 2:
+        raise DataError(f"{video.name} gives fewer than 2 frames at {rate:g} fps; nothing to calibrate")
+    _, k_crop = predict_pairs(loaded, frames)
+    k_src = crop_to_source(k_crop, (info.width, info.height), plan.scale, plan.crop)
+    norm = intrinsics_summary(k_src, reference)
+    pix = {}
+    for j, (name, size) in enumerate((("fx", info.width), ("fy", info.height), ("cx", info.width), ("cy", info.height))):
+        pix[name] = {"mean": float(k_src[:, j].mean() * size), "std": float(k_src[:, j].std() * size)}
+    return {"video": str(video), "source_size": [info.width, info.height], "crop": list(plan.crop), "resize_scale": list(plan.scale),
+            "n_pairs": int(len(k_src)), "fps": rate, "normalized": norm, "pixels": pix,
+            "crop_normalized": intrinsics_summary(k_crop, None), **describe(loaded)}

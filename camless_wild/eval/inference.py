@@ -1,0 +1,145 @@
+"""Loading a trained model and running it in batches: disparity for depth protocols, pose and K for pairs."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, fields
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import cv2
+import numpy as np
+import torch
+
+from camless_wild.errors import WeightsError
+from camless_wild.geometry import disp_to_depth
+from camless_wild.networks.model import CamLessModel, ModelOptions
+from camless_wild.train import checkpoint as ckpt
+from camless_wild.train.config import TrainConfig
+
+
+class Loaded:
+    def __init__(self, model: CamLessModel, config: TrainConfig, path: Path, step: int, device: torch.device):
+        self.model, self.config, self.path, self.step, self.device = model, config, path, step, device
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.config.width, self.config.height
+
+
+def load_model(run_or_checkpoint: Path, device: str | None = None) -> Loaded:
+    """A run folder (its latest checkpoint) or a checkpoint file -> the model in eval mode; clear errors otherwise."""
+    path = ckpt.find_checkpoint(Path(run_or_checkpoint))
+    ck = ckpt.load(path)
+    try:
+        opts_d = dict(ck["model_options"])
+        known = {f.name for f in fields(ModelOptions)}
+        opts = ModelOptions(**{k: v for k, v in opts_d.items() if k in known})
+        opts.pretrained = "none"  # the weights come from the checkpoint
+        cfg_d = {k: v for k, v in ck.get("config", {}).items() if k in {f.name for f in fields(TrainConfig)}}
+        cfg = TrainConfig(**cfg_d)
+    except (KeyError, TypeError, ValueError) as e:
+        raise WeightsError(f"checkpoint {path} has no usable model description ({e}); it was not written by camless train") from None
+    model = CamLessModel(opts)
+    missing, unexpected = [], []
+    try:
+        res = model.load_state_dict(ck["model"], strict=False)
+        missing, unexpected = list(res.missing_keys), list(res.unexpected_keys)
+    except RuntimeError as e:
+        n = str(e).count("size mismatch")
+        raise WeightsError(f"checkpoint {path} does not fit a {opts.encoder}/{opts.pose_encoder} model ({n} weights of other shapes); "
+                           f"it was written for another architecture, or the file was edited") from None
+    if missing or unexpected:
+        raise WeightsError(f"checkpoint {path} does not fit a {opts.encoder}/{opts.pose_encoder} model: {len(missing)} weights missing, "
+                           f"{len(unexpected)} unexpected (e.g. {(missing or unexpected)[0]})")
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    model.to(dev).eval()
+    return Loaded(model, cfg, path, int(ck.get("step", 0)), dev)
+
+
+def to_tensor(rgb: np.ndarray, width: int, height: int) -> torch.Tensor:
+    """HxWx3 uint8 RGB -> [3, height, width] float in [0, 1], resized directly (the KITTI evaluation protocol)."""
+    if rgb.shape[:2] != (height, width):
+        interp = cv2.INTER_AREA if rgb.shape[1] > width else cv2.INTER_LINEAR
+        rgb = cv2.resize(rgb, (width, height), interpolation=interp)
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+
+
+def post_process_disparity(disp: np.ndarray) -> np.ndarray:
+    """monodepth2's flip post-processing: [B, H, W] of stacked (disp, flipped disp) halves -> blended [B/2, H, W]."""
+    n = disp.shape[0] // 2
+    l, r = disp[:n], disp[n:, :, ::-1]
+    _, h, w = l.shape
+    m = 0.5 * (l + r)
+    lx, _ = np.meshgrid(np.linspace(0, 1, w), np.linspace(0, 1, h))
+    l_mask = (1.0 - np.clip(20 * (lx - 0.05), 0, 1))[None]
+    r_mask = l_mask[:, :, ::-1]
+    return r_mask * l + l_mask * r + (1.0 - l_mask - r_mask) * m
+
+
+@torch.no_grad()
+def predict_disparity(loaded: Loaded, images: Iterable[np.ndarray], batch_size: int = 8, post_process: bool = False,
+                      with_uncertainty: bool = False) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
+    """RGB uint8 images (any size) -> (scaled disparity at the train size, uncertainty or None), in order.
+
+    Scaled disparity = 1 / depth for the model's depth range (what the protocol resizes to the ground truth).
+    """
+    w, h = loaded.size
+    opts = loaded.model.options
+    buf: list[torch.Tensor] = []
+
+    def flush() -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
+        x = torch.stack(buf).to(loaded.device)
+        if post_process:
+            x = torch.cat([x, x.flip(-1)])
+        out = loaded.model.depth(x)
+        disp = (1.0 / disp_to_depth(out["disp"][0], opts.min_depth, opts.max_depth))[:, 0].float().cpu().numpy()
+        unc = out["uncertainty"][0][:, 0].float().cpu().numpy() if (with_uncertainty and out["uncertainty"] is not None) else None
+        if post_process:
+            disp = post_process_disparity(disp)
+            if unc is not None:
+                unc = unc[: len(disp)]
+        for i in range(len(disp)):
+            yield disp[i], None if unc is None else unc[i]
+        buf.clear()
+
+    for img in images:
+        buf.append(to_tensor(img, w, h))
+        if len(buf) == batch_size:
+            yield from flush()
+    if buf:
+        yield from flush()
+
+
+@torch.no_grad()
+def predict_pairs(loaded: Loaded, frames: Iterable[np.ndarray], batch_size: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Consecutive RGB frames -> (T_{i -> i+1} [N-1, 4, 4], normalised K per pair [N-1, 4]) from the pose and camera nets."""
+    from camless_wild.geometry import transformation_from_parameters
+
+    w, h = loaded.size
+    Ts, Ks = [], []
+    prev = None
+    pairs: list[torch.Tensor] = []
+
+    def flush():
+        x = torch.stack(pairs).to(loaded.device)
+        aa, tr, kn = loaded.model.pose_camera(x)
+        Ts.append(transformation_from_parameters(aa, tr).double().cpu().numpy())
+        Ks.append(kn.double().cpu().numpy())
+        pairs.clear()
+
+    for img in frames:
+        t = to_tensor(img, w, h)
+        if prev is not None:
+            pairs.append(torch.cat([prev, t], 0))
+            if len(pairs) == batch_size:
+                flush()
+        prev = t
+    if pairs:
+        flush()
+    if not Ts:
+        return np.zeros((0, 4, 4)), np.zeros((0, 4))
+    return np.concatenate(Ts), np.concatenate(Ks)
+
+
+def describe(loaded: Loaded) -> dict:
+    return {"checkpoint": str(loaded.path), "step": loaded.step, "config": asdict(loaded.config)}

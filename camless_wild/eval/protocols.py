@@ -1,0 +1,204 @@
+"""The evaluation protocols as functions: KITTI Eigen (velodyne or improved ground truth), odometry ATE, intrinsics, shards."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import h5py
+import numpy as np
+
+from camless_wild.data import kitti as K
+from camless_wild.data.datasets import open_dataset, resolve_data
+from camless_wild.errors import DataError
+from camless_wild.eval.depth import METRIC_KEYS, disp_to_gt_size, evaluate_depth
+from camless_wild.eval.inference import Loaded, describe, predict_disparity, predict_pairs
+from camless_wild.eval.pose import ate_windows, local_from_global
+
+INTRINSIC_KEYS = ("fx", "fy", "cx", "cy")
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataError(f"{path} is not a readable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _missing_error(what: str, missing: list[str], total: int) -> DataError:
+    return DataError(f"{len(missing)} of {total} split frames have no {what} (first: {', '.join(missing[:3])}); "
+                     f"add them, or pass --skip-missing to evaluate the rest")
+
+
+def load_predictions(path: Path, n: int) -> list[np.ndarray]:
+    """External disparities: one .npy [N, h, w] (monodepth2's --ext_disp_to_eval) or a folder of per-frame .npy files."""
+    p = Path(path)
+    if p.is_dir():
+        files = sorted(p.glob("*.npy"))
+        arrs = [np.load(f, allow_pickle=False) for f in files]
+    elif p.is_file():
+        a = np.load(p, allow_pickle=False)
+        arrs = list(a) if a.ndim == 3 else [a]
+    else:
+        raise DataError(f"predictions {p} do not exist")
+    if len(arrs) != n:
+        raise DataError(f"{p} holds {len(arrs)} disparity maps for {n} split frames")
+    return [np.asarray(a, dtype=np.float32) for a in arrs]
+
+
+def kitti_depth(loaded: Loaded | None, root: Path, split: str, benchmark: bool = False, gt_file: Path | None = None,
+                post_process: bool = False, save_predictions: Path | None = None, skip_missing: bool = False,
+                progress: Callable[[int], None] | None = None, batch_size: int = 8, predictions: Path | None = None,
+                median_scaling: bool = True) -> dict:
+    """Eigen protocol (METHOD.md section 5): direct resize to the train size, disparity resized to the GT size, Garg crop,
+    1e-3 < gt < 80, per-image median scaling, clamp. benchmark=True uses the annotated (improved) ground truth.
+    predictions: evaluate external disparities (1/depth, any size) instead of a model."""
+    kitti = K.KittiRaw(root)
+    lines = K.read_split(split)
+    gts = None
+    if gt_file is not None:
+        gts, names = K.load_gt(gt_file)
+        if len(gts) != len(lines):
+            raise DataError(f"{gt_file} holds {len(gts)} ground-truth maps but the split names {len(lines)} frames; "
+                            f"export the ground truth for the same split")
+    images, missing, keep = [], [], []
+    for i, ln in enumerate(lines):
+        p = kitti.image(ln.folder, ln.frame, ln.cam)
+        images.append(p)
+        if p is None:
+            missing.append(str(kitti.root / ln.folder / f"image_0{ln.cam}" / "data" / f"{ln.frame:010d}.png"))
+        elif gts is None and benchmark and kitti.annotated(ln) is None:
+            missing.append(f"annotated depth of {ln.folder} {ln.frame:010d}")
+        elif gts is None and not benchmark and not kitti.velodyne(ln).is_file():
+            missing.append(str(kitti.velodyne(ln)))
+        else:
+            keep.append(i)
+    if missing and not skip_missing:
+        raise _missing_error("image or ground truth", missing, len(lines))
+    preds, gt_list = [], []
+
+    def frames():
+        for i in keep:
+            yield _read_rgb(images[i])
+
+    if predictions is not None:
+        ext = load_predictions(predictions, len(lines))
+        disps = ((ext[i], None) for i in keep)
+    else:
+        disps = predict_disparity(loaded, frames(), batch_size=batch_size, post_process=post_process)
+    for i, (disp, _) in zip(keep, disps):
+        ln = lines[i]
+        if gts is not None:
+            gt = gts[i]
+        elif benchmark:
+            gt = K.read_depth_png(kitti.annotated(ln))
+        else:
+            gt = K.velodyne_depth(kitti.calib_dir(ln), kitti.velodyne(ln), ln.cam)
+        gt_list.append(gt)
+        preds.append(disp_to_gt_size(disp, *gt.shape))
+        if save_predictions is not None:
+            save_predictions.mkdir(parents=True, exist_ok=True)
+            np.save(save_predictions / f"{ln.drive}_{ln.frame:010d}_{ln.cam}.npy", disp.astype(np.float32))
+        if progress:
+            progress(1)
+    if not gt_list:
+        raise DataError("no split frame could be evaluated")
+    m = evaluate_depth(gt_list, preds, median_scaling=median_scaling, garg_crop=True)
+    who = describe(loaded) if loaded is not None else {"checkpoint": None, "predictions": str(predictions), "config": None}
+    return {**{k: m[k] for k in METRIC_KEYS}, "scale_median": m.get("scale_median"), "scale_std": m.get("scale_std"),
+            "n_images": m["n_images"], "n_skipped": len(lines) - len(keep), "split": split, "median_scaling": median_scaling,
+            "ground_truth": "annotated" if benchmark else "velodyne", "post_process": post_process, **who}
+
+
+def _odom_frames(odom: K.KittiOdometry, seq: str, n: int, cam: int = 2):
+    for i in range(n):
+        p = odom.image(seq, i, cam)
+        if p is None:
+            raise DataError(f"sequence {seq}: image {i:06d} is missing under {odom.root / 'sequences'}")
+        yield _read_rgb(p)
+
+
+def kitti_odometry(loaded: Loaded, root: Path, seqs: list[str], progress: Callable[[int], None] | None = None) -> dict:
+    """ATE over 5-frame windows per sequence (mean, std), plus the per-pair intrinsics, against poses/XX.txt and calib.txt."""
+    odom = K.KittiOdometry(root)
+    out = {"sequences": {}, **describe(loaded)}
+    for seq in seqs:
+        gt = odom.poses(seq)
+        n = len(gt)
+        missing = [i for i in range(n) if odom.image(seq, i) is None]
+        if missing:
+            raise DataError(f"sequence {seq}: {len(missing)} of {n} images missing (first: {missing[:3]}); the poses file has {n} lines")
+        T, Kn = predict_pairs(loaded, _progress(_odom_frames(odom, seq, n), progress))
+        ates = ate_windows(T, local_from_global(gt))
+        first = _read_rgb(odom.image(seq, 0))
+        calib = K.normalise_K(odom.intrinsics(seq), (first.shape[1], first.shape[0]))
+        out["sequences"][seq] = {"ate_mean": float(ates.mean()), "ate_std": float(ates.std()), "n_pairs": int(len(T)),
+                                 "intrinsics": intrinsics_summary(Kn, calib)}
+    return out
+
+
+def _progress(it, progress):
+    for x in it:
+        if progress:
+            progress(1)
+        yield x
+
+
+def intrinsics_summary(k_pairs: np.ndarray, reference: tuple[float, float, float, float] | None) -> dict:
+    """Mean and std of (fx/W, fy/H, cx/W, cy/H) over pairs; absolute and % error against a reference when given."""
+    out = {}
+    for j, name in enumerate(INTRINSIC_KEYS):
+        d = {"mean": float(k_pairs[:, j].mean()), "std": float(k_pairs[:, j].std())}
+        if reference is not None:
+            d["reference"] = float(reference[j])
+            d["abs_error"] = abs(d["mean"] - reference[j])
+            d["pct_error"] = 100.0 * d["abs_error"] / abs(reference[j])
+        out[name] = d
+    out["n_pairs"] = int(len(k_pairs))
+    return out
+
+
+def shards(loaded: Loaded, data: list[str], progress: Callable[[int], None] | None = None, batch_size: int = 8) -> dict:
+    """Depth (median scaled, 0 < gt < 80, no crop), ATE and intrinsics against shards that carry ground truth."""
+    from camless_wild.data.frames import decode_jpeg
+
+    paths = resolve_data(data)
+    out = {"datasets": {}, **describe(loaded)}
+    for name, root in paths.items():
+        ds = open_dataset(name, root)
+        if not ds.has_depth:
+            raise DataError(f"dataset '{name}' has no ground-truth depth in its shards (only synthetic shards do); use eval kitti-*")
+        gts, preds, ates, ks, refs = [], [], [], [], []
+        for shard in ds.shards:
+            with h5py.File(shard.path, "r") as f:
+                frames = [decode_jpeg(f["frames"][i]) for i in range(len(f["frames"]))]
+                depth = f["depth"][:]
+                seg = f["segment"][:]
+                pose = f["pose"][:] if "pose" in f else None
+                ref = tuple(float(v) for v in f.attrs["intrinsics_normalized"]) if "intrinsics_normalized" in f.attrs else None
+            for (disp, _), gt in zip(predict_disparity(loaded, frames, batch_size), depth):
+                gts.append(gt)
+                preds.append(disp_to_gt_size(disp, *gt.shape))
+                if progress:
+                    progress(1)
+            for s in np.unique(seg):
+                idx = np.nonzero(seg == s)[0]
+                if len(idx) < 2:
+                    continue
+                T, kn = predict_pairs(loaded, [frames[i] for i in idx], batch_size)
+                ks.append(kn)
+                if pose is not None:
+                    ates.append(ate_windows(T, local_from_global(pose[idx])))
+            refs.append(ref)
+        m = evaluate_depth(gts, preds, median_scaling=True, garg_crop=False)
+        res = {**{k: m[k] for k in METRIC_KEYS}, "scale_median": m.get("scale_median"), "scale_std": m.get("scale_std"),
+               "n_images": m["n_images"]}
+        if ates:
+            a = np.concatenate(ates)
+            res["ate_mean"], res["ate_std"] = float(a.mean()), float(a.std())
+        if ks:
+            ref = refs[0] if refs and all(r == refs[0] for r in refs) else None
+            res["intrinsics"] = intrinsics_summary(np.concatenate(ks), ref)
+        out["datasets"][name] = res
+    return out

@@ -1,0 +1,204 @@
+"""`camless eval ...`: the published protocols (KITTI Eigen, improved GT, odometry ATE, intrinsics) and shards with GT."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from camless_cli.app import app
+
+eval_app = typer.Typer(help="Evaluate a run or checkpoint with the published protocols.", no_args_is_help=True)
+app.add_typer(eval_app, name="eval")
+
+
+def _progress(label: str, total: int | None):
+    p = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("ETA"),
+                 TimeRemainingColumn(), console=Console(stderr=True))
+    return p, p.add_task(label, total=total)
+
+
+def _out() -> Console:
+    c = Console()
+    return c if c.is_terminal else Console(width=160)
+
+
+def _finish(result: dict, json_path: Optional[Path], tables: list) -> None:
+    from camless_wild.eval.report import write_json
+
+    for t in tables:
+        _out().print(t)
+    if json_path is not None:
+        write_json(json_path, result)
+        Console().print(f"results -> {json_path}")
+
+
+def _depth(run: Path, kitti: Path, split: str, benchmark: bool, gt: Optional[Path], post_process: bool,
+           save_predictions: Optional[Path], json_path: Optional[Path], skip_missing: bool, device: Optional[str],
+           predictions: Optional[Path] = None, median_scaling: bool = True) -> None:
+    from camless_wild.data.kitti import read_split
+    from camless_wild.eval.inference import load_model
+    from camless_wild.eval.protocols import kitti_depth
+    from camless_wild.eval.report import depth_table
+
+    loaded = None if predictions is not None else load_model(run, device)
+    n = len(read_split(split))
+    p, task = _progress("eval", n)
+    with p:
+        res = kitti_depth(loaded, kitti, split, benchmark, gt, post_process, save_predictions, skip_missing,
+                          progress=lambda k: p.advance(task, k), predictions=predictions, median_scaling=median_scaling)
+    who = f"{loaded.path.name}, step {loaded.step}" if loaded else f"predictions {predictions}"
+    title = f"KITTI {'Eigen improved GT' if benchmark else 'Eigen'} ({res['n_images']} images), {who}"
+    _finish(res, json_path, [depth_table(title, {"camless": res})])
+    if res["n_skipped"]:
+        Console(stderr=True).print(f"[yellow]{res['n_skipped']} split frames skipped[/] (missing files)")
+
+
+@eval_app.command("kitti-eigen", epilog="Example:\n\n  camless eval kitti-eigen runs/camless --kitti /data/kitti_raw --json eigen.json")
+def kitti_eigen(
+    run: Path = typer.Argument(..., help="Run folder (its latest checkpoint) or a checkpoint file."),
+    kitti: Path = typer.Option(..., help="KITTI raw root."),
+    gt: Optional[Path] = typer.Option(None, help="Ground truth from camless kitti export-gt (default: computed from velodyne)."),
+    split_file: Optional[Path] = typer.Option(None, help="Split file (default: the 697 Eigen test frames)."),
+    post_process: bool = typer.Option(False, "--post-process", help="monodepth2's flip post-processing."),
+    save_predictions: Optional[Path] = typer.Option(None, help="Write the disparities (.npy) here."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+    skip_missing: bool = typer.Option(False, "--skip-missing", help="Evaluate the frames present, report the rest as skipped."),
+    device: Optional[str] = typer.Option(None, help="cpu or cuda."),
+    predictions: Optional[Path] = typer.Option(None, help="Evaluate external disparities (.npy [N,h,w] or a folder) instead; RUN is ignored."),
+    median_scaling: bool = typer.Option(True, "--median-scaling/--no-median-scaling", help="Per-image median scaling (monocular)."),
+) -> None:
+    """KITTI Eigen split, velodyne ground truth (depth = velodyne x), Garg crop, per-image median scaling."""
+    _depth(run, kitti, str(split_file) if split_file else "eigen", False, gt, post_process, save_predictions, json_path, skip_missing,
+           device, predictions, median_scaling)
+
+
+@eval_app.command("kitti-eigen-benchmark", epilog="Example:\n\n  camless eval kitti-eigen-benchmark runs/camless --kitti /data/kitti_raw")
+def kitti_eigen_benchmark(
+    run: Path = typer.Argument(..., help="Run folder or checkpoint file."),
+    kitti: Path = typer.Option(..., help="KITTI raw root with data_depth_annotated/."),
+    gt: Optional[Path] = typer.Option(None, help="Ground truth npz (default: read the annotated PNGs)."),
+    split_file: Optional[Path] = typer.Option(None, help="Split file (default: the 652 eigen_benchmark frames)."),
+    post_process: bool = typer.Option(False, "--post-process"),
+    save_predictions: Optional[Path] = typer.Option(None),
+    json_path: Optional[Path] = typer.Option(None, "--json"),
+    skip_missing: bool = typer.Option(False, "--skip-missing"),
+    device: Optional[str] = typer.Option(None),
+) -> None:
+    """KITTI Eigen frames with the improved (annotated) ground truth."""
+    _depth(run, kitti, str(split_file) if split_file else "eigen_benchmark", True, gt, post_process, save_predictions, json_path,
+           skip_missing, device)
+
+
+def _seqs(text: str) -> list[str]:
+    return [f"{int(s):02d}" for s in text.split(",") if s.strip()]
+
+
+@eval_app.command("kitti-odom", epilog="Example:\n\n  camless eval kitti-odom runs/camless --odom /data/kitti_odometry --seq 09,10")
+def kitti_odom(
+    run: Path = typer.Argument(...),
+    odom: Path = typer.Option(..., help="KITTI odometry root (sequences/, poses/)."),
+    seq: str = typer.Option("09,10", help="Comma-separated sequences."),
+    json_path: Optional[Path] = typer.Option(None, "--json"),
+    device: Optional[str] = typer.Option(None),
+) -> None:
+    """Absolute trajectory error over 5-frame windows (mean ± std), as published."""
+    from rich.table import Table
+
+    from camless_wild.eval.inference import load_model
+    from camless_wild.eval.protocols import kitti_odometry
+    from camless_wild.eval.report import intrinsics_table
+
+    loaded = load_model(run, device)
+    p, task = _progress("eval odom", None)
+    with p:
+        res = kitti_odometry(loaded, odom, _seqs(seq), progress=lambda k: p.advance(task, k))
+    t = Table(title=f"KITTI odometry ATE (5-frame windows), {loaded.path.name}")
+    for c in ("sequence", "ATE mean ± std", "pairs"):
+        t.add_column(c)
+    for s, r in res["sequences"].items():
+        t.add_row(s, f"{r['ate_mean']:.4f} ± {r['ate_std']:.4f}", str(r["n_pairs"]))
+    _finish(res, json_path, [t, intrinsics_table("learned intrinsics", {s: r["intrinsics"] for s, r in res["sequences"].items()})])
+
+
+@eval_app.command("intrinsics", epilog="Examples:\n\n  camless eval intrinsics runs/camless --odom /data/kitti_odometry --seq 09,10\n\n"
+                                       "  camless eval intrinsics runs/camless --video clip.mp4 --reference 0.58,1.92,0.5,0.5")
+def intrinsics(
+    run: Path = typer.Argument(...),
+    odom: Optional[Path] = typer.Option(None, help="KITTI odometry root."),
+    seq: str = typer.Option("09,10"),
+    video: Optional[Path] = typer.Option(None, help="Any video: estimate its camera (normalised to the original frames)."),
+    reference: Optional[str] = typer.Option(None, help="fx/W,fy/H,cx/W,cy/H to compare with (for --video)."),
+    json_path: Optional[Path] = typer.Option(None, "--json"),
+    device: Optional[str] = typer.Option(None),
+) -> None:
+    """Mean and std of the learned fx/W, fy/H, cx/W, cy/H over all pairs, against the calibration or a reference."""
+    from camless_wild.errors import ConfigError
+    from camless_wild.eval.inference import load_model
+    from camless_wild.eval.report import intrinsics_table
+
+    loaded = load_model(run, device)
+    if (odom is None) == (video is None):
+        raise ConfigError("give either --odom ROOT (with --seq) or --video FILE")
+    if video is not None:
+        from camless_wild.calibrate import calibrate_video
+
+        ref = None
+        if reference:
+            try:
+                ref = tuple(float(v) for v in reference.split(","))
+                assert len(ref) == 4
+            except (ValueError, AssertionError):
+                raise ConfigError("--reference must be four numbers fx/W,fy/H,cx/W,cy/H") from None
+        res = calibrate_video(loaded, video, reference=ref)
+        _finish(res, json_path, [intrinsics_table(f"intrinsics of {video.name} (normalised to the original frames)",
+                                                  {video.name: res["normalized"]})])
+        return
+    from camless_wild.eval.protocols import kitti_odometry
+
+    p, task = _progress("eval intrinsics", None)
+    with p:
+        res = kitti_odometry(loaded, odom, _seqs(seq), progress=lambda k: p.advance(task, k))
+    out = {s: r["intrinsics"] for s, r in res["sequences"].items()}
+    _finish({"sequences": out, "checkpoint": res["checkpoint"], "config": res["config"]}, json_path,
+            [intrinsics_table("learned intrinsics vs calibration", out)])
+
+
+@eval_app.command("shards", epilog="Example:\n\n  camless eval shards runs/camless --data data/synthetic_val")
+def shards(
+    run: Path = typer.Argument(...),
+    data: List[str] = typer.Option(..., help="Dataset folder(s) (or name=PATH) whose shards carry ground truth (synthetic)."),
+    json_path: Optional[Path] = typer.Option(None, "--json"),
+    device: Optional[str] = typer.Option(None),
+) -> None:
+    """Depth metrics, ATE and intrinsics error against the ground truth stored in shards (the synthetic world)."""
+    from rich.table import Table
+
+    from camless_wild.eval.inference import load_model
+    from camless_wild.eval.protocols import shards as run_shards
+    from camless_wild.eval.report import depth_table, intrinsics_table
+
+    loaded = load_model(run, device)
+    p, task = _progress("eval shards", None)
+    with p:
+        res = run_shards(loaded, list(data), progress=lambda k: p.advance(task, k))
+    tables = [depth_table(f"depth on shards with ground truth, {loaded.path.name}", res["datasets"])]
+    t = Table(title="ATE (5-frame windows)")
+    for c in ("dataset", "ATE mean ± std"):
+        t.add_column(c)
+    for n, r in res["datasets"].items():
+        if "ate_mean" in r:
+            t.add_row(n, f"{r['ate_mean']:.4f} ± {r['ate_std']:.4f}")
+    tables.append(t)
+    ints = {n: r["intrinsics"] for n, r in res["datasets"].items() if "intrinsics" in r}
+    if ints:
+        tables.append(intrinsics_table("learned intrinsics vs truth", ints))
+    flat = dict(res)
+    if len(res["datasets"]) == 1:  # one dataset: its metrics at the top level too, with the paper's keys
+        only = next(iter(res["datasets"].values()))
+        flat.update({k: v for k, v in only.items() if k != "intrinsics"})
+        flat["split"] = next(iter(res["datasets"]))
+    _finish(flat, json_path, tables)
