@@ -39,6 +39,7 @@ from camless_cli import kitti as _kitti  # noqa: E402,F401
 from camless_cli import synth as _synth  # noqa: E402,F401
 from camless_cli import train as _train  # noqa: E402,F401
 from camless_cli import eval as _eval  # noqa: E402,F401
+from camless_cli import demo as _demo  # noqa: E402,F401
 
 
 def main(argv: list[str] | None = None) -> None:

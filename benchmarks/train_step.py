@@ -1,0 +1,101 @@
+"""Training step time including data loading, images/s and peak RSS, through the real Trainer on real shards.
+
+    python benchmarks/train_step.py [--size 640x192] [--batch 2] [--steps 8] [--device cpu|cuda] [--amp]
+
+Ingests the real highway clip (../shared/data/videos) at the size, then times `Trainer.fit` for the
+monodepth2-shaped configuration (R18/R18, nearest, no uncertainty) and the paper's (RX50/R50, ESPCN, uncertainty,
+learned K). The first 2 steps are warm-up. Each configuration runs in its own process (peak RSS is its own).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+VIDEO = HERE.parent.parent / "shared" / "data" / "videos" / "udacity_lanelines_solidWhiteRight.mp4"
+CONFIGS = {
+    "monodepth2-shaped (R18/R18, nearest, no unc.)": dict(encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False),
+    "paper (RX50/R50, ESPCN, unc., learned K)": dict(encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True),
+}
+
+
+def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: str, amp: bool, workers: int) -> dict:
+    import torch
+
+    from camless_wild.train.config import TrainConfig
+    from camless_wild.train.trainer import Trainer
+
+    cfg = TrainConfig(data=[f"wild={data}"], mix="wild", width=w, height=h, batch_size=batch, pretrained="none", steps=steps,
+                      workers=workers, log_every=10**9, save_every=10**9, amp=amp, **CONFIGS[name])
+    times = []
+    state = {"t": None}
+
+    def on_event(kind, d):
+        if kind == "step":
+            if device == "cuda":
+                torch.cuda.synchronize()
+            now = time.perf_counter()
+            if state["t"] is not None:
+                times.append(now - state["t"])
+            state["t"] = now
+
+    run = Path(tempfile.mkdtemp(prefix="camless-ts-")) / "run"
+    t = Trainer(cfg, run, device=device, on_event=on_event)
+    t.fit()
+    steady = sorted(times[2:]) or sorted(times)
+    med = steady[len(steady) // 2]
+    return {"median_s": med, "images_per_s": batch / med, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "gpu_peak_mib": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", default="640x192")
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--amp", action="store_true")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--data", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    w, h = (int(v) for v in a.size.split("x"))
+    if a.child:
+        print(json.dumps(child(a.child, a.data, w, h, a.batch, a.steps, a.device, a.amp, a.workers)))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    from camless_wild.data.ingest import IngestOptions, ingest
+    from camless_wild.data.sources import expand_sources
+
+    tmp = Path(tempfile.mkdtemp(prefix="camless-ts-data-"))
+    ingest(expand_sources([str(VIDEO)]), tmp / "wild", IngestOptions(width=w, height=h))
+    t = Table(title=f"train step incl. data loading ({a.workers} workers), {a.size}, batch {a.batch}, {a.device}"
+                    f"{' AMP' if a.amp else ''}, {platform.machine()}")
+    for c in ("configuration", "median s/step", "images/s", "peak RSS MiB", "GPU peak MiB"):
+        t.add_column(c)
+    for name in CONFIGS:
+        r = subprocess.run([sys.executable, __file__, "--child", name, "--data", str(tmp / "wild"), "--size", a.size, "--batch",
+                            str(a.batch), "--steps", str(a.steps), "--device", a.device, "--workers", str(a.workers)]
+                           + (["--amp"] if a.amp else []), capture_output=True, text=True)
+        if r.returncode:
+            print(r.stderr[-3000:], file=sys.stderr)
+            return 1
+        m = json.loads(r.stdout.strip().splitlines()[-1])
+        t.add_row(name, f"{m['median_s']:.2f}", f"{m['images_per_s']:.2f}", f"{m['peak_rss_mib']:.0f}",
+                  "-" if m["gpu_peak_mib"] is None else f"{m['gpu_peak_mib']:.0f}")
+    Console(width=160).print(t)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""`camless demo`: the whole path on the synthetic world, with a report of pictures and numbers."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from camless_wild import viz
+
+
+@dataclass
+class DemoOptions:
+    out: Path = Path("demo")
+    steps: int = 600
+    width: int = 192
+    height: int = 64
+    frames: int = 200
+    val_frames: int = 40
+    batch_size: int = 4
+    encoder: str = "resnet18"
+    pose_encoder: str = "resnet18"
+    lr: float = 1e-4
+    seed: int = 0
+    val_every: int = 100
+    workers: int = 1
+
+
+def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) -> dict:
+    from camless_wild.data.frames import decode_jpeg
+    from camless_wild.data.ingest import IngestOptions, ingest
+    from camless_wild.data.sources import expand_sources
+    from camless_wild.data.synth import SynthConfig, write_synthetic
+    from camless_wild.eval.inference import load_model
+    from camless_wild.eval.protocols import shards as eval_shards
+    from camless_wild.eval.report import write_json
+    from camless_wild.predict import predict_image
+    from camless_wild.train.config import TrainConfig
+    from camless_wild.train.trainer import Trainer
+    import h5py
+
+    out = Path(o.out)
+    t0 = time.time()
+    timings = {}
+    truth = SynthConfig(width=o.width, height=o.height).K_norm
+    say(f"1/5 rendering the synthetic world: {o.frames} + {o.val_frames} frames at {o.width}x{o.height}")
+    write_synthetic(out / "videos" / "train", SynthConfig(width=o.width, height=o.height, frames=o.frames, seed=o.seed), "street")
+    write_synthetic(out / "videos" / "held_out", SynthConfig(width=o.width, height=o.height, frames=o.val_frames, seed=o.seed + 100), "street")
+    timings["render"] = time.time() - t0
+    say("2/5 ingesting the videos through camless ingest (decode, static filter, shards)")
+    opts = IngestOptions(width=o.width, height=o.height)
+    rows_a, _ = ingest(expand_sources([str(out / "videos" / "train")]), out / "data" / "synthetic", opts)
+    rows_b, _ = ingest(expand_sources([str(out / "videos" / "held_out")]), out / "data_val" / "held_out", opts)
+    bad = [r for r in rows_a + rows_b if r.status != "ok"]
+    if bad:
+        from camless_wild.errors import DataError
+
+        raise DataError(f"demo ingest failed: {bad[0].status}: {bad[0].error}")
+    timings["ingest"] = time.time() - t0 - timings["render"]
+    say(f"3/5 training the camless model ({o.encoder}/{o.pose_encoder}, ESPCN, uncertainty, learned K) for {o.steps} steps")
+    run = out / "run"
+    cfg = TrainConfig(data=[f"synthetic={out / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={out / 'data_val' / 'held_out'}"],
+                      width=o.width, height=o.height, batch_size=o.batch_size, encoder=o.encoder, pose_encoder=o.pose_encoder,
+                      pretrained="none", lr=o.lr, steps=o.steps, seed=o.seed, workers=o.workers, log_every=max(1, min(10, o.steps // 10)),
+                      epoch_length=o.val_every * o.batch_size, lr_step_epochs=10**6, save_every=10**9, image_every=0)
+    trainer = Trainer(cfg, run, resume=(run / "checkpoints").is_dir(), on_event=on_event)
+    trainer.fit()
+    timings["train"] = time.time() - t0 - timings["render"] - timings["ingest"]
+    say("4/5 evaluating on the held-out street (depth, ATE, intrinsics)")
+    loaded = load_model(run, "cpu")
+    res = eval_shards(loaded, [f"held_out={out / 'data_val' / 'held_out'}"])
+    write_json(out / "eval.json", res)
+    say("5/5 pictures and report")
+    metrics = json.loads((out / "eval.json").read_text())["datasets"]["held_out"]  # the report reads the evaluator's JSON
+    pics = out / "pictures"
+    shard = next((out / "data_val" / "held_out" / "shards").glob("*.h5"))
+    with h5py.File(shard, "r") as f:
+        n = len(f["frames"])
+        picks = [int(i) for i in np.linspace(2, n - 3, 3).round()]
+        panels = []
+        for i in picks:
+            rgb = decode_jpeg(f["frames"][i])
+            gt = f["depth"][i]
+            pred = predict_image(loaded, rgb)
+            gt_disp = np.where(gt > 0, 1.0 / np.maximum(gt, 1e-6), 0.0)
+            vmax = float(np.percentile(pred.disparity, 95))
+            row = [rgb, viz.colorize(pred.disparity, 0, vmax), viz.colorize(gt_disp, 0, float(np.percentile(gt_disp[gt > 0], 95)))]
+            names = ["input", "disparity", "true"]
+            if pred.uncertainty is not None:
+                row.append(viz.gray(pred.uncertainty, 0, max(1e-3, float(pred.uncertainty.max()))))
+                names.append("uncertainty")
+            for img, name in zip(row, names):
+                viz.save_png(pics / f"frame{i:03d}_{name}.png", img)
+            panels.append((i, names))
+    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    tr = [r for r in recs if "loss" in r]
+    va = [r for r in recs if "val/abs_rel" in r]
+    viz.plot_curves(pics / "loss.png", {"training loss": ([r["step"] for r in tr], [r["loss"] for r in tr])}, title="training loss")
+    viz.plot_curves(pics / "intrinsics.png", {"fx/W": ([r["step"] for r in tr], [r["fx"] for r in tr]),
+                                              "fy/H": ([r["step"] for r in tr], [r["fy"] for r in tr]),
+                                              "cx/W": ([r["step"] for r in tr], [r["cx"] for r in tr]),
+                                              "cy/H": ([r["step"] for r in tr], [r["cy"] for r in tr])},
+                    hlines={"true fx/W": truth[0], "true fy/H": truth[1], "true cx/W": truth[2], "true cy/H": truth[3]},
+                    title="learned intrinsics during training (dashed: truth)")
+    if va:
+        viz.plot_curves(pics / "abs_rel.png", {"held-out abs_rel": ([r["step"] for r in va], [r["val/abs_rel"] for r in va])},
+                        title="held-out depth abs_rel (median scaled)")
+    with h5py.File(shard, "r") as f:
+        gts = list(f["depth"][:])
+    from camless_wild.eval.depth import evaluate_depth
+
+    constant = evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]
+    timings["total"] = time.time() - t0
+    write_report(out, o, metrics, constant, truth, panels, bool(va), timings, trainer.step)
+    return {"metrics": metrics, "constant_abs_rel": constant, "timings": timings, "report": str(out / "report.md")}
+
+
+def write_report(out: Path, o: DemoOptions, m: dict, constant: float, truth, panels, have_val: bool, timings: dict, steps: int) -> None:
+    from camless_wild.data.shards import write_text_atomic
+    from camless_wild.eval.depth import METRIC_KEYS
+
+    k = m.get("intrinsics", {})
+    lines = [
+        "# camless demo", "",
+        f"A synthetic street (known camera, depth and poses) rendered at {o.width}x{o.height}, ingested with `camless ingest`, "
+        f"trained from scratch for {steps} steps ({o.encoder} depth / {o.pose_encoder} pose encoder, ESPCN + ICNR decoder, "
+        f"uncertainty, **intrinsics learned**), evaluated on a held-out street. Numbers below are read from `eval.json`, "
+        f"written by the evaluator (`camless eval shards`).", "",
+        "## Depth on held-out frames (median scaled, 0 < depth < 80 m)", "",
+        "| | " + " | ".join(METRIC_KEYS) + " |", "|---|" + "---|" * len(METRIC_KEYS),
+        "| camless | " + " | ".join(f"{m[x]:.3f}" for x in METRIC_KEYS) + " |", "",
+        f"Best constant depth (median scaled) on the same frames: abs_rel {constant:.3f}. "
+        f"Images: {m['n_images']}. Scale ratio median {m.get('scale_median', float('nan')):.3f} ± {m.get('scale_std', float('nan')):.3f}.", "",
+    ]
+    if "ate_mean" in m:
+        lines += [f"Trajectory: ATE over 5-frame windows {m['ate_mean']:.4f} ± {m['ate_std']:.4f} m.", ""]
+    if k:
+        lines += ["## Camera intrinsics (learned, mean ± std over frame pairs)", "", "| | fx/W | fy/H | cx/W | cy/H |", "|---|---|---|---|---|",
+                  "| learned | " + " | ".join(f"{k[x]['mean']:.4f} ± {k[x]['std']:.4f}" for x in ("fx", "fy", "cx", "cy")) + " |",
+                  "| truth | " + " | ".join(f"{v:.4f}" for v in truth) + " |",
+                  "| at init | 0.5000 | 0.5000 | 0.5000 | 0.5000 |", ""]
+    lines += ["## Pictures", "", "Input, predicted disparity, true disparity (1/depth; sky black), uncertainty:", ""]
+    for i, names in panels:
+        lines.append(f"Frame {i}: " + " ".join(f"![{n}](pictures/frame{i:03d}_{n}.png)" for n in names))
+        lines.append("")
+    lines += ["## Training", "", "![loss](pictures/loss.png)", "", "![intrinsics](pictures/intrinsics.png)", ""]
+    if have_val:
+        lines += ["![abs_rel](pictures/abs_rel.png)", ""]
+    lines += ["## Time", "", " | ".join(f"{a}: {b:.0f} s" for a, b in timings.items()), "",
+              "Run it again with more steps (`camless demo --steps 2000`) for a better model; the run folder is `run/` "
+              "(TensorBoard: `tensorboard --logdir run/tb`).", ""]
+    write_text_atomic(out / "report.md", "\n".join(lines))

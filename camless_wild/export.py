@@ -1,0 +1,76 @@
+"""Portable models: the depth net (disparity, uncertainty) and the pose+camera net, as ONNX or TorchScript."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import torch
+
+from camless_wild.errors import ConfigError
+from camless_wild.eval.inference import Loaded
+
+FORMATS = ("onnx", "torchscript")
+WHAT = ("depth", "pose", "all")
+
+
+class DepthExport(torch.nn.Module):
+    """image [B,3,H,W] in [0,1] -> (disparity [B,1,H,W] sigmoid output, uncertainty [B,1,H,W]; zeros without the head)."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.net(image)
+        disp = out["disp"][0]
+        unc = out["uncertainty"][0] if out["uncertainty"] is not None else torch.zeros_like(disp)
+        return disp, unc
+
+
+class PoseExport(torch.nn.Module):
+    """pair [B,6,H,W] (earlier frame first) -> (axis-angle [B,3], translation [B,3], normalised K [B,4] = fx/W fy/H cx/W cy/H)."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.net(pair)
+
+
+def modules(loaded: Loaded, what: str) -> dict[str, tuple[torch.nn.Module, torch.Tensor, list[str], list[str]]]:
+    w, h = loaded.size
+    out = {}
+    if what in ("depth", "all"):
+        out["depth"] = (DepthExport(loaded.model.depth).eval(), torch.rand(1, 3, h, w), ["image"], ["disparity", "uncertainty"])
+    if what in ("pose", "all"):
+        out["pose"] = (PoseExport(loaded.model.pose_camera).eval(), torch.rand(1, 6, h, w), ["pair"], ["axisangle", "translation", "intrinsics"])
+    return out
+
+
+def export(loaded: Loaded, fmt: str, out: Path, what: str = "depth") -> list[Path]:
+    """Write the requested nets; with what=all, OUT gets _depth / _pose before its suffix."""
+    if fmt not in FORMATS:
+        raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, not '{fmt}'")
+    if what not in WHAT:
+        raise ConfigError(f"--what must be one of {', '.join(WHAT)}, not '{what}'")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    loaded.model.cpu().eval()
+    written = []
+    for name, (mod, example, inputs, outputs) in modules(loaded, what).items():
+        path = out if what != "all" else out.with_name(f"{out.stem}_{name}{out.suffix}")
+        tmp = path.with_name(path.name + ".tmp")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if fmt == "onnx":
+                torch.onnx.export(mod, (example,), str(tmp), dynamo=False, input_names=inputs, output_names=outputs, opset_version=17,
+                                  dynamic_axes={inputs[0]: {0: "batch"}, **{o: {0: "batch"} for o in outputs}})
+            else:
+                with torch.no_grad():
+                    torch.jit.save(torch.jit.trace(mod, example), str(tmp))
+        mod.eval()  # the ONNX exporter restores the training flag of the wrapper on every child
+        tmp.replace(path)
+        written.append(path)
+    return written
