@@ -1,0 +1,122 @@
+"""demo (small), predict on real images and video, calibrate round trip, export parity (ONNX via onnxruntime, TorchScript)."""
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from camless_wild.calibrate import crop_to_source
+from camless_wild.data.frames import plan_width_crop
+from camless_wild.geometry import adjust_intrinsics
+from conftest import shared_data
+
+CAMLESS = str(Path(sys.executable).with_name("camless"))
+
+
+def camless(*args):
+    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    r = camless("demo", "--out", out, "--steps", "6", "--size", "192x64", "--frames", "24")
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out
+
+
+def test_demo_writes_the_report_from_the_evaluator_json(demo):
+    report = (demo / "report.md").read_text()
+    pics = re.findall(r"\]\((pictures/[^)]+\.png)\)", report)
+    assert len(pics) >= 8 and all((demo / p).is_file() for p in pics)
+    ev = json.loads((demo / "eval.json").read_text())["datasets"]["held_out"]
+    assert f"| camless | {ev['abs_rel']:.3f} | {ev['sq_rel']:.3f} |" in report  # numbers come from the evaluator's JSON
+    assert f"{ev['intrinsics']['fx']['mean']:.4f}" in report
+    img = cv2.imread(str(demo / "pictures" / "loss.png"))
+    assert img is not None and img.std() > 1
+
+
+def test_predict_on_wild_frames_and_a_real_video(demo, tmp_path):
+    wild = shared_data("wild_frames")
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    for f in wild.glob("*.jpg"):
+        shutil.copy(f, inputs / f.name)
+    (inputs / "broken.jpg").write_bytes(b"\xff\xd8\xff not a jpeg at all")
+    video = shared_data("videos", "udacity_vehicle_detection_test_video.mp4")
+    r = camless("predict", demo / "run", inputs, video, "--out", tmp_path / "out", "--fps", "5")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "broken.jpg" in r.stderr and "skipped" in r.stderr
+    for f in wild.glob("*.jpg"):
+        h, w = cv2.imread(str(f)).shape[:2]
+        d = np.load(tmp_path / "out" / f"{f.stem}_depth.npy")
+        assert d.shape == (h, w) and np.isfinite(d).all() and d.std() > 0
+        disp = cv2.imread(str(tmp_path / "out" / f"{f.stem}_disp.png"))
+        assert disp.shape[:2] == (h, w)
+        assert cv2.imread(str(tmp_path / "out" / f"{f.stem}_uncertainty.png")).shape[:2] == (h, w)
+    frames = sorted((tmp_path / "out" / video.stem).glob("*_depth.npy"))
+    assert len(frames) == 8  # 1.52 s at 5 fps
+    assert np.load(frames[0]).shape == (720, 1280)
+    import av
+
+    with av.open(str(tmp_path / "out" / f"{video.stem}_side_by_side.mp4")) as c:
+        s = c.streams.video[0]
+        assert (s.width, s.height) == (2560, 720) and sum(1 for _ in c.decode(s)) == 8
+
+
+def test_calibrate_round_trip_and_output(demo, tmp_path):
+    # hand computation: 256x96 resized to 192 wide (s = 0.75 -> 72 rows), crop rows 4..67
+    plan = plan_width_crop(256, 96, 192, 64)
+    k_src = (0.7, 1.9, 0.52, 0.46)
+    k_crop = adjust_intrinsics(k_src, (256, 96), plan.scale, plan.crop)
+    assert k_crop == pytest.approx((0.7 * 256 * 0.75 / 192, 1.9 * 96 * 0.75 / 64, 0.52 * 256 * 0.75 / 192, (0.46 * 96 * 0.75 - 4) / 64))
+    back = crop_to_source(np.array([k_crop]), (256, 96), plan.scale, plan.crop)[0]
+    assert back == pytest.approx(k_src, rel=1e-12)
+    video = next((demo / "videos" / "held_out").glob("*.mp4"))
+    r = camless("calibrate", demo / "run", video, "--json", tmp_path / "c.json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "pixels" in r.stdout and "±" in r.stdout
+    c = json.loads((tmp_path / "c.json").read_text())
+    assert c["source_size"] == [192, 64] and c["n_pairs"] >= 30
+    assert c["pixels"]["fx"]["mean"] == pytest.approx(c["normalized"]["fx"]["mean"] * 192)
+    assert c["pixels"]["cy"]["std"] >= 0
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_export_parity(demo, tmp_path, fmt):
+    from camless_wild.eval.inference import load_model
+
+    loaded = load_model(demo / "run", "cpu")
+    ext = ".onnx" if fmt == "onnx" else ".pt"
+    r = camless("export", demo / "run", "--format", fmt, "--out", tmp_path / f"camless{ext}", "--what", "all")
+    assert r.returncode == 0, r.stderr[-2000:]
+    torch.manual_seed(0)
+    img = torch.rand(2, 3, 64, 192)
+    pair = torch.rand(2, 6, 64, 192)
+    with torch.no_grad():
+        d = loaded.model.depth(img)
+        ref_depth = [d["disp"][0].numpy(), d["uncertainty"][0].numpy()]
+        ref_pose = [t.numpy() for t in loaded.model.pose_camera(pair)]
+    if fmt == "onnx":
+        import onnxruntime as ort
+
+        got_depth = ort.InferenceSession(str(tmp_path / "camless_depth.onnx")).run(None, {"image": img.numpy()})
+        got_pose = ort.InferenceSession(str(tmp_path / "camless_pose.onnx")).run(None, {"pair": pair.numpy()})
+    else:
+        with torch.no_grad():
+            got_depth = [t.numpy() for t in torch.jit.load(str(tmp_path / "camless_depth.pt"))(img)]
+            got_pose = [t.numpy() for t in torch.jit.load(str(tmp_path / "camless_pose.pt"))(pair)]
+    for a, b in zip(got_depth + got_pose, ref_depth + ref_pose):
+        assert a.shape == b.shape and np.abs(a - b).max() < 1e-4
+
+
+def test_export_wrong_format_is_a_clear_error(demo, tmp_path):
+    r = camless("export", demo / "run", "--format", "tflite", "--out", tmp_path / "x")
+    assert r.returncode == 2 and "--format must be one of onnx, torchscript" in r.stderr
