@@ -9,11 +9,13 @@ import torch.nn.functional as F
 from camless_wild import geometry as g
 from camless_wild.losses import photometric_error
 
-torch.set_default_dtype(torch.float64)
-
-
-def teardown_module(module):
-    torch.set_default_dtype(torch.float32)
+@pytest.fixture(autouse=True)
+def float64():
+    """These derivations are checked in double precision; other test modules keep float32."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 
 def test_disp_depth_range_and_round_trip():
@@ -86,7 +88,7 @@ def test_backproject_project_identity_returns_pixel_grid():
 
 # --- a textured plane seen from two known cameras, rendered by ray casting -------------------------
 
-PLANE_N = torch.tensor([0.1, -0.2, 1.0])  # plane n.X = d in the target camera frame
+PLANE_N = torch.tensor([0.1, -0.2, 1.0], dtype=torch.float64)  # plane n.X = d in the target camera frame
 PLANE_D = 6.0
 
 
