@@ -1,6 +1,5 @@
 """camless ingest end to end: real HTTP on 127.0.0.1, real PyAV, real HDF5, a real kill -9, a real Dask cluster."""
 
-import os
 import shutil
 import signal
 import subprocess

@@ -12,7 +12,7 @@ from camless_wild.data.motion import MotionFilter, MotionOptions
 from camless_wild.data.sources import expand_sources, make_source, normalise_url
 from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 from camless_wild.errors import CamlessError
-from helpers import encode_mp4, moving_texture
+from helpers import moving_texture
 
 
 def test_youtube_forms_share_a_uid_and_generic_basenames_do_not():

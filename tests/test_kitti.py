@@ -1,11 +1,9 @@
 """KITTI: the Eigen ground truth on the real frame, intrinsics, split lists, and `kitti prepare` on a built tree."""
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-import av
 import cv2
 import h5py
 import numpy as np

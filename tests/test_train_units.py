@@ -1,7 +1,6 @@
 """Training data pieces: mixing fractions, augmentation sharing, triplets, the config file, clear errors before training."""
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import signal
 import time
 from dataclasses import asdict
@@ -18,7 +17,7 @@ from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset,
 from camless_wild.errors import CamlessError, ConfigError, DataError
 from camless_wild.geometry import disp_to_depth
 from camless_wild.losses import LossOptions
-from camless_wild.networks.model import CamLessModel, ModelOptions
+from camless_wild.networks.model import CamLessModel
 from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed as D
 from camless_wild.train.config import TrainConfig
