@@ -16,7 +16,7 @@ from camless_wild import viz
 @dataclass
 class DemoOptions:
     out: Path = Path("demo")
-    steps: int = 600
+    steps: int = 500
     width: int = 192
     height: int = 64
     frames: int = 200

@@ -17,7 +17,7 @@ from camless_cli.app import app
 @app.command(epilog="Examples:\n\n  camless demo\n\n  camless demo --out demo --steps 2000 --size 320x96")
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", "-o", help="Folder for the videos, shards, run, pictures and report.md."),
-    steps: int = typer.Option(600, min=1, help="Training steps (600: about 7 minutes on 2 CPU cores at 192x64)."),
+    steps: int = typer.Option(500, min=1, help="Training steps (500: about 8 minutes in all on 2 CPU cores at 192x64)."),
     size: str = typer.Option("192x64", help="Frame size WxH."),
     frames: int = typer.Option(200, min=10, help="Frames of the training street."),
     seed: int = typer.Option(0),
