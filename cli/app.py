@@ -52,5 +52,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
 
 
-if __name__ == "__main__":
-    main()
+if __name__ == "__main__":  # run as a file: use the package module, where the commands are registered
+    from camless_cli.app import main as _main
+
+    _main()

@@ -22,7 +22,7 @@ Examples:
 
   camless train --data data --mix wild --size 192x64 --batch-size 2 --encoder resnet18 --pose-encoder resnet18 --pretrained none --steps 100 --out runs/smoke
 
-  torchrun --nproc_per_node 4 -m camless_cli.app train --data data --mix kitti,wild --out runs/ddp
+  torchrun --nproc_per_node 4 -m camless_cli train --data data --mix kitti,wild --out runs/ddp
 """
 
 

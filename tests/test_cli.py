@@ -45,3 +45,10 @@ def test_camless_error_is_one_line_and_exit_2():
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert lines == ["error: shard x.h5 is corrupt; delete it and rerun ingest"], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_module_entry_points_register_every_command():
+    # torchrun launches `-m camless_cli train ...`; both module forms must see the commands
+    for mod in ("camless_cli", "camless_cli.app"):
+        r = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and "train" in r.stdout and "ingest" in r.stdout, (mod, r.stdout[-500:])
