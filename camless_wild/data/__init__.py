@@ -1,0 +1,1 @@
+"""Data: sources -> downloads -> decoded, filtered frames -> HDF5 shards -> datasets."""

@@ -1,0 +1,74 @@
+"""Augmentation (METHOD.md section 4): one draw per sample shared by its three frames.
+
+Horizontal flip (p = 0.5) applies to every frame of the sample, the network input and the loss frames alike
+(geometry must stay consistent); colour jitter (brightness, contrast, saturation +-0.2, hue +-0.1, in a random
+order) applies to the network input only. With learned K a flipped image is just another camera; with given K the
+principal point flips (cx -> 1 - cx); given poses are mirrored (T -> F T F, F = diag(-1, 1, 1, 1)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torchvision.transforms.functional as TF
+
+
+@dataclass(frozen=True)
+class AugmentParams:
+    flip: bool
+    order: tuple[int, ...]
+    brightness: float
+    contrast: float
+    saturation: float
+    hue: float
+
+    @staticmethod
+    def identity() -> "AugmentParams":
+        return AugmentParams(False, (0, 1, 2, 3), 1.0, 1.0, 1.0, 0.0)
+
+
+def draw(g: torch.Generator, flip_p: float = 0.5, brightness: float = 0.2, contrast: float = 0.2, saturation: float = 0.2,
+         hue: float = 0.1, jitter_p: float = 1.0) -> AugmentParams:
+    """One draw from the sample's own generator (reproducible whatever the worker or resume point)."""
+    u = torch.rand(6, generator=g).tolist()
+    order = tuple(torch.randperm(4, generator=g).tolist())
+    flip = u[0] < flip_p
+    if u[5] >= jitter_p:
+        return AugmentParams(flip, (0, 1, 2, 3), 1.0, 1.0, 1.0, 0.0)
+    lerp = lambda a, x: 1 - a + 2 * a * x  # noqa: E731  uniform in [1-a, 1+a]
+    return AugmentParams(flip, order, lerp(brightness, u[1]), lerp(contrast, u[2]), lerp(saturation, u[3]), hue * (2 * u[4] - 1))
+
+
+def jitter(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
+    """[3,H,W] in [0,1] -> the same colour transform as torchvision's ColorJitter with these parameters."""
+    for i in p.order:
+        if i == 0:
+            img = TF.adjust_brightness(img, p.brightness)
+        elif i == 1:
+            img = TF.adjust_contrast(img, p.contrast)
+        elif i == 2:
+            img = TF.adjust_saturation(img, p.saturation)
+        elif p.hue != 0:
+            img = TF.adjust_hue(img, p.hue)
+    return img
+
+
+FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
+
+
+def apply(sample: dict, p: AugmentParams) -> dict:
+    """sample["color"] {k: [3,H,W]} -> adds "color_aug"; flips everything geometric when p.flip."""
+    if p.flip:
+        sample["color"] = {k: v.flip(-1) for k, v in sample["color"].items()}
+        if "K_norm" in sample:
+            k = sample["K_norm"].clone()
+            k[2] = 1.0 - k[2]
+            sample["K_norm"] = k
+        if "T" in sample:
+            sample["T"] = {k: (FLIP @ t.double() @ FLIP).to(t.dtype) for k, t in sample["T"].items()}
+        if "depth" in sample:
+            sample["depth"] = sample["depth"].flip(-1)
+    sample["color_aug"] = {k: jitter(v, p) for k, v in sample["color"].items()}
+    sample["flipped"] = torch.tensor(p.flip)
+    return sample

@@ -1,0 +1,261 @@
+"""Training data: triplets (t-1, t, t+1) inside shard segments, datasets by name, and the mixing sampler."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from camless_wild.data import augment
+from camless_wild.data.shards import validate_shard
+from camless_wild.errors import DataError
+
+OFFSETS = (-1, 0, 1)
+
+
+class ShardTriplets:
+    """The triplet centres of one shard; the HDF5 file is opened lazily (once per DataLoader worker)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if not validate_shard(self.path):
+            raise DataError(f"shard {self.path} is corrupt or incomplete; delete it and rerun ingest / kitti prepare")
+        with h5py.File(self.path, "r") as f:
+            a = dict(f.attrs)
+            seg = f["segment"][:]
+            self.has_depth = "depth" in f
+            self.has_pose = "pose" in f
+            target = f["is_target"][:].astype(bool) if "is_target" in f else np.ones(len(seg), bool)
+            self.size = tuple(int(v) for v in (a.get("crop", [0, 0, 0, 0])[2:4]))
+        self.kind = str(a.get("kind", "wild"))
+        k = a.get("intrinsics_normalized")
+        self.K_norm = None if k is None else np.asarray(k, dtype=np.float32)
+        n = len(seg)
+        ok = np.zeros(n, bool)
+        if n >= 3:
+            ok[1:-1] = (seg[:-2] == seg[1:-1]) & (seg[2:] == seg[1:-1])
+        self.centres = np.nonzero(ok & target)[0]
+        self._f: h5py.File | None = None
+
+    def __len__(self) -> int:
+        return len(self.centres)
+
+    def _file(self) -> h5py.File:
+        if self._f is None:
+            self._f = h5py.File(self.path, "r")
+        return self._f
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_f"] = None  # h5py handles do not cross process boundaries
+        return d
+
+    def load(self, i: int, width: int, height: int) -> dict:
+        f = self._file()
+        c = int(self.centres[i])
+        color = {}
+        for k in OFFSETS:
+            buf = np.asarray(f["frames"][c + k], dtype=np.uint8)
+            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            if img is None:
+                raise DataError(f"frame {c + k} of {self.path} is not a decodable JPEG; re-create the shard")
+            if img.shape[:2] != (height, width):
+                interp = cv2.INTER_AREA if img.shape[1] > width else cv2.INTER_LINEAR
+                img = cv2.resize(img, (width, height), interpolation=interp)
+            color[k] = torch.from_numpy(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)).permute(2, 0, 1).float().div_(255.0)
+        out = {"color": color}
+        if self.K_norm is not None:
+            out["K_norm"] = torch.from_numpy(self.K_norm.copy())
+        if self.has_pose:
+            P = f["pose"]
+            pt = np.asarray(P[c])
+            out["T"] = {k: torch.from_numpy(np.linalg.inv(np.asarray(P[c + k])) @ pt).float() for k in (-1, 1)}
+        if self.has_depth:
+            d = np.asarray(f["depth"][c], dtype=np.float32)
+            if d.shape != (height, width):
+                d = cv2.resize(d, (width, height), interpolation=cv2.INTER_NEAREST)
+            out["depth"] = torch.from_numpy(d)[None]
+        return out
+
+
+@dataclass
+class NamedDataset:
+    name: str
+    root: Path
+    shards: list[ShardTriplets]
+
+    def __post_init__(self):
+        self.offsets = np.cumsum([0] + [len(s) for s in self.shards])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def locate(self, i: int) -> tuple[ShardTriplets, int]:
+        j = int(np.searchsorted(self.offsets, i, side="right") - 1)
+        return self.shards[j], i - int(self.offsets[j])
+
+    @property
+    def has_intrinsics(self) -> bool:
+        return all(s.K_norm is not None for s in self.shards)
+
+    @property
+    def has_pose(self) -> bool:
+        return all(s.has_pose for s in self.shards)
+
+    @property
+    def has_depth(self) -> bool:
+        return all(s.has_depth for s in self.shards)
+
+
+def open_dataset(name: str, root: Path) -> NamedDataset:
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(f"dataset '{name}': folder {root} does not exist; ingest or prepare it first")
+    files = sorted((root / "shards").glob("*.h5")) or sorted(root.glob("*.h5"))
+    if not files:
+        raise DataError(f"dataset '{name}' at {root} has no shards (*.h5); run camless ingest / kitti prepare into it")
+    shards = [ShardTriplets(p) for p in files]
+    ds = NamedDataset(name, root, [s for s in shards if len(s)])
+    if len(ds) == 0:
+        raise DataError(f"dataset '{name}' at {root}: no shard has a triplet of consecutive frames")
+    return ds
+
+
+def resolve_data(data: list[str]) -> dict[str, Path]:
+    """--data DIR (one sub-folder per dataset name) and/or --data name=PATH -> {name: path}."""
+    out: dict[str, Path] = {}
+    for item in data:
+        if "=" in item:
+            name, path = item.split("=", 1)
+            out[name.strip()] = Path(path)
+            continue
+        root = Path(item)
+        if not root.is_dir():
+            raise DataError(f"--data {root} does not exist; pass the folder that holds one sub-folder per dataset (e.g. data/wild)")
+        if (root / "shards").is_dir() or list(root.glob("*.h5")):
+            out[root.name] = root
+            continue
+        for sub in sorted(root.iterdir()):
+            if sub.is_dir() and ((sub / "shards").is_dir() or list(sub.glob("*.h5"))):
+                out[sub.name] = sub
+    if not out:
+        raise DataError(f"no datasets found in --data {' '.join(data)}; each dataset is a folder with shards/ (from camless ingest)")
+    return out
+
+
+def parse_mix(spec: str, available: list[str]) -> dict[str, float | None]:
+    """'kitti,wild' -> proportional to sizes ({name: None}); 'kitti:0.7,wild:0.3' -> probabilities."""
+    items = [s.strip() for s in spec.split(",") if s.strip()]
+    if not items:
+        raise DataError("--mix is empty; name the datasets to train on, e.g. --mix kitti,wild")
+    out: dict[str, float | None] = {}
+    for it in items:
+        name, _, w = it.partition(":")
+        if name not in available:
+            raise DataError(f"--mix names '{name}', which is not among the datasets found: {', '.join(available) or 'none'}")
+        if w:
+            try:
+                out[name] = float(w)
+            except ValueError:
+                raise DataError(f"--mix weight '{w}' for {name} is not a number") from None
+            if out[name] < 0:
+                raise DataError(f"--mix weight for {name} must be >= 0")
+        else:
+            out[name] = None
+    kinds = {v is None for v in out.values()}
+    if len(kinds) > 1:
+        raise DataError("--mix: give weights for all datasets (kitti:0.7,wild:0.3) or for none (kitti,wild)")
+    if None not in out.values():
+        total = sum(out.values())
+        if total <= 0:
+            raise DataError("--mix weights sum to 0")
+        out = {k: v / total for k, v in out.items()}
+    return out
+
+
+class TripletDataset(Dataset):
+    """Keys are (dataset id, index, augmentation seed) tuples from MixSampler."""
+
+    def __init__(self, datasets: list[NamedDataset], width: int, height: int, augment_on: bool = True,
+                 flip_p: float = 0.5, jitter_p: float = 1.0):
+        self.datasets = datasets
+        self.width, self.height = width, height
+        self.augment_on = augment_on
+        self.flip_p, self.jitter_p = flip_p, jitter_p
+        # a batch mixes datasets: keep only the optional keys that every mixed dataset provides
+        self.drop = {k for k, ok in (("K_norm", all(d.has_intrinsics for d in datasets)), ("T", all(d.has_pose for d in datasets)),
+                                     ("depth", all(d.has_depth for d in datasets))) if not ok}
+
+    def __len__(self) -> int:
+        return sum(len(d) for d in self.datasets)
+
+    def __getitem__(self, key) -> dict:
+        if isinstance(key, int):  # plain indexing (evaluation): no augmentation
+            d, key = 0, key
+            for d, ds in enumerate(self.datasets):
+                if key < len(ds):
+                    break
+                key -= len(ds)
+            key = (d, key, -1)
+        d, i, seed = key
+        shard, j = self.datasets[d].locate(i)
+        sample = shard.load(j, self.width, self.height)
+        for k in self.drop:
+            sample.pop(k, None)
+        if self.augment_on and seed >= 0:
+            g = torch.Generator().manual_seed(int(seed))
+            params = augment.draw(g, flip_p=self.flip_p, jitter_p=self.jitter_p)
+        else:
+            params = augment.AugmentParams.identity()
+        sample = augment.apply(sample, params)
+        sample["dataset"] = d
+        return sample
+
+
+class MixSampler(Sampler):
+    """Epoch-deterministic draws: (dataset id, index, augmentation seed); shards the epoch across DDP ranks.
+
+    proportional mix: a permutation of every sample of every mixed dataset; weighted mix: each draw picks a dataset with
+    its probability and a sample uniformly. `start` skips draws already consumed (exact resume).
+    """
+
+    def __init__(self, sizes: list[int], weights: list[float] | None, seed: int, epoch_length: int | None = None,
+                 rank: int = 0, world: int = 1):
+        self.sizes, self.weights = sizes, weights
+        self.seed, self.rank, self.world = seed, rank, world
+        self.epoch_length = epoch_length or sum(sizes)
+        self.epoch, self.start = 0, 0
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch, self.start = epoch, start
+
+    def draws(self, epoch: int) -> list[tuple[int, int, int]]:
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+        n = self.epoch_length
+        if self.weights is None:  # whole permutations, as many as the epoch length needs
+            total = sum(self.sizes)
+            flat = torch.cat([torch.randperm(total, generator=g) for _ in range(-(-n // total))])[:n].tolist()
+            bounds = np.cumsum([0] + self.sizes)
+            ds = np.searchsorted(bounds, flat, side="right") - 1
+            pairs = [(int(d), int(i - bounds[d])) for d, i in zip(ds, flat)]
+        else:
+            w = torch.tensor(self.weights, dtype=torch.float64)
+            ds = torch.multinomial(w, n, replacement=True, generator=g).tolist()
+            u = torch.rand(n, generator=g, dtype=torch.float64).tolist()
+            pairs = [(d, min(int(x * self.sizes[d]), self.sizes[d] - 1)) for d, x in zip(ds, u)]
+        seeds = torch.randint(0, 2**62, (len(pairs),), generator=g).tolist()
+        out = [(d, i, s) for (d, i), s in zip(pairs, seeds)]
+        per_rank = len(out) // self.world
+        return out[self.rank:per_rank * self.world:self.world]
+
+    def __iter__(self) -> Iterator:
+        return iter(self.draws(self.epoch)[self.start:])
+
+    def __len__(self) -> int:
+        return max(0, self.epoch_length // self.world - self.start)

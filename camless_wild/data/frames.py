@@ -1,0 +1,85 @@
+"""Resize-and-crop geometry shared by ingest, KITTI preparation and prediction, and JPEG coding."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+JPEG_QUALITY = 95
+
+
+@dataclass(frozen=True)
+class CropPlan:
+    """Resize a (src_w, src_h) image to (resized_w, resized_h), then take the crop (x0, y0, w, h) of it."""
+
+    src_w: int
+    src_h: int
+    resized_w: int
+    resized_h: int
+    x0: int
+    y0: int
+    w: int
+    h: int
+
+    @property
+    def scale(self) -> tuple[float, float]:
+        return self.resized_w / self.src_w, self.resized_h / self.src_h
+
+    @property
+    def crop(self) -> tuple[int, int, int, int]:
+        return (self.x0, self.y0, self.w, self.h)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'640x192' -> (640, 192)."""
+    from camless_wild.errors import ConfigError
+
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"size must look like WIDTHxHEIGHT (e.g. 640x192), not '{text}'") from None
+    if w <= 0 or h <= 0 or w % 32 or h % 32:
+        raise ConfigError(f"size {text}: width and height must be positive multiples of 32 (the encoder downsamples 32x)")
+    return w, h
+
+
+def plan_width_crop(src_w: int, src_h: int, out_w: int, out_h: int) -> CropPlan | None:
+    """In-the-wild treatment: resize to width out_w keeping the aspect ratio, centre-crop to out_h rows.
+
+    None when the resized image is not tall enough to fill the crop.
+    """
+    resized_h = int(round(src_h * out_w / src_w))
+    if resized_h < out_h:
+        return None
+    return CropPlan(src_w, src_h, out_w, resized_h, 0, (resized_h - out_h) // 2, out_w, out_h)
+
+
+def plan_direct(src_w: int, src_h: int, out_w: int, out_h: int) -> CropPlan:
+    """monodepth2's treatment: stretch to (out_w, out_h), no crop."""
+    return CropPlan(src_w, src_h, out_w, out_h, 0, 0, out_w, out_h)
+
+
+def apply_plan(image: np.ndarray, plan: CropPlan) -> np.ndarray:
+    """HxWxC uint8 at the source size -> the planned crop (INTER_AREA when shrinking, INTER_LINEAR when enlarging)."""
+    if (image.shape[1], image.shape[0]) != (plan.resized_w, plan.resized_h):
+        shrink = plan.resized_w < image.shape[1]
+        image = cv2.resize(image, (plan.resized_w, plan.resized_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return np.ascontiguousarray(image[plan.y0:plan.y0 + plan.h, plan.x0:plan.x0 + plan.w])
+
+
+def encode_jpeg(bgr: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:
+    """BGR uint8 image -> JPEG bytes as a uint8 array."""
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.reshape(-1)
+
+
+def decode_jpeg(data: np.ndarray | bytes, rgb: bool = True) -> np.ndarray:
+    """JPEG bytes -> HxWx3 uint8 (RGB by default)."""
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("not a decodable JPEG")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if rgb else img

@@ -1,0 +1,329 @@
+"""A procedural driving world rendered by ray casting with a known pinhole camera (ground truth for every claim).
+
+World frame: X right, Y down, Z forward; the road is the plane Y = CAM_HEIGHT (the camera starts at the origin).
+A straight street with a textured road (lane marks), sidewalks, facades on both sides in blocks of varying setback
+and height (with the side walls between blocks), parked box obstacles, and sky at infinity (depth 0 = invalid).
+The camera drives forward with smooth yaw (turning left and right), small pitch and roll.
+
+Poses are camera-to-world 4x4 (like KITTI odometry). T_{t->s} for warping = inv(pose_s) @ pose_t.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+CAM_HEIGHT = 1.5
+ROAD_HALF = 5.5
+SKY, GROUND, FACADE, SIDEWALL, BOX = 0, 1, 2, 3, 4
+FAR = 160.0  # metres: facades and boxes beyond are not intersected (sub-pixel at these resolutions)
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    width: int = 192
+    height: int = 64
+    frames: int = 100
+    seed: int = 0
+    fps: float = 10.0
+    fx_norm: float = 0.70  # fx / W; square pixels, so fy / H = fx_norm * W / H (deliberately not KITTI's 0.58)
+    cx_norm: float = 0.52
+    cy_norm: float = 0.46
+    speed: float = 1.2  # metres per frame (mean): 12 m/s at 10 fps
+    yaw_amplitude: float = 0.12  # radians
+    pitch_amplitude: float = 0.02
+    roll_amplitude: float = 0.015
+    supersample: int = 2
+
+    @property
+    def K_norm(self) -> tuple[float, float, float, float]:
+        return (self.fx_norm, self.fx_norm * self.width / self.height, self.cx_norm, self.cy_norm)
+
+    @property
+    def K(self) -> np.ndarray:
+        fx, fy, cx, cy = self.K_norm
+        return np.array([[fx * self.width, 0, cx * self.width], [0, fy * self.height, cy * self.height], [0, 0, 1.0]])
+
+
+class Noise:
+    """Seeded value noise on a periodic lattice, bilinear with smoothstep, several octaves."""
+
+    def __init__(self, rng: np.random.Generator, size: int = 256):
+        self.table = rng.random((size, size)).astype(np.float32)
+        self.size = size
+
+    def __call__(self, u: np.ndarray, v: np.ndarray, scale: float, octaves: int = 3) -> np.ndarray:
+        total = np.zeros(u.shape, np.float32)
+        amp, norm = 1.0, 0.0
+        for o in range(octaves):
+            s = scale / (2**o)
+            x, y = u / s, v / s
+            x0, y0 = np.floor(x), np.floor(y)
+            fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
+            fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+            i0 = x0.astype(np.int64) % self.size
+            j0 = (y0.astype(np.int64) + 37 * o) % self.size
+            i1, j1 = (i0 + 1) % self.size, (j0 + 1) % self.size
+            t = self.table
+            a = t[j0, i0] * (1 - fx) + t[j0, i1] * fx
+            b = t[j1, i0] * (1 - fx) + t[j1, i1] * fx
+            total += amp * (a * (1 - fy) + b * fy)
+            norm += amp
+            amp *= 0.5
+        return total / norm
+
+
+class World:
+    """The street of one seed: blocks of facades, parked boxes, textures."""
+
+    def __init__(self, seed: int, length: float):
+        rng = np.random.default_rng(seed)
+        self.noise = Noise(rng)
+        self.blocks = []  # per side (+1 right, -1 left): arrays z0, z1, setback, top (Y of the roof), colour
+        for side in (1, -1):
+            z, rows = -30.0, []
+            while z < length + 250:
+                L = rng.uniform(6, 16)
+                rows.append((z, z + L, rng.uniform(7.0, 13.0), CAM_HEIGHT - rng.uniform(5, 16), *rng.uniform(0.25, 0.85, 3)))
+                z += L
+            a = np.array(rows)
+            self.blocks.append((side, a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4:7]))
+        boxes, z = [], 4.0
+        while z < length + 250:
+            z += rng.uniform(5, 25)
+            side = rng.choice([-1, 1])
+            x_in = 3.6 + rng.uniform(0, 0.3)
+            lo = np.array([x_in if side > 0 else -x_in - 1.8, CAM_HEIGHT - rng.uniform(1.3, 1.8), z])
+            hi = np.array([x_in + 1.8 if side > 0 else -x_in, CAM_HEIGHT, z + rng.uniform(3.8, 4.8)])
+            boxes.append((lo, hi, rng.uniform(0.1, 0.9, 3)))
+        self.box_lo = np.array([b[0] for b in boxes])
+        self.box_hi = np.array([b[1] for b in boxes])
+        self.box_col = np.array([b[2] for b in boxes])
+
+    # --- intersections -------------------------------------------------------------------------
+    def intersect(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rays o [3], d [N,3] -> (t [N] (inf: sky), kind [N], object index [N], face normal axis [N])."""
+        n = len(d)
+        d = np.where(np.abs(d) < 1e-12, 1e-12, d)  # no division by zero below
+        inv = 1.0 / d
+        t = np.full(n, np.inf)
+        kind = np.zeros(n, np.int8)
+        obj = np.zeros(n, np.int64)
+        axis = np.zeros(n, np.int8)
+        tg = np.where(d[:, 1] > 1e-9, (CAM_HEIGHT - o[1]) * inv[:, 1], np.inf)
+        hit = tg < t
+        t[hit], kind[hit], axis[hit] = tg[hit], GROUND, 1
+        zc = o[2]
+        for bi, (side, z0, z1, setback, top, _) in enumerate(self.blocks):
+            rays = np.nonzero(d[:, 0] * side > 1e-9)[0]  # only rays heading to this side can hit it
+            if not len(rays):
+                continue
+            dr, ir = d[rays], inv[rays]
+            m = len(rays)
+            idx = np.nonzero((z1 > zc - 40) & (z0 < zc + FAR))[0]
+            xs = side * setback[idx]
+            tf = (xs[None, :] - o[0]) * ir[:, 0:1]  # [M, B]
+            zh = o[2] + tf * dr[:, 2:3]
+            yh = o[1] + tf * dr[:, 1:2]
+            ok = (tf > 1e-6) & (zh >= z0[idx][None]) & (zh < z1[idx][None]) & (yh >= top[idx][None])
+            tf = np.where(ok, tf, np.inf)
+            j = tf.argmin(1)
+            tb = tf[np.arange(m), j]
+            hit = tb < t[rays]
+            hr = rays[hit]
+            t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], FACADE, (bi << 20) + idx[j[hit]], 0
+            # side walls at the boundary between block k and k+1, owned by the nearer (smaller setback) block
+            k = idx[:-1]
+            if not len(k):
+                continue
+            near_k = np.where(setback[k] <= setback[k + 1], k, k + 1)
+            xa, xb = side * setback[k], side * setback[k + 1]
+            lo, hi = np.minimum(xa, xb), np.maximum(xa, xb)
+            tw = (z1[k][None, :] - o[2]) * ir[:, 2:3]
+            xh = o[0] + tw * dr[:, 0:1]
+            yh = o[1] + tw * dr[:, 1:2]
+            ok = (tw > 1e-6) & (xh >= lo[None]) & (xh <= hi[None]) & (yh >= top[near_k][None])
+            tw = np.where(ok, tw, np.inf)
+            j = tw.argmin(1)
+            tb = tw[np.arange(m), j]
+            hit = tb < t[rays]
+            hr = rays[hit]
+            t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], SIDEWALL, (bi << 20) + near_k[j[hit]], 2
+        bidx = np.nonzero((self.box_hi[:, 2] > zc - 10) & (self.box_lo[:, 2] < zc + FAR))[0]
+        if len(bidx):
+            lo, hi = self.box_lo[bidx], self.box_hi[bidx]
+            t1 = (lo[None] - o) * inv[:, None, :]  # [N, B, 3]
+            t2 = (hi[None] - o) * inv[:, None, :]
+            tmin = np.minimum(t1, t2)
+            tn = tmin.max(2)
+            tx = np.maximum(t1, t2).min(2)
+            tn = np.where((tn <= tx) & (tn > 1e-6), tn, np.inf)
+            j = tn.argmin(1)
+            tb = tn[np.arange(n), j]
+            hit = tb < t
+            face = tmin[np.arange(n), j].argmax(1)
+            t[hit], kind[hit], obj[hit], axis[hit] = tb[hit], BOX, bidx[j[hit]], face[hit]
+        return t, kind, obj, axis
+
+    # --- shading -------------------------------------------------------------------------------
+    def shade(self, o: np.ndarray, d: np.ndarray, t: np.ndarray, kind: np.ndarray, obj: np.ndarray, axis: np.ndarray) -> np.ndarray:
+        n = len(d)
+        col = np.zeros((n, 3), np.float32)
+        p = o[None] + np.where(np.isfinite(t), t, 0)[:, None] * d
+        nz = self.noise
+        m = kind == SKY
+        if m.any():
+            up = np.clip(-d[m, 1] / np.linalg.norm(d[m], axis=1), 0, 1)
+            col[m] = np.stack([0.75 - 0.35 * up, 0.85 - 0.3 * up, 0.98 - 0.1 * up], 1)
+        m = kind == GROUND
+        if m.any():
+            x, z = p[m, 0], p[m, 2]
+            n1 = nz(x, z, 1.5, 4)
+            n2 = nz(x + 100, z, 0.25, 2)
+            road = np.abs(x) < ROAD_HALF
+            base = np.where(road, 0.30 + 0.18 * n1 + 0.08 * n2, 0.52 + 0.15 * n1 + 0.06 * n2)
+            tiles = (~road) & ((np.abs((x % 1.2) - 0.6) > 0.56) | (np.abs((z % 1.2) - 0.6) > 0.56))
+            base = np.where(tiles, base - 0.15, base)
+            centre = (np.abs(x) < 0.09) & ((z % 6.0) < 3.0)
+            edge = np.abs(np.abs(x) - (ROAD_HALF - 0.25)) < 0.09
+            lane = (np.abs(np.abs(x) - 1.8) < 0.07) & ((z % 9.0) < 2.5)
+            white = centre | edge | lane
+            base = np.where(white, 0.85 + 0.1 * n2, base)
+            col[m] = np.stack([base, base * 0.98, base * 0.95 + 0.02 * (~white)], 1)
+        for k in (FACADE, SIDEWALL):
+            m = kind == k
+            if not m.any():
+                continue
+            side_i = obj[m] >> 20
+            bidx = obj[m] & ((1 << 20) - 1)
+            colours = np.zeros((m.sum(), 3), np.float32)
+            for si, (side, *_rest, cols) in enumerate(self.blocks):
+                sel = side_i == si
+                colours[sel] = cols[bidx[sel]]
+            u = p[m, 2] if k == FACADE else p[m, 0]
+            v = p[m, 1]
+            n1 = nz(u + 13 * bidx, v, 2.0, 4)[:, None]
+            wu, wv = (u + 0.37 * bidx) % 2.6, (v + 0.5) % 3.2
+            window = (wu > 0.6) & (wu < 2.0) & (wv > 0.8) & (wv < 2.5) & (v < CAM_HEIGHT - 1.0)
+            wshade = nz(np.floor(u / 2.6), np.floor(v / 3.2) + 7 * bidx, 1.0, 1)[:, None]
+            c = colours * (0.75 + 0.5 * n1)
+            c = np.where(window[:, None], np.array([0.15, 0.2, 0.3]) + 0.35 * wshade, c)
+            light = 0.95 if k == FACADE else 0.7
+            col[m] = c * light
+        m = kind == BOX
+        if m.any():
+            b = obj[m]
+            pb = p[m]
+            u = np.where(axis[m] == 2, pb[:, 0], pb[:, 2])
+            v = pb[:, 1]
+            n1 = nz(u * 3 + 50 * b, v * 3, 0.8, 3)[:, None]
+            c = self.box_col[b] * (0.7 + 0.5 * n1)
+            rel = (v - self.box_lo[b, 1]) / (self.box_hi[b, 1] - self.box_lo[b, 1])
+            c = np.where((rel < 0.35)[:, None], c * 0.6 + 0.25, c)  # windows band on top
+            c = np.where((rel > 0.85)[:, None], 0.08 + 0.05 * n1, c)  # dark bottom (wheels)
+            c = c * np.array([1.0, 0.85, 0.7])[axis[m]][:, None]
+            col[m] = c
+        return np.clip(col, 0, 1)
+
+
+def rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rx = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
+    Rz = np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1]])
+    return Ry @ Rx @ Rz
+
+
+def trajectory(cfg: SynthConfig) -> np.ndarray:
+    """Camera-to-world poses [N, 4, 4]: forward driving with yaw turns, pitch and roll oscillations."""
+    rng = np.random.default_rng(cfg.seed + 1_000_003)
+    ph = rng.uniform(0, 2 * np.pi, 4)
+    p_yaw, p_pitch, p_roll = rng.uniform(40, 70), rng.uniform(15, 30), rng.uniform(20, 35)
+    speed = cfg.speed * rng.uniform(0.85, 1.15)
+    poses = np.tile(np.eye(4), (cfg.frames, 1, 1))
+    x = z = 0.0
+    for i in range(cfg.frames):
+        yaw = cfg.yaw_amplitude * np.sin(2 * np.pi * i / p_yaw + ph[0])
+        pitch = cfg.pitch_amplitude * np.sin(2 * np.pi * i / p_pitch + ph[1])
+        roll = cfg.roll_amplitude * np.sin(2 * np.pi * i / p_roll + ph[2])
+        bounce = 0.02 * np.sin(2 * np.pi * i / 9.0 + ph[3])
+        poses[i, :3, :3] = rotation(yaw, pitch, roll)
+        poses[i, :3, 3] = [x, bounce, z]
+        v = speed * (1 + 0.1 * np.sin(2 * np.pi * i / 50.0))
+        x = float(np.clip(x + v * np.sin(yaw), -1.2, 1.2))
+        z += v * np.cos(yaw)
+    return poses
+
+
+def pixel_rays(cfg: SynthConfig, offsets: list[tuple[float, float]]) -> list[np.ndarray]:
+    """Camera-frame rays with z = 1, [H*W, 3], for each sub-pixel offset (pixel centres at integers)."""
+    Kinv = np.linalg.inv(cfg.K)
+    v, u = np.meshgrid(np.arange(cfg.height, dtype=np.float64), np.arange(cfg.width, dtype=np.float64), indexing="ij")
+    out = []
+    for du, dv in offsets:
+        pix = np.stack([u.ravel() + du, v.ravel() + dv, np.ones(u.size)], 1)
+        out.append(pix @ Kinv.T)
+    return out
+
+
+class Renderer:
+    def __init__(self, cfg: SynthConfig):
+        self.cfg = cfg
+        self.poses = trajectory(cfg)
+        self.world = World(cfg.seed, float(self.poses[-1, 2, 3]) + 10)
+        s = cfg.supersample
+        offs = [((i + 0.5) / s - 0.5, (j + 0.5) / s - 0.5) for j in range(s) for i in range(s)]
+        self.sub_rays = pixel_rays(cfg, offs)
+        self.centre_rays = pixel_rays(cfg, [(0.0, 0.0)])[0]
+
+    def render(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frame i -> (RGB uint8 [H,W,3], depth float32 [H,W] (camera z, 0 = sky), surface kind int8 [H,W])."""
+        cfg, pose = self.cfg, self.poses[i]
+        R, o = pose[:3, :3], pose[:3, 3]
+        acc = np.zeros((cfg.height * cfg.width, 3), np.float32)
+        for rays in self.sub_rays:
+            d = rays @ R.T
+            acc += self.world.shade(o, d, *self.world.intersect(o, d))
+        img = (acc / len(self.sub_rays) * 255 + 0.5).clip(0, 255).astype(np.uint8).reshape(cfg.height, cfg.width, 3)
+        d = self.centre_rays @ R.T
+        t, kind, _, _ = self.world.intersect(o, d)
+        depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(cfg.height, cfg.width)  # rays have z = 1
+        return img, depth, kind.reshape(cfg.height, cfg.width)
+
+
+def write_synthetic(out_dir: Path, cfg: SynthConfig, name: str | None = None, progress=None) -> tuple[Path, Path]:
+    """Render cfg.frames frames; write an H.264 mp4 (PyAV) and the ground-truth sidecar npz of the same stem."""
+    import av
+
+    from camless_wild.data.shards import atomic_replace
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = name or f"synth_s{cfg.seed}_{cfg.width}x{cfg.height}_{cfg.frames}"
+    mp4, npz = out_dir / f"{stem}.mp4", out_dir / f"{stem}.npz"
+    r = Renderer(cfg)
+    depths = np.zeros((cfg.frames, cfg.height, cfg.width), np.float32)
+    tmp_mp4 = out_dir / f"{stem}.tmp.mp4"
+    with av.open(str(tmp_mp4), "w", options={"movflags": "+faststart"}) as c:
+        s = c.add_stream("libx264", rate=int(round(cfg.fps)))
+        s.width, s.height, s.pix_fmt = cfg.width, cfg.height, "yuv444p"  # 4:2:0 alone costs 10 dB on these textures
+        s.options = {"crf": "12", "preset": "medium"}
+        for i in range(cfg.frames):
+            img, depth, _ = r.render(i)
+            depths[i] = depth
+            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(p)
+            if progress:
+                progress(1)
+        for p in s.encode():
+            c.mux(p)
+    tmp_npz = out_dir / f"{stem}.tmp.npz"
+    np.savez_compressed(tmp_npz, camless_synthetic=np.array(1), depth=depths, poses=r.poses, K=cfg.K,
+                        K_normalized=np.array(cfg.K_norm), fps=np.array(cfg.fps), size=np.array([cfg.width, cfg.height]),
+                        config=np.array(json.dumps(asdict(cfg))))
+    atomic_replace(tmp_npz, npz)
+    atomic_replace(tmp_mp4, mp4)
+    return mp4, npz
