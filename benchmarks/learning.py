@@ -32,6 +32,7 @@ def main() -> int:
     ap.add_argument("--size", default="192x64")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--camera-lr", type=float, default=None, help="lr of the camera heads' biases (default: --lr)")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--val-every", type=int, default=100)
     ap.add_argument("--encoder", default="resnext50_32x4d")
@@ -64,10 +65,10 @@ def main() -> int:
         ingest(expand_sources([str(out / "video_val")]), out / "val" / "held_out", IngestOptions(width=w, height=h))
     with h5py.File(next((out / "val" / "held_out" / "shards").glob("*.h5")), "r") as f:
         constant = best_constant(list(f["depth"][:]))
-    run = out / f"run_{a.encoder}_{a.pose}_{a.intrinsics}_lr{a.lr:g}"
+    run = out / f"run_{a.encoder}_{a.pose}_{a.intrinsics}_lr{a.lr:g}_cam{a.camera_lr or a.lr:g}"
     cfg = TrainConfig(data=[f"synthetic={out / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={out / 'val' / 'held_out'}"],
                       width=w, height=h, batch_size=a.batch, encoder=a.encoder, pose_encoder=a.pose_encoder, pretrained="none",
-                      intrinsics=a.intrinsics, pose=a.pose, lr=a.lr, steps=a.steps, workers=a.workers, log_every=10,
+                      intrinsics=a.intrinsics, pose=a.pose, lr=a.lr, camera_lr=a.camera_lr, steps=a.steps, workers=a.workers, log_every=10,
                       epoch_length=a.val_every * a.batch, lr_step_epochs=10**9, save_every=500)
     trainer = Trainer(cfg, run, resume=(run / "checkpoints").exists())
     console = Console()

@@ -48,7 +48,8 @@ def camless(*args, **kw):
 
 def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     run = tmp_path / "run"
-    r = camless("train", "--data", data, "--mix", "kitti,wild", *SMALL, "--steps", "3", "--out", run, "--log-every", "1")
+    r = camless("train", "--data", data, "--mix", "kitti,wild", *SMALL, "--steps", "3", "--out", run, "--log-every", "1",
+                "--camera-lr", "1e-3")
     assert r.returncode == 0, r.stderr[-2000:]
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["mix"] == "kitti,wild" and cfg["intrinsics"] == "learned" and cfg["width"] == 192
@@ -59,6 +60,7 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     assert all(np.isfinite(x["loss"]) and 0 < x["fx"] for x in recs)
     ck = ckpt.load(ckpt.latest(run))
     assert ck["step"] == 3 and ck["model_options"]["intrinsics"] == "learned"
+    assert cfg["camera_lr"] == 1e-3 and [g["lr"] for g in ck["optimizer"]["param_groups"]] == [1e-4, 1e-3]
 
 
 def test_fifty_steps_on_one_batch_reduce_the_loss(data):

@@ -110,7 +110,11 @@ class Trainer:
             unused = cfg.intrinsics == "given" or cfg.pose == "given"
             self.model = torch.nn.parallel.DistributedDataParallel(
                 self.core, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None, find_unused_parameters=unused)
-        self.optimizer = torch.optim.Adam(self.core.parameters(), lr=cfg.lr)
+        cam = self.core.pose_camera.camera
+        cam_bias = [cam.inconv1.bias, cam.inconv2.bias]
+        rest = [p for p in self.core.parameters() if all(p is not b for b in cam_bias)]
+        self.optimizer = torch.optim.Adam([{"params": rest, "lr": cfg.lr},
+                                           {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr}])
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
         self.amp_dtype = None
         if cfg.amp:
