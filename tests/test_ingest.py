@@ -10,7 +10,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pandas as pd
-import pytest
 
 from camless_wild.data.frames import decode_jpeg
 from camless_wild.data.ingest import IngestOptions, ingest
@@ -142,7 +141,6 @@ def test_kill_minus_9_then_resume_equals_uninterrupted_run(tmp_path):
 
 
 def test_workers_and_dask_give_the_same_shards(tmp_path):
-    pytest.importorskip("distributed")
     www = tmp_path / "www"
     www.mkdir()
     shutil.copy(shared_data("videos", VEHICLE), www / "a.mp4")
