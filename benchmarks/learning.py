@@ -1,6 +1,9 @@
 """Does the full camless model learn depth, pose and K from scratch? On the synthetic world, at a small size.
 
-    python benchmarks/learning.py [--steps 2000] [--size 192x64] [--batch 4] [--out bench_learning] [--quick]
+    python benchmarks/learning.py [--steps 2000] [--size 192x64] [--batch 4] [--out bench_learning]
+        [--yaw A --pitch A --roll A] [--camera-lr LR] [--camera-warmup STEPS] [--encoder NAME --pose-encoder NAME]
+
+    the recorded run (BENCHMARKS.md): --steps 1200 --pitch 0.06 --roll 0.06 --camera-lr 1e-2 --camera-warmup 500
 
 Renders a training street (seed 0) and a held-out one (seed 100), ingests both through the real ingest path, trains the
 paper's model (RX50 depth, R50 pose, ESPCN + ICNR, uncertainty, learned K) from scratch with --pretrained none, and
@@ -14,6 +17,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -33,6 +37,7 @@ def main() -> int:
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--camera-lr", type=float, default=None, help="lr of the camera heads' biases (default: --lr)")
+    ap.add_argument("--camera-warmup", type=int, default=0, help="steps with K frozen at its init before it learns")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--val-every", type=int, default=100)
     ap.add_argument("--encoder", default="resnext50_32x4d")
@@ -41,6 +46,9 @@ def main() -> int:
     ap.add_argument("--pose", default="learned")
     ap.add_argument("--out", type=Path, default=Path("bench_learning"))
     ap.add_argument("--workers", type=int, default=1)
+    for axis, amp in (("yaw", 0.12), ("pitch", 0.02), ("roll", 0.015)):
+        ap.add_argument(f"--{axis}", type=float, default=amp,
+                        help=f"amplitude (rad) of the synthetic camera's {axis} oscillation (focal lengths are observable only through rotation)")
     a = ap.parse_args()
 
     from rich.console import Console
@@ -57,18 +65,20 @@ def main() -> int:
     w, h = parse_size(a.size)
     out = a.out
     t0 = time.time()
-    truth = SynthConfig(width=w, height=h).K_norm
+    base = SynthConfig(width=w, height=h)
+    truth = base.K_norm
+    turns = dict(yaw_amplitude=a.yaw, pitch_amplitude=a.pitch, roll_amplitude=a.roll)
     if not (out / "data" / "synthetic" / "stats.json").exists():
-        write_synthetic(out / "video_train", SynthConfig(width=w, height=h, frames=a.frames, seed=0))
-        write_synthetic(out / "video_val", SynthConfig(width=w, height=h, frames=40, seed=100))
+        write_synthetic(out / "video_train", replace(base, frames=a.frames, seed=0, **turns))
+        write_synthetic(out / "video_val", replace(base, frames=40, seed=100, **turns))
         ingest(expand_sources([str(out / "video_train")]), out / "data" / "synthetic", IngestOptions(width=w, height=h))
         ingest(expand_sources([str(out / "video_val")]), out / "val" / "held_out", IngestOptions(width=w, height=h))
     with h5py.File(next((out / "val" / "held_out" / "shards").glob("*.h5")), "r") as f:
         constant = best_constant(list(f["depth"][:]))
-    run = out / f"run_{a.encoder}_{a.pose}_{a.intrinsics}_lr{a.lr:g}_cam{a.camera_lr or a.lr:g}"
+    run = out / f"run_{a.encoder}_{a.pose}_{a.intrinsics}_lr{a.lr:g}_cam{a.camera_lr or a.lr:g}_warm{a.camera_warmup}"
     cfg = TrainConfig(data=[f"synthetic={out / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={out / 'val' / 'held_out'}"],
                       width=w, height=h, batch_size=a.batch, encoder=a.encoder, pose_encoder=a.pose_encoder, pretrained="none",
-                      intrinsics=a.intrinsics, pose=a.pose, lr=a.lr, camera_lr=a.camera_lr, steps=a.steps, workers=a.workers, log_every=10,
+                      intrinsics=a.intrinsics, pose=a.pose, lr=a.lr, camera_lr=a.camera_lr, camera_warmup=a.camera_warmup, steps=a.steps, workers=a.workers, log_every=10,
                       epoch_length=a.val_every * a.batch, lr_step_epochs=10**9, save_every=500)
     trainer = Trainer(cfg, run, resume=(run / "checkpoints").exists())
     console = Console()
@@ -94,12 +104,14 @@ def main() -> int:
     k = tr[-1]
     res = {"steps": trainer.step, "seconds": time.time() - t0, "constant_abs_rel": constant, "final_abs_rel": last["val/abs_rel"],
            "best_abs_rel": best["val/abs_rel"], "best_step": best["step"], "fx": k["fx"], "fy": k["fy"], "cx": k["cx"], "cy": k["cy"],
-           "truth": truth, "init": [0.5, 0.5, 0.5, 0.5], "config": cfg.__dict__}
+           "truth": truth, "init": [0.5, 0.5, 0.5, 0.5], "trajectory": turns, "config": cfg.__dict__}
     (out / "learning.json").write_text(json.dumps(res, indent=2, default=str))
     t = Table(title=f"learning on the synthetic world: {a.encoder}/{a.pose_encoder}, pose {a.pose}, K {a.intrinsics}, {a.size}")
     for c in ("quantity", "value"):
         t.add_column(c)
     t.add_row("steps / wall time", f"{trainer.step} / {res['seconds'] / 60:.1f} min")
+    t.add_row("street: yaw / pitch / roll amplitude", f"{a.yaw:g} / {a.pitch:g} / {a.roll:g} rad")
+    t.add_row("K frozen for / camera lr", f"{a.camera_warmup} steps / {a.camera_lr or a.lr:g}")
     t.add_row("held-out abs_rel: best constant", f"{constant:.4f}")
     t.add_row("held-out abs_rel: final (best, step)", f"{last['val/abs_rel']:.4f} ({best['val/abs_rel']:.4f}, {best['step']})")
     t.add_row("improvement over constant", f"{100 * (1 - last['val/abs_rel'] / constant):.1f} %")

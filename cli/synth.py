@@ -22,6 +22,10 @@ def synth(
     fx: float = typer.Option(0.70, help="Focal length fx/W (fy follows with square pixels)."),
     cx: float = typer.Option(0.52, help="Principal point cx/W."),
     cy: float = typer.Option(0.46, help="Principal point cy/H."),
+    yaw: float = typer.Option(0.12, help="Amplitude (rad) of the heading oscillation (turns)."),
+    pitch: float = typer.Option(0.02, help="Amplitude (rad) of the pitch oscillation."),
+    roll: float = typer.Option(0.015, help="Amplitude (rad) of the roll oscillation. Focal lengths are observable only "
+                                           "through rotation: raise these to make learned intrinsics identifiable."),
     name: str = typer.Option(None, help="File stem (default synth_s<seed>_<W>x<H>_<N>)."),
 ) -> None:
     """Render a synthetic driving sequence (known camera, depth and poses) as H.264 mp4 + npz ground truth."""
@@ -34,7 +38,8 @@ def synth(
         raise ConfigError(f"--size must look like WIDTHxHEIGHT, not '{size}'") from None
     if w < 16 or h < 16 or w % 2 or h % 2:
         raise ConfigError(f"--size {size}: width and height must be even and at least 16 (H.264 with 4:2:0 chroma)")
-    cfg = SynthConfig(width=w, height=h, frames=frames, seed=seed, fps=fps, fx_norm=fx, cx_norm=cx, cy_norm=cy)
+    cfg = SynthConfig(width=w, height=h, frames=frames, seed=seed, fps=fps, fx_norm=fx, cx_norm=cx, cy_norm=cy,
+                      yaw_amplitude=yaw, pitch_amplitude=pitch, roll_amplitude=roll)
     p = Progress(TextColumn("[bold]synth"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("ETA"),
                  TimeRemainingColumn(), console=Console(stderr=True))
     task = p.add_task("synth", total=frames)

@@ -45,6 +45,8 @@ def train(
     pose: Optional[str] = typer.Option(None, help="learned, or given (true poses of synthetic shards; for debugging data)."),
     lr: Optional[float] = typer.Option(None, help="Learning rate (paper: 1e-4, x0.1 after 15 epochs)."),
     camera_lr: Optional[float] = typer.Option(None, help="Learning rate of the camera heads' biases (default: --lr)."),
+    camera_warmup: Optional[int] = typer.Option(None, help="Steps during which K stays at its init before the camera net "
+                                                           "learns (default 0, the paper)."),
     seed: Optional[int] = typer.Option(None, help="Seed of initialisation, data order and augmentation."),
     workers: Optional[int] = typer.Option(None, help="DataLoader worker processes."),
     amp: Optional[bool] = typer.Option(None, "--amp/--no-amp", help="Mixed precision (bf16, or fp16 with loss scaling)."),
@@ -69,7 +71,7 @@ def train(
         cfg = TrainConfig()
     overrides = {"data": data, "mix": mix, "epochs": epochs, "steps": steps, "batch_size": batch_size, "encoder": encoder,
                  "pose_encoder": pose_encoder, "pretrained": pretrained, "upsample": upsample, "uncertainty": uncertainty,
-                 "intrinsics": intrinsics, "pose": pose, "lr": lr, "camera_lr": camera_lr, "seed": seed, "workers": workers, "amp": amp, "val_data": val,
+                 "intrinsics": intrinsics, "pose": pose, "lr": lr, "camera_lr": camera_lr, "camera_warmup": camera_warmup, "seed": seed, "workers": workers, "amp": amp, "val_data": val,
                  "save_every": save_every, "log_every": log_every, "epoch_length": epoch_length, "deterministic": deterministic}
     for k, v in overrides.items():
         if v is not None and v != []:

@@ -95,14 +95,14 @@ def test_mp4_round_trip_and_seeds(tmp_path):
 
 
 def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
-    r = subprocess.run([CAMLESS, "synth", "--out", str(tmp_path / "video"), "--frames", "14", "--size", "256x96", "--seed", "4"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run([CAMLESS, "synth", "--out", str(tmp_path / "video"), "--frames", "14", "--size", "256x96", "--seed", "4",
+                        "--pitch", "0.05", "--roll", "0.04"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     r = subprocess.run([CAMLESS, "ingest", str(tmp_path / "video"), "--out", str(tmp_path / "data"), "--size", "192x64"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     shard = next((tmp_path / "data" / "shards").glob("*.h5"))
-    cfg = SynthConfig(width=256, height=96, frames=14, seed=4)
+    cfg = SynthConfig(width=256, height=96, frames=14, seed=4, pitch_amplitude=0.05, roll_amplitude=0.04)
     rend = Renderer(cfg)
     with h5py.File(shard, "r") as f:
         assert f.attrs["kind"] == "synthetic"

@@ -95,6 +95,7 @@ class CamLessModel(nn.Module):
             init_disp = float(geometry.depth_to_disp(torch.tensor(options.init_depth), options.min_depth, options.max_depth))
         self.depth = DepthNet(options.encoder, options.pretrained, options.upsample, options.uncertainty, init_disp)
         self.pose_camera = PoseCameraNet(options.pose_encoder, options.pretrained)
+        self.freeze_camera = False  # set by the trainer during --camera-warmup: K stays what the camera net gives, no gradient
 
     def predict_pose(self, color_aug: dict[int, torch.Tensor]) -> dict[str, dict[int, torch.Tensor]]:
         """Pairs in temporal order ([I_-1, I_t], [I_t, I_+1]); the earlier pair's transform is inverted."""
@@ -104,6 +105,8 @@ class CamLessModel(nn.Module):
                 continue
             pair = [color_aug[k], color_aug[0]] if k < 0 else [color_aug[0], color_aug[k]]
             aa, tr, kn = self.pose_camera(torch.cat(pair, 1))
+            if self.freeze_camera:
+                kn = kn.detach()
             out["axisangle"][k] = aa
             out["translation"][k] = tr
             out["T"][k] = geometry.transformation_from_parameters(aa, tr, invert=k < 0)

@@ -42,6 +42,7 @@ class TrainConfig:
     steps: int | None = None  # bound by optimizer steps instead (smoke runs, tests)
     lr: float = 1e-4
     camera_lr: float | None = None  # lr of the camera heads' biases (the K they start from); None: lr (the paper)
+    camera_warmup: int = 0  # steps during which K stays at its init (no gradient to the camera net); 0: the paper
     lr_step_epochs: int = 15  # lr *= lr_gamma at the END of this many epochs
     lr_gamma: float = 0.1
     epoch_length: int | None = None  # samples per epoch; default: the size of the mixed datasets
@@ -72,6 +73,8 @@ class TrainConfig:
             raise ConfigError("--epochs must be >= 1")
         if self.lr <= 0 or (self.camera_lr is not None and self.camera_lr <= 0):
             raise ConfigError("--lr and --camera-lr must be positive")
+        if self.camera_warmup < 0:
+            raise ConfigError("--camera-warmup must be >= 0 steps")
         if self.scales != 4:
             raise ConfigError("the decoder has 4 output scales; scales must be 4")
         self.model_options().validate()

@@ -107,7 +107,7 @@ class Trainer:
         self.model = CamLessModel(cfg.model_options()).to(self.info.device)
         self.core = self.model
         if self.info.world > 1:
-            unused = cfg.intrinsics == "given" or cfg.pose == "given"
+            unused = cfg.intrinsics == "given" or cfg.pose == "given" or cfg.camera_warmup > 0
             self.model = torch.nn.parallel.DistributedDataParallel(
                 self.core, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None, find_unused_parameters=unused)
         cam = self.core.pose_camera.camera
@@ -223,6 +223,7 @@ class Trainer:
     def train_step(self, batch: dict) -> tuple[float | None, dict]:
         cfg = self.cfg
         gen = torch.Generator(device=self.info.device).manual_seed(cfg.seed * 7919 + self.step)
+        self.core.freeze_camera = self.step < cfg.camera_warmup
         with torch.autocast(self.info.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
             out = self.model(batch)
             loss = self.core.loss(batch, out, self.loss_options, generator=gen)
