@@ -64,7 +64,7 @@ def main() -> int:
             loss.backward()
             if k < steps:
                 opt.step()
-        return float(loss), kn.grad[0].numpy()
+        return float(loss.detach()), kn.grad[0].numpy()
 
     console = Console()
     land = Table(title=f"best pe over {len(targets)} pairs, pose re-fitted ({a.fit_steps} steps), true depth; "

@@ -105,6 +105,9 @@ def main() -> int:
     res = {"steps": trainer.step, "seconds": time.time() - t0, "constant_abs_rel": constant, "final_abs_rel": last["val/abs_rel"],
            "best_abs_rel": best["val/abs_rel"], "best_step": best["step"], "fx": k["fx"], "fy": k["fy"], "cx": k["cx"], "cy": k["cy"],
            "truth": truth, "init": [0.5, 0.5, 0.5, 0.5], "trajectory": turns, "config": cfg.__dict__}
+    res["bars"] = {"depth_30_percent_better": last["val/abs_rel"] <= 0.7 * constant,
+                   "fx_closer_than_init": abs(k["fx"] - truth[0]) < abs(0.5 - truth[0]),
+                   "fy_closer_than_init": abs(k["fy"] - truth[1]) < abs(0.5 - truth[1])}
     (out / "learning.json").write_text(json.dumps(res, indent=2, default=str))
     t = Table(title=f"learning on the synthetic world: {a.encoder}/{a.pose_encoder}, pose {a.pose}, K {a.intrinsics}, {a.size}")
     for c in ("quantity", "value"):
@@ -117,6 +120,8 @@ def main() -> int:
     t.add_row("improvement over constant", f"{100 * (1 - last['val/abs_rel'] / constant):.1f} %")
     for i, name in enumerate(("fx/W", "fy/H", "cx/W", "cy/H")):
         t.add_row(f"{name}: init -> learned (truth)", f"0.5 -> {[k['fx'], k['fy'], k['cx'], k['cy']][i]:.4f} ({truth[i]:.4f})")
+    for bar, ok in res["bars"].items():
+        t.add_row(f"issue bar: {bar.replace('_', ' ')}", "met" if ok else "NOT met")
     console.print(t)
     return 0
 

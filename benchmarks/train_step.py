@@ -1,10 +1,11 @@
 """Training step time including data loading, images/s and peak RSS, through the real Trainer on real shards.
 
-    python benchmarks/train_step.py [--size 640x192] [--batch 2] [--steps 8] [--device cpu|cuda] [--amp]
+    python benchmarks/train_step.py [--size 640x192] [--batch 2] [--steps 20] [--device cpu|cuda] [--amp]
 
 Ingests the real highway clip (../shared/data/videos) at the size, then times `Trainer.fit` for the
 monodepth2-shaped configuration (R18/R18, nearest, no uncertainty) and the paper's (RX50/R50, ESPCN, uncertainty,
-learned K). The first 2 steps are warm-up. Each configuration runs in its own process (peak RSS is its own).
+learned K). The first 2 steps are warm-up. "of which compute" is the median time inside the step itself (forward, loss,
+backward, optimizer), the rest of a step is waiting for the loader. Each configuration runs in its own process (peak RSS is its own).
 """
 
 from __future__ import annotations
@@ -49,10 +50,23 @@ def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: 
 
     run = Path(tempfile.mkdtemp(prefix="camless-ts-")) / "run"
     t = Trainer(cfg, run, device=device, on_event=on_event)
+    compute = []
+    step_fn = t.train_step
+
+    def timed_step(batch):  # forward + loss + backward + optimizer, without waiting for the loader
+        t0 = time.perf_counter()
+        out = step_fn(batch)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        compute.append(time.perf_counter() - t0)
+        return out
+
+    t.train_step = timed_step
     t.fit()
     steady = sorted(times[2:]) or sorted(times)
     med = steady[len(steady) // 2]
-    return {"median_s": med, "images_per_s": batch / med, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    comp = sorted(compute[3:]) or sorted(compute)
+    return {"median_s": med, "compute_median_s": comp[len(comp) // 2], "images_per_s": batch / med, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "gpu_peak_mib": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None}
 
 
@@ -60,10 +74,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", default="640x192")
     ap.add_argument("--batch", type=int, default=2)
-    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--amp", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--only", choices=["monodepth2", "paper"], help="time one configuration only")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--data", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -81,9 +96,11 @@ def main() -> int:
     ingest(expand_sources([str(VIDEO)]), tmp / "wild", IngestOptions(width=w, height=h))
     t = Table(title=f"train step incl. data loading ({a.workers} workers), {a.size}, batch {a.batch}, {a.device}"
                     f"{' AMP' if a.amp else ''}, {platform.machine()}")
-    for c in ("configuration", "median s/step", "images/s", "peak RSS MiB", "GPU peak MiB"):
+    for c in ("configuration", "median s/step", "of which compute", "images/s", "peak RSS MiB", "GPU peak MiB"):
         t.add_column(c)
     for name in CONFIGS:
+        if a.only and not name.startswith(a.only):
+            continue
         r = subprocess.run([sys.executable, __file__, "--child", name, "--data", str(tmp / "wild"), "--size", a.size, "--batch",
                             str(a.batch), "--steps", str(a.steps), "--device", a.device, "--workers", str(a.workers)]
                            + (["--amp"] if a.amp else []), capture_output=True, text=True)
@@ -91,7 +108,7 @@ def main() -> int:
             print(r.stderr[-3000:], file=sys.stderr)
             return 1
         m = json.loads(r.stdout.strip().splitlines()[-1])
-        t.add_row(name, f"{m['median_s']:.2f}", f"{m['images_per_s']:.2f}", f"{m['peak_rss_mib']:.0f}",
+        t.add_row(name, f"{m['median_s']:.2f}", f"{m['compute_median_s']:.2f}", f"{m['images_per_s']:.2f}", f"{m['peak_rss_mib']:.0f}",
                   "-" if m["gpu_peak_mib"] is None else f"{m['gpu_peak_mib']:.0f}")
     Console(width=160).print(t)
     return 0
