@@ -46,6 +46,8 @@ def main() -> int:
     ap.add_argument("--pose", default="learned")
     ap.add_argument("--out", type=Path, default=Path("bench_learning"))
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
+    ap.add_argument("--amp", action="store_true")
     for axis, amp in (("yaw", 0.12), ("pitch", 0.02), ("roll", 0.015)):
         ap.add_argument(f"--{axis}", type=float, default=amp,
                         help=f"amplitude (rad) of the synthetic camera's {axis} oscillation (focal lengths are observable only through rotation)")
@@ -78,9 +80,9 @@ def main() -> int:
     run = out / f"run_{a.encoder}_{a.pose}_{a.intrinsics}_lr{a.lr:g}_cam{a.camera_lr or a.lr:g}_warm{a.camera_warmup}"
     cfg = TrainConfig(data=[f"synthetic={out / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={out / 'val' / 'held_out'}"],
                       width=w, height=h, batch_size=a.batch, encoder=a.encoder, pose_encoder=a.pose_encoder, pretrained="none",
-                      intrinsics=a.intrinsics, pose=a.pose, lr=a.lr, camera_lr=a.camera_lr, camera_warmup=a.camera_warmup, steps=a.steps, workers=a.workers, log_every=10,
+                      intrinsics=a.intrinsics, pose=a.pose, lr=a.lr, camera_lr=a.camera_lr, camera_warmup=a.camera_warmup, steps=a.steps, workers=a.workers, amp=a.amp, log_every=10,
                       epoch_length=a.val_every * a.batch, lr_step_epochs=10**9, save_every=500)
-    trainer = Trainer(cfg, run, resume=(run / "checkpoints").exists())
+    trainer = Trainer(cfg, run, resume=(run / "checkpoints").exists(), device=a.device)
     console = Console()
 
     def on_event(kind, d):
