@@ -1,6 +1,6 @@
 """How strongly does the photometric loss pin down the focal lengths on the synthetic street? No networks involved.
 
-    python benchmarks/k_observability.py [--yaw 0.12 --pitch 0.02 --roll 0.015] [--pairs 9] [--fit-steps 150]
+    python benchmarks/k_observability.py [--yaw A --pitch A --roll A] [--pairs 9] [--fit-steps 150]
 
 For target frames of a rendered street (192x64), with the TRUE depth and the pose re-fitted by Adam for each camera
 (the pose can absorb part of a wrong K, e.g. a rotation scaled by f/f'), prints
@@ -21,9 +21,10 @@ import torch
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--yaw", type=float, default=0.12)
-    ap.add_argument("--pitch", type=float, default=0.02)
-    ap.add_argument("--roll", type=float, default=0.015)
+    from camless_wild.data.synth import Renderer, SynthConfig
+
+    for axis in ("yaw", "pitch", "roll"):
+        ap.add_argument(f"--{axis}", type=float, default=getattr(SynthConfig, f"{axis}_amplitude"), help=f"{axis} amplitude (rad)")
     ap.add_argument("--pairs", type=int, default=9)
     ap.add_argument("--fit-steps", type=int, default=150)
     ap.add_argument("--seed", type=int, default=0)
@@ -33,7 +34,6 @@ def main() -> int:
     from rich.table import Table
 
     from camless_wild import geometry as G
-    from camless_wild.data.synth import Renderer, SynthConfig
     from camless_wild.losses import photometric_error
 
     cfg = SynthConfig(frames=4 * a.pairs + 4, seed=a.seed, yaw_amplitude=a.yaw, pitch_amplitude=a.pitch, roll_amplitude=a.roll)

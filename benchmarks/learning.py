@@ -3,7 +3,7 @@
     python benchmarks/learning.py [--steps 2000] [--size 192x64] [--batch 4] [--out bench_learning]
         [--yaw A --pitch A --roll A] [--camera-lr LR] [--camera-warmup STEPS] [--encoder NAME --pose-encoder NAME]
 
-    the recorded run (BENCHMARKS.md): --steps 1200 --pitch 0.06 --roll 0.06 --camera-lr 1e-2 --camera-warmup 500
+    the recorded run (BENCHMARKS.md): --steps 1300 --camera-lr 3e-3 --camera-warmup 600
 
 Renders a training street (seed 0) and a held-out one (seed 100), ingests both through the real ingest path, trains the
 paper's model (RX50 depth, R50 pose, ESPCN + ICNR, uncertainty, learned K) from scratch with --pretrained none, and
@@ -48,8 +48,10 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     ap.add_argument("--amp", action="store_true")
-    for axis, amp in (("yaw", 0.12), ("pitch", 0.02), ("roll", 0.015)):
-        ap.add_argument(f"--{axis}", type=float, default=amp,
+    from camless_wild.data.synth import SynthConfig
+
+    for axis in ("yaw", "pitch", "roll"):
+        ap.add_argument(f"--{axis}", type=float, default=getattr(SynthConfig, f"{axis}_amplitude"),
                         help=f"amplitude (rad) of the synthetic camera's {axis} oscillation (focal lengths are observable only through rotation)")
     a = ap.parse_args()
 
@@ -60,7 +62,7 @@ def main() -> int:
     from camless_wild.data.frames import parse_size
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.sources import expand_sources
-    from camless_wild.data.synth import SynthConfig, write_synthetic
+    from camless_wild.data.synth import write_synthetic
     from camless_wild.train.config import TrainConfig
     from camless_wild.train.trainer import Trainer
 

@@ -9,6 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from camless_cli.app import app
+from camless_wild.data.synth import SynthConfig
 
 
 @app.command(epilog="Examples:\n\n  camless synth --out data/synth --frames 200 --size 192x64 --seed 0\n\n"
@@ -22,14 +23,14 @@ def synth(
     fx: float = typer.Option(0.70, help="Focal length fx/W (fy follows with square pixels)."),
     cx: float = typer.Option(0.52, help="Principal point cx/W."),
     cy: float = typer.Option(0.46, help="Principal point cy/H."),
-    yaw: float = typer.Option(0.12, help="Amplitude (rad) of the heading oscillation (turns)."),
-    pitch: float = typer.Option(0.02, help="Amplitude (rad) of the pitch oscillation."),
-    roll: float = typer.Option(0.015, help="Amplitude (rad) of the roll oscillation. Focal lengths are observable only "
+    yaw: float = typer.Option(SynthConfig.yaw_amplitude, help="Amplitude (rad) of the heading oscillation (turns)."),
+    pitch: float = typer.Option(SynthConfig.pitch_amplitude, help="Amplitude (rad) of the pitch oscillation."),
+    roll: float = typer.Option(SynthConfig.roll_amplitude, help="Amplitude (rad) of the roll oscillation. Focal lengths are observable only "
                                            "through rotation: raise these to make learned intrinsics identifiable."),
     name: str = typer.Option(None, help="File stem (default synth_s<seed>_<W>x<H>_<N>)."),
 ) -> None:
     """Render a synthetic driving sequence (known camera, depth and poses) as H.264 mp4 + npz ground truth."""
-    from camless_wild.data.synth import SynthConfig, write_synthetic
+    from camless_wild.data.synth import write_synthetic
     from camless_wild.errors import ConfigError
 
     try:
