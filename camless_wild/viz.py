@@ -94,3 +94,23 @@ def plot_curves(path: Path, series: dict[str, tuple[list[float], list[float]]], 
         cv2.putText(img, ylabel, (ml + 4, mt + 14), font, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
     cv2.putText(img, "step", (w - mr - 30, h - 6), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
     return save_png(path, img[..., ::-1].copy())  # drawn in BGR
+
+
+def plot_grid(path: Path, series: dict[str, tuple[list[float], list[float]]], truth: dict[str, float] | None = None,
+              title: str = "", panel: tuple[int, int] = (420, 220)) -> Path:
+    """One small plot per series, each on its own axes with its own dashed truth line, two panels a row."""
+    import tempfile
+
+    names = list(series)
+    panels = []
+    with tempfile.TemporaryDirectory() as d:
+        for i, name in enumerate(names):
+            hl = {f"true {name}": truth[name]} if truth and name in truth else None
+            p = plot_curves(Path(d) / f"{i}.png", {name: series[name]}, title=name, size=panel, hlines=hl)
+            panels.append(cv2.imread(str(p))[..., ::-1])
+    if len(panels) % 2:
+        panels.append(np.full_like(panels[0], 255))
+    rows = [np.concatenate(panels[i:i + 2], 1) for i in range(0, len(panels), 2)]
+    head = np.full((26, rows[0].shape[1], 3), 255, np.uint8)
+    cv2.putText(head, title, (10, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return save_png(path, np.concatenate([head] + rows, 0))

@@ -42,7 +42,13 @@ def train(
     upsample: Optional[str] = typer.Option(None, help="espcn (paper) or nearest (monodepth2 ablation)."),
     uncertainty: Optional[bool] = typer.Option(None, "--uncertainty/--no-uncertainty", help="Uncertainty head and loss (eq. 3)."),
     intrinsics: Optional[str] = typer.Option(None, help="learned (camless) or given (from shard metadata)."),
+    camera: Optional[str] = typer.Option(None, help="Camera model: square (one focal length in pixels; default) or free "
+                                                    "(fx, fy separate, the paper)."),
+    principal_point: Optional[str] = typer.Option(None, help="centre (fixed at the image centre; default) or learned (the paper)."),
+    pose_reading: Optional[str] = typer.Option(None, help="plain (the paper; default) or focal (pitch, yaw and lateral translation "
+                                                          "in units of the learned focal length)."),
     pose: Optional[str] = typer.Option(None, help="learned, or given (true poses of synthetic shards; for debugging data)."),
+    depth: Optional[str] = typer.Option(None, help="learned, or given (true depth of synthetic shards; for debugging K)."),
     lr: Optional[float] = typer.Option(None, help="Learning rate (paper: 1e-4, x0.1 after 15 epochs)."),
     camera_lr: Optional[float] = typer.Option(None, help="Learning rate of the camera heads' biases (default: --lr)."),
     camera_warmup: Optional[int] = typer.Option(None, help="Steps during which K stays at its init before the camera net "
@@ -71,7 +77,8 @@ def train(
         cfg = TrainConfig()
     overrides = {"data": data, "mix": mix, "epochs": epochs, "steps": steps, "batch_size": batch_size, "encoder": encoder,
                  "pose_encoder": pose_encoder, "pretrained": pretrained, "upsample": upsample, "uncertainty": uncertainty,
-                 "intrinsics": intrinsics, "pose": pose, "lr": lr, "camera_lr": camera_lr, "camera_warmup": camera_warmup, "seed": seed, "workers": workers, "amp": amp, "val_data": val,
+                 "intrinsics": intrinsics, "camera": camera, "principal_point": principal_point, "pose_reading": pose_reading,
+                 "pose": pose, "depth": depth, "lr": lr, "camera_lr": camera_lr, "camera_warmup": camera_warmup, "seed": seed, "workers": workers, "amp": amp, "val_data": val,
                  "save_every": save_every, "log_every": log_every, "epoch_length": epoch_length, "deterministic": deterministic}
     for k, v in overrides.items():
         if v is not None and v != []:

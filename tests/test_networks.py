@@ -78,7 +78,7 @@ def test_encoder_features_shapes():
 
 def test_camera_net_initial_intrinsics_for_any_input_and_positive_focals():
     torch.manual_seed(0)
-    net = CameraNet(512)
+    net = CameraNet(512, "free", "learned")  # the paper's camera
     for scale in (0.0, 1.0, 100.0):
         out = net(scale * torch.randn(3, 512, 2, 6))
         assert torch.allclose(out, torch.tensor(INIT_INTRINSICS).expand(3, 4), atol=1e-6)
@@ -109,7 +109,8 @@ def _batch(b, h, w, seed=0):
 
 def test_full_paper_model_forward_backward_640x192():
     torch.manual_seed(0)
-    model = CamLessModel(ModelOptions())  # RX50 depth, R50 pose, ESPCN, uncertainty, learned K
+    # RX50 depth, R50 pose, ESPCN, uncertainty, learned K with the paper's camera (fx, fy, cx, cy all learned)
+    model = CamLessModel(ModelOptions(camera="free", principal_point="learned"))
     assert model.depth.encoder.name == "resnext50_32x4d" and model.pose_camera.encoder.name == "resnet50"
     batch = _batch(2, 192, 640)
     out = model(batch)

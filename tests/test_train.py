@@ -49,9 +49,10 @@ def camless(*args, **kw):
 def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     run = tmp_path / "run"
     r = camless("train", "--data", data, "--mix", "kitti,wild", *SMALL, "--steps", "3", "--out", run, "--log-every", "1",
-                "--camera-lr", "1e-3", "--camera-warmup", "2")
+                "--camera-lr", "1e-3", "--camera-warmup", "2", "--camera", "free", "--principal-point", "learned")
     assert r.returncode == 0, r.stderr[-2000:]
     cfg = json.loads((run / "config.json").read_text())
+    assert (cfg["camera"], cfg["principal_point"], cfg["pose_reading"]) == ("free", "learned", "plain")
     assert cfg["mix"] == "kitti,wild" and cfg["intrinsics"] == "learned" and cfg["width"] == 192
     assert ckpt.latest(run).name == "step_00000003.pt"
     assert list((run / "tb").glob("events.out.tfevents.*"))
@@ -60,10 +61,12 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     assert all(np.isfinite(x["loss"]) and 0 < x["fx"] for x in recs)
     ck = ckpt.load(ckpt.latest(run))
     assert ck["step"] == 3 and ck["model_options"]["intrinsics"] == "learned"
+    assert (ck["model_options"]["camera"], ck["model_options"]["principal_point"]) == ("free", "learned")
     assert cfg["camera_lr"] == 1e-3 and [g["lr"] for g in ck["optimizer"]["param_groups"]] == [1e-4, 1e-3]
     # --camera-warmup 2: steps 1-2 leave the camera net untouched, step 3 is its first Adam step (|delta| = lr per element)
     assert cfg["camera_warmup"] == 2 and all(abs(x["fx"] - 0.5) < 1e-6 and abs(x["fy"] - 0.5) < 1e-6 for x in recs)
-    init = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none")).state_dict()
+    init = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", camera="free",
+                                     principal_point="learned")).state_dict()
     for key in ("pose_camera.camera.inconv1.bias", "pose_camera.camera.inconv2.bias"):
         delta = (ck["model"][key] - init[key]).abs()
         assert torch.allclose(delta, torch.full_like(delta, 1e-3), rtol=1e-3), (key, delta)

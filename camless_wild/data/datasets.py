@@ -60,16 +60,18 @@ class ShardTriplets:
         f = self._file()
         c = int(self.centres[i])
         color = {}
+        aspect = 1.0
         for k in OFFSETS:
             buf = np.asarray(f["frames"][c + k], dtype=np.uint8)
             img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
             if img is None:
                 raise DataError(f"frame {c + k} of {self.path} is not a decodable JPEG; re-create the shard")
+            aspect = (height / img.shape[0]) / (width / img.shape[1])  # the stretch of the direct resize (1: aspect kept)
             if img.shape[:2] != (height, width):
                 interp = cv2.INTER_AREA if img.shape[1] > width else cv2.INTER_LINEAR
                 img = cv2.resize(img, (width, height), interpolation=interp)
             color[k] = torch.from_numpy(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)).permute(2, 0, 1).float().div_(255.0)
-        out = {"color": color}
+        out = {"color": color, "pixel_aspect": torch.tensor(aspect, dtype=torch.float32)}
         if self.K_norm is not None:
             out["K_norm"] = torch.from_numpy(self.K_norm.copy())
         if self.has_pose:

@@ -112,25 +112,31 @@ def predict_disparity(loaded: Loaded, images: Iterable[np.ndarray], batch_size: 
 
 @torch.no_grad()
 def predict_pairs(loaded: Loaded, frames: Iterable[np.ndarray], batch_size: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """Consecutive RGB frames -> (T_{i -> i+1} [N-1, 4, 4], normalised K per pair [N-1, 4]) from the pose and camera nets."""
+    """Consecutive RGB frames -> (T_{i -> i+1} [N-1, 4, 4], normalised K per pair [N-1, 4]) from the pose and camera nets.
+
+    Frames of another size are resized directly; a square-pixel camera model then gets the stretch as pixel aspect.
+    """
     from camless_wild.geometry import transformation_from_parameters
 
     w, h = loaded.size
     Ts, Ks = [], []
     prev = None
     pairs: list[torch.Tensor] = []
+    aspects: list[float] = []
 
     def flush():
         x = torch.stack(pairs).to(loaded.device)
-        aa, tr, kn = loaded.model.pose_camera(x)
+        aa, tr, kn = loaded.model.pose_camera(x, torch.tensor(aspects, device=loaded.device))
         Ts.append(transformation_from_parameters(aa, tr).double().cpu().numpy())
         Ks.append(kn.double().cpu().numpy())
         pairs.clear()
+        aspects.clear()
 
     for img in frames:
         t = to_tensor(img, w, h)
         if prev is not None:
             pairs.append(torch.cat([prev, t], 0))
+            aspects.append((h / img.shape[0]) / (w / img.shape[1]))
             if len(pairs) == batch_size:
                 flush()
         prev = t

@@ -11,12 +11,13 @@ import torch.nn.functional as F
 from camless_wild import geometry
 from camless_wild.errors import ConfigError
 from camless_wild.losses import LossOptions, LossOutput, total_loss
-from camless_wild.networks.camera_net import CameraNet
+from camless_wild.networks.camera_net import CAMERA_MODELS, PRINCIPAL_POINTS, CameraNet, initial_intrinsics
 from camless_wild.networks.depth_decoder import DepthDecoder
 from camless_wild.networks.encoders import ResnetEncoder, check_encoder_name
 from camless_wild.networks.pose_decoder import PoseDecoder
 
 SOURCE_OFFSETS = (-1, 1)
+POSE_READINGS = ("plain", "focal")
 
 
 @dataclass
@@ -27,7 +28,11 @@ class ModelOptions:
     upsample: str = "espcn"  # espcn | nearest
     uncertainty: bool = True
     intrinsics: str = "learned"  # learned | given (batch["K_norm"])
+    camera: str = "square"  # square (one focal length in pixels) | free (the paper: fx, fy separate); METHOD.md 2b
+    principal_point: str = "centre"  # centre (fixed) | learned (the paper)
+    pose_reading: str = "plain"  # plain (the paper) | focal: pitch, yaw, t_x, t_y in units of the focal length vs its init
     pose: str = "learned"  # learned | given (batch["T"]); given is for debugging data that has poses
+    depth: str = "learned"  # learned | given (batch["depth"], 0 = sky -> max_depth); a debugging switch for the K ladder
     per_pair_intrinsics: bool = False  # keep one K per pair instead of averaging over the sample
     min_depth: float = geometry.MIN_DEPTH
     max_depth: float = geometry.MAX_DEPTH
@@ -39,7 +44,11 @@ class ModelOptions:
         check_encoder_name(self.pose_encoder)
         for name, value, allowed in [("upsample", self.upsample, ("espcn", "nearest")),
                                      ("intrinsics", self.intrinsics, ("learned", "given")),
-                                     ("pose", self.pose, ("learned", "given"))]:
+                                     ("camera", self.camera, CAMERA_MODELS),
+                                     ("principal_point", self.principal_point, PRINCIPAL_POINTS),
+                                     ("pose_reading", self.pose_reading, POSE_READINGS),
+                                     ("pose", self.pose, ("learned", "given")),
+                                     ("depth", self.depth, ("learned", "given"))]:
             if value not in allowed:
                 raise ConfigError(f"{name} must be one of {', '.join(allowed)}, not '{value}'")
         if self.init_depth is not None and not self.min_depth < self.init_depth < self.max_depth:
@@ -61,26 +70,47 @@ class DepthNet(nn.Module):
 
 
 class PoseCameraNet(nn.Module):
-    """pair [B,6,H,W] (earlier frame first) -> (axis-angle [B,3], translation [B,3], normalised K [B,4])."""
+    """pair [B,6,H,W] (earlier frame first) -> (axis-angle [B,3], translation [B,3], normalised K [B,4]), as read.
 
-    def __init__(self, encoder: str, pretrained: str):
+    pose_reading "focal" (METHOD.md 2b): the decoder's pitch and yaw and its lateral translation are in units of the
+    current focal length relative to the initial one (omega_x = rho_x fy0/fy, omega_y = rho_y fx0/fx, t_x = tau_x fx0/fx,
+    t_y = tau_y fy0/fy), so a change of focal leaves the first-order image motion unchanged. "plain" reads them as output.
+    pixel_aspect (float or [B]): fy_px / fx_px of a square-pixel scene in the input (the training resize's stretch).
+    """
+
+    def __init__(self, encoder: str, pretrained: str, camera: str = "square", principal_point: str = "centre",
+                 pose_reading: str = "plain"):
         super().__init__()
         self.encoder = ResnetEncoder(encoder, pretrained, num_input_images=2)
         ch = self.encoder.num_ch_enc[-1]
         self.pose = PoseDecoder(ch)
-        self.camera = CameraNet(ch)
+        self.camera = CameraNet(ch, camera, principal_point)
+        self.pose_reading = pose_reading
+        self.freeze_camera = False  # set during --camera-warmup: K stays what the camera net gives, no gradient
 
-    def forward(self, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, pair: torch.Tensor, pixel_aspect: float | torch.Tensor = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         feat = self.encoder(pair)[-1]
         axisangle, translation = self.pose(feat)
-        return axisangle, translation, self.camera(feat)
+        ratio = pixel_aspect * pair.shape[-1] / pair.shape[-2]
+        k = self.camera(feat, ratio)
+        if self.freeze_camera:
+            k = k.detach()
+        if self.pose_reading == "focal":
+            f0 = initial_intrinsics(self.camera.camera, ratio)
+            sx = f0[0] / k[:, 0]
+            sy = torch.as_tensor(f0[1], dtype=k.dtype, device=k.device).reshape(-1) / k[:, 1]
+            one = torch.ones_like(sx)
+            axisangle = axisangle * torch.stack([sy, sx, one], 1)
+            translation = translation * torch.stack([sx, sy, one], 1)
+        return axisangle, translation, k
 
 
 class CamLessModel(nn.Module):
     """The one call the trainer makes.
 
     batch: "color_aug" {-1,0,1: [B,3,H,W]} (network input), "color" {same, un-augmented, used for warping};
-    optional "K_norm" [B,4] (intrinsics given) and "T" {-1,1: [B,4,4]} target->source (pose given).
+    optional "K_norm" [B,4] (intrinsics given), "T" {-1,1: [B,4,4]} target->source (pose given), "depth" [B,1,H,W]
+    (depth given) and "pixel_aspect" [B] (the resize's stretch of square pixels; 1 if absent).
     Returns "disp"/"uncertainty" (4 scales, decoder sizes, finest first), "depth" (4 scales at input size),
     "warped" (4 scales of {offset: [B,3,H,W]}), "axisangle"/"translation"/"T" per offset, "K_norm" [B,4],
     "K" [B,3,3] at input size and "K_pairs" {offset: [B,4]}.
@@ -94,19 +124,25 @@ class CamLessModel(nn.Module):
         if options.init_depth is not None:
             init_disp = float(geometry.depth_to_disp(torch.tensor(options.init_depth), options.min_depth, options.max_depth))
         self.depth = DepthNet(options.encoder, options.pretrained, options.upsample, options.uncertainty, init_disp)
-        self.pose_camera = PoseCameraNet(options.pose_encoder, options.pretrained)
-        self.freeze_camera = False  # set by the trainer during --camera-warmup: K stays what the camera net gives, no gradient
+        self.pose_camera = PoseCameraNet(options.pose_encoder, options.pretrained, options.camera, options.principal_point,
+                                         options.pose_reading)
 
-    def predict_pose(self, color_aug: dict[int, torch.Tensor]) -> dict[str, dict[int, torch.Tensor]]:
+    @property
+    def freeze_camera(self) -> bool:
+        return self.pose_camera.freeze_camera
+
+    @freeze_camera.setter
+    def freeze_camera(self, value: bool) -> None:
+        self.pose_camera.freeze_camera = bool(value)
+
+    def predict_pose(self, color_aug: dict[int, torch.Tensor], pixel_aspect: float | torch.Tensor = 1.0) -> dict[str, dict[int, torch.Tensor]]:
         """Pairs in temporal order ([I_-1, I_t], [I_t, I_+1]); the earlier pair's transform is inverted."""
         out: dict[str, dict[int, torch.Tensor]] = {"axisangle": {}, "translation": {}, "T": {}, "K_pairs": {}}
         for k in SOURCE_OFFSETS:
             if k not in color_aug:
                 continue
             pair = [color_aug[k], color_aug[0]] if k < 0 else [color_aug[0], color_aug[k]]
-            aa, tr, kn = self.pose_camera(torch.cat(pair, 1))
-            if self.freeze_camera:
-                kn = kn.detach()
+            aa, tr, kn = self.pose_camera(torch.cat(pair, 1), pixel_aspect)
             out["axisangle"][k] = aa
             out["translation"][k] = tr
             out["T"][k] = geometry.transformation_from_parameters(aa, tr, invert=k < 0)
@@ -118,7 +154,7 @@ class CamLessModel(nn.Module):
         target = color[0]
         b, _, h, w = target.shape
         out: dict = dict(self.depth(color_aug[0]))
-        out.update(self.predict_pose(color_aug))
+        out.update(self.predict_pose(color_aug, batch.get("pixel_aspect", 1.0)))
         sources = [k for k in SOURCE_OFFSETS if k in color]
         if self.options.pose == "given":
             out["T"] = {k: batch["T"][k] for k in sources}
@@ -137,9 +173,16 @@ class CamLessModel(nn.Module):
         Ks = {k: geometry.intrinsics_matrix(k_per[k], h, w) for k in sources}
         inv_Ks = {k: geometry.inverse_intrinsics_matrix(k_per[k], h, w) for k in sources}
         out["depth"], out["warped"] = [], []
+        given_depth = None
+        if self.options.depth == "given":
+            gt = batch["depth"]
+            given_depth = torch.where(gt > 0, gt.clamp(self.options.min_depth, self.options.max_depth), torch.full_like(gt, self.options.max_depth))
         for disp in out["disp"]:
-            d = disp if disp.shape[-2:] == (h, w) else F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False)
-            depth = geometry.disp_to_depth(d, self.options.min_depth, self.options.max_depth)
+            if given_depth is not None:
+                depth = given_depth
+            else:
+                d = disp if disp.shape[-2:] == (h, w) else F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False)
+                depth = geometry.disp_to_depth(d, self.options.min_depth, self.options.max_depth)
             out["depth"].append(depth)
             out["warped"].append({k: geometry.warp(color[k], depth, out["T"][k], Ks[k], inv_Ks[k], self.options.align_corners)
                                   for k in sources})

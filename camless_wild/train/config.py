@@ -28,7 +28,11 @@ class TrainConfig:
     upsample: str = "espcn"
     uncertainty: bool = True
     intrinsics: str = "learned"  # learned | given
+    camera: str = "square"  # square: one focal length in pixels (METHOD.md 2b) | free: fx, fy separate (the paper)
+    principal_point: str = "centre"  # centre: fixed at the image centre | learned (the paper)
+    pose_reading: str = "plain"  # plain (the paper) | focal: pitch, yaw, t_x, t_y read in units of the focal length
     pose: str = "learned"  # learned | given (from shards with poses, e.g. synthetic)
+    depth: str = "learned"  # learned | given (from shards with depth, e.g. synthetic): a debugging switch
     per_pair_intrinsics: bool = False
     init_depth: float | None = None  # initial depth (m) of the depth net; None: 0.2 m (sigmoid 0), or 10 m with --pose given
     # loss
@@ -58,7 +62,8 @@ class TrainConfig:
 
     def model_options(self) -> ModelOptions:
         return ModelOptions(encoder=self.encoder, pose_encoder=self.pose_encoder, pretrained=self.pretrained,
-                            upsample=self.upsample, uncertainty=self.uncertainty, intrinsics=self.intrinsics, pose=self.pose,
+                            upsample=self.upsample, uncertainty=self.uncertainty, intrinsics=self.intrinsics, camera=self.camera,
+                            principal_point=self.principal_point, pose_reading=self.pose_reading, pose=self.pose, depth=self.depth,
                             per_pair_intrinsics=self.per_pair_intrinsics,
                             init_depth=self.init_depth if self.init_depth is not None else (10.0 if self.pose == "given" else None))
 

@@ -22,7 +22,8 @@ from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed as D
 from camless_wild.train.config import TrainConfig
 
-MODEL_KEYS = ("encoder", "pose_encoder", "upsample", "uncertainty", "intrinsics", "pose", "per_pair_intrinsics", "init_depth", "width", "height")
+MODEL_KEYS = ("encoder", "pose_encoder", "upsample", "uncertainty", "intrinsics", "camera", "principal_point", "pose_reading", "pose", "depth",
+              "per_pair_intrinsics", "init_depth", "width", "height")
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -100,6 +101,10 @@ class Trainer:
             lacking = [d.name for d in self.datasets if not d.has_pose]
             if lacking:
                 raise DataError(f"--pose given, but dataset(s) {', '.join(lacking)} carry no poses; only synthetic shards do")
+        if cfg.depth == "given":
+            lacking = [d.name for d in self.datasets if not d.has_depth]
+            if lacking:
+                raise DataError(f"--depth given, but dataset(s) {', '.join(lacking)} carry no depth; only synthetic shards do")
         self.val_datasets = load_datasets(cfg.val_data, None)[0] if cfg.val_data else []
         torch.manual_seed(cfg.seed)
         if cfg.deterministic:
@@ -107,7 +112,8 @@ class Trainer:
         self.model = CamLessModel(cfg.model_options()).to(self.info.device)
         self.core = self.model
         if self.info.world > 1:
-            unused = cfg.intrinsics == "given" or cfg.pose == "given" or cfg.camera_warmup > 0
+            unused = (cfg.intrinsics == "given" or cfg.pose == "given" or cfg.depth == "given" or cfg.camera_warmup > 0
+                      or cfg.principal_point == "centre")
             self.model = torch.nn.parallel.DistributedDataParallel(
                 self.core, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None, find_unused_parameters=unused)
         cam = self.core.pose_camera.camera

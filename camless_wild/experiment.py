@@ -1,0 +1,79 @@
+"""Render, ingest, train and evaluate on the synthetic world: the one path the demo, the benchmarks and the tests share."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import h5py
+import numpy as np
+
+from camless_wild.data.synth import SynthConfig
+from camless_wild.train.config import TrainConfig
+
+
+@dataclass(frozen=True)
+class World:
+    train: Path  # a dataset folder (shards/, manifest.csv)
+    val: Path
+    truth: tuple[float, float, float, float]  # normalised K of the camera that rendered both
+    constant_abs_rel: float  # the best constant depth (median scaled) on the held-out frames
+
+
+def best_constant(gts: list[np.ndarray]) -> float:
+    """abs_rel of a constant depth under per-image median scaling (0 < gt < 80, no crop)."""
+    from camless_wild.eval.depth import evaluate_depth
+
+    return evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]
+
+
+def make_world(out: Path, train: SynthConfig, val: SynthConfig, size: tuple[int, int] | None = None) -> World:
+    """Render both streets and ingest them through `camless ingest` at `size` (default: the render size); cached in out."""
+    from camless_wild.data.ingest import IngestOptions, ingest
+    from camless_wild.data.sources import expand_sources
+    from camless_wild.data.synth import write_synthetic
+    from camless_wild.errors import DataError
+
+    out = Path(out)
+    w, h = size or (train.width, train.height)
+    for name, cfg in (("train", train), ("val", val)):
+        data = out / "data" / name
+        if (data / "stats.json").exists():
+            continue
+        write_synthetic(out / "videos" / name, cfg, "street")
+        rows, _ = ingest(expand_sources([str(out / "videos" / name)]), data, IngestOptions(width=w, height=h))
+        bad = [r for r in rows if r.status != "ok"]
+        if bad:
+            raise DataError(f"ingest of the synthetic {name} street failed: {bad[0].status}: {bad[0].error}")
+    with h5py.File(next((out / "data" / "val" / "shards").glob("*.h5")), "r") as f:
+        constant = best_constant(list(f["depth"][:]))
+        truth = tuple(float(v) for v in f.attrs["intrinsics_normalized"])
+    return World(out / "data" / "train", out / "data" / "val", truth, constant)
+
+
+def train_config(world: World, **kw) -> TrainConfig:
+    """A TrainConfig on the world's streets (held-out validation every val_every steps); kw override any field."""
+    val_every = kw.pop("val_every", 100)
+    base = dict(data=[f"synthetic={world.train}"], mix="synthetic", val_data=[f"held_out={world.val}"], pretrained="none",
+                lr_step_epochs=10**9, save_every=10**9, image_every=0, log_every=10)
+    base.update(kw)
+    base["epoch_length"] = val_every * base.get("batch_size", TrainConfig.batch_size)
+    return TrainConfig(**base)
+
+
+def train(cfg: TrainConfig, run: Path, device: str | None = None, on_event: Callable[[str, dict], None] | None = None) -> list[dict]:
+    """Train (resuming a run left in `run`) and return the run's metrics records."""
+    from camless_wild.train.trainer import Trainer
+
+    run = Path(run)
+    trainer = Trainer(cfg, run, resume=(run / "checkpoints").is_dir(), device=device, on_event=on_event)
+    trainer.fit()
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def camera(seed: int, fx_norm: float = SynthConfig.fx_norm, cx_norm: float = SynthConfig.cx_norm, cy_norm: float = SynthConfig.cy_norm,
+           **kw) -> SynthConfig:
+    """A street of `seed` seen by a camera with these normalised intrinsics (square pixels)."""
+    return replace(SynthConfig(), seed=seed, fx_norm=fx_norm, cx_norm=cx_norm, cy_norm=cy_norm, **kw)
