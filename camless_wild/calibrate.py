@@ -1,4 +1,5 @@
-"""The camera of a video nobody calibrated: the camera net's K over frame pairs, mapped back to the original frames."""
+"""The camera of a video nobody calibrated: the camera net's K over frame pairs, mapped back to the original frames, and
+optionally (`fit`) a test-time self-calibration by bundle adjustment of feature tracks (selfcalib.py)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from camless_wild.data.video import DecodeStats, check_geometry, iter_subsampled, probe
+from camless_wild.data.frames import plan_cover_crop
+from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 from camless_wild.errors import DataError
 from camless_wild.eval.inference import Loaded, describe, predict_pairs
 from camless_wild.eval.protocols import intrinsics_summary
@@ -22,8 +24,8 @@ def crop_to_source(k: np.ndarray, src_size: tuple[int, int], scale: tuple[float,
 
 
 def calibrate_video(loaded: Loaded, video: Path, fps: float | None = None, max_pairs: int = 2000,
-                    reference: tuple[float, float, float, float] | None = None) -> dict:
-    """Frames sampled like training (resize to the train width, centre crop), K per consecutive pair, back to the original."""
+                    reference: tuple[float, float, float, float] | None = None, fit: bool = False) -> dict:
+    """Frames resized to cover the train size and centre-cropped (any aspect), K per consecutive pair, back to the original."""
     from camless_wild.errors import SourceError
 
     video = Path(video)
@@ -32,9 +34,9 @@ def calibrate_video(loaded: Loaded, video: Path, fps: float | None = None, max_p
     w, h = loaded.size
     try:
         info = probe(video)
-        plan = check_geometry(info, video.name, w, h)
     except SourceError as e:
         raise DataError(str(e)) from None
+    plan = plan_cover_crop(info.width, info.height, w, h)
     stats = DecodeStats()
     rate = fps or 10.0
     frames = []
@@ -50,6 +52,22 @@ def calibrate_video(loaded: Loaded, video: Path, fps: float | None = None, max_p
     pix = {}
     for j, (name, size) in enumerate((("fx", info.width), ("fy", info.height), ("cx", info.width), ("cy", info.height))):
         pix[name] = {"mean": float(k_src[:, j].mean() * size), "std": float(k_src[:, j].std() * size)}
-    return {"video": str(video), "source_size": [info.width, info.height], "crop": list(plan.crop), "resize_scale": list(plan.scale),
-            "n_pairs": int(len(k_src)), "fps": rate, "normalized": norm, "pixels": pix,
-            "crop_normalized": intrinsics_summary(k_crop, None), **describe(loaded)}
+    out = {"video": str(video), "source_size": [info.width, info.height], "crop": list(plan.crop), "resize_scale": list(plan.scale),
+           "n_pairs": int(len(k_src)), "fps": rate, "normalized": norm, "pixels": pix,
+           "crop_normalized": intrinsics_summary(k_crop, None), **describe(loaded)}
+    if fit:  # the test-time fit tracks features on the whole frame, at up to 640 pixels wide
+        from camless_wild.data.frames import CropPlan
+        from camless_wild.selfcalib import self_calibrate
+
+        bw = min(640, info.width)
+        bh = int(round(info.height * bw / info.width))
+        whole = CropPlan(info.width, info.height, bw, bh, 0, 0, bw, bh)
+        full = [bgr[..., ::-1].copy() for _, _, bgr in iter_subsampled(video, rate, whole, DecodeStats(), info.rotation)][: max_pairs + 1]
+        sc = self_calibrate(full)
+        f = sc["f_norm"]
+        sc["normalized"] = {"fx": f, "fy": f * info.width / info.height, "cx": 0.5, "cy": 0.5}
+        sc["pixels"] = {"fx": f * info.width, "fy": f * info.width, "cx": info.width / 2, "cy": info.height / 2}
+        if reference is not None:
+            sc["fx_rel_error"] = f / reference[0] - 1
+        out["fit"] = sc
+    return out

@@ -100,12 +100,11 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     tr = [r for r in recs if "loss" in r]
     va = [r for r in recs if "val/abs_rel" in r]
     viz.plot_curves(pics / "loss.png", {"training loss": ([r["step"] for r in tr], [r["loss"] for r in tr])}, title="training loss")
-    viz.plot_curves(pics / "intrinsics.png", {"fx/W": ([r["step"] for r in tr], [r["fx"] for r in tr]),
-                                              "fy/H": ([r["step"] for r in tr], [r["fy"] for r in tr]),
-                                              "cx/W": ([r["step"] for r in tr], [r["cx"] for r in tr]),
-                                              "cy/H": ([r["step"] for r in tr], [r["cy"] for r in tr])},
-                    hlines={"true fx/W": truth[0], "true fy/H": truth[1], "true cx/W": truth[2], "true cy/H": truth[3]},
-                    title="learned intrinsics during training (dashed: truth)")
+    steps_k = [r["step"] for r in tr]
+    viz.plot_grid(pics / "intrinsics.png", {name: (steps_k, [r[key] for r in tr]) for name, key in
+                                            (("fx/W", "fx"), ("fy/H", "fy"), ("cx/W", "cx"), ("cy/H", "cy"))},
+                  truth=dict(zip(("fx/W", "fy/H", "cx/W", "cy/H"), truth)),
+                  title=f"learned intrinsics during training ({cfg.camera} camera, principal point {cfg.principal_point}; dashed: truth)")
     if va:
         viz.plot_curves(pics / "abs_rel.png", {"held-out abs_rel": ([r["step"] for r in va], [r["val/abs_rel"] for r in va])},
                         title="held-out depth abs_rel (median scaled)")
@@ -115,11 +114,14 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
 
     constant = evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]
     timings["total"] = time.time() - t0
-    write_report(out, o, metrics, constant, truth, panels, bool(va), timings, trainer.step)
+    from camless_wild.networks.camera_net import initial_intrinsics
+
+    init = initial_intrinsics(cfg.camera, o.width / o.height)
+    write_report(out, o, metrics, constant, truth, init, panels, bool(va), timings, trainer.step)
     return {"metrics": metrics, "constant_abs_rel": constant, "timings": timings, "report": str(out / "report.md")}
 
 
-def write_report(out: Path, o: DemoOptions, m: dict, constant: float, truth, panels, have_val: bool, timings: dict, steps: int) -> None:
+def write_report(out: Path, o: DemoOptions, m: dict, constant: float, truth, init, panels, have_val: bool, timings: dict, steps: int) -> None:
     from camless_wild.data.shards import write_text_atomic
     from camless_wild.eval.depth import METRIC_KEYS
 
@@ -142,7 +144,7 @@ def write_report(out: Path, o: DemoOptions, m: dict, constant: float, truth, pan
         lines += ["## Camera intrinsics (learned, mean ± std over frame pairs)", "", "| | fx/W | fy/H | cx/W | cy/H |", "|---|---|---|---|---|",
                   "| learned | " + " | ".join(f"{k[x]['mean']:.4f} ± {k[x]['std']:.4f}" for x in ("fx", "fy", "cx", "cy")) + " |",
                   "| truth | " + " | ".join(f"{v:.4f}" for v in truth) + " |",
-                  "| at init | 0.5000 | 0.5000 | 0.5000 | 0.5000 |", ""]
+                  "| at init | " + " | ".join(f"{v:.4f}" for v in init) + " |", ""]
     lines += ["## Pictures", "", "Input, predicted disparity, true disparity (1/depth; sky black), uncertainty:", ""]
     for i, names in panels:
         lines.append(f"Frame {i}: " + " ".join(f"![{n}](pictures/frame{i:03d}_{n}.png)" for n in names))

@@ -89,6 +89,25 @@ def test_calibrate_round_trip_and_output(demo, tmp_path):
     assert c["pixels"]["cy"]["std"] >= 0
 
 
+@pytest.mark.parametrize("size,crop", [((320, 64), [64, 0, 192, 64]), ((192, 128), [0, 32, 192, 64]), ((640, 192), [10, 0, 192, 64])])
+def test_calibrate_any_aspect(demo, tmp_path, size, crop):
+    """A wider, a taller and a 640x192 video (the shard size) for a run trained at 192x64: resize to cover, centre crop,
+    K mapped back to the video's own pixels, where the square camera keeps fx = fy."""
+    from camless_wild.data.synth import SynthConfig, write_synthetic
+
+    video, _ = write_synthetic(tmp_path, SynthConfig(width=size[0], height=size[1], frames=8, seed=5))
+    r = camless("calibrate", demo / "run", video, "--json", tmp_path / "c.json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    c = json.loads((tmp_path / "c.json").read_text())
+    assert c["source_size"] == list(size) and c["crop"] == crop and c["n_pairs"] == 7
+    s = c["resize_scale"]
+    assert c["pixels"]["fx"]["mean"] == pytest.approx(c["crop_normalized"]["fx"]["mean"] * 192 / s[0], rel=1e-6)
+    assert c["pixels"]["fy"]["mean"] == pytest.approx(c["pixels"]["fx"]["mean"] * s[0] / s[1], rel=1e-5)  # square pixels
+    # the centred principal point of the crop is the frame's centre, up to the crop's whole-pixel offset
+    assert c["pixels"]["cx"]["mean"] == pytest.approx(size[0] / 2, abs=0.5 / s[0] + 1e-6)
+    assert c["pixels"]["cy"]["mean"] == pytest.approx(size[1] / 2, abs=0.5 / s[1] + 1e-6)
+
+
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
 def test_export_parity(demo, tmp_path, fmt):
     from camless_wild.eval.inference import load_model

@@ -56,6 +56,17 @@ def plan_width_crop(src_w: int, src_h: int, out_w: int, out_h: int) -> CropPlan 
     return CropPlan(src_w, src_h, out_w, resized_h, 0, (resized_h - out_h) // 2, out_w, out_h)
 
 
+def plan_cover_crop(src_w: int, src_h: int, out_w: int, out_h: int) -> CropPlan:
+    """Any aspect: resize keeping the aspect ratio until the image covers out_w x out_h, then centre-crop.
+
+    A frame wider than the crop is resized to the crop's height and its width is centre-cropped; a taller one is resized to
+    the crop's width and its height is centre-cropped (the in-the-wild treatment).
+    """
+    s = max(out_w / src_w, out_h / src_h)
+    rw, rh = max(out_w, int(round(src_w * s))), max(out_h, int(round(src_h * s)))
+    return CropPlan(src_w, src_h, rw, rh, (rw - out_w) // 2, (rh - out_h) // 2, out_w, out_h)
+
+
 def plan_direct(src_w: int, src_h: int, out_w: int, out_h: int) -> CropPlan:
     """monodepth2's treatment: stretch to (out_w, out_h), no crop."""
     return CropPlan(src_w, src_h, out_w, out_h, 0, 0, out_w, out_h)

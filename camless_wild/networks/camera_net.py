@@ -64,10 +64,10 @@ class CameraNet(nn.Module):
         f = F.conv2d(x, self.inconv1.weight * HEAD_SCALE, self.inconv1.bias, padding=1)
         focal = (F.softplus(f) + FOCAL_EPS).mean(dim=(2, 3))
         if self.camera == "square":
-            r = torch.as_tensor(ratio, dtype=focal.dtype, device=focal.device).reshape(-1)
-            focal = torch.stack([focal[:, 0], focal[:, 0] * r.expand(len(focal))], 1)
+            r = torch.as_tensor(ratio, dtype=focal.dtype, device=focal.device).reshape(-1, 1)  # [1,1] or [B,1]: broadcasts
+            focal = torch.cat([focal[:, :1], focal[:, :1] * r], 1)
         if self.principal_point == "learned":
             centre = F.conv2d(x, self.inconv2.weight * HEAD_SCALE, self.inconv2.bias, padding=1).mean(dim=(2, 3))
         else:
-            centre = focal.new_full((len(focal), 2), 0.5)
+            centre = torch.full_like(focal, 0.5)  # (not new_full: an ONNX trace would fix the batch size)
         return torch.cat([focal, centre], 1)

@@ -98,7 +98,7 @@ class PoseCameraNet(nn.Module):
         if self.pose_reading == "focal":
             f0 = initial_intrinsics(self.camera.camera, ratio)
             sx = f0[0] / k[:, 0]
-            sy = torch.as_tensor(f0[1], dtype=k.dtype, device=k.device).reshape(-1) / k[:, 1]
+            sy = torch.as_tensor(f0[1], dtype=k.dtype, device=k.device) / k[:, 1]
             one = torch.ones_like(sx)
             axisangle = axisangle * torch.stack([sy, sx, one], 1)
             translation = translation * torch.stack([sx, sy, one], 1)
