@@ -108,6 +108,22 @@ def test_calibrate_any_aspect(demo, tmp_path, size, crop):
     assert c["pixels"]["cy"]["mean"] == pytest.approx(size[1] / 2, abs=0.5 / s[1] + 1e-6)
 
 
+def test_calibrate_fit(demo, tmp_path):
+    """--fit on an unseen camera through the CLI: a window of tracks and a bundle adjustment, square pixels, centred principal
+    point. At 320x96 the fit is coarse (measured +22.5 % on this street; 640x192 accuracy is in BENCHMARKS.md)."""
+    from camless_wild.data.synth import SynthConfig, write_synthetic
+
+    video, _ = write_synthetic(tmp_path, SynthConfig(width=320, height=96, frames=50, seed=7, fx_norm=0.7, cx_norm=0.5, cy_norm=0.5))
+    r = camless("calibrate", demo / "run", video, "--fit", "--json", tmp_path / "c.json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "fit, pixels" in r.stdout
+    fit = json.loads((tmp_path / "c.json").read_text())["fit"]
+    assert len(fit["windows"]) == 1 and fit["windows"][0]["n_tracks"] > 50
+    assert fit["pixels"]["fx"] == fit["pixels"]["fy"] == pytest.approx(fit["f_norm"] * 320)
+    assert (fit["pixels"]["cx"], fit["pixels"]["cy"]) == (160, 48)
+    assert abs(fit["f_norm"] / 0.7 - 1) < 0.3, fit["f_norm"]
+
+
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
 def test_export_parity(demo, tmp_path, fmt):
     from camless_wild.eval.inference import load_model
