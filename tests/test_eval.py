@@ -91,6 +91,35 @@ def test_full_evaluator_on_the_real_frame(sample, one_frame, tmp_path):
     assert const["rmse"] == pytest.approx(np.sqrt(np.mean((g - c) ** 2)), rel=1e-6)
 
 
+def test_eigen_benchmark_mask_is_monodepth2s_on_the_real_annotated_frame(sample, one_frame, tmp_path):
+    """Annotated GT: mask gt > 0 (no Garg crop, no 80 m cap), median scaling, prediction clamped to [1e-3, 80], by hand."""
+    k = kitti.KittiRaw(sample)
+    ln = kitti.SplitLine(DRIVE, 5, 2)
+    gt = kitti.read_depth_png(k.annotated(ln)).astype(np.float64)
+    rng = np.random.default_rng(0)
+    pred = (np.where(gt > 0, gt, 20.0) * rng.uniform(0.7, 1.4, gt.shape)).astype(np.float32)  # a noisy prediction at GT size
+    np.save(tmp_path / "p.npy", (1.0 / pred)[None])
+    res = kitti_depth(None, sample, str(one_frame), benchmark=True, predictions=tmp_path / "p.npy")
+    m = gt > 0
+    g = gt[m]
+    p = (1.0 / cv2_resize_identity(1.0 / pred))[m].astype(np.float64)
+    p = np.clip(p * np.median(g) / np.median(p), 1e-3, 80)
+    assert not garg_mask(*gt.shape)[m].all()  # the Garg crop would drop some annotated pixels: the rule is visible here
+    assert res["abs_rel"] == pytest.approx(np.mean(np.abs(g - p) / g), rel=1e-6)
+    assert res["rmse"] == pytest.approx(np.sqrt(np.mean((g - p) ** 2)), rel=1e-6)
+    assert res["sq_rel"] == pytest.approx(np.mean((g - p) ** 2 / g), rel=1e-6)
+    assert res["n_images"] == 1 and res["ground_truth"] == "annotated"
+
+
+def cv2_resize_identity(disp):
+    """The protocol resizes disparity to the GT size; at the GT size already, that is the identity (checked)."""
+    import cv2
+
+    out = cv2.resize(disp.astype(np.float32), (disp.shape[1], disp.shape[0]), interpolation=cv2.INTER_LINEAR)
+    assert np.array_equal(out, disp.astype(np.float32))
+    return out
+
+
 def test_ate_on_real_odometry_poses():
     gt = kitti.read_poses(shared_data("kitti_odometry_poses", "09.txt"))
     assert len(gt) == 1591

@@ -42,17 +42,27 @@ def disp_to_gt_size(scaled_disp: np.ndarray, height: int, width: int) -> np.ndar
 
 
 def evaluate_depth(gts: list[np.ndarray], preds: list[np.ndarray], median_scaling: bool = True, garg_crop: bool = True,
-                   min_depth: float = MIN_EVAL_DEPTH, max_depth: float = MAX_EVAL_DEPTH) -> dict:
-    """gts and preds: depth maps of equal sizes per image. Averages per-image metrics; reports the scale ratios."""
+                   min_depth: float = MIN_EVAL_DEPTH, max_depth: float = MAX_EVAL_DEPTH, mask: str = "range") -> dict:
+    """gts and preds: depth maps of equal sizes per image. Averages per-image metrics; reports the scale ratios.
+
+    mask "range": min_depth < gt < max_depth (and the Garg crop if garg_crop), monodepth2's rule for the `eigen` split;
+    "positive": gt > 0 only, no crop, no cap (its rule for every other split, e.g. eigen_benchmark). Predictions are
+    clamped to [min_depth, max_depth] after median scaling in both.
+    """
+    if mask not in ("range", "positive"):
+        raise ValueError(f"mask must be range or positive, not {mask!r}")
     per_image, ratios = [], []
     for gt, pred in zip(gts, preds):
         h, w = gt.shape
         if pred.shape != gt.shape:
             raise ValueError(f"prediction {pred.shape} and ground truth {gt.shape} differ in size")
-        mask = (gt > min_depth) & (gt < max_depth)
-        if garg_crop:
-            mask &= garg_mask(h, w)
-        g, p = gt[mask], pred[mask].astype(np.float64)
+        if mask == "positive":
+            valid = gt > 0
+        else:
+            valid = (gt > min_depth) & (gt < max_depth)
+            if garg_crop:
+                valid &= garg_mask(h, w)
+        g, p = gt[valid], pred[valid].astype(np.float64)
         if g.size == 0:
             continue
         if median_scaling:

@@ -52,7 +52,8 @@ def kitti_depth(loaded: Loaded | None, root: Path, split: str, benchmark: bool =
                 progress: Callable[[int], None] | None = None, batch_size: int = 8, predictions: Path | None = None,
                 median_scaling: bool = True) -> dict:
     """Eigen protocol (METHOD.md section 5): direct resize to the train size, disparity resized to the GT size, Garg crop,
-    1e-3 < gt < 80, per-image median scaling, clamp. benchmark=True uses the annotated (improved) ground truth.
+    1e-3 < gt < 80, per-image median scaling, clamp. benchmark=True uses the annotated (improved) ground truth with
+    monodepth2's mask for it: gt > 0, no crop, no cap on the mask (the prediction is still clamped to [1e-3, 80]).
     predictions: evaluate external disparities (1/depth, any size) instead of a model."""
     kitti = K.KittiRaw(root)
     lines = K.read_split(split)
@@ -104,7 +105,8 @@ def kitti_depth(loaded: Loaded | None, root: Path, split: str, benchmark: bool =
             progress(1)
     if not gt_list:
         raise DataError("no split frame could be evaluated")
-    m = evaluate_depth(gt_list, preds, median_scaling=median_scaling, garg_crop=True)
+    # monodepth2's evaluate_depth.py: the Garg crop and 1e-3 < gt < 80 for `eigen`; gt > 0 alone for the annotated GT
+    m = evaluate_depth(gt_list, preds, median_scaling=median_scaling, garg_crop=not benchmark, mask="positive" if benchmark else "range")
     who = describe(loaded) if loaded is not None else {"checkpoint": None, "predictions": str(predictions), "config": None}
     return {**{k: m[k] for k in METRIC_KEYS}, "scale_median": m.get("scale_median"), "scale_std": m.get("scale_std"),
             "n_images": m["n_images"], "n_skipped": len(lines) - len(keep), "split": split, "median_scaling": median_scaling,
