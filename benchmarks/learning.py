@@ -2,8 +2,10 @@
 
     python benchmarks/learning.py [--steps 2000] [--size 192x64] [--batch 4] [--out bench_learning]
         [--yaw A --pitch A --roll A] [--camera-lr LR] [--camera-warmup STEPS] [--encoder NAME --pose-encoder NAME]
+        [--camera square|free] [--principal-point centre|learned] [--pose-reading plain|focal]
 
-    the recorded run (BENCHMARKS.md): --steps 1300 --camera-lr 3e-3 --camera-warmup 600
+    the run recorded in session 2 (BENCHMARKS.md), with the paper's camera:
+        --steps 1300 --camera-lr 3e-3 --camera-warmup 600 --camera free --principal-point learned
 
 Renders a training street (seed 0) and a held-out one (seed 100), ingests both through the real ingest path, trains the
 paper's model (RX50 depth, R50 pose, ESPCN + ICNR, uncertainty, learned K) from scratch with --pretrained none, and
@@ -43,6 +45,9 @@ def main() -> int:
     ap.add_argument("--encoder", default="resnext50_32x4d")
     ap.add_argument("--pose-encoder", default="resnet50")
     ap.add_argument("--intrinsics", default="learned")
+    ap.add_argument("--camera", default="square", help="square (default) | free (the paper)")
+    ap.add_argument("--principal-point", default="centre", help="centre (default) | learned (the paper)")
+    ap.add_argument("--pose-reading", default="plain", help="plain (default, the paper) | focal")
     ap.add_argument("--pose", default="learned")
     ap.add_argument("--out", type=Path, default=Path("bench_learning"))
     ap.add_argument("--workers", type=int, default=1)
@@ -79,10 +84,11 @@ def main() -> int:
         ingest(expand_sources([str(out / "video_val")]), out / "val" / "held_out", IngestOptions(width=w, height=h))
     with h5py.File(next((out / "val" / "held_out" / "shards").glob("*.h5")), "r") as f:
         constant = best_constant(list(f["depth"][:]))
-    run = out / f"run_{a.encoder}_{a.pose}_{a.intrinsics}_lr{a.lr:g}_cam{a.camera_lr or a.lr:g}_warm{a.camera_warmup}"
+    run = out / (f"run_{a.encoder}_{a.pose}_{a.intrinsics}_{a.camera}_pp{a.principal_point}_{a.pose_reading}_lr{a.lr:g}"
+                 f"_cam{a.camera_lr or a.lr:g}_warm{a.camera_warmup}")
     cfg = TrainConfig(data=[f"synthetic={out / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={out / 'val' / 'held_out'}"],
                       width=w, height=h, batch_size=a.batch, encoder=a.encoder, pose_encoder=a.pose_encoder, pretrained="none",
-                      intrinsics=a.intrinsics, pose=a.pose, lr=a.lr, camera_lr=a.camera_lr, camera_warmup=a.camera_warmup, steps=a.steps, workers=a.workers, amp=a.amp, log_every=10,
+                      intrinsics=a.intrinsics, camera=a.camera, principal_point=a.principal_point, pose_reading=a.pose_reading, pose=a.pose, lr=a.lr, camera_lr=a.camera_lr, camera_warmup=a.camera_warmup, steps=a.steps, workers=a.workers, amp=a.amp, log_every=10,
                       epoch_length=a.val_every * a.batch, lr_step_epochs=10**9, save_every=500)
     trainer = Trainer(cfg, run, resume=(run / "checkpoints").exists(), device=a.device)
     console = Console()
@@ -104,14 +110,17 @@ def main() -> int:
     viz.plot_curves(out / "learning_intrinsics.png", {"fx/W": ([r["step"] for r in tr], [r["fx"] for r in tr]),
                                                         "fy/H": ([r["step"] for r in tr], [r["fy"] for r in tr])},
                     hlines={"true fx/W": truth[0], "true fy/H": truth[1]}, title="learned focal lengths")
+    from camless_wild.networks.camera_net import initial_intrinsics
+
+    init = initial_intrinsics(a.camera, w / h)
     last, best = va[-1], min(va, key=lambda r: r["val/abs_rel"])
     k = tr[-1]
     res = {"steps": trainer.step, "seconds": time.time() - t0, "constant_abs_rel": constant, "final_abs_rel": last["val/abs_rel"],
            "best_abs_rel": best["val/abs_rel"], "best_step": best["step"], "fx": k["fx"], "fy": k["fy"], "cx": k["cx"], "cy": k["cy"],
-           "truth": truth, "init": [0.5, 0.5, 0.5, 0.5], "trajectory": turns, "config": cfg.__dict__}
-    res["bars"] = {"depth_30_percent_better": last["val/abs_rel"] <= 0.7 * constant,
-                   "fx_closer_than_init": abs(k["fx"] - truth[0]) < abs(0.5 - truth[0]),
-                   "fy_closer_than_init": abs(k["fy"] - truth[1]) < abs(0.5 - truth[1])}
+           "truth": truth, "init": list(init), "trajectory": turns, "config": cfg.__dict__}
+    res["bars"] = {"depth_60_percent_better": last["val/abs_rel"] <= 0.4 * constant,  # issue 11, bar 3
+                   "fx_within_5_percent": abs(k["fx"] / truth[0] - 1) <= 0.05,
+                   "fy_within_5_percent": abs(k["fy"] / truth[1] - 1) <= 0.05}
     (out / "learning.json").write_text(json.dumps(res, indent=2, default=str))
     t = Table(title=f"learning on the synthetic world: {a.encoder}/{a.pose_encoder}, pose {a.pose}, K {a.intrinsics}, {a.size}")
     for c in ("quantity", "value"):
@@ -119,11 +128,12 @@ def main() -> int:
     t.add_row("steps / wall time", f"{trainer.step} / {res['seconds'] / 60:.1f} min")
     t.add_row("street: yaw / pitch / roll amplitude", f"{a.yaw:g} / {a.pitch:g} / {a.roll:g} rad")
     t.add_row("K frozen for / camera lr", f"{a.camera_warmup} steps / {a.camera_lr or a.lr:g}")
+    t.add_row("camera / principal point / pose reading", f"{a.camera} / {a.principal_point} / {a.pose_reading}")
     t.add_row("held-out abs_rel: best constant", f"{constant:.4f}")
     t.add_row("held-out abs_rel: final (best, step)", f"{last['val/abs_rel']:.4f} ({best['val/abs_rel']:.4f}, {best['step']})")
     t.add_row("improvement over constant", f"{100 * (1 - last['val/abs_rel'] / constant):.1f} %")
     for i, name in enumerate(("fx/W", "fy/H", "cx/W", "cy/H")):
-        t.add_row(f"{name}: init -> learned (truth)", f"0.5 -> {[k['fx'], k['fy'], k['cx'], k['cy']][i]:.4f} ({truth[i]:.4f})")
+        t.add_row(f"{name}: init -> learned (truth)", f"{init[i]:.4f} -> {[k['fx'], k['fy'], k['cx'], k['cy']][i]:.4f} ({truth[i]:.4f})")
     for bar, ok in res["bars"].items():
         t.add_row(f"issue bar: {bar.replace('_', ' ')}", "met" if ok else "NOT met")
     console.print(t)
