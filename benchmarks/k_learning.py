@@ -74,7 +74,6 @@ def main() -> int:
     console = Console()
     rows = []
     store = a.out / "k_learning.json"  # every row run into this --out, by run name (reruns replace their row)
-    saved = json.loads(store.read_text()) if store.exists() else {}
     for cam in a.cameras.split(","):
         for rung in (int(x) for x in a.rungs.split(",")):
             name = (f"s{a.street}fx{a.fx:g}_{rw}x{rh}_{cam}_rung{rung}_{a.pose_reading}_pp{a.principal_point}_lr{a.camera_lr:g}"
@@ -103,8 +102,11 @@ def main() -> int:
                           title=f"{cam} camera, rung {rung}: K over steps (dashed: truth)")
             console.print(f"{name}: fx/W {k['fx']:.4f} fy/H {k['fy']:.4f} (truth {truth[0]:.3f} {truth[1]:.3f}) "
                           f"abs_rel {row['abs_rel']} [{secs:.0f} s]")
+            saved = json.loads(store.read_text()) if store.exists() else {}  # re-read: another run may share --out
             saved[name] = row
-            store.write_text(json.dumps(saved, indent=2, default=str))
+            tmp = store.with_suffix(".tmp")
+            tmp.write_text(json.dumps(saved, indent=2, default=str))
+            tmp.replace(store)
     t = Table(title=f"K ladder: street {a.street}, camera fx/W {a.fx:g}, {a.size} (rendered {rw}x{rh}), batch {a.batch}, "
                     f"{a.encoder}/{a.pose_encoder}, pose reading {a.pose_reading}, camera lr {a.camera_lr:g}")
     for c in ("camera", "rung", "steps", "s", "within 2 % from", "fx/W", "fy/H", "cx/W", "cy/H", "abs_rel", "constant"):

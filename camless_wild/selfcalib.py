@@ -266,6 +266,19 @@ def self_calibrate(frames_rgb: list[np.ndarray], window: int = WINDOW, max_width
     gray = [cv2.cvtColor(cv2.resize(f, size, interpolation=cv2.INTER_AREA) if s < 1 else f, cv2.COLOR_RGB2GRAY) for f in frames_rgb]
     n = len(gray)
     spans = [(a, min(a + window, n)) for a in range(0, max(n - window // 2, 1), window)]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # deterministic: with 2 threads, round-off led one window's LM to another minimum (measured)
+    try:
+        fits = _fit_windows(gray, spans, size, starts)
+    finally:
+        torch.set_num_threads(threads)
+    if not fits:
+        return {"f_norm": float("nan"), "windows": [], "reason": "fewer than 20 feature tracks in every window of frames"}
+    f = np.array([x["f_norm"] for x in fits])
+    return {"f_norm": float(np.median(f)), "f_norm_std": float(f.std()), "windows": fits, "window": window, "tracked_size": list(size)}
+
+
+def _fit_windows(gray: list[np.ndarray], spans: list[tuple[int, int]], size: tuple[int, int], starts: tuple[float, ...]) -> list[dict]:
     fits = []
     for a, b in spans:
         if b - a < 10:
@@ -277,7 +290,4 @@ def self_calibrate(frames_rgb: list[np.ndarray], window: int = WINDOW, max_width
         best = min(runs, key=lambda x: x.cost)
         fits.append({"frames": [a, b], "f_norm": best.f / size[0], "rms_px": best.rms_px, "n_tracks": tr.n_tracks,
                      "starts": {f"{x.start:.2f}": x.f / size[0] for x in runs}})
-    if not fits:
-        return {"f_norm": float("nan"), "windows": [], "reason": "fewer than 20 feature tracks in every window of frames"}
-    f = np.array([x["f_norm"] for x in fits])
-    return {"f_norm": float(np.median(f)), "f_norm_std": float(f.std()), "windows": fits, "window": window, "tracked_size": list(size)}
+    return fits
