@@ -39,7 +39,7 @@ def main() -> int:
     w, h = (int(v) for v in a.size.split("x"))
     loaded = None
     if a.run is not None:
-        from camless_wild.eval.inference import load_model
+        from camless_wild.inference import load_model
 
         loaded = load_model(a.run, "cpu")
     rows = []

@@ -83,7 +83,7 @@ def main() -> int:
                                           camera_lr=a.camera_lr, camera_warmup=warm[rung], steps=steps[rung], seed=a.seed,
                                           workers=a.workers, log_every=5, val_every=a.val_every, **RUNGS[rung])
             t0 = time.time()
-            recs = experiment.train(cfg, a.out / name, device=a.device)
+            recs, _ = experiment.train(cfg, a.out / name, device=a.device)
             secs = time.time() - t0
             tr = [r for r in recs if "fx" in r]
             va = [r for r in recs if "val/abs_rel" in r]

@@ -22,14 +22,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import h5py
-import numpy as np
-
-
-def best_constant(gts: list[np.ndarray]) -> float:
-    from camless_wild.eval.depth import evaluate_depth
-
-    return evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]
 
 
 def main() -> int:
@@ -63,34 +55,23 @@ def main() -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from camless_wild import viz
+    from camless_wild import experiment, viz
     from camless_wild.data.frames import parse_size
-    from camless_wild.data.ingest import IngestOptions, ingest
-    from camless_wild.data.sources import expand_sources
-    from camless_wild.data.synth import write_synthetic
-    from camless_wild.train.config import TrainConfig
-    from camless_wild.train.trainer import Trainer
 
     w, h = parse_size(a.size)
     out = a.out
     t0 = time.time()
     base = SynthConfig(width=w, height=h)
-    truth = base.K_norm
     turns = dict(yaw_amplitude=a.yaw, pitch_amplitude=a.pitch, roll_amplitude=a.roll)
-    if not (out / "data" / "synthetic" / "stats.json").exists():
-        write_synthetic(out / "video_train", replace(base, frames=a.frames, seed=0, **turns))
-        write_synthetic(out / "video_val", replace(base, frames=40, seed=100, **turns))
-        ingest(expand_sources([str(out / "video_train")]), out / "data" / "synthetic", IngestOptions(width=w, height=h))
-        ingest(expand_sources([str(out / "video_val")]), out / "val" / "held_out", IngestOptions(width=w, height=h))
-    with h5py.File(next((out / "val" / "held_out" / "shards").glob("*.h5")), "r") as f:
-        constant = best_constant(list(f["depth"][:]))
+    world = experiment.make_world(out, replace(base, frames=a.frames, seed=0, **turns), replace(base, frames=40, seed=100, **turns))
+    truth, constant = world.truth, world.constant_abs_rel
     run = out / (f"run_{a.encoder}_{a.pose}_{a.intrinsics}_{a.camera}_pp{a.principal_point}_{a.pose_reading}_lr{a.lr:g}"
                  f"_cam{a.camera_lr or a.lr:g}_warm{a.camera_warmup}")
-    cfg = TrainConfig(data=[f"synthetic={out / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={out / 'val' / 'held_out'}"],
-                      width=w, height=h, batch_size=a.batch, encoder=a.encoder, pose_encoder=a.pose_encoder, pretrained="none",
-                      intrinsics=a.intrinsics, camera=a.camera, principal_point=a.principal_point, pose_reading=a.pose_reading, pose=a.pose, lr=a.lr, camera_lr=a.camera_lr, camera_warmup=a.camera_warmup, steps=a.steps, workers=a.workers, amp=a.amp, log_every=10,
-                      epoch_length=a.val_every * a.batch, lr_step_epochs=10**9, save_every=500)
-    trainer = Trainer(cfg, run, resume=(run / "checkpoints").exists(), device=a.device)
+    cfg = experiment.train_config(world, width=w, height=h, batch_size=a.batch, encoder=a.encoder, pose_encoder=a.pose_encoder,
+                                  intrinsics=a.intrinsics, camera=a.camera, principal_point=a.principal_point,
+                                  pose_reading=a.pose_reading, pose=a.pose, lr=a.lr, camera_lr=a.camera_lr,
+                                  camera_warmup=a.camera_warmup, steps=a.steps, workers=a.workers, amp=a.amp,
+                                  val_every=a.val_every, save_every=500)
     console = Console()
 
     def on_event(kind, d):
@@ -98,9 +79,7 @@ def main() -> int:
             console.print(f"step {d['step']:5d}  abs_rel {d['val/abs_rel']:.4f}  (constant {constant:.4f})  "
                           f"[{time.time() - t0:.0f} s]")
 
-    trainer.on_event = on_event
-    trainer.fit()
-    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    recs, steps = experiment.train(cfg, run, device=a.device, on_event=on_event)
     tr = [r for r in recs if "loss" in r]
     va = [r for r in recs if "val/abs_rel" in r]
     viz.plot_curves(out / "learning_loss.png", {"training loss": ([r["step"] for r in tr], [r["loss"] for r in tr])},
@@ -115,7 +94,7 @@ def main() -> int:
     init = initial_intrinsics(a.camera, w / h)
     last, best = va[-1], min(va, key=lambda r: r["val/abs_rel"])
     k = tr[-1]
-    res = {"steps": trainer.step, "seconds": time.time() - t0, "constant_abs_rel": constant, "final_abs_rel": last["val/abs_rel"],
+    res = {"steps": steps, "seconds": time.time() - t0, "constant_abs_rel": constant, "final_abs_rel": last["val/abs_rel"],
            "best_abs_rel": best["val/abs_rel"], "best_step": best["step"], "fx": k["fx"], "fy": k["fy"], "cx": k["cx"], "cy": k["cy"],
            "truth": truth, "init": list(init), "trajectory": turns, "config": cfg.__dict__}
     res["bars"] = {"depth_60_percent_better": last["val/abs_rel"] <= 0.4 * constant,  # issue 11, bar 3
@@ -125,7 +104,7 @@ def main() -> int:
     t = Table(title=f"learning on the synthetic world: {a.encoder}/{a.pose_encoder}, pose {a.pose}, K {a.intrinsics}, {a.size}")
     for c in ("quantity", "value"):
         t.add_column(c)
-    t.add_row("steps / wall time", f"{trainer.step} / {res['seconds'] / 60:.1f} min")
+    t.add_row("steps / wall time", f"{steps} / {res['seconds'] / 60:.1f} min")
     t.add_row("street: yaw / pitch / roll amplitude", f"{a.yaw:g} / {a.pitch:g} / {a.roll:g} rad")
     t.add_row("K frozen for / camera lr", f"{a.camera_warmup} steps / {a.camera_lr or a.lr:g}")
     t.add_row("camera / principal point / pose reading", f"{a.camera} / {a.principal_point} / {a.pose_reading}")

@@ -10,8 +10,20 @@ import numpy as np
 from camless_wild.data.frames import plan_cover_crop
 from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 from camless_wild.errors import DataError
-from camless_wild.eval.inference import Loaded, describe, predict_pairs
-from camless_wild.eval.protocols import intrinsics_summary
+from camless_wild.inference import LoadedModel, describe, intrinsics_summary, predict_pairs
+
+
+def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
+    """'fx/W,fy/H,cx/W,cy/H' -> four floats; ConfigError otherwise."""
+    from camless_wild.errors import ConfigError
+
+    try:
+        ref = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        ref = ()
+    if len(ref) != 4:
+        raise ConfigError(f"--reference must be four numbers fx/W,fy/H,cx/W,cy/H, not '{text}'")
+    return ref  # type: ignore[return-value]
 
 
 def crop_to_source(k: np.ndarray, src_size: tuple[int, int], scale: tuple[float, float], crop: tuple[int, int, int, int]) -> np.ndarray:
@@ -23,7 +35,7 @@ def crop_to_source(k: np.ndarray, src_size: tuple[int, int], scale: tuple[float,
     return np.stack([fx / sx / w0, fy / sy / h0, (cx + x0) / sx / w0, (cy + y0) / sy / h0], 1)
 
 
-def calibrate_video(loaded: Loaded, video: Path, fps: float | None = None, max_pairs: int = 2000,
+def calibrate_video(loaded: LoadedModel, video: Path, fps: float | None = None, max_pairs: int = 2000,
                     reference: tuple[float, float, float, float] | None = None, fit: bool = False) -> dict:
     """Frames resized to cover the train size and centre-cropped (any aspect), K per consecutive pair, back to the original."""
     from camless_wild.errors import SourceError

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -31,60 +31,43 @@ class DemoOptions:
 
 
 def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) -> dict:
-    from camless_wild.data.frames import decode_jpeg
-    from camless_wild.data.ingest import IngestOptions, ingest
-    from camless_wild.data.sources import expand_sources
-    from camless_wild.data.synth import SynthConfig, write_synthetic
-    from camless_wild.eval.inference import load_model
+    from camless_wild import experiment
+    from camless_wild.data.shards import ShardReader, list_shards
+    from camless_wild.data.synth import SynthConfig
     from camless_wild.eval.protocols import shards as eval_shards
     from camless_wild.eval.report import write_json
+    from camless_wild.inference import load_model
+    from camless_wild.networks.camera_net import initial_intrinsics
     from camless_wild.predict import predict_image
-    from camless_wild.train.config import TrainConfig
-    from camless_wild.train.trainer import Trainer
-    import h5py
 
     out = Path(o.out)
     t0 = time.time()
     timings = {}
-    truth = SynthConfig(width=o.width, height=o.height).K_norm
-    say(f"1/5 rendering the synthetic world: {o.frames} + {o.val_frames} frames at {o.width}x{o.height}")
-    write_synthetic(out / "videos" / "train", SynthConfig(width=o.width, height=o.height, frames=o.frames, seed=o.seed), "street")
-    write_synthetic(out / "videos" / "held_out", SynthConfig(width=o.width, height=o.height, frames=o.val_frames, seed=o.seed + 100), "street")
-    timings["render"] = time.time() - t0
-    say("2/5 ingesting the videos through camless ingest (decode, static filter, shards)")
-    opts = IngestOptions(width=o.width, height=o.height)
-    rows_a, _ = ingest(expand_sources([str(out / "videos" / "train")]), out / "data" / "synthetic", opts)
-    rows_b, _ = ingest(expand_sources([str(out / "videos" / "held_out")]), out / "data_val" / "held_out", opts)
-    bad = [r for r in rows_a + rows_b if r.status != "ok"]
-    if bad:
-        from camless_wild.errors import DataError
-
-        raise DataError(f"demo ingest failed: {bad[0].status}: {bad[0].error}")
-    timings["ingest"] = time.time() - t0 - timings["render"]
-    say(f"3/5 training the camless model ({o.encoder}/{o.pose_encoder}, ESPCN, uncertainty, learned K) for {o.steps} steps")
+    say(f"1/4 rendering the synthetic world: {o.frames} + {o.val_frames} frames at {o.width}x{o.height}, "
+        f"then ingesting it through camless ingest (decode, static filter, shards)")
+    base = SynthConfig(width=o.width, height=o.height)
+    world = experiment.make_world(out, replace(base, frames=o.frames, seed=o.seed), replace(base, frames=o.val_frames, seed=o.seed + 100))
+    timings["render + ingest"] = time.time() - t0
+    say(f"2/4 training the camless model ({o.encoder}/{o.pose_encoder}, ESPCN, uncertainty, learned K) for {o.steps} steps")
     run = out / "run"
-    cfg = TrainConfig(data=[f"synthetic={out / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={out / 'data_val' / 'held_out'}"],
-                      width=o.width, height=o.height, batch_size=o.batch_size, encoder=o.encoder, pose_encoder=o.pose_encoder,
-                      pretrained="none", lr=o.lr, steps=o.steps, seed=o.seed, workers=o.workers, log_every=max(1, min(10, o.steps // 10)),
-                      epoch_length=o.val_every * o.batch_size, lr_step_epochs=10**6, save_every=10**9, image_every=0)
-    trainer = Trainer(cfg, run, resume=(run / "checkpoints").is_dir(), on_event=on_event)
-    trainer.fit()
-    timings["train"] = time.time() - t0 - timings["render"] - timings["ingest"]
-    say("4/5 evaluating on the held-out street (depth, ATE, intrinsics)")
+    cfg = experiment.train_config(world, width=o.width, height=o.height, batch_size=o.batch_size, encoder=o.encoder,
+                                  pose_encoder=o.pose_encoder, lr=o.lr, steps=o.steps, seed=o.seed, workers=o.workers,
+                                  log_every=max(1, min(10, o.steps // 10)), val_every=o.val_every)
+    recs, steps = experiment.train(cfg, run, on_event=on_event)
+    timings["train"] = time.time() - t0 - timings["render + ingest"]
+    say("3/4 evaluating on the held-out street (depth, ATE, intrinsics)")
     loaded = load_model(run, "cpu")
-    res = eval_shards(loaded, [f"held_out={out / 'data_val' / 'held_out'}"])
+    res = eval_shards(loaded, [f"{experiment.VAL}={world.val}"])
     write_json(out / "eval.json", res)
-    say("5/5 pictures and report")
-    metrics = json.loads((out / "eval.json").read_text())["datasets"]["held_out"]  # the report reads the evaluator's JSON
+    say("4/4 pictures and report")
+    metrics = json.loads((out / "eval.json").read_text())["datasets"][experiment.VAL]  # the report reads the evaluator's JSON
     pics = out / "pictures"
-    shard = next((out / "data_val" / "held_out" / "shards").glob("*.h5"))
-    with h5py.File(shard, "r") as f:
-        n = len(f["frames"])
+    with ShardReader(list_shards(world.val)[0]) as r:
+        n = r.n_frames
         picks = [int(i) for i in np.linspace(2, n - 3, 3).round()]
         panels = []
         for i in picks:
-            rgb = decode_jpeg(f["frames"][i])
-            gt = f["depth"][i]
+            rgb, gt = r.frame(i), r.row("depth", i)
             pred = predict_image(loaded, rgb)
             gt_disp = np.where(gt > 0, 1.0 / np.maximum(gt, 1e-6), 0.0)
             vmax = float(np.percentile(pred.disparity, 95))
@@ -96,33 +79,25 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
             for img, name in zip(row, names):
                 viz.save_png(pics / f"frame{i:03d}_{name}.png", img)
             panels.append((i, names))
-    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     tr = [r for r in recs if "loss" in r]
     va = [r for r in recs if "val/abs_rel" in r]
     viz.plot_curves(pics / "loss.png", {"training loss": ([r["step"] for r in tr], [r["loss"] for r in tr])}, title="training loss")
     steps_k = [r["step"] for r in tr]
     viz.plot_grid(pics / "intrinsics.png", {name: (steps_k, [r[key] for r in tr]) for name, key in
                                             (("fx/W", "fx"), ("fy/H", "fy"), ("cx/W", "cx"), ("cy/H", "cy"))},
-                  truth=dict(zip(("fx/W", "fy/H", "cx/W", "cy/H"), truth)),
+                  truth=dict(zip(("fx/W", "fy/H", "cx/W", "cy/H"), world.truth)),
                   title=f"learned intrinsics during training ({cfg.camera} camera, principal point {cfg.principal_point}; dashed: truth)")
     if va:
         viz.plot_curves(pics / "abs_rel.png", {"held-out abs_rel": ([r["step"] for r in va], [r["val/abs_rel"] for r in va])},
                         title="held-out depth abs_rel (median scaled)")
-    with h5py.File(shard, "r") as f:
-        gts = list(f["depth"][:])
-    from camless_wild.eval.depth import evaluate_depth
-
-    constant = evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]
     timings["total"] = time.time() - t0
-    from camless_wild.networks.camera_net import initial_intrinsics
-
     init = initial_intrinsics(cfg.camera, o.width / o.height)
-    write_report(out, o, metrics, constant, truth, init, panels, bool(va), timings, trainer.step)
-    return {"metrics": metrics, "constant_abs_rel": constant, "timings": timings, "report": str(out / "report.md")}
+    write_report(out, o, metrics, world.constant_abs_rel, world.truth, init, panels, bool(va), timings, steps)
+    return {"metrics": metrics, "constant_abs_rel": world.constant_abs_rel, "timings": timings, "report": str(out / "report.md")}
 
 
 def write_report(out: Path, o: DemoOptions, m: dict, constant: float, truth, init, panels, have_val: bool, timings: dict, steps: int) -> None:
-    from camless_wild.data.shards import write_text_atomic
+    from camless_wild.io import write_text_atomic
     from camless_wild.eval.depth import METRIC_KEYS
 
     k = m.get("intrinsics", {})

@@ -7,11 +7,14 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-import h5py
 import numpy as np
 
+from camless_wild.data.shards import ShardReader, list_shards
 from camless_wild.data.synth import SynthConfig
 from camless_wild.train.config import TrainConfig
+
+
+TRAIN, VAL = "synthetic", "held_out"  # the dataset names a world's runs and evaluations use
 
 
 @dataclass(frozen=True)
@@ -47,30 +50,31 @@ def make_world(out: Path, train: SynthConfig, val: SynthConfig, size: tuple[int,
         bad = [r for r in rows if r.status != "ok"]
         if bad:
             raise DataError(f"ingest of the synthetic {name} street failed: {bad[0].status}: {bad[0].error}")
-    with h5py.File(next((out / "data" / "val" / "shards").glob("*.h5")), "r") as f:
-        constant = best_constant(list(f["depth"][:]))
-        truth = tuple(float(v) for v in f.attrs["intrinsics_normalized"])
+    with ShardReader(list_shards(out / "data" / "val")[0]) as r:
+        constant = best_constant(list(r.array("depth")))
+        truth = r.intrinsics
     return World(out / "data" / "train", out / "data" / "val", truth, constant)
 
 
 def train_config(world: World, **kw) -> TrainConfig:
     """A TrainConfig on the world's streets (held-out validation every val_every steps); kw override any field."""
     val_every = kw.pop("val_every", 100)
-    base = dict(data=[f"synthetic={world.train}"], mix="synthetic", val_data=[f"held_out={world.val}"], pretrained="none",
+    base = dict(data=[f"{TRAIN}={world.train}"], mix=TRAIN, val_data=[f"{VAL}={world.val}"], pretrained="none",
                 lr_step_epochs=10**9, save_every=10**9, image_every=0, log_every=10)
     base.update(kw)
     base["epoch_length"] = val_every * base.get("batch_size", TrainConfig.batch_size)
     return TrainConfig(**base)
 
 
-def train(cfg: TrainConfig, run: Path, device: str | None = None, on_event: Callable[[str, dict], None] | None = None) -> list[dict]:
-    """Train (resuming a run left in `run`) and return the run's metrics records."""
+def train(cfg: TrainConfig, run: Path, device: str | None = None,
+          on_event: Callable[[str, dict], None] | None = None) -> tuple[list[dict], int]:
+    """Train (resuming a run left in `run`); the run's metrics records and the step it ended at."""
     from camless_wild.train.trainer import Trainer
 
     run = Path(run)
     trainer = Trainer(cfg, run, resume=(run / "checkpoints").is_dir(), device=device, on_event=on_event)
     trainer.fit()
-    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()], trainer.step
 
 
 def camera(seed: int, fx_norm: float = SynthConfig.fx_norm, cx_norm: float = SynthConfig.cx_norm, cy_norm: float = SynthConfig.cy_norm,

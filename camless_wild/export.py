@@ -8,7 +8,8 @@ from pathlib import Path
 import torch
 
 from camless_wild.errors import ConfigError
-from camless_wild.eval.inference import Loaded
+from camless_wild.inference import LoadedModel
+from camless_wild.io import atomic_output
 
 FORMATS = ("onnx", "torchscript")
 WHAT = ("depth", "pose", "all")
@@ -39,7 +40,7 @@ class PoseExport(torch.nn.Module):
         return self.net(pair)
 
 
-def modules(loaded: Loaded, what: str) -> dict[str, tuple[torch.nn.Module, torch.Tensor, list[str], list[str]]]:
+def modules(loaded: LoadedModel, what: str) -> dict[str, tuple[torch.nn.Module, torch.Tensor, list[str], list[str]]]:
     w, h = loaded.size
     out = {}
     if what in ("depth", "all"):
@@ -49,20 +50,23 @@ def modules(loaded: Loaded, what: str) -> dict[str, tuple[torch.nn.Module, torch
     return out
 
 
-def export(loaded: Loaded, fmt: str, out: Path, what: str = "depth") -> list[Path]:
-    """Write the requested nets; with what=all, OUT gets _depth / _pose before its suffix."""
+def check_options(fmt: str, what: str) -> None:
     if fmt not in FORMATS:
         raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, not '{fmt}'")
     if what not in WHAT:
         raise ConfigError(f"--what must be one of {', '.join(WHAT)}, not '{what}'")
+
+
+def export(loaded: LoadedModel, fmt: str, out: Path, what: str = "depth") -> list[Path]:
+    """Write the requested nets; with what=all, OUT gets _depth / _pose before its suffix."""
+    check_options(fmt, what)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     loaded.model.cpu().eval()
     written = []
     for name, (mod, example, inputs, outputs) in modules(loaded, what).items():
         path = out if what != "all" else out.with_name(f"{out.stem}_{name}{out.suffix}")
-        tmp = path.with_name(path.name + ".tmp")
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), atomic_output(path) as tmp:
             warnings.simplefilter("ignore")
             if fmt == "onnx":
                 torch.onnx.export(mod, (example,), str(tmp), dynamo=False, input_names=inputs, output_names=outputs, opset_version=17,
@@ -71,6 +75,5 @@ def export(loaded: Loaded, fmt: str, out: Path, what: str = "depth") -> list[Pat
                 with torch.no_grad():
                     torch.jit.save(torch.jit.trace(mod, example), str(tmp))
         mod.eval()  # the ONNX exporter restores the training flag of the wrapper on every child
-        tmp.replace(path)
         written.append(path)
     return written

@@ -13,9 +13,10 @@ import torch
 
 from camless_wild import viz
 from camless_wild.data.video import VIDEO_EXTENSIONS
-from camless_wild.errors import DataError
-from camless_wild.eval.inference import Loaded
-from camless_wild.geometry import disp_to_depth
+from camless_wild.errors import DataError, SourceError
+from camless_wild.data.frames import image_to_tensor
+from camless_wild.inference import LoadedModel, scaled_disparity
+from camless_wild.io import atomic_output, atomic_replace
 
 IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff"}
 
@@ -36,7 +37,7 @@ def windows(length: int, size: int) -> list[int]:
 
 
 @torch.no_grad()
-def predict_image(loaded: Loaded, rgb: np.ndarray, scale: float = 1.0) -> Prediction:
+def predict_image(loaded: LoadedModel, rgb: np.ndarray, scale: float = 1.0) -> Prediction:
     """Like training: resize to the train width keeping the aspect ratio, crop(s) of the train height covering the image
     (averaged where they overlap), then back to the input resolution."""
     w, h = loaded.size
@@ -44,10 +45,10 @@ def predict_image(loaded: Loaded, rgb: np.ndarray, scale: float = 1.0) -> Predic
     rh = max(h, int(round(H0 * w / W0)))
     resized = cv2.resize(rgb, (w, rh), interpolation=cv2.INTER_AREA if w < W0 else cv2.INTER_LINEAR)
     starts = windows(rh, h)
-    x = torch.stack([torch.from_numpy(np.ascontiguousarray(resized[s:s + h])).permute(2, 0, 1).float() / 255 for s in starts])
+    x = torch.stack([image_to_tensor(resized[s:s + h]) for s in starts])
     out = loaded.model.depth(x.to(loaded.device))
     opts = loaded.model.options
-    disp = (1.0 / disp_to_depth(out["disp"][0], opts.min_depth, opts.max_depth))[:, 0].cpu().numpy()
+    disp = scaled_disparity(out["disp"][0], opts.min_depth, opts.max_depth)[:, 0].cpu().numpy()
     unc = out["uncertainty"][0][:, 0].cpu().numpy() if out["uncertainty"] is not None else None
     acc = np.zeros((rh, w), np.float64)
     acc_u = np.zeros((rh, w), np.float64)
@@ -81,31 +82,24 @@ def save_prediction(out: Path, stem: str, rgb: np.ndarray, pred: Prediction) -> 
     files = [viz.save_png(out / f"{stem}_disp.png", viz.colorize(pred.disparity))]
     if pred.uncertainty is not None:
         files.append(viz.save_png(out / f"{stem}_uncertainty.png", viz.gray(pred.uncertainty)))
-    tmp = out / f"{stem}_depth.tmp.npy"
-    np.save(tmp, pred.depth)
-    tmp.replace(out / f"{stem}_depth.npy")
+    with atomic_output(out / f"{stem}_depth.npy") as tmp:
+        np.save(tmp, pred.depth)
     files.append(out / f"{stem}_depth.npy")
     return files
 
 
 def video_frames(path: Path, fps: float | None) -> Iterator[tuple[int, np.ndarray, float]]:
-    import av
+    """(source frame index, RGB frame at the source size, frame rate) for every frame, or the first at each 1/fps tick."""
+    from camless_wild.data.frames import plan_direct
+    from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 
-    with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        s.thread_type = "AUTO"
-        last = -1
-        for i, f in enumerate(c.decode(s)):
-            t = float(f.pts * s.time_base) if f.pts is not None else i / 25.0
-            if fps:
-                slot = int(math.floor(t * fps + 1e-6))
-                if slot <= last:
-                    continue
-                last = slot
-            yield i, f.to_ndarray(format="rgb24"), float(s.average_rate or 25)
+    info = probe(path)
+    plan = plan_direct(info.width, info.height, info.width, info.height)
+    for _, i, bgr in iter_subsampled(path, fps or 0.0, plan, DecodeStats(), info.rotation):
+        yield i, np.ascontiguousarray(bgr[..., ::-1]), info.fps or 25.0
 
 
-def predict(loaded: Loaded, inputs: list[str], out: Path, scale: float = 1.0, fps: float | None = None,
+def predict(loaded: LoadedModel, inputs: list[str], out: Path, scale: float = 1.0, fps: float | None = None,
             on_item: Callable[[str, str], None] | None = None) -> dict:
     """Every input -> files in out/; a file that cannot be read is reported and skipped."""
     import av
@@ -145,7 +139,7 @@ def predict(loaded: Loaded, inputs: list[str], out: Path, scale: float = 1.0, fp
                 for pkt in st.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(side), format="rgb24")):
                     writer.mux(pkt)
                 n += 1
-        except av.error.FFmpegError as e:
+        except (av.error.FFmpegError, SourceError) as e:
             report["skipped"].append(f"{p}: cannot decode ({e.__class__.__name__})")
             if on_item:
                 on_item(str(p), f"skipped after {n} frames: cannot decode")
@@ -154,7 +148,7 @@ def predict(loaded: Loaded, inputs: list[str], out: Path, scale: float = 1.0, fp
                 for pkt in st.encode():
                     writer.mux(pkt)
                 writer.close()
-                tmp.replace(out / f"{p.stem}_side_by_side.mp4")
+                atomic_replace(tmp, out / f"{p.stem}_side_by_side.mp4")
         if n:
             report["videos"] += 1
             report["frames"] += n

@@ -30,12 +30,12 @@ def gray(values: np.ndarray, vmin: float = 0.0, vmax: float = 1.0) -> np.ndarray
 
 
 def save_png(path: Path, rgb: np.ndarray) -> Path:
+    from camless_wild.io import atomic_output
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"cannot write {path}")
-    tmp.replace(path)
+    with atomic_output(path) as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"cannot write {path}")
     return path
 
 

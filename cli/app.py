@@ -6,6 +6,7 @@ import sys
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from camless_wild import CamlessError, __version__
 
@@ -33,13 +34,17 @@ def root(
     """camless: videos from the internet -> a depth model, no camera calibration needed."""
 
 
-from camless_cli import info as _info  # noqa: E402,F401  (registers commands)
-from camless_cli import ingest as _ingest  # noqa: E402,F401
-from camless_cli import kitti as _kitti  # noqa: E402,F401
-from camless_cli import synth as _synth  # noqa: E402,F401
-from camless_cli import train as _train  # noqa: E402,F401
-from camless_cli import eval as _eval  # noqa: E402,F401
-from camless_cli import demo as _demo  # noqa: E402,F401
+def _register() -> None:
+    """Commands live in their own modules, which never import this one (one direction: app -> commands)."""
+    from camless_cli import calibrate, demo, eval, export, info, ingest, kitti, predict, synth, train
+
+    for m in (info, ingest, synth, train, demo, predict, calibrate, export):
+        app.add_typer(m.commands)
+    app.add_typer(kitti.group, name="kitti")
+    app.add_typer(eval.group, name="eval")
+
+
+_register()
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -48,7 +53,7 @@ def main(argv: list[str] | None = None) -> None:
         app(args=argv, prog_name="camless")
     except CamlessError as e:
         msg = " ".join(str(e).split())
-        console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+        console.print(f"[bold red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True)
         sys.exit(2)
 
 

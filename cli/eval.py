@@ -6,58 +6,45 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from camless_cli.app import app
-
-eval_app = typer.Typer(help="Evaluate a run or checkpoint with the published protocols.", no_args_is_help=True)
-app.add_typer(eval_app, name="eval")
-
-
-def _progress(label: str, total: int | None):
-    p = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("ETA"),
-                 TimeRemainingColumn(), console=Console(stderr=True))
-    return p, p.add_task(label, total=total)
-
-
-def _out() -> Console:
-    c = Console()
-    return c if c.is_terminal else Console(width=160)
+from camless_cli.console import bar, err, out
+group = typer.Typer(help="Evaluate a run or checkpoint with the published protocols.", no_args_is_help=True)
 
 
 def _finish(result: dict, json_path: Optional[Path], tables: list) -> None:
     from camless_wild.eval.report import write_json
 
-    for t in tables:
-        _out().print(t)
+    to_stdout = json_path is not None and str(json_path) == "-"
+    if not to_stdout:
+        for t in tables:
+            out().print(t)
     if json_path is not None:
-        write_json(json_path, result)
-        Console().print(f"results -> {json_path}")
+        write_json(Path("/dev/stdout") if to_stdout else json_path, result)
+        if not to_stdout:
+            out().print(f"results -> {json_path}")
 
 
 def _depth(run: Path, kitti: Path, split: str, benchmark: bool, gt: Optional[Path], post_process: bool,
            save_predictions: Optional[Path], json_path: Optional[Path], skip_missing: bool, device: Optional[str],
            predictions: Optional[Path] = None, median_scaling: bool = True) -> None:
-    from camless_wild.data.kitti import read_split
-    from camless_wild.eval.inference import load_model
     from camless_wild.eval.protocols import kitti_depth
     from camless_wild.eval.report import depth_table
+    from camless_wild.inference import load_model
 
     loaded = None if predictions is not None else load_model(run, device)
-    n = len(read_split(split))
-    p, task = _progress("eval", n)
+    p, task = bar("eval", None)
     with p:
         res = kitti_depth(loaded, kitti, split, benchmark, gt, post_process, save_predictions, skip_missing,
-                          progress=lambda k: p.advance(task, k), predictions=predictions, median_scaling=median_scaling)
+                          progress=lambda k: p.advance(task, k), predictions=predictions, median_scaling=median_scaling,
+                          on_total=lambda n: p.update(task, total=n))
     who = f"{loaded.path.name}, step {loaded.step}" if loaded else f"predictions {predictions}"
     title = f"KITTI {'Eigen improved GT' if benchmark else 'Eigen'} ({res['n_images']} images), {who}"
     _finish(res, json_path, [depth_table(title, {"camless": res})])
     if res["n_skipped"]:
-        Console(stderr=True).print(f"[yellow]{res['n_skipped']} split frames skipped[/] (missing files)")
+        err.print(f"[yellow]{res['n_skipped']} split frames skipped[/] (missing files)")
 
 
-@eval_app.command("kitti-eigen", epilog="Example:\n\n  camless eval kitti-eigen runs/camless --kitti /data/kitti_raw --json eigen.json")
+@group.command("kitti-eigen", epilog="Example:\n\n  camless eval kitti-eigen runs/camless --kitti /data/kitti_raw --json eigen.json")
 def kitti_eigen(
     run: Path = typer.Argument(..., help="Run folder (its latest checkpoint) or a checkpoint file."),
     kitti: Path = typer.Option(..., help="KITTI raw root."),
@@ -76,7 +63,7 @@ def kitti_eigen(
            device, predictions, median_scaling)
 
 
-@eval_app.command("kitti-eigen-benchmark", epilog="Example:\n\n  camless eval kitti-eigen-benchmark runs/camless --kitti /data/kitti_raw")
+@group.command("kitti-eigen-benchmark", epilog="Example:\n\n  camless eval kitti-eigen-benchmark runs/camless --kitti /data/kitti_raw")
 def kitti_eigen_benchmark(
     run: Path = typer.Argument(..., help="Run folder or checkpoint file."),
     kitti: Path = typer.Option(..., help="KITTI raw root with data_depth_annotated/."),
@@ -97,7 +84,7 @@ def _seqs(text: str) -> list[str]:
     return [f"{int(s):02d}" for s in text.split(",") if s.strip()]
 
 
-@eval_app.command("kitti-odom", epilog="Example:\n\n  camless eval kitti-odom runs/camless --odom /data/kitti_odometry --seq 09,10")
+@group.command("kitti-odom", epilog="Example:\n\n  camless eval kitti-odom runs/camless --odom /data/kitti_odometry --seq 09,10")
 def kitti_odom(
     run: Path = typer.Argument(...),
     odom: Path = typer.Option(..., help="KITTI odometry root (sequences/, poses/)."),
@@ -106,25 +93,19 @@ def kitti_odom(
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """Absolute trajectory error over 5-frame windows (mean ± std), as published."""
-    from rich.table import Table
-
-    from camless_wild.eval.inference import load_model
     from camless_wild.eval.protocols import kitti_odometry
-    from camless_wild.eval.report import intrinsics_table
+    from camless_wild.eval.report import ate_table, intrinsics_table
+    from camless_wild.inference import load_model
 
     loaded = load_model(run, device)
-    p, task = _progress("eval odom", None)
+    p, task = bar("eval odom", None)
     with p:
         res = kitti_odometry(loaded, odom, _seqs(seq), progress=lambda k: p.advance(task, k))
-    t = Table(title=f"KITTI odometry ATE (5-frame windows), {loaded.path.name}")
-    for c in ("sequence", "ATE mean ± std", "pairs"):
-        t.add_column(c)
-    for s, r in res["sequences"].items():
-        t.add_row(s, f"{r['ate_mean']:.4f} ± {r['ate_std']:.4f}", str(r["n_pairs"]))
+    t = ate_table(f"KITTI odometry ATE (5-frame windows), {loaded.path.name}", res["sequences"], "sequence", pairs=True)
     _finish(res, json_path, [t, intrinsics_table("learned intrinsics", {s: r["intrinsics"] for s, r in res["sequences"].items()})])
 
 
-@eval_app.command("intrinsics", epilog="Examples:\n\n  camless eval intrinsics runs/camless --odom /data/kitti_odometry --seq 09,10\n\n"
+@group.command("intrinsics", epilog="Examples:\n\n  camless eval intrinsics runs/camless --odom /data/kitti_odometry --seq 09,10\n\n"
                                        "  camless eval intrinsics runs/camless --video clip.mp4 --reference 0.58,1.92,0.5,0.5")
 def intrinsics(
     run: Path = typer.Argument(...),
@@ -137,29 +118,23 @@ def intrinsics(
 ) -> None:
     """Mean and std of the learned fx/W, fy/H, cx/W, cy/H over all pairs, against the calibration or a reference."""
     from camless_wild.errors import ConfigError
-    from camless_wild.eval.inference import load_model
+    from camless_wild.inference import load_model
     from camless_wild.eval.report import intrinsics_table
 
     loaded = load_model(run, device)
     if (odom is None) == (video is None):
         raise ConfigError("give either --odom ROOT (with --seq) or --video FILE")
     if video is not None:
-        from camless_wild.calibrate import calibrate_video
+        from camless_wild.calibrate import calibrate_video, parse_intrinsics
 
-        ref = None
-        if reference:
-            try:
-                ref = tuple(float(v) for v in reference.split(","))
-                assert len(ref) == 4
-            except (ValueError, AssertionError):
-                raise ConfigError("--reference must be four numbers fx/W,fy/H,cx/W,cy/H") from None
+        ref = parse_intrinsics(reference) if reference else None
         res = calibrate_video(loaded, video, reference=ref)
         _finish(res, json_path, [intrinsics_table(f"intrinsics of {video.name} (normalised to the original frames)",
                                                   {video.name: res["normalized"]})])
         return
     from camless_wild.eval.protocols import kitti_odometry
 
-    p, task = _progress("eval intrinsics", None)
+    p, task = bar("eval intrinsics", None)
     with p:
         res = kitti_odometry(loaded, odom, _seqs(seq), progress=lambda k: p.advance(task, k))
     out = {s: r["intrinsics"] for s, r in res["sequences"].items()}
@@ -167,7 +142,7 @@ def intrinsics(
             [intrinsics_table("learned intrinsics vs calibration", out)])
 
 
-@eval_app.command("shards", epilog="Example:\n\n  camless eval shards runs/camless --data data/synthetic_val")
+@group.command("shards", epilog="Example:\n\n  camless eval shards runs/camless --data data/synthetic_val")
 def shards(
     run: Path = typer.Argument(...),
     data: List[str] = typer.Option(..., help="Dataset folder(s) (or name=PATH) whose shards carry ground truth (synthetic)."),
@@ -175,30 +150,17 @@ def shards(
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """Depth metrics, ATE and intrinsics error against the ground truth stored in shards (the synthetic world)."""
-    from rich.table import Table
-
-    from camless_wild.eval.inference import load_model
     from camless_wild.eval.protocols import shards as run_shards
-    from camless_wild.eval.report import depth_table, intrinsics_table
+    from camless_wild.eval.report import ate_table, depth_table, intrinsics_table, shards_json
+    from camless_wild.inference import load_model
 
     loaded = load_model(run, device)
-    p, task = _progress("eval shards", None)
+    p, task = bar("eval shards", None)
     with p:
         res = run_shards(loaded, list(data), progress=lambda k: p.advance(task, k))
-    tables = [depth_table(f"depth on shards with ground truth, {loaded.path.name}", res["datasets"])]
-    t = Table(title="ATE (5-frame windows)")
-    for c in ("dataset", "ATE mean ± std"):
-        t.add_column(c)
-    for n, r in res["datasets"].items():
-        if "ate_mean" in r:
-            t.add_row(n, f"{r['ate_mean']:.4f} ± {r['ate_std']:.4f}")
-    tables.append(t)
+    tables = [depth_table(f"depth on shards with ground truth, {loaded.path.name}", res["datasets"]),
+              ate_table("ATE (5-frame windows)", res["datasets"])]
     ints = {n: r["intrinsics"] for n, r in res["datasets"].items() if "intrinsics" in r}
     if ints:
         tables.append(intrinsics_table("learned intrinsics vs truth", ints))
-    flat = dict(res)
-    if len(res["datasets"]) == 1:  # one dataset: its metrics at the top level too, with the paper's keys
-        only = next(iter(res["datasets"].values()))
-        flat.update({k: v for k, v in only.items() if k != "intrinsics"})
-        flat["split"] = next(iter(res["datasets"]))
-    _finish(flat, json_path, tables)
+    _finish(shards_json(res), json_path, tables)

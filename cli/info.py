@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import typer
 from rich.console import Console
 from rich.table import Table
 
-from camless_cli.app import app
+commands = typer.Typer()  # registered by camless_cli.app
 
 
-@app.command()
+@commands.command()
 def info() -> None:
     """Show versions of camless and its engines, the compute devices and the available encoders.
 

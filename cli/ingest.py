@@ -12,7 +12,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from camless_cli.app import app
+commands = typer.Typer()  # registered by camless_cli.app
 
 EXAMPLE = """
 Examples:
@@ -25,7 +25,7 @@ Examples:
 """
 
 
-@app.command(epilog=EXAMPLE)
+@commands.command(epilog=EXAMPLE)
 def ingest(
     sources: List[str] = typer.Argument(..., help="URL lists (.txt one per line, .csv with a url column), URLs, video files or folders."),
     out: Path = typer.Option(..., "--out", "-o", help="Dataset folder: shards/, manifest.csv, stats.json."),
@@ -58,17 +58,11 @@ def ingest(
     from camless_wild.errors import ConfigError
 
     w, h = parse_size(size)
-    if fps <= 0:
-        raise ConfigError(f"--fps must be positive, not {fps}")
-    if executor not in ("local", "dask"):
-        raise ConfigError(f"--executor must be local or dask, not '{executor}'")
-    if cookies is not None and not cookies.is_file():
-        raise ConfigError(f"cookies file {cookies} does not exist; export your browser cookies in Netscape format")
-    srcs = expand_sources(sources)
     options = IngestOptions(fps=fps, width=w, height=h, motion=replace(MotionOptions(), min_motion=min_motion),
                             download=DownloadOptions(max_height=max_height, cookies=str(cookies) if cookies else None,
                                                      sleep_s=sleep, rate_limit=rate_limit),
-                            keep_raw=keep_raw)
+                            keep_raw=keep_raw).validate()
+    srcs = expand_sources(sources)
     console = Console(stderr=True)
     state = {"frames": 0, "t0": time.time()}
     progress = Progress(TextColumn("[bold]ingest"), BarColumn(), MofNCompleteColumn(), TextColumn("sources"),

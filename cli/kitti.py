@@ -5,23 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from camless_cli.app import app
+from camless_cli.console import bar, out as stdout
 
-kitti_app = typer.Typer(help="KITTI raw: shards without intrinsics for training, ground truth for evaluation.", no_args_is_help=True)
-app.add_typer(kitti_app, name="kitti")
-
-
-def _progress(label: str, total: int) -> tuple[Progress, int]:
-    p = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("ETA"),
-                 TimeRemainingColumn(), console=Console(stderr=True))
-    return p, p.add_task(label, total=total)
+group = typer.Typer(help="KITTI raw: shards without intrinsics for training, ground truth for evaluation.", no_args_is_help=True)
 
 
-@kitti_app.command(epilog="Example:\n\n  camless kitti prepare /data/kitti_raw --split eigen_zhou --out data/kitti")
+@group.command(epilog="Example:\n\n  camless kitti prepare /data/kitti_raw --split eigen_zhou --out data/kitti")
 def prepare(
     root: Path = typer.Argument(..., help="KITTI raw root (holds 2011_09_26/ ...)."),
     split: str = typer.Option("eigen_zhou", help="Split name (eigen_zhou, eigen_zhou_val, eigen, ...) or a split file."),
@@ -33,24 +24,24 @@ def prepare(
 ) -> None:
     """Shards per drive and camera from a split: each target with its -1/+1 neighbours; intrinsics only as metadata."""
     from camless_wild.data.frames import parse_size
-    from camless_wild.data.kitti import plan_prepare, prepare as run, read_split, KittiRaw
+    from camless_wild.data.kitti.prepare import prepare as run
 
     w, h = parse_size(size)
-    jobs = plan_prepare(KittiRaw(root), read_split(split))
-    progress, task = _progress("kitti prepare", len(jobs))
+    progress, task = bar("kitti prepare", None)
     with progress:
-        rows, stats = run(root, split, out, resize, (w, h), workers, force, on_done=lambda r: progress.advance(task))
+        rows, stats = run(root, split, out, resize, (w, h), workers, force, on_jobs=lambda n: progress.update(task, total=n),
+                          on_done=lambda r: progress.advance(task))
     t = Table(title=f"kitti prepare: {split} -> {out}")
     for c in ("drive", "targets", "skipped (no neighbours)", "frames stored", "shard"):
         t.add_column(c)
     for r in rows:
-        t.add_row(r["source"], str(r["n_targets"]), str(r["n_skipped"]), str(r["n_frames"]), r["shard"] or "-")
-    Console().print(t)
-    Console().print(f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; {stats['n_skipped_targets']} of "
+        t.add_row(r.source, str(r.n_targets), str(r.n_skipped), str(r.n_frames), r.shard or "-")
+    stdout().print(t)
+    stdout().print(f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; {stats['n_skipped_targets']} of "
                     f"{stats['n_targets']} targets skipped for lack of neighbours")
 
 
-@kitti_app.command("export-gt", epilog="Examples:\n\n  camless kitti export-gt /data/kitti_raw --split eigen --out gt_eigen.npz\n\n"
+@group.command("export-gt", epilog="Examples:\n\n  camless kitti export-gt /data/kitti_raw --split eigen --out gt_eigen.npz\n\n"
                                        "  camless kitti export-gt /data/kitti_raw --split eigen_benchmark --out gt_benchmark.npz")
 def export_gt(
     root: Path = typer.Argument(..., help="KITTI raw root (with data_depth_annotated/ for eigen_benchmark)."),
@@ -60,11 +51,11 @@ def export_gt(
     skip_missing: bool = typer.Option(False, "--skip-missing", help="Leave out frames without ground truth instead of failing."),
 ) -> None:
     """Ground-truth depth maps at the original image size, one per split line, as an npz."""
-    from camless_wild.data.kitti import export_gt as run, read_split
+    from camless_wild.data.kitti.groundtruth import export_gt as run
 
-    n = len(read_split(split))
-    progress, task = _progress("export-gt", n)
+    progress, task = bar("export-gt", None)
     with progress:
-        res = run(root, split, out, source, skip_missing, progress=lambda k: progress.advance(task, k))
-    Console().print(f"{res['n_images']} ground-truth depth maps ({res['source']}) -> {res['out']}"
+        res = run(root, split, out, source, skip_missing, progress=lambda k: progress.advance(task, k),
+                  on_total=lambda n: progress.update(task, total=n))
+    stdout().print(f"{res['n_images']} ground-truth depth maps ({res['source']}) -> {res['out']}"
                     + (f"; {res['n_skipped']} skipped (no ground truth)" if res["n_skipped"] else ""))

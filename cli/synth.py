@@ -8,11 +8,11 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from camless_cli.app import app
+commands = typer.Typer()  # registered by camless_cli.app
 from camless_wild.data.synth import SynthConfig
 
 
-@app.command(epilog="Examples:\n\n  camless synth --out data/synth --frames 200 --size 192x64 --seed 0\n\n"
+@commands.command(epilog="Examples:\n\n  camless synth --out data/synth --frames 200 --size 192x64 --seed 0\n\n"
                     "  camless ingest data/synth --out data/synthetic --size 192x64")
 def synth(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for <name>.mp4 and <name>.npz."),
@@ -30,15 +30,10 @@ def synth(
     name: str = typer.Option(None, help="File stem (default synth_s<seed>_<W>x<H>_<N>)."),
 ) -> None:
     """Render a synthetic driving sequence (known camera, depth and poses) as H.264 mp4 + npz ground truth."""
+    from camless_wild.data.frames import parse_size
     from camless_wild.data.synth import write_synthetic
-    from camless_wild.errors import ConfigError
 
-    try:
-        w, h = (int(v) for v in size.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--size must look like WIDTHxHEIGHT, not '{size}'") from None
-    if w < 16 or h < 16 or w % 2 or h % 2:
-        raise ConfigError(f"--size {size}: width and height must be even and at least 16 (H.264 with 4:2:0 chroma)")
+    w, h = parse_size(size, multiple=2, minimum=16)  # H.264 with 4:2:0 chroma
     cfg = SynthConfig(width=w, height=h, frames=frames, seed=seed, fps=fps, fx_norm=fx, cx_norm=cx, cy_norm=cy,
                       yaw_amplitude=yaw, pitch_amplitude=pitch, roll_amplitude=roll)
     p = Progress(TextColumn("[bold]synth"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("ETA"),

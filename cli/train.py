@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from camless_cli.app import app
+commands = typer.Typer()  # registered by camless_cli.app
 
 EXAMPLE = """
 Examples:
@@ -26,7 +26,7 @@ Examples:
 """
 
 
-@app.command(epilog=EXAMPLE)
+@commands.command(epilog=EXAMPLE)
 def train(
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.json, checkpoints/, metrics.jsonl, tb/."),
     data: Optional[List[str]] = typer.Option(None, help="DIR with one sub-folder per dataset, or name=PATH (repeatable)."),

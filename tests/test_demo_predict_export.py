@@ -79,7 +79,7 @@ def test_calibrate_round_trip_and_output(demo, tmp_path):
     assert k_crop == pytest.approx((0.7 * 256 * 0.75 / 192, 1.9 * 96 * 0.75 / 64, 0.52 * 256 * 0.75 / 192, (0.46 * 96 * 0.75 - 4) / 64))
     back = crop_to_source(np.array([k_crop]), (256, 96), plan.scale, plan.crop)[0]
     assert back == pytest.approx(k_src, rel=1e-12)
-    video = next((demo / "videos" / "held_out").glob("*.mp4"))
+    video = next((demo / "videos" / "val").glob("*.mp4"))
     r = camless("calibrate", demo / "run", video, "--json", tmp_path / "c.json")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "pixels" in r.stdout and "±" in r.stdout
@@ -126,7 +126,7 @@ def test_calibrate_fit(demo, tmp_path):
 
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
 def test_export_parity(demo, tmp_path, fmt):
-    from camless_wild.eval.inference import load_model
+    from camless_wild.inference import load_model
 
     loaded = load_model(demo / "run", "cpu")
     ext = ".onnx" if fmt == "onnx" else ".pt"

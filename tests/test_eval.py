@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from camless_wild.data import kitti
+from camless_wild.data.kitti import groundtruth, layout
 from camless_wild.eval import pose as P
 from camless_wild.eval.depth import compute_errors, evaluate_depth, garg_mask
 from camless_wild.eval.protocols import kitti_depth
@@ -62,9 +62,9 @@ def one_frame(tmp_path):
 
 
 def _gt(sample):
-    k = kitti.KittiRaw(sample)
-    ln = kitti.SplitLine(DRIVE, 5, 2)
-    return kitti.velodyne_depth(k.calib_dir(ln), k.velodyne(ln), 2)
+    k = layout.KittiRaw(sample)
+    ln = layout.SplitLine(DRIVE, 5, 2)
+    return groundtruth.velodyne_depth(k.calib_dir(ln), k.velodyne(ln), 2)
 
 
 def test_full_evaluator_on_the_real_frame(sample, one_frame, tmp_path):
@@ -93,9 +93,9 @@ def test_full_evaluator_on_the_real_frame(sample, one_frame, tmp_path):
 
 def test_eigen_benchmark_mask_is_monodepth2s_on_the_real_annotated_frame(sample, one_frame, tmp_path):
     """Annotated GT: mask gt > 0 (no Garg crop, no 80 m cap), median scaling, prediction clamped to [1e-3, 80], by hand."""
-    k = kitti.KittiRaw(sample)
-    ln = kitti.SplitLine(DRIVE, 5, 2)
-    gt = kitti.read_depth_png(k.annotated(ln)).astype(np.float64)
+    k = layout.KittiRaw(sample)
+    ln = layout.SplitLine(DRIVE, 5, 2)
+    gt = groundtruth.read_depth_png(k.annotated(ln)).astype(np.float64)
     rng = np.random.default_rng(0)
     pred = (np.where(gt > 0, gt, 20.0) * rng.uniform(0.7, 1.4, gt.shape)).astype(np.float32)  # a noisy prediction at GT size
     np.save(tmp_path / "p.npy", (1.0 / pred)[None])
@@ -121,7 +121,7 @@ def cv2_resize_identity(disp):
 
 
 def test_ate_on_real_odometry_poses():
-    gt = kitti.read_poses(shared_data("kitti_odometry_poses", "09.txt"))
+    gt = layout.read_poses(shared_data("kitti_odometry_poses", "09.txt"))
     assert len(gt) == 1591
     local = P.local_from_global(gt)
     assert len(P.ate_windows(local, local)) == 1590

@@ -9,7 +9,8 @@ import h5py
 import numpy as np
 import pytest
 
-from camless_wild.data import kitti
+from camless_wild.data.kitti import groundtruth, layout
+from camless_wild.data.kitti import prepare as kitti_prepare
 from camless_wild.errors import CamlessError
 from conftest import shared_data
 from helpers import build_kitti_tree
@@ -29,13 +30,13 @@ def sample() -> Path:
 
 
 def test_eigen_ground_truth_and_the_two_depth_conventions(sample):
-    k = kitti.KittiRaw(sample)
-    ln = kitti.SplitLine(DRIVE, 5, 2)
-    gt = kitti.velodyne_depth(k.calib_dir(ln), k.velodyne(ln), 2)  # depth = velodyne x (the published protocol)
+    k = layout.KittiRaw(sample)
+    ln = layout.SplitLine(DRIVE, 5, 2)
+    gt = groundtruth.velodyne_depth(k.calib_dir(ln), k.velodyne(ln), 2)  # depth = velodyne x (the published protocol)
     assert gt.shape == (375, 1242)
     assert int((gt > 0).sum()) == 19180
-    z = kitti.velodyne_depth(k.calib_dir(ln), k.velodyne(ln), 2, depth="camera_z")
-    ann = kitti.read_depth_png(k.annotated(ln))
+    z = groundtruth.velodyne_depth(k.calib_dir(ln), k.velodyne(ln), 2, depth="camera_z")
+    ann = groundtruth.read_depth_png(k.annotated(ln))
     both = (z > 0) & (ann > 0)
     rel_z = np.median(np.abs(z[both] - ann[both]) / ann[both])
     both_x = (gt > 0) & (ann > 0)
@@ -46,32 +47,32 @@ def test_eigen_ground_truth_and_the_two_depth_conventions(sample):
 
 
 def test_intrinsics_from_calib_and_after_resize(sample):
-    K, size = kitti.raw_intrinsics(sample / "2011_09_26", 2)
+    K, size = layout.raw_intrinsics(sample / "2011_09_26", 2)
     assert size == (1242, 375)
-    n = kitti.normalise_K(K, size)
+    n = layout.normalise_K(K, size)
     assert n == pytest.approx((0.581, 1.924, 0.491, 0.461), abs=5e-4)
     from camless_wild.geometry import adjust_intrinsics
 
-    crop = kitti.make_plan("crop", 1242, 375, 640, 192)
+    crop = kitti_prepare.crop_plan("crop", 1242, 375, 640, 192)
     s = 640 / 1242
     assert (crop.resized_w, crop.resized_h, crop.y0) == (640, 193, 0)  # round(375 * 640/1242) = 193, centre crop 0..191
     got = adjust_intrinsics(n, size, crop.scale, crop.crop)
     assert got == pytest.approx((FX * s / 640, FY * (193 / 375) / 192, CX * s / 640, CY * (193 / 375) / 192), rel=1e-6)
-    direct = kitti.make_plan("direct", 1242, 375, 640, 192)
+    direct = kitti_prepare.crop_plan("direct", 1242, 375, 640, 192)
     got_d = adjust_intrinsics(n, size, direct.scale, direct.crop)
     assert got_d == pytest.approx((FX / 1242, FY / 375, CX / 1242, CY / 375), rel=1e-6)  # stretching keeps normalised K
 
 
 def test_split_lists_are_packaged_and_parsed():
-    eigen = kitti.read_split("eigen")
-    assert len(eigen) == 697 and eigen[0] == kitti.SplitLine("2011_09_26/2011_09_26_drive_0002_sync", 69, 2)
-    assert len(kitti.read_split("eigen_benchmark")) == 652
-    assert len(kitti.read_split("eigen_zhou")) == 39810 and len(kitti.read_split("eigen_zhou_val")) == 4424
-    odom = kitti.read_split("odom_09")
-    assert len(odom) == 1590 and odom[0] == kitti.SplitLine("09", 0, 2)
-    assert len(kitti.read_split("odom_10")) == 1200
+    eigen = layout.read_split("eigen")
+    assert len(eigen) == 697 and eigen[0] == layout.SplitLine("2011_09_26/2011_09_26_drive_0002_sync", 69, 2)
+    assert len(layout.read_split("eigen_benchmark")) == 652
+    assert len(layout.read_split("eigen_zhou")) == 39810 and len(layout.read_split("eigen_zhou_val")) == 4424
+    odom = layout.read_split("odom_09")
+    assert len(odom) == 1590 and odom[0] == layout.SplitLine("09", 0, 2)
+    assert len(layout.read_split("odom_10")) == 1200
     with pytest.raises(CamlessError, match="neither a known split"):
-        kitti.read_split("eigen_typo")
+        layout.read_split("eigen_typo")
 
 
 def test_export_gt_cli_and_missing_files(sample, tmp_path):
@@ -79,18 +80,18 @@ def test_export_gt_cli_and_missing_files(sample, tmp_path):
     split.write_text(f"{DRIVE} 0000000005 l\n")
     r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt.npz")
     assert r.returncode == 0, r.stderr
-    depths, files = kitti.load_gt(tmp_path / "gt.npz")
+    depths, files = groundtruth.load_gt(tmp_path / "gt.npz")
     assert len(depths) == 1 and int((depths[0] > 0).sum()) == 19180 and files == [f"{DRIVE} 0000000005 l"]
     r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "ann.npz", "--source", "annotated")
     assert r.returncode == 0
-    ann, _ = kitti.load_gt(tmp_path / "ann.npz")
+    ann, _ = groundtruth.load_gt(tmp_path / "ann.npz")
     assert int((ann[0] > 0).sum()) == 90839
     split.write_text(f"{DRIVE} 0000000005 l\n{DRIVE} 0000000006 l\n{DRIVE} 0000000007 l\n")
     r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt2.npz")
     assert r.returncode == 2 and "2 of 3 split frames have no velodyne ground truth" in r.stderr and "0000000006.bin" in r.stderr
     r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt2.npz", "--skip-missing")
     assert r.returncode == 0 and "2 skipped" in r.stdout
-    assert len(kitti.load_gt(tmp_path / "gt2.npz")[0]) == 1
+    assert len(groundtruth.load_gt(tmp_path / "gt2.npz")[0]) == 1
 
 
 @pytest.fixture(scope="module")

@@ -2,15 +2,15 @@
 on held-out frames by >= 30%; with everything learned (pose, K) a short run's loss must fall."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 
-from camless_wild.data.ingest import IngestOptions, ingest
-from camless_wild.data.sources import expand_sources
-from camless_wild.data.synth import SynthConfig, write_synthetic
+from camless_wild import experiment
+from camless_wild.data.shards import ShardReader, list_shards
+from camless_wild.data.synth import SynthConfig
 from camless_wild.eval.depth import evaluate_depth
 from camless_wild.train.config import TrainConfig
 from camless_wild.train.trainer import Trainer
@@ -29,28 +29,22 @@ def best_constant_abs_rel(gts: list[np.ndarray]) -> float:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("world")
-    write_synthetic(root / "train_video", SynthConfig(width=192, height=64, frames=100, seed=0))
-    write_synthetic(root / "val_video", SynthConfig(width=192, height=64, frames=30, seed=100))
-    opts = IngestOptions(width=192, height=64)
-    ingest(expand_sources([str(root / "train_video")]), root / "data" / "synthetic", opts)
-    ingest(expand_sources([str(root / "val_video")]), root / "val" / "held_out", opts)
-    return root
+def world(tmp_path_factory) -> experiment.World:
+    base = SynthConfig(width=192, height=64)
+    return experiment.make_world(tmp_path_factory.mktemp("world"), replace(base, frames=100, seed=0),
+                                 replace(base, frames=30, seed=100))
 
 
-def _cfg(world: Path, **kw) -> TrainConfig:
-    base = dict(data=[f"synthetic={world / 'data' / 'synthetic'}"], mix="synthetic", val_data=[f"held_out={world / 'val' / 'held_out'}"],
-                width=192, height=64, batch_size=4, encoder="resnet18", pose_encoder="resnet18", pretrained="none", workers=0,
-                log_every=5)
-    base.update(kw)
-    return TrainConfig(**base)
+def _cfg(world: experiment.World, **kw) -> TrainConfig:
+    return experiment.train_config(world, **{**dict(width=192, height=64, batch_size=4, encoder="resnet18", pose_encoder="resnet18",
+                                                    workers=0, log_every=5, val_every=25), **kw})
 
 
 def test_true_pose_and_K_fed_beat_constant_depth_by_30_percent(world, tmp_path):
-    with h5py.File(next((world / "val" / "held_out" / "shards").glob("*.h5")), "r") as f:
-        gts = list(f["depth"][:])
+    with ShardReader(list_shards(world.val)[0]) as r:
+        gts = list(r.array("depth"))
     constant = best_constant_abs_rel(gts)
+    assert constant <= world.constant_abs_rel
     t = Trainer(_cfg(world, pose="given", intrinsics="given", steps=150), tmp_path / "run")
     t.fit()
     val = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if "val/abs_rel" in x]
@@ -81,7 +75,7 @@ def test_everything_learned_short_run_loss_falls(world, tmp_path):
     after = loss()
     assert after < 0.9 * before, (before, after)
     k = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()][-1]
-    assert k["fx"] > 0 and k["fy"] > 0
+    assert abs(k["fx"] - 0.5) > 1e-6, k  # the camera learned (K left at its init, exactly 0.5, was the bug of issue 11)
 
 
 def test_rung1_true_depth_and_pose_fed_the_square_camera_reaches_the_truth(world, tmp_path):

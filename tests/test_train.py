@@ -15,7 +15,7 @@ import torch
 
 from camless_wild.data.datasets import TripletDataset, open_dataset
 from camless_wild.data.ingest import ingest
-from camless_wild.data.kitti import prepare
+from camless_wild.data.kitti.prepare import prepare
 from camless_wild.data.sources import expand_sources
 from camless_wild.networks import CamLessModel, ModelOptions
 from camless_wild.train import checkpoint as ckpt

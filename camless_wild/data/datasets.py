@@ -7,79 +7,62 @@ from pathlib import Path
 from typing import Iterator
 
 import cv2
-import h5py
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
 from camless_wild.data import augment
-from camless_wild.data.shards import validate_shard
+from camless_wild.data.frames import image_to_tensor
+from camless_wild.data.shards import ShardReader, list_shards
 from camless_wild.errors import DataError
 
 OFFSETS = (-1, 0, 1)
 
 
 class ShardTriplets:
-    """The triplet centres of one shard; the HDF5 file is opened lazily (once per DataLoader worker)."""
+    """The triplet centres of one shard; the file is opened lazily (once per DataLoader worker) by its ShardReader."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        if not validate_shard(self.path):
+        self.reader = ShardReader(self.path)
+        if not self.reader.valid():
             raise DataError(f"shard {self.path} is corrupt or incomplete; delete it and rerun ingest / kitti prepare")
-        with h5py.File(self.path, "r") as f:
-            a = dict(f.attrs)
-            seg = f["segment"][:]
-            self.has_depth = "depth" in f
-            self.has_pose = "pose" in f
-            target = f["is_target"][:].astype(bool) if "is_target" in f else np.ones(len(seg), bool)
-            self.size = tuple(int(v) for v in (a.get("crop", [0, 0, 0, 0])[2:4]))
-        self.kind = str(a.get("kind", "wild"))
-        k = a.get("intrinsics_normalized")
+        r = self.reader
+        seg = r.array("segment")
+        self.has_depth = r.has("depth")
+        self.has_pose = r.has("pose")
+        target = r.array("is_target").astype(bool) if r.has("is_target") else np.ones(len(seg), bool)
+        self.size = r.size
+        self.kind = r.kind
+        k = r.intrinsics
         self.K_norm = None if k is None else np.asarray(k, dtype=np.float32)
+        r.close()  # reopened in the process that loads
         n = len(seg)
         ok = np.zeros(n, bool)
         if n >= 3:
             ok[1:-1] = (seg[:-2] == seg[1:-1]) & (seg[2:] == seg[1:-1])
         self.centres = np.nonzero(ok & target)[0]
-        self._f: h5py.File | None = None
 
     def __len__(self) -> int:
         return len(self.centres)
 
-    def _file(self) -> h5py.File:
-        if self._f is None:
-            self._f = h5py.File(self.path, "r")
-        return self._f
-
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        d["_f"] = None  # h5py handles do not cross process boundaries
-        return d
-
     def load(self, i: int, width: int, height: int) -> dict:
-        f = self._file()
+        r = self.reader
         c = int(self.centres[i])
         color = {}
         aspect = 1.0
         for k in OFFSETS:
-            buf = np.asarray(f["frames"][c + k], dtype=np.uint8)
-            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-            if img is None:
-                raise DataError(f"frame {c + k} of {self.path} is not a decodable JPEG; re-create the shard")
+            img = r.frame(c + k)
             aspect = (height / img.shape[0]) / (width / img.shape[1])  # the stretch of the direct resize (1: aspect kept)
-            if img.shape[:2] != (height, width):
-                interp = cv2.INTER_AREA if img.shape[1] > width else cv2.INTER_LINEAR
-                img = cv2.resize(img, (width, height), interpolation=interp)
-            color[k] = torch.from_numpy(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)).permute(2, 0, 1).float().div_(255.0)
+            color[k] = image_to_tensor(img, (width, height))
         out = {"color": color, "pixel_aspect": torch.tensor(aspect, dtype=torch.float32)}
         if self.K_norm is not None:
             out["K_norm"] = torch.from_numpy(self.K_norm.copy())
         if self.has_pose:
-            P = f["pose"]
-            pt = np.asarray(P[c])
-            out["T"] = {k: torch.from_numpy(np.linalg.inv(np.asarray(P[c + k])) @ pt).float() for k in (-1, 1)}
+            pt = r.row("pose", c)
+            out["T"] = {k: torch.from_numpy(np.linalg.inv(r.row("pose", c + k)) @ pt).float() for k in (-1, 1)}
         if self.has_depth:
-            d = np.asarray(f["depth"][c], dtype=np.float32)
+            d = r.row("depth", c).astype(np.float32)
             if d.shape != (height, width):
                 d = cv2.resize(d, (width, height), interpolation=cv2.INTER_NEAREST)
             out["depth"] = torch.from_numpy(d)[None]

@@ -32,16 +32,22 @@ class CropPlan:
         return (self.x0, self.y0, self.w, self.h)
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """'640x192' -> (640, 192)."""
+def parse_size(text: str, multiple: int = 32, minimum: int = 1) -> tuple[int, int]:
+    """'640x192' -> (640, 192); both multiples of `multiple` (32: the encoder downsamples 32x) and >= minimum."""
     from camless_wild.errors import ConfigError
 
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise ConfigError(f"size must look like WIDTHxHEIGHT (e.g. 640x192), not '{text}'") from None
-    if w <= 0 or h <= 0 or w % 32 or h % 32:
-        raise ConfigError(f"size {text}: width and height must be positive multiples of 32 (the encoder downsamples 32x)")
+    if min(w, h) < max(1, minimum) or w % multiple or h % multiple:
+        if multiple == 32:
+            why = "positive multiples of 32 (the encoder downsamples 32x)"
+        elif multiple == 2:
+            why = f"even and at least {minimum}"
+        else:
+            why = f"multiples of {multiple} and at least {minimum}"
+        raise ConfigError(f"size {text}: width and height must be {why}")
     return w, h
 
 
@@ -94,3 +100,14 @@ def decode_jpeg(data: np.ndarray | bytes, rgb: bool = True) -> np.ndarray:
     if img is None:
         raise ValueError("not a decodable JPEG")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if rgb else img
+
+
+def image_to_tensor(rgb: np.ndarray, size: tuple[int, int] | None = None):
+    """HxWx3 uint8 RGB -> [3, H, W] float32 in [0, 1]; resized directly to size=(W, H) first when given and different
+    (INTER_AREA when shrinking the width, INTER_LINEAR otherwise: the training loader and the KITTI protocol)."""
+    import torch
+
+    if size is not None and rgb.shape[:2] != (size[1], size[0]):
+        interp = cv2.INTER_AREA if rgb.shape[1] > size[0] else cv2.INTER_LINEAR
+        rgb = cv2.resize(rgb, size, interpolation=interp)
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)

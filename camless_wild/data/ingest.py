@@ -1,28 +1,30 @@
 """Ingest: sources -> static-filtered, resized and cropped frames -> one HDF5 shard per source + manifest.
 
-`process_source` is the per-source task; it runs in a worker process (local pool) or on a Dask worker and
-returns a manifest row. The parent alone writes manifest.csv and stats.json.
+`process_source` is the per-source task (download, probe, decode and filter, write); it runs in this process, a worker
+process (data/executors.py) or on a Dask worker and returns a manifest row. The parent alone writes manifest.csv and
+stats.json, and resumes through data/resume.py.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 import traceback
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterator
 
 from camless_wild.data.download import DownloadOptions, download
 from camless_wild.data.frames import encode_jpeg
-from camless_wild.data.manifest import ManifestRow, read_manifest, write_manifest, write_stats
+from camless_wild.data import executors, resume
+from camless_wild.data.manifest import ManifestRow, write_stats
 from camless_wild.data.motion import MotionFilter, MotionOptions
-from camless_wild.data.shards import ShardWriter, read_attrs, validate_shard
+from camless_wild.data.shards import SHARD_DIR, ShardWriter
 from camless_wild.data.sources import Source
 from camless_wild.data.video import DecodeStats, check_geometry, check_truncation, iter_subsampled, prefetch, probe
-from camless_wild.errors import SourceError
+from camless_wild.errors import ConfigError, SourceError
 
-SHARD_DIR = "shards"
 RAW_DIR = "raw"
 
 
@@ -37,14 +39,35 @@ class IngestOptions:
     decode_threads: int = 0  # per source; 0: cores / workers for the local pool, FFmpeg's choice on Dask
     prefetch: bool = True  # decode in a thread ahead of the per-frame work (pays off when a core is spare)
 
+    def validate(self) -> "IngestOptions":
+        """ConfigError for options no source could satisfy; returns self."""
+        if not self.fps > 0:
+            raise ConfigError(f"--fps must be positive, not {self.fps}")
+        for name, v in (("width", self.width), ("height", self.height)):
+            if v <= 0 or v % 32:
+                raise ConfigError(f"--size: the {name} must be a positive multiple of 32 (the encoder downsamples 32x), not {v}")
+        if self.motion.min_motion < 0:
+            raise ConfigError(f"--min-motion must be >= 0, not {self.motion.min_motion}")
+        if self.motion.min_segment < 3:
+            raise ConfigError(f"the minimum segment must be >= 3 frames (a training triplet), not {self.motion.min_segment}")
+        if self.decode_threads < 0:
+            raise ConfigError(f"decode threads must be >= 0, not {self.decode_threads}")
+        cookies = self.download.cookies
+        if cookies is not None and not Path(cookies).is_file():
+            raise ConfigError(f"cookies file {cookies} does not exist; export your browser cookies in Netscape format")
+        return self
+
     def describe(self) -> dict:
         d = asdict(self)
         d["download"].pop("cookies", None)  # a path to secrets does not belong in stats
         return d
 
 
-def shard_path(out: Path, uid: str) -> Path:
-    return out / SHARD_DIR / f"{uid}.h5"
+@dataclass
+class FilterCounts:
+    candidates: int = 0  # frames at the sampling rate
+    static: int = 0  # dropped for too little motion
+    kept: int = 0  # written (in segments of >= min_segment frames)
 
 
 def _segment_flush(writer: ShardWriter, seg: dict, min_len: int) -> int:
@@ -55,6 +78,40 @@ def _segment_flush(writer: ShardWriter, seg: dict, min_len: int) -> int:
         n = 0
     for v in seg.values():
         v.clear()
+    return n
+
+
+def filter_into(frames: Iterator[tuple[float, int, object]], stats: DecodeStats, motion: MotionOptions, writer: ShardWriter,
+                on_frames: Callable[[int], None] | None = None) -> FilterCounts:
+    """The decode-and-filter loop: (t, source index, BGR frame) in time order -> moving segments appended to writer.
+
+    A decode error (frames lost) or a cut/gap/static run ends a segment; segments shorter than motion.min_segment are dropped.
+    """
+    mf = MotionFilter(motion)
+    seg: dict[str, list] = {"jpeg": [], "t": [], "idx": [], "motion": []}
+    n = FilterCounts()
+    last_report = errors_seen = 0
+    for t, idx, img in frames:
+        n.candidates += 1
+        if stats.decode_errors != errors_seen:  # frames were lost: no temporal neighbour across the hole
+            errors_seen = stats.decode_errors
+            mf.reset()
+        d = mf.update(img, t)
+        if d.new_segment:
+            n.kept += _segment_flush(writer, seg, motion.min_segment)
+        if d.keep:
+            seg["jpeg"].append(encode_jpeg(img))
+            seg["t"].append(t)
+            seg["idx"].append(idx)
+            seg["motion"].append(d.motion)
+        elif d.reason == "static":
+            n.static += 1
+        if on_frames and stats.n_decoded - last_report >= 50:
+            on_frames(stats.n_decoded - last_report)
+            last_report = stats.n_decoded
+    n.kept += _segment_flush(writer, seg, motion.min_segment)
+    if on_frames:
+        on_frames(stats.n_decoded - last_report)
     return n
 
 
@@ -103,35 +160,12 @@ def process_source(src: Source, out: str | Path, options: IngestOptions, on_fram
         }
         attrs.update(sidecar_attrs(path, plan))
         stats = DecodeStats()
-        mf = MotionFilter(options.motion)
-        writer = ShardWriter(shard_path(out, src.uid), attrs)
-        seg: dict[str, list] = {"jpeg": [], "t": [], "idx": [], "motion": []}
-        n_candidates = n_static = kept = 0
-        last_report = errors_seen = 0
+        writer = ShardWriter(resume.shard_path(out, src), attrs)
         frames = iter_subsampled(path, options.fps, plan, stats, info.rotation, options.decode_threads)
         if options.prefetch:
             frames = prefetch(frames)
-        for t, idx, img in frames:
-            n_candidates += 1
-            if stats.decode_errors != errors_seen:  # frames were lost: no temporal neighbour across the hole
-                errors_seen = stats.decode_errors
-                mf.reset()
-            d = mf.update(img, t)
-            if d.new_segment:
-                kept += _segment_flush(writer, seg, options.motion.min_segment)
-            if d.keep:
-                seg["jpeg"].append(encode_jpeg(img))
-                seg["t"].append(t)
-                seg["idx"].append(idx)
-                seg["motion"].append(d.motion)
-            elif d.reason == "static":
-                n_static += 1
-            if on_frames and stats.n_decoded - last_report >= 50:
-                on_frames(stats.n_decoded - last_report)
-                last_report = stats.n_decoded
-        kept += _segment_flush(writer, seg, options.motion.min_segment)
-        if on_frames:
-            on_frames(stats.n_decoded - last_report)
+        counts = filter_into(frames, stats, options.motion, writer, on_frames)
+        n_candidates, n_static, kept = counts.candidates, counts.static, counts.kept
         row.n_decoded = stats.n_decoded
         check_truncation(info, stats, name)
         if n_candidates < options.motion.min_segment:
@@ -150,7 +184,7 @@ def process_source(src: Source, out: str | Path, options: IngestOptions, on_fram
             notes.append(f"{stats.decode_errors} damaged packets skipped")
         notes += stats.notes
         row.error = "; ".join(notes)
-        extra = sidecar_datasets(path, plan, writer.d["source_index"][:]) if attrs.get("kind") == "synthetic" else {}
+        extra = sidecar_datasets(path, plan, writer.source_index) if attrs.get("kind") == "synthetic" else {}
         for key, value in extra.items():
             writer.add_dataset(key, value)
         writer.commit({"n_decoded": stats.n_decoded, "n_candidates": n_candidates, "n_static": n_static,
@@ -175,235 +209,44 @@ def process_source(src: Source, out: str | Path, options: IngestOptions, on_fram
     return row
 
 
-def row_from_shard(src: Source, out: Path) -> ManifestRow | None:
-    """Rebuild the manifest row of a finished shard (a run killed between the shard's rename and its row)."""
-    p = shard_path(out, src.uid)
-    if not p.exists() or not validate_shard(p):
-        return None
-    a = read_attrs(p)
-    if a.get("uid") != src.uid:
-        return None
-    return ManifestRow(uid=src.uid, source=src.source, status="ok", error=a.get("note", "") or "", attempts=1,
-                       n_decoded=int(a.get("n_decoded", 0)), n_kept=int(a["n_frames"]), n_segments=int(a["n_segments"]),
-                       shard=str(Path(SHARD_DIR) / p.name), seconds=float(a.get("seconds", 0.0)))
-
-
-@dataclass
-class Plan:
-    todo: list[Source]
-    done: dict[str, ManifestRow]  # uid -> row kept as it is
-    skipped_ok: int = 0
-    skipped_failed: int = 0
-    adopted: int = 0
-
-
-def plan_work(sources: list[Source], out: Path, retry_failed: bool, force: bool) -> Plan:
-    """Resume: ok rows with a valid shard are kept, failed rows too unless retry_failed; force redoes everything."""
-    old = read_manifest(out / "manifest.csv")
-    plan = Plan(todo=[], done={})
-    for uid, row in old.items():  # rows of sources not in this run stay in the manifest
-        plan.done[uid] = row
-    for s in sources:
-        row = old.get(s.uid)
-        if force:
-            plan.done.pop(s.uid, None)
-            plan.todo.append(s)
-            continue
-        if row is not None and row.status == "ok" and validate_shard(out / row.shard, row.n_kept):
-            plan.skipped_ok += 1
-            continue
-        if row is not None and row.status != "ok" and not retry_failed:
-            plan.skipped_failed += 1
-            continue
-        adopted = row_from_shard(s, out)
-        if adopted is not None:
-            if row is not None:
-                adopted.attempts = row.attempts
-            plan.done[s.uid] = adopted
-            plan.adopted += 1
-            continue
-        plan.done.pop(s.uid, None)
-        plan.todo.append(s)
-    return plan
-
-
-def clean_temporaries(out: Path) -> int:
-    """Remove shard temp files and partial downloads left by a killed run."""
-    n = 0
-    for pattern in (f"{SHARD_DIR}/*.h5.tmp", f"{RAW_DIR}/*.part", f"{RAW_DIR}/*.ytdl", "*.tmp"):
-        for p in out.glob(pattern):
-            p.unlink(missing_ok=True)
-            n += 1
-    return n
-
-
-class Recorder:
-    """Keeps the manifest on disk in source order after every finished source."""
-
-    def __init__(self, out: Path, sources: list[Source], plan: Plan):
-        self.out = out
-        self.order = [s.uid for s in sources]
-        self.rows = dict(plan.done)
-        self.previous = read_manifest(out / "manifest.csv")
-
-    def record(self, row: ManifestRow) -> None:
-        prev = self.previous.get(row.uid)
-        if prev is not None:
-            row = replace(row, attempts=prev.attempts + 1)
-        self.rows[row.uid] = row
-        self.flush()
-
-    def ordered(self) -> list[ManifestRow]:
-        first = [self.rows[u] for u in self.order if u in self.rows]
-        rest = [r for u, r in self.rows.items() if u not in set(self.order)]
-        return first + rest
-
-    def flush(self) -> None:
-        write_manifest(self.out / "manifest.csv", self.ordered())
-
-
-def run_local(todo: list[Source], out: Path, options: IngestOptions, workers: int,
-              on_done: Callable[[ManifestRow], None], on_frames: Callable[[int], None]) -> None:
-    """Supervised pool of spawned worker processes: a crashed worker costs only the source it held."""
-    if workers <= 1:
-        for s in todo:
-            on_done(process_source(s, out, options, on_frames))
-        return
-    import multiprocessing as mp
-    import queue
-
-    from camless_wild.data import pool
-
-    ctx = mp.get_context("spawn")
-    results = ctx.Queue()
-    pending = list(reversed(todo))
-    slots: dict[int, tuple] = {}  # worker id -> (process, its task queue, the source it holds or None)
-
-    def start(w: int) -> None:
-        tq = ctx.Queue()
-        p = ctx.Process(target=pool.worker, args=(w, tq, results, str(out), options), daemon=True)
-        p.start()
-        slots[w] = (p, tq, None)
-
-    def assign(w: int) -> None:
-        p, tq, _ = slots[w]
-        if pending:
-            s = pending.pop()
-            tq.put(s)
-            slots[w] = (p, tq, s)
-        else:
-            tq.put(None)
-            slots[w] = (p, tq, None)
-
-    def handle(msg) -> None:
-        kind, w, payload = msg
-        if kind == "frames":
-            on_frames(payload)
-        elif kind == "done":
-            on_done(payload)
-            assign(w)
-
-    for w in range(min(workers, len(todo))):
-        start(w)
-        assign(w)
-    try:
-        while any(s is not None for _, _, s in slots.values()):
-            try:
-                handle(results.get(timeout=0.5))
-            except queue.Empty:
-                pass
-            for w, (p, tq, s) in list(slots.items()):
-                if s is None or p.is_alive():
-                    continue
-                while True:  # messages it sent before dying come first
-                    try:
-                        handle(results.get_nowait())
-                    except queue.Empty:
-                        break
-                if slots[w][2] is s:
-                    on_done(ManifestRow(uid=s.uid, source=s.source, status="invalid_video", attempts=1,
-                                        error=f"the worker crashed (exit code {p.exitcode}) on this source; the file is probably damaged"))
-                    start(w)
-                    assign(w)
-    finally:
-        for p, tq, _ in slots.values():
-            if p.is_alive():
-                p.terminate()
-        for p, _, _ in slots.values():
-            p.join(timeout=5)
-
-
-def run_dask(todo: list[Source], out: Path, options: IngestOptions, workers: int, scheduler: str | None,
-             on_done: Callable[[ManifestRow], None]) -> None:
-    """The same per-source task on a Dask cluster (a local one on loopback when no scheduler is given)."""
-    try:
-        from distributed import Client, LocalCluster, as_completed
-    except ImportError:
-        from camless_wild.errors import ConfigError
-
-        raise ConfigError("--executor dask needs the dask extra: pip install 'camless-wild[dask]'") from None
-    cluster = None
-    if scheduler:
-        client = Client(scheduler, timeout="30s")
-    else:
-        cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=40)
-        client = Client(cluster)
-    try:
-        futures = {client.submit(process_source, s, str(out), options, key=f"ingest-{s.uid}", pure=False): s for s in todo}
-        for fut in as_completed(futures):
-            s = futures[fut]
-            try:
-                row = fut.result()
-            except Exception as e:  # the worker died
-                row = ManifestRow(uid=s.uid, source=s.source, status="invalid_video", attempts=1,
-                                  error=f"the Dask task failed ({type(e).__name__}: {str(e)[:150]})")
-            on_done(row)
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+def _task(src: Source, on_frames: Callable[[int], None] | None, out: str, options: IngestOptions) -> ManifestRow:
+    return process_source(src, out, options, on_frames)
 
 
 def ingest(sources: list[Source], out: Path, options: IngestOptions = IngestOptions(), workers: int = 1,
            executor: str = "local", scheduler: str | None = None, retry_failed: bool = False, force: bool = False,
-           on_plan: Callable[[Plan], None] | None = None, on_done: Callable[[ManifestRow], None] | None = None,
+           on_plan: Callable[[resume.Resume], None] | None = None, on_done: Callable[[ManifestRow], None] | None = None,
            on_frames: Callable[[int], None] | None = None) -> tuple[list[ManifestRow], dict]:
     """Run (or resume) an ingest into `out`. Returns the manifest rows of this run's sources and the stats."""
+    options.validate()
+    if executor not in executors.EXECUTORS:
+        raise ConfigError(f"--executor must be one of {', '.join(executors.EXECUTORS)}, not '{executor}'")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    clean_temporaries(out)
-    plan = plan_work(sources, out, retry_failed, force)
+    resume.clean_temporaries(out, (f"{RAW_DIR}/*.part", f"{RAW_DIR}/*.ytdl"))
+    work = resume.scan(sources, out, retry_failed, force)
     if on_plan:
-        on_plan(plan)
-    rec = Recorder(out, sources, plan)
+        on_plan(work)
+    rec = resume.Recorder(out, sources, work)
     rec.flush()
 
-    def done(row: ManifestRow) -> None:
+    def done(src: Source, row: ManifestRow) -> None:
         rec.record(row)
         if on_done:
             on_done(row)
 
-    frames = on_frames or (lambda n: None)
+    def failed(src: Source, message: str) -> None:
+        done(src, ManifestRow(uid=src.uid, source=src.source, status="invalid_video", attempts=1, error=message))
+
     if options.decode_threads == 0 and executor == "local":
-        busy = max(1, min(workers, len(plan.todo) or 1))
+        busy = max(1, min(workers, len(work.todo) or 1))
         cores = os.cpu_count() or 1
         options = replace(options, decode_threads=max(1, cores // busy), prefetch=options.prefetch and busy < cores)
-    if plan.todo:
-        if executor == "dask":
-            run_dask(plan.todo, out, options, workers, scheduler, done)
-        elif executor == "local":
-            run_local(plan.todo, out, options, workers, done, frames)
-        else:
-            from camless_wild.errors import ConfigError
-
-            raise ConfigError(f"--executor must be local or dask, not '{executor}'")
+    if work.todo:
+        task = functools.partial(_task, out=str(out), options=options)
+        executors.run(executor, task, work.todo, workers, done, failed, on_frames, scheduler, key=lambda s: f"ingest-{s.uid}")
     rows = rec.ordered()
     stats = write_stats(out / "stats.json", rows, options.describe(), time.time() - t0)
     wanted = {s.uid for s in sources}
     return [r for r in rows if r.uid in wanted], stats
-
-
-def iter_shards(out: Path) -> Iterable[Path]:
-    return sorted((out / SHARD_DIR).glob("*.h5"))

@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from camless_wild import __version__
-from camless_wild.data.shards import write_text_atomic
+from camless_wild.io import write_text_atomic
 
 STATUSES = ("ok", "download_failed", "rate_limited", "unavailable", "invalid_video", "truncated", "too_static", "too_short")
 

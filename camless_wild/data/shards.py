@@ -1,7 +1,8 @@
-"""HDF5 shards: one file per source video or KITTI drive (DESIGN.md "Shard format").
+"""HDF5 shards, the one module that opens them: one file per source video or KITTI drive.
 
-Written to `<name>.h5.tmp`, fsynced, renamed. Datasets: frames (vlen uint8 JPEG), timestamp f8, source_index i8,
-segment i4, motion f4. Attributes describe the source, the geometry and the filter.
+Written to `<name>.h5.tmp`, fsynced, renamed. Per-frame datasets: frames (vlen uint8 JPEG), timestamp f8, source_index
+i8, segment i4, motion f4 (CORE); optional depth f4 [N, H, W], pose f8 [N, 4, 4] (camera to world), is_target u1
+(OPTIONAL). Attributes describe the source, the geometry and the filter; `kind` is one of KINDS.
 """
 
 from __future__ import annotations
@@ -15,38 +16,13 @@ import numpy as np
 
 from camless_wild import __version__
 from camless_wild.errors import DataError
+from camless_wild.io import atomic_replace
 
 SCHEMA_VERSION = 1
 KINDS = ("wild", "kitti", "synthetic")
-
-
-def fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(str(path), os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_replace(tmp: Path, final: Path) -> None:
-    """fsync tmp, rename it over final, fsync the folder."""
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-    fsync_dir(final.parent)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
+CORE = {"frames": None, "timestamp": "f8", "source_index": "i8", "segment": "i4", "motion": "f4"}  # None: vlen uint8
+SHARD_DIR = "shards"  # DATASET/shards/<name>.h5 beside manifest.csv and stats.json
+OPTIONAL = {"depth": "f4", "pose": "f8", "is_target": "u1"}
 
 
 class ShardWriter:
@@ -61,6 +37,7 @@ class ShardWriter:
         self.f = h5py.File(self.tmp, "w", track_order=True)
         self.n = 0
         self.segments = 0
+        self.source_index: list[int] = []  # the stored frames' source frame numbers, for sidecar ground truth
         vlen = h5py.vlen_dtype(np.uint8)
         self.d = {
             "frames": self.f.create_dataset("frames", (0,), maxshape=(None,), dtype=vlen, chunks=(chunk,)),
@@ -73,6 +50,8 @@ class ShardWriter:
         self.set_attrs({**base, **attrs})
 
     def set_attrs(self, attrs: dict) -> None:
+        if "kind" in attrs and attrs["kind"] not in KINDS:
+            raise ValueError(f"shard kind must be one of {KINDS}, not {attrs['kind']!r}")
         for k, v in attrs.items():
             if v is None:
                 continue
@@ -84,6 +63,8 @@ class ShardWriter:
         n = len(jpegs)
         if n == 0:
             return
+        if not (len(timestamps) == len(source_index) == len(motion) == n):
+            raise ValueError(f"a segment of {n} frames with {len(timestamps)} timestamps, {len(source_index)} indices, {len(motion)} motions")
         a, b = self.n, self.n + n
         for d in self.d.values():
             d.resize((b,))
@@ -96,11 +77,15 @@ class ShardWriter:
         self.d["motion"][a:b] = motion
         self.n = b
         self.segments += 1
+        self.source_index.extend(int(i) for i in source_index)
 
     def add_dataset(self, name: str, data: np.ndarray) -> None:
         """A per-frame dataset (first axis = frames), e.g. ground-truth depth or poses."""
+        if name not in OPTIONAL:
+            raise ValueError(f"unknown shard dataset {name!r}; the format has {', '.join(OPTIONAL)}")
         if len(data) != self.n:
             raise ValueError(f"{name}: {len(data)} rows for {self.n} frames")
+        data = np.asarray(data, dtype=OPTIONAL[name])
         chunks = (1,) + tuple(data.shape[1:]) if data.ndim > 1 else None
         self.f.create_dataset(name, data=data, chunks=chunks, compression="gzip" if data.ndim > 2 else None, compression_opts=4 if data.ndim > 2 else None)
 
@@ -122,37 +107,139 @@ class ShardWriter:
         self.tmp.unlink(missing_ok=True)
 
 
-def read_attrs(path: Path) -> dict:
-    """Attributes of a shard (JSON-encoded values decoded); DataError when unreadable."""
-    try:
-        with h5py.File(path, "r") as f:
-            out = {}
-            for k, v in f.attrs.items():
-                if isinstance(v, bytes):
-                    v = v.decode()
-                if isinstance(v, str) and v[:1] in "[{":
-                    try:
-                        v = json.loads(v)
-                    except ValueError:
-                        pass
-                elif isinstance(v, np.ndarray):
-                    v = v.tolist()
-                elif isinstance(v, np.generic):
-                    v = v.item()
-                out[k] = v
-            return out
-    except (OSError, KeyError) as e:
-        raise DataError(f"shard {path} cannot be read ({e}); delete it and rerun the command that made it") from None
+def _decode_attr(v):
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, str) and v[:1] in "[{":
+        try:
+            return json.loads(v)
+        except ValueError:
+            return v
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
 
 
-def validate_shard(path: Path, expected_frames: int | None = None) -> bool:
-    """True when the shard opens, has all datasets of equal length and the recorded frame count."""
-    try:
-        with h5py.File(path, "r") as f:
+class ShardReader:
+    """Read one shard: attributes, per-frame arrays, JPEG frames, optional ground truth.
+
+    The file opens lazily and is reopened after pickling (h5py handles do not cross process boundaries), so one reader
+    can live in a DataLoader dataset. Also a context manager: `with ShardReader(p) as r: ...` closes the file.
+    """
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._f: h5py.File | None = None
+        self._attrs: dict | None = None
+
+    # -- file handling
+    def _file(self) -> h5py.File:
+        if self._f is None:
+            try:
+                self._f = h5py.File(self.path, "r")
+            except (OSError, KeyError) as e:
+                raise DataError(f"shard {self.path} cannot be read ({e}); delete it and rerun the command that made it") from None
+        return self._f
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+    def __enter__(self) -> "ShardReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __getstate__(self) -> dict:
+        d = dict(self.__dict__)
+        d["_f"] = None
+        return d
+
+    # -- contents
+    @property
+    def attrs(self) -> dict:
+        """Attributes with JSON-encoded values decoded."""
+        if self._attrs is None:
+            self._attrs = {k: _decode_attr(v) for k, v in self._file().attrs.items()}
+        return self._attrs
+
+    @property
+    def n_frames(self) -> int:
+        return len(self._file()["frames"])
+
+    @property
+    def kind(self) -> str:
+        return str(self.attrs.get("kind", "wild"))
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(W, H) of the stored frames."""
+        crop = self.attrs.get("crop", [0, 0, 0, 0])
+        return int(crop[2]), int(crop[3])
+
+    @property
+    def intrinsics(self) -> tuple[float, float, float, float] | None:
+        """Normalised (fx/W, fy/H, cx/W, cy/H) of the stored frames, where the shard knows them (KITTI, synthetic)."""
+        k = self.attrs.get("intrinsics_normalized")
+        return None if k is None else tuple(float(v) for v in k)
+
+    def has(self, name: str) -> bool:
+        return name in self._file()
+
+    def array(self, name: str) -> np.ndarray:
+        """A whole per-frame dataset (segment, timestamp, source_index, motion, is_target, depth, pose)."""
+        return self._file()[name][:]
+
+    def row(self, name: str, i: int) -> np.ndarray:
+        return np.asarray(self._file()[name][i])
+
+    def jpeg(self, i: int) -> np.ndarray:
+        return np.asarray(self._file()["frames"][i], dtype=np.uint8)
+
+    def frame(self, i: int, rgb: bool = True) -> np.ndarray:
+        """Frame i decoded, HxWx3 uint8 (RGB by default); DataError naming the shard and frame when it does not decode."""
+        from camless_wild.data.frames import decode_jpeg
+
+        try:
+            return decode_jpeg(self.jpeg(i), rgb=rgb)
+        except ValueError:
+            raise DataError(f"frame {i} of {self.path} is not a decodable JPEG; re-create the shard") from None
+
+    def frames(self, rgb: bool = True) -> list[np.ndarray]:
+        return [self.frame(i, rgb) for i in range(self.n_frames)]
+
+    def valid(self, expected_frames: int | None = None) -> bool:
+        """True when the shard opens, has all core datasets of the recorded length (and `expected_frames`, if given)."""
+        try:
+            f = self._file()
             n = f.attrs.get("n_frames")
-            lens = {len(f[k]) for k in ("frames", "timestamp", "source_index", "segment", "motion")}
+            lens = {len(f[k]) for k in CORE}
             if n is None or lens != {int(n)}:
                 return False
             return expected_frames is None or int(n) == int(expected_frames)
-    except (OSError, KeyError):
-        return False
+        except (DataError, OSError, KeyError):
+            return False
+
+
+def read_attrs(path: Path) -> dict:
+    """Attributes of a shard (JSON-encoded values decoded); DataError when unreadable."""
+    with ShardReader(path) as r:
+        try:
+            return dict(r.attrs)
+        except (OSError, KeyError) as e:
+            raise DataError(f"shard {path} cannot be read ({e}); delete it and rerun the command that made it") from None
+
+
+def validate_shard(path: Path, expected_frames: int | None = None) -> bool:
+    """True when the shard opens, has all core datasets of equal length and the recorded frame count."""
+    with ShardReader(path) as r:
+        return r.valid(expected_frames)
+
+
+def list_shards(folder: Path) -> list[Path]:
+    """The committed shards of a dataset folder (DATASET/shards/*.h5), sorted."""
+    return sorted((Path(folder) / SHARD_DIR).glob("*.h5"))

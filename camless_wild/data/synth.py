@@ -298,7 +298,7 @@ def write_synthetic(out_dir: Path, cfg: SynthConfig, name: str | None = None, pr
     """Render cfg.frames frames; write an H.264 mp4 (PyAV) and the ground-truth sidecar npz of the same stem."""
     import av
 
-    from camless_wild.data.shards import atomic_replace
+    from camless_wild.io import atomic_replace
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

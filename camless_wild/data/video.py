@@ -31,8 +31,6 @@ class VideoInfo:
 class DecodeStats:
     n_decoded: int = 0
     decode_errors: int = 0
-    last_time: float = 0.0
-    first_time: float | None = None
     notes: list[str] = field(default_factory=list)
 
 
@@ -131,8 +129,6 @@ def iter_subsampled(path: Path, fps: float, plan: CropPlan, stats: DecodeStats, 
                 t = float(pts * tb) if pts is not None and tb else index / (fps or 25.0)
                 if t0 is None:
                     t0 = t
-                    stats.first_time = t
-                stats.last_time = t
                 slot = int(math.floor((t - t0) * fps + 1e-6)) if fps > 0 else index  # first frame at or after each tick
                 if slot <= last_slot:
                     continue

@@ -6,17 +6,17 @@ from pathlib import Path
 from typing import Callable
 
 import cv2
-import h5py
 import numpy as np
 
-from camless_wild.data import kitti as K
+from camless_wild.data.kitti.groundtruth import load_gt, read_depth_png, velodyne_depth
+from camless_wild.data.kitti.layout import KittiOdometry, KittiRaw, normalise_K, read_split
 from camless_wild.data.datasets import open_dataset, resolve_data
+from camless_wild.data.shards import ShardReader
 from camless_wild.errors import DataError
 from camless_wild.eval.depth import METRIC_KEYS, disp_to_gt_size, evaluate_depth
-from camless_wild.eval.inference import Loaded, describe, predict_disparity, predict_pairs
+from camless_wild.inference import LoadedModel, describe, intrinsics_summary, predict_disparity, predict_pairs
 from camless_wild.eval.pose import ate_windows, local_from_global
 
-INTRINSIC_KEYS = ("fx", "fy", "cx", "cy")
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -47,19 +47,21 @@ def load_predictions(path: Path, n: int) -> list[np.ndarray]:
     return [np.asarray(a, dtype=np.float32) for a in arrs]
 
 
-def kitti_depth(loaded: Loaded | None, root: Path, split: str, benchmark: bool = False, gt_file: Path | None = None,
+def kitti_depth(loaded: LoadedModel | None, root: Path, split: str, benchmark: bool = False, gt_file: Path | None = None,
                 post_process: bool = False, save_predictions: Path | None = None, skip_missing: bool = False,
                 progress: Callable[[int], None] | None = None, batch_size: int = 8, predictions: Path | None = None,
-                median_scaling: bool = True) -> dict:
+                median_scaling: bool = True, on_total: Callable[[int], None] | None = None) -> dict:
     """Eigen protocol (METHOD.md section 5): direct resize to the train size, disparity resized to the GT size, Garg crop,
     1e-3 < gt < 80, per-image median scaling, clamp. benchmark=True uses the annotated (improved) ground truth with
     monodepth2's mask for it: gt > 0, no crop, no cap on the mask (the prediction is still clamped to [1e-3, 80]).
     predictions: evaluate external disparities (1/depth, any size) instead of a model."""
-    kitti = K.KittiRaw(root)
-    lines = K.read_split(split)
+    kitti = KittiRaw(root)
+    lines = read_split(split)
+    if on_total:
+        on_total(len(lines))
     gts = None
     if gt_file is not None:
-        gts, names = K.load_gt(gt_file)
+        gts, names = load_gt(gt_file)
         if len(gts) != len(lines):
             raise DataError(f"{gt_file} holds {len(gts)} ground-truth maps but the split names {len(lines)} frames; "
                             f"export the ground truth for the same split")
@@ -93,9 +95,9 @@ def kitti_depth(loaded: Loaded | None, root: Path, split: str, benchmark: bool =
         if gts is not None:
             gt = gts[i]
         elif benchmark:
-            gt = K.read_depth_png(kitti.annotated(ln))
+            gt = read_depth_png(kitti.annotated(ln))
         else:
-            gt = K.velodyne_depth(kitti.calib_dir(ln), kitti.velodyne(ln), ln.cam)
+            gt = velodyne_depth(kitti.calib_dir(ln), kitti.velodyne(ln), ln.cam)
         gt_list.append(gt)
         preds.append(disp_to_gt_size(disp, *gt.shape))
         if save_predictions is not None:
@@ -113,7 +115,7 @@ def kitti_depth(loaded: Loaded | None, root: Path, split: str, benchmark: bool =
             "ground_truth": "annotated" if benchmark else "velodyne", "post_process": post_process, **who}
 
 
-def _odom_frames(odom: K.KittiOdometry, seq: str, n: int, cam: int = 2):
+def _odom_frames(odom: KittiOdometry, seq: str, n: int, cam: int = 2):
     for i in range(n):
         p = odom.image(seq, i, cam)
         if p is None:
@@ -121,9 +123,9 @@ def _odom_frames(odom: K.KittiOdometry, seq: str, n: int, cam: int = 2):
         yield _read_rgb(p)
 
 
-def kitti_odometry(loaded: Loaded, root: Path, seqs: list[str], progress: Callable[[int], None] | None = None) -> dict:
+def kitti_odometry(loaded: LoadedModel, root: Path, seqs: list[str], progress: Callable[[int], None] | None = None) -> dict:
     """ATE over 5-frame windows per sequence (mean, std), plus the per-pair intrinsics, against poses/XX.txt and calib.txt."""
-    odom = K.KittiOdometry(root)
+    odom = KittiOdometry(root)
     out = {"sequences": {}, **describe(loaded)}
     for seq in seqs:
         gt = odom.poses(seq)
@@ -134,7 +136,7 @@ def kitti_odometry(loaded: Loaded, root: Path, seqs: list[str], progress: Callab
         T, Kn = predict_pairs(loaded, _progress(_odom_frames(odom, seq, n), progress))
         ates = ate_windows(T, local_from_global(gt))
         first = _read_rgb(odom.image(seq, 0))
-        calib = K.normalise_K(odom.intrinsics(seq), (first.shape[1], first.shape[0]))
+        calib = normalise_K(odom.intrinsics(seq), (first.shape[1], first.shape[0]))
         out["sequences"][seq] = {"ate_mean": float(ates.mean()), "ate_std": float(ates.std()), "n_pairs": int(len(T)),
                                  "intrinsics": intrinsics_summary(Kn, calib)}
     return out
@@ -147,24 +149,8 @@ def _progress(it, progress):
         yield x
 
 
-def intrinsics_summary(k_pairs: np.ndarray, reference: tuple[float, float, float, float] | None) -> dict:
-    """Mean and std of (fx/W, fy/H, cx/W, cy/H) over pairs; absolute and % error against a reference when given."""
-    out = {}
-    for j, name in enumerate(INTRINSIC_KEYS):
-        d = {"mean": float(k_pairs[:, j].mean()), "std": float(k_pairs[:, j].std())}
-        if reference is not None:
-            d["reference"] = float(reference[j])
-            d["abs_error"] = abs(d["mean"] - reference[j])
-            d["pct_error"] = 100.0 * d["abs_error"] / abs(reference[j])
-        out[name] = d
-    out["n_pairs"] = int(len(k_pairs))
-    return out
-
-
-def shards(loaded: Loaded, data: list[str], progress: Callable[[int], None] | None = None, batch_size: int = 8) -> dict:
+def shards(loaded: LoadedModel, data: list[str], progress: Callable[[int], None] | None = None, batch_size: int = 8) -> dict:
     """Depth (median scaled, 0 < gt < 80, no crop), ATE and intrinsics against shards that carry ground truth."""
-    from camless_wild.data.frames import decode_jpeg
-
     paths = resolve_data(data)
     out = {"datasets": {}, **describe(loaded)}
     for name, root in paths.items():
@@ -173,12 +159,12 @@ def shards(loaded: Loaded, data: list[str], progress: Callable[[int], None] | No
             raise DataError(f"dataset '{name}' has no ground-truth depth in its shards (only synthetic shards do); use eval kitti-*")
         gts, preds, ates, ks, refs = [], [], [], [], []
         for shard in ds.shards:
-            with h5py.File(shard.path, "r") as f:
-                frames = [decode_jpeg(f["frames"][i]) for i in range(len(f["frames"]))]
-                depth = f["depth"][:]
-                seg = f["segment"][:]
-                pose = f["pose"][:] if "pose" in f else None
-                ref = tuple(float(v) for v in f.attrs["intrinsics_normalized"]) if "intrinsics_normalized" in f.attrs else None
+            with ShardReader(shard.path) as r:
+                frames = r.frames()
+                depth = r.array("depth")
+                seg = r.array("segment")
+                pose = r.array("pose") if r.has("pose") else None
+                ref = r.intrinsics
             for (disp, _), gt in zip(predict_disparity(loaded, frames, batch_size), depth):
                 gts.append(gt)
                 preds.append(disp_to_gt_size(disp, *gt.shape))

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from rich.table import Table
 
-from camless_wild.data.shards import write_text_atomic
+from camless_wild.io import write_text_atomic
 from camless_wild.eval.depth import METRIC_KEYS
 
 HEADERS = {"abs_rel": "abs_rel", "sq_rel": "sq_rel", "rmse": "rmse", "rmse_log": "rmse_log", "delta1": "δ<1.25",
@@ -39,8 +39,31 @@ def intrinsics_table(title: str, rows: dict[str, dict]) -> Table:
     return t
 
 
+def ate_table(title: str, rows: dict[str, dict], label: str = "dataset", pairs: bool = False) -> Table:
+    """ATE mean ± std per row (rows without ATE are left out); with pairs, the number of frame pairs."""
+    t = Table(title=title)
+    for c in (label, "ATE mean ± std") + (("pairs",) if pairs else ()):
+        t.add_column(c)
+    for name, r in rows.items():
+        if "ate_mean" in r:
+            t.add_row(name, f"{r['ate_mean']:.4f} ± {r['ate_std']:.4f}", *((str(r["n_pairs"]),) if pairs else ()))
+    return t
+
+
+def shards_json(result: dict) -> dict:
+    """`eval shards` as JSON: with one dataset, its metrics also at the top level under the paper's keys, and its name as split."""
+    flat = dict(result)
+    if len(result["datasets"]) == 1:
+        name, only = next(iter(result["datasets"].items()))
+        flat.update({k: v for k, v in only.items() if k != "intrinsics"})
+        flat["split"] = name
+    return flat
+
+
 def write_json(path: Path, result: dict) -> Path:
+    """Atomically; a path that is not a regular file (/dev/stdout) is written directly."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(result, indent=2, default=str) + "\n")
     return path

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import random
 from pathlib import Path
 
@@ -10,6 +9,7 @@ import numpy as np
 import torch
 
 from camless_wild.errors import WeightsError
+from camless_wild.io import atomic_output
 
 FORMAT = "camless-checkpoint-1"
 
@@ -34,13 +34,9 @@ def set_rng_state(st: dict) -> None:
 
 def save(path: Path, payload: dict) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save({"format": FORMAT, **payload}, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    with atomic_output(path) as tmp:
+        with open(tmp, "wb") as f:
+            torch.save({"format": FORMAT, **payload}, f)
     return path
 
 

@@ -1,4 +1,6 @@
-"""Loading a trained model and running it in batches: disparity for depth protocols, pose and K for pairs."""
+"""Checkpoint -> model -> predictions: load a run or checkpoint, and run it in batches (disparity, pose and K for pairs).
+
+The one inference path under eval, predict, calibrate, export and the demo."""
 
 from __future__ import annotations
 
@@ -6,18 +8,22 @@ from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Iterable, Iterator
 
-import cv2
 import numpy as np
 import torch
 
+from camless_wild.data.frames import image_to_tensor
 from camless_wild.errors import WeightsError
 from camless_wild.geometry import disp_to_depth
 from camless_wild.networks.model import CamLessModel, ModelOptions
 from camless_wild.train import checkpoint as ckpt
 from camless_wild.train.config import TrainConfig
 
+INTRINSIC_KEYS = ("fx", "fy", "cx", "cy")  # normalised: fx/W, fy/H, cx/W, cy/H
 
-class Loaded:
+
+class LoadedModel:
+    """A trained model in eval mode with the config it was trained with, where it came from and its step."""
+
     def __init__(self, model: CamLessModel, config: TrainConfig, path: Path, step: int, device: torch.device):
         self.model, self.config, self.path, self.step, self.device = model, config, path, step, device
 
@@ -26,7 +32,7 @@ class Loaded:
         return self.config.width, self.config.height
 
 
-def load_model(run_or_checkpoint: Path, device: str | None = None) -> Loaded:
+def load_model(run_or_checkpoint: Path, device: str | None = None) -> LoadedModel:
     """A run folder (its latest checkpoint) or a checkpoint file -> the model in eval mode; clear errors otherwise."""
     path = ckpt.find_checkpoint(Path(run_or_checkpoint))
     ck = ckpt.load(path)
@@ -53,15 +59,13 @@ def load_model(run_or_checkpoint: Path, device: str | None = None) -> Loaded:
                            f"{len(unexpected)} unexpected (e.g. {(missing or unexpected)[0]})")
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model.to(dev).eval()
-    return Loaded(model, cfg, path, int(ck.get("step", 0)), dev)
+    return LoadedModel(model, cfg, path, int(ck.get("step", 0)), dev)
 
 
-def to_tensor(rgb: np.ndarray, width: int, height: int) -> torch.Tensor:
-    """HxWx3 uint8 RGB -> [3, height, width] float in [0, 1], resized directly (the KITTI evaluation protocol)."""
-    if rgb.shape[:2] != (height, width):
-        interp = cv2.INTER_AREA if rgb.shape[1] > width else cv2.INTER_LINEAR
-        rgb = cv2.resize(rgb, (width, height), interpolation=interp)
-    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+def scaled_disparity(disp: torch.Tensor, min_depth: float, max_depth: float) -> torch.Tensor:
+    """The decoder's sigmoid disparity [B, 1, H, W] -> 1 / depth for the model's depth range (what the protocols and
+    predict resize to the ground truth / input size)."""
+    return 1.0 / disp_to_depth(disp, min_depth, max_depth)
 
 
 def post_process_disparity(disp: np.ndarray) -> np.ndarray:
@@ -77,7 +81,7 @@ def post_process_disparity(disp: np.ndarray) -> np.ndarray:
 
 
 @torch.no_grad()
-def predict_disparity(loaded: Loaded, images: Iterable[np.ndarray], batch_size: int = 8, post_process: bool = False,
+def predict_disparity(loaded: LoadedModel, images: Iterable[np.ndarray], batch_size: int = 8, post_process: bool = False,
                       with_uncertainty: bool = False) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
     """RGB uint8 images (any size) -> (scaled disparity at the train size, uncertainty or None), in order.
 
@@ -92,7 +96,7 @@ def predict_disparity(loaded: Loaded, images: Iterable[np.ndarray], batch_size: 
         if post_process:
             x = torch.cat([x, x.flip(-1)])
         out = loaded.model.depth(x)
-        disp = (1.0 / disp_to_depth(out["disp"][0], opts.min_depth, opts.max_depth))[:, 0].float().cpu().numpy()
+        disp = scaled_disparity(out["disp"][0], opts.min_depth, opts.max_depth)[:, 0].float().cpu().numpy()
         unc = out["uncertainty"][0][:, 0].float().cpu().numpy() if (with_uncertainty and out["uncertainty"] is not None) else None
         if post_process:
             disp = post_process_disparity(disp)
@@ -103,7 +107,7 @@ def predict_disparity(loaded: Loaded, images: Iterable[np.ndarray], batch_size: 
         buf.clear()
 
     for img in images:
-        buf.append(to_tensor(img, w, h))
+        buf.append(image_to_tensor(img, (w, h)))
         if len(buf) == batch_size:
             yield from flush()
     if buf:
@@ -111,7 +115,7 @@ def predict_disparity(loaded: Loaded, images: Iterable[np.ndarray], batch_size: 
 
 
 @torch.no_grad()
-def predict_pairs(loaded: Loaded, frames: Iterable[np.ndarray], batch_size: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def predict_pairs(loaded: LoadedModel, frames: Iterable[np.ndarray], batch_size: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Consecutive RGB frames -> (T_{i -> i+1} [N-1, 4, 4], normalised K per pair [N-1, 4]) from the pose and camera nets.
 
     Frames of another size are resized directly; a square-pixel camera model then gets the stretch as pixel aspect.
@@ -133,7 +137,7 @@ def predict_pairs(loaded: Loaded, frames: Iterable[np.ndarray], batch_size: int 
         aspects.clear()
 
     for img in frames:
-        t = to_tensor(img, w, h)
+        t = image_to_tensor(img, (w, h))
         if prev is not None:
             pairs.append(torch.cat([prev, t], 0))
             aspects.append((h / img.shape[0]) / (w / img.shape[1]))
@@ -147,5 +151,19 @@ def predict_pairs(loaded: Loaded, frames: Iterable[np.ndarray], batch_size: int 
     return np.concatenate(Ts), np.concatenate(Ks)
 
 
-def describe(loaded: Loaded) -> dict:
+def intrinsics_summary(k_pairs: np.ndarray, reference: tuple[float, float, float, float] | None) -> dict:
+    """Mean and std of (fx/W, fy/H, cx/W, cy/H) over pairs; absolute and % error against a reference when given."""
+    out = {}
+    for j, name in enumerate(INTRINSIC_KEYS):
+        d = {"mean": float(k_pairs[:, j].mean()), "std": float(k_pairs[:, j].std())}
+        if reference is not None:
+            d["reference"] = float(reference[j])
+            d["abs_error"] = abs(d["mean"] - reference[j])
+            d["pct_error"] = 100.0 * d["abs_error"] / abs(reference[j])
+        out[name] = d
+    out["n_pairs"] = int(len(k_pairs))
+    return out
+
+
+def describe(loaded: LoadedModel) -> dict:
     return {"checkpoint": str(loaded.path), "step": loaded.step, "config": asdict(loaded.config)}

@@ -1,0 +1,32 @@
+"""`camless export`: the depth and pose+camera nets as ONNX or TorchScript."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+commands = typer.Typer()  # registered by camless_cli.app
+
+
+@commands.command(epilog="Examples:\n\n  camless export runs/camless --format onnx --out depth.onnx\n\n"
+                    "  camless export runs/camless --format torchscript --out camless.pt --what all")
+def export(
+    run: Path = typer.Argument(..., help="Run folder or checkpoint file."),
+    format: str = typer.Option(..., "--format", help="onnx or torchscript."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output file (with --what all: _depth and _pose are added)."),
+    what: str = typer.Option("depth", help="depth (disparity + uncertainty), pose (pose + camera) or all."),
+) -> None:
+    """Export the depth net and/or the pose+camera net for deployment."""
+    from camless_wild.export import check_options, export as run_export
+    from camless_wild.inference import load_model
+
+    check_options(format, what)  # before the model loads
+    loaded = load_model(run, "cpu")
+    for p in run_export(loaded, format, out, what):
+        Console().print(f"wrote {p}")
