@@ -93,7 +93,7 @@ def main() -> int:
                    "pose_reading": a.pose_reading, "camera_lr": a.camera_lr, "camera_warmup": warm[rung], "seed": a.seed, "camera": cam, "rung": rung, "steps": k["step"], "seconds": secs, "settled_2pc_step": settled_step(tr, truth, keys),
                    "fx": k["fx"], "fy": k["fy"], "cx": k["cx"], "cy": k["cy"], "truth": truth,
                    "abs_rel": va[-1]["val/abs_rel"] if va else None, "constant_abs_rel": world.constant_abs_rel,
-                   "curve": [[r["step"], r["fx"], r["fy"], r["cx"], r["cy"]] for r in tr], "config": cfg.__dict__}
+                   "curve": [[r["step"], r["fx"], r["fy"], r["cx"], r["cy"]] for r in tr], "config": cfg.to_dict()}
             rows.append(row)
             s = [r["step"] for r in tr]
             viz.plot_grid(a.out / f"{name}_K.png", {"fx/W": (s, [r["fx"] for r in tr]), "fy/H": (s, [r["fy"] for r in tr]),

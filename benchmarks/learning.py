@@ -96,7 +96,7 @@ def main() -> int:
     k = tr[-1]
     res = {"steps": steps, "seconds": time.time() - t0, "constant_abs_rel": constant, "final_abs_rel": last["val/abs_rel"],
            "best_abs_rel": best["val/abs_rel"], "best_step": best["step"], "fx": k["fx"], "fy": k["fy"], "cx": k["cx"], "cy": k["cy"],
-           "truth": truth, "init": list(init), "trajectory": turns, "config": cfg.__dict__}
+           "truth": truth, "init": list(init), "trajectory": turns, "config": cfg.to_dict()}
     res["bars"] = {"depth_60_percent_better": last["val/abs_rel"] <= 0.4 * constant,  # issue 11, bar 3
                    "fx_within_5_percent": abs(k["fx"] / truth[0] - 1) <= 0.05,
                    "fy_within_5_percent": abs(k["fy"] / truth[1] - 1) <= 0.05}

@@ -31,11 +31,11 @@ CONFIGS = {
 def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: str, amp: bool, workers: int) -> dict:
     import torch
 
-    from camless_wild.train.config import TrainConfig
+    from camless_wild.train.config import configure
     from camless_wild.train.trainer import Trainer
 
-    cfg = TrainConfig(data=[f"wild={data}"], mix="wild", width=w, height=h, batch_size=batch, pretrained="none", steps=steps,
-                      workers=workers, log_every=10**9, save_every=10**9, amp=amp, **CONFIGS[name])
+    cfg = configure(data=[f"wild={data}"], mix="wild", width=w, height=h, batch_size=batch, pretrained="none", steps=steps,
+                    workers=workers, log_every=10**9, save_every=10**9, amp=amp, **CONFIGS[name])
     times = []
     state = {"t": None}
 

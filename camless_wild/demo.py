@@ -86,12 +86,12 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     viz.plot_grid(pics / "intrinsics.png", {name: (steps_k, [r[key] for r in tr]) for name, key in
                                             (("fx/W", "fx"), ("fy/H", "fy"), ("cx/W", "cx"), ("cy/H", "cy"))},
                   truth=dict(zip(("fx/W", "fy/H", "cx/W", "cy/H"), world.truth)),
-                  title=f"learned intrinsics during training ({cfg.camera} camera, principal point {cfg.principal_point}; dashed: truth)")
+                  title=f"learned intrinsics during training ({cfg.model.camera} camera, principal point {cfg.model.principal_point}; dashed: truth)")
     if va:
         viz.plot_curves(pics / "abs_rel.png", {"held-out abs_rel": ([r["step"] for r in va], [r["val/abs_rel"] for r in va])},
                         title="held-out depth abs_rel (median scaled)")
     timings["total"] = time.time() - t0
-    init = initial_intrinsics(cfg.camera, o.width / o.height)
+    init = initial_intrinsics(cfg.model.camera, o.width / o.height)
     write_report(out, o, metrics, world.constant_abs_rel, world.truth, init, panels, bool(va), timings, steps)
     return {"metrics": metrics, "constant_abs_rel": world.constant_abs_rel, "timings": timings, "report": str(out / "report.md")}
 

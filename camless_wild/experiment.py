@@ -11,7 +11,7 @@ import numpy as np
 
 from camless_wild.data.shards import ShardReader, list_shards
 from camless_wild.data.synth import SynthConfig
-from camless_wild.train.config import TrainConfig
+from camless_wild.train.config import TrainConfig, configure
 
 
 TRAIN, VAL = "synthetic", "held_out"  # the dataset names a world's runs and evaluations use
@@ -56,14 +56,12 @@ def make_world(out: Path, train: SynthConfig, val: SynthConfig, size: tuple[int,
     return World(out / "data" / "train", out / "data" / "val", truth, constant)
 
 
-def train_config(world: World, **kw) -> TrainConfig:
-    """A TrainConfig on the world's streets (held-out validation every val_every steps); kw override any field."""
-    val_every = kw.pop("val_every", 100)
+def train_config(world: World, **options) -> TrainConfig:
+    """A TrainConfig on the world's streets (held-out validation every 100 steps); options set any option by its name
+    (a TrainConfig field, or a model / loss field: encoder=..., camera=..., automask=...)."""
     base = dict(data=[f"{TRAIN}={world.train}"], mix=TRAIN, val_data=[f"{VAL}={world.val}"], pretrained="none",
-                lr_step_epochs=10**9, save_every=10**9, image_every=0, log_every=10)
-    base.update(kw)
-    base["epoch_length"] = val_every * base.get("batch_size", TrainConfig.batch_size)
-    return TrainConfig(**base)
+                lr_step_epochs=10**9, save_every=10**9, image_every=0, log_every=10, val_every=100)
+    return configure(**{**base, **options})
 
 
 def train(cfg: TrainConfig, run: Path, device: str | None = None,

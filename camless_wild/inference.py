@@ -41,8 +41,7 @@ def load_model(run_or_checkpoint: Path, device: str | None = None) -> LoadedMode
         known = {f.name for f in fields(ModelOptions)}
         opts = ModelOptions(**{k: v for k, v in opts_d.items() if k in known})
         opts.pretrained = "none"  # the weights come from the checkpoint
-        cfg_d = {k: v for k, v in ck.get("config", {}).items() if k in {f.name for f in fields(TrainConfig)}}
-        cfg = TrainConfig(**cfg_d)
+        cfg = TrainConfig.from_dict(ck.get("config", {}), f"checkpoint {path}")
     except (KeyError, TypeError, ValueError) as e:
         raise WeightsError(f"checkpoint {path} has no usable model description ({e}); it was not written by camless train") from None
     model = CamLessModel(opts)

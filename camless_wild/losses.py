@@ -89,7 +89,8 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, second_order: bool 
 
 @dataclass
 class LossOptions:
-    uncertainty: bool = True
+    """The loss's switches (uncertainty weighting follows the model: it applies where the depth net outputs uncertainty)."""
+
     automask: bool = True
     second_order: bool = True
     smoothness_weight: float = 1e-3
@@ -100,7 +101,6 @@ class LossOptions:
 class LossOutput:
     total: torch.Tensor
     per_scale: list[dict[str, torch.Tensor]]
-    mask: torch.Tensor  # auto-mask at scale 0 [B,1,H,W], for logging
 
 
 def total_loss(
@@ -116,21 +116,18 @@ def total_loss(
 
     target [B,3,H,W] (un-augmented I_t); sources {offset: [B,3,H,W]}; warped[s] {offset: I_{s->t} at full size}
     from the disparity of scale s upsampled to the input size; disps[s] [B,1,h_s,w_s] at the decoder's own size;
-    uncertainties[s] likewise, or None.
+    uncertainties[s] likewise, or None (no uncertainty weighting at that scale).
     """
     identity = None
     if options.automask:
         identity = torch.cat([photometric_error(sources[k], target) for k in sorted(sources)], 1)
     per_scale = []
     total = target.new_zeros(())
-    mask0 = None
     n = len(disps)
     for s in range(n):
         reproj = torch.cat([photometric_error(warped[s][k], target) for k in sorted(warped[s])], 1)
         min_pe, mask = min_reprojection(reproj, identity, generator=generator)
-        if mask0 is None:
-            mask0 = mask
-        sigma = uncertainties[s] if options.uncertainty else None
+        sigma = uncertainties[s]
         if sigma is not None:
             if sigma.shape[-2:] != target.shape[-2:]:
                 sigma = F.interpolate(sigma, size=target.shape[-2:], mode="bilinear", align_corners=False)
@@ -146,4 +143,4 @@ def total_loss(
         per_scale.append({"photometric": photo.detach(), "smoothness": smooth.detach(), "total": scale_total.detach(),
                           "automask_fraction": mask.mean().detach()})
         total = total + scale_total
-    return LossOutput(total=total / n, per_scale=per_scale, mask=mask0)
+    return LossOutput(total=total / n, per_scale=per_scale)

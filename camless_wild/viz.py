@@ -39,17 +39,6 @@ def save_png(path: Path, rgb: np.ndarray) -> Path:
     return path
 
 
-def stack(rows: list[np.ndarray], pad: int = 2) -> np.ndarray:
-    """Images of equal width stacked vertically with white padding."""
-    w = max(r.shape[1] for r in rows)
-    out = []
-    for r in rows:
-        if r.shape[1] != w:
-            r = cv2.resize(r, (w, int(round(r.shape[0] * w / r.shape[1]))), interpolation=cv2.INTER_NEAREST)
-        out += [r, np.full((pad, w, 3), 255, np.uint8)]
-    return np.concatenate(out[:-1], 0)
-
-
 def plot_curves(path: Path, series: dict[str, tuple[list[float], list[float]]], title: str = "", size: tuple[int, int] = (720, 300),
                 hlines: dict[str, float] | None = None, ylabel: str = "") -> Path:
     """A small line plot drawn with OpenCV (no plotting library needed): {label: (x, y)} on shared axes."""

@@ -55,7 +55,6 @@ def ingest(
     from camless_wild.data.ingest import IngestOptions, ingest as run
     from camless_wild.data.motion import MotionOptions
     from camless_wild.data.sources import expand_sources
-    from camless_wild.errors import ConfigError
 
     w, h = parse_size(size)
     options = IngestOptions(fps=fps, width=w, height=h, motion=replace(MotionOptions(), min_motion=min_motion),

@@ -56,7 +56,9 @@ def train(
     seed: Optional[int] = typer.Option(None, help="Seed of initialisation, data order and augmentation."),
     workers: Optional[int] = typer.Option(None, help="DataLoader worker processes."),
     amp: Optional[bool] = typer.Option(None, "--amp/--no-amp", help="Mixed precision (bf16, or fp16 with loss scaling)."),
-    val: Optional[List[str]] = typer.Option(None, help="Validation data with ground truth (name=PATH or DIR), evaluated each epoch."),
+    val_data: Optional[List[str]] = typer.Option(None, "--val", help="Validation data with ground truth (name=PATH or DIR), "
+                                                                    "evaluated each epoch (or each --val-every steps)."),
+    val_every: Optional[int] = typer.Option(None, help="Validate every N steps instead of at each epoch end."),
     save_every: Optional[int] = typer.Option(None, help="Checkpoint every N steps (and at every epoch end)."),
     log_every: Optional[int] = typer.Option(None, help="Log every N steps."),
     epoch_length: Optional[int] = typer.Option(None, help="Samples per epoch (default: the mixed datasets' size)."),
@@ -64,27 +66,13 @@ def train(
     device: Optional[str] = typer.Option(None, help="cpu or cuda (default: cuda when available)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
 ) -> None:
-    """Train depth, pose, uncertainty and camera intrinsics from shards (METHOD.md section 4 recipe by default)."""
-    from camless_wild.data.frames import parse_size
-    from camless_wild.train.config import TrainConfig
+    """Train depth, pose, uncertainty and camera intrinsics from shards (the paper's recipe by default)."""
+    flags = dict(locals())  # every option by its name: a new option is one parameter here and one field in TrainConfig
+    from camless_wild.train import distributed
+    from camless_wild.train.config import resolve
     from camless_wild.train.trainer import Trainer
 
-    if resume and config is None and (out / "config.json").is_file():
-        cfg = TrainConfig.load(out / "config.json")
-    elif config is not None:
-        cfg = TrainConfig.load(config)
-    else:
-        cfg = TrainConfig()
-    overrides = {"data": data, "mix": mix, "epochs": epochs, "steps": steps, "batch_size": batch_size, "encoder": encoder,
-                 "pose_encoder": pose_encoder, "pretrained": pretrained, "upsample": upsample, "uncertainty": uncertainty,
-                 "intrinsics": intrinsics, "camera": camera, "principal_point": principal_point, "pose_reading": pose_reading,
-                 "pose": pose, "depth": depth, "lr": lr, "camera_lr": camera_lr, "camera_warmup": camera_warmup, "seed": seed, "workers": workers, "amp": amp, "val_data": val,
-                 "save_every": save_every, "log_every": log_every, "epoch_length": epoch_length, "deterministic": deterministic}
-    for k, v in overrides.items():
-        if v is not None and v != []:
-            setattr(cfg, k, list(v) if isinstance(v, (list, tuple)) else v)
-    if size is not None:
-        cfg.width, cfg.height = parse_size(size)
+    cfg = resolve(out, resume, config, flags)
     console = Console(stderr=True)
     progress = Progress(TextColumn("[bold]train"), TextColumn("epoch {task.fields[epoch]}"), BarColumn(),
                         TextColumn("step {task.completed}/{task.total}"), TextColumn("{task.fields[ips]:.1f} img/s"),
@@ -110,8 +98,11 @@ def train(
     trainer = Trainer(cfg, out, resume=resume, device=device, on_event=on_event)
     if not trainer.info.main:
         progress.disable = True
-    with progress:
-        result = trainer.fit()
+    try:
+        with progress:
+            result = trainer.fit()
+    finally:
+        distributed.cleanup()  # a torchrun run ends its process group here
     if not trainer.info.main:
         return
     last = result["last"]

@@ -86,7 +86,7 @@ def test_calibrate_round_trip_and_output(demo, tmp_path):
     c = json.loads((tmp_path / "c.json").read_text())
     assert c["source_size"] == [192, 64] and c["n_pairs"] >= 30
     assert c["pixels"]["fx"]["mean"] == pytest.approx(c["normalized"]["fx"]["mean"] * 192)
-    assert c["pixels"]["cy"]["std"] >= 0
+    assert c["pixels"]["cy"]["std"] == pytest.approx(c["normalized"]["cy"]["std"] * 64)
 
 
 @pytest.mark.parametrize("size,crop", [((320, 64), [64, 0, 192, 64]), ((192, 128), [0, 32, 192, 64]), ((640, 192), [10, 0, 192, 64])])

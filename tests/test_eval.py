@@ -83,7 +83,6 @@ def test_full_evaluator_on_the_real_frame(sample, one_frame, tmp_path):
     g = g[(g > 1e-3) & (g < 80)].astype(np.float64)
     # |2g - g| / g = 1 everywhere, except that the protocol clamps predictions at 80 m (points beyond 40 m here)
     assert unscaled["abs_rel"] == pytest.approx(np.mean(np.abs(np.minimum(2 * g, 80) - g) / g), rel=1e-6)
-    assert np.mean(np.abs(2 * g[g < 40] - g[g < 40]) / g[g < 40]) == pytest.approx(1.0)
     assert 0.95 < unscaled["abs_rel"] < 1.0
     const = kitti_depth(None, sample, str(one_frame), predictions=tmp_path / "const.npy")
     c = np.median(g)  # median scaling turns any constant into the median
@@ -158,7 +157,7 @@ def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     j = json.loads((tmp_path / "k.json").read_text())
     assert all(np.isfinite(j[k]) for k in KEYS) and j["n_images"] == 1 and j["split"] == str(one_frame)
-    assert j["checkpoint"].endswith("step_00000002.pt") and j["config"]["encoder"] == "resnet18"
+    assert j["checkpoint"].endswith("step_00000002.pt") and j["config"]["model"]["encoder"] == "resnet18"
     assert "abs_rel" in r.stdout and "δ<1.25" in r.stdout
     r = camless("eval", "kitti-eigen-benchmark", run / "run", "--kitti", sample, "--split-file", one_frame, "--json", tmp_path / "b.json")
     assert r.returncode == 0, r.stderr[-2000:]
@@ -168,7 +167,7 @@ def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     s = json.loads((tmp_path / "s.json").read_text())
     assert all(k in s for k in KEYS + ["n_images", "split", "checkpoint", "config"])
     d = s["datasets"]["synthetic"]
-    assert d["n_images"] >= 14 and d["ate_mean"] >= 0 and d["intrinsics"]["fx"]["reference"] == pytest.approx(0.7)
+    assert d["n_images"] >= 14 and 0 < d["ate_mean"] < 10 and d["intrinsics"]["fx"]["reference"] == pytest.approx(0.7)
 
 
 def test_missing_files_are_counted(run, sample, tmp_path):
@@ -192,9 +191,13 @@ def test_foreign_or_corrupt_checkpoints_are_clear_errors(run, sample, one_frame,
 
     torch.save(torchvision.models.resnet18(weights=None).state_dict(), tmp_path / "torchvision.pt")
     (tmp_path / "corrupt.pt").write_bytes(b"PK\x03\x04 definitely not a checkpoint")
+    from camless_wild.errors import CamlessError
+    from camless_wild.inference import load_model
+
     for f, msg in (("other.pt", "does not fit a resnet50"), ("torchvision.pt", "not a camless checkpoint"),
-                   ("corrupt.pt", "cannot be read")):
-        r = camless("eval", "kitti-eigen", tmp_path / f, "--kitti", sample, "--split-file", one_frame)
-        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (f, r.stderr[-800:])
-    r = camless("eval", "kitti-eigen", tmp_path / "nowhere", "--kitti", sample, "--split-file", one_frame)
-    assert r.returncode == 2 and "neither a checkpoint file nor a run folder" in r.stderr
+                   ("corrupt.pt", "cannot be read"), ("nowhere", "neither a checkpoint file nor a run folder")):
+        with pytest.raises(CamlessError, match=msg):
+            load_model(tmp_path / f, "cpu")
+    # the CLI contract, once: exit 2 and one error line, no traceback
+    r = camless("eval", "kitti-eigen", tmp_path / "corrupt.pt", "--kitti", sample, "--split-file", one_frame)
+    assert r.returncode == 2 and r.stderr.count("error:") == 1 and "cannot be read" in r.stderr and "Traceback" not in r.stderr

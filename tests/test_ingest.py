@@ -10,9 +10,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pandas as pd
+import pytest
 
+from camless_wild.data.download import DownloadOptions
 from camless_wild.data.frames import decode_jpeg
 from camless_wild.data.ingest import IngestOptions, ingest
+from camless_wild.data.motion import MotionOptions
 from camless_wild.data.sources import expand_sources
 from conftest import shared_data
 from helpers import HttpServer, encode_mp4, moving_texture
@@ -212,12 +215,21 @@ def test_help_has_an_example_and_empty_list_is_an_error(tmp_path):
     assert r.returncode == 0 and "camless ingest urls.txt --out data/wild" in r.stdout
     empty = tmp_path / "urls.txt"
     empty.write_text("# nothing yet\n\n")
-    r = camless("ingest", empty, "--out", tmp_path / "out")
-    assert r.returncode == 2 and "no sources" in r.stderr and "Traceback" not in r.stderr
-    r = camless("ingest", tmp_path / "nope.txt", "--out", tmp_path / "out")
-    assert r.returncode == 2 and "does not exist" in r.stderr
-    r = camless("ingest", empty, "--out", tmp_path / "out", "--size", "640x100")
-    assert r.returncode == 2 and "multiples of 32" in r.stderr
+    r = camless("ingest", empty, "--out", tmp_path / "out")  # the CLI contract, once
+    assert r.returncode == 2 and "no sources" in r.stderr and r.stderr.count("error:") == 1 and "Traceback" not in r.stderr
+    from camless_wild.data.frames import parse_size
+    from camless_wild.errors import CamlessError
+
+    with pytest.raises(CamlessError, match="does not exist"):
+        expand_sources([str(tmp_path / "nope.txt")])
+    with pytest.raises(CamlessError, match="multiples of 32"):
+        parse_size("640x100")
+    for bad, msg in ((dict(fps=0), "--fps must be positive"), (dict(width=100), "multiple of 32"),
+                     (dict(motion=MotionOptions(min_motion=-1)), "--min-motion"),
+                     (dict(download=DownloadOptions(cookies=str(tmp_path / "no_cookies.txt"))), "cookies file")):
+        with pytest.raises(CamlessError, match=msg):
+            ingest([], tmp_path / "out2", IngestOptions(**bad))
+    assert not (tmp_path / "out2").exists()  # refused before any work
 
 
 def test_retry_failed_and_force(tmp_path):

@@ -151,9 +151,9 @@ def test_kitti_prepare_clear_errors(tree, tmp_path):
     split = tmp_path / "split.txt"
     split.write_text("2011_09_26/2011_09_26_drive_0001_sync 3 l\n2011_09_28/2011_09_28_drive_0001_sync 3 l\n"
                      "2011_09_26/2011_09_26_drive_0099_sync 3 l\n")
-    r = camless("kitti", "prepare", tree, "--split", split, "--out", tmp_path / "o")
-    assert r.returncode == 2
-    assert "2 of 3 drives named by the split are missing" in r.stderr
-    assert "2011_09_26/2011_09_26_drive_0099_sync" in r.stderr and "2011_09_28/2011_09_28_drive_0001_sync" in r.stderr
-    r = camless("kitti", "prepare", tmp_path / "nowhere", "--split", split, "--out", tmp_path / "o")
-    assert r.returncode == 2 and "KITTI root" in r.stderr and "does not exist" in r.stderr
+    with pytest.raises(CamlessError, match="2 of 3 drives named by the split are missing") as e:
+        kitti_prepare.prepare(tree, str(split), tmp_path / "o")
+    assert "2011_09_26/2011_09_26_drive_0099_sync" in str(e.value) and "2011_09_28/2011_09_28_drive_0001_sync" in str(e.value)
+    assert not (tmp_path / "o" / "shards").exists() or not list((tmp_path / "o" / "shards").iterdir())
+    r = camless("kitti", "prepare", tmp_path / "nowhere", "--split", split, "--out", tmp_path / "o")  # the CLI contract, once
+    assert r.returncode == 2 and r.stderr.count("error:") == 1 and "KITTI root" in r.stderr and "does not exist" in r.stderr

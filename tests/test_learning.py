@@ -3,7 +3,6 @@ on held-out frames by >= 30%; with everything learned (pose, K) a short run's lo
 
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -64,10 +63,10 @@ def test_everything_learned_short_run_loss_falls(world, tmp_path):
     batch["color_aug"] = batch["color"]
 
     def loss() -> float:
-        t.core.eval()
+        t.model.eval()
         with torch.no_grad():
-            v = t.core.loss(batch, t.core(batch), t.loss_options, torch.Generator().manual_seed(0)).total.item()
-        t.core.train()
+            v = t.model.loss(batch, t.model(batch), t.cfg.loss, torch.Generator().manual_seed(0)).total.item()
+        t.model.train()
         return v
 
     before = loss()

@@ -99,9 +99,7 @@ def test_second_order_term_zero_for_linear_and_positive_for_quadratic():
     second_quad = L.smoothness_loss(quad, img, True) - L.smoothness_loss(quad, img, False)
     assert second_quad.item() > 1e-3
     # hand: dxx of d* = 0.04 / mean(d) on the (6 x 6) interior; the other second-order terms are 0; dx terms averaged over 6x7
-    d = quad / quad.mean()
     assert second_quad.item() == pytest.approx((0.04 / quad.mean()).item(), rel=1e-6)  # 1e-7 guard in the mean normalisation
-    assert d.shape == quad.shape
 
 
 def test_smoothness_hand_computation_and_edge_weights():
@@ -133,8 +131,8 @@ def _fake_scales(b=2, h=16, w=24, seed=0):
 
 def test_total_loss_without_uncertainty_and_automask_is_the_plain_formula():
     target, sources, warped, disps, uncs = _fake_scales()
-    opts = L.LossOptions(uncertainty=False, automask=False)
-    out = L.total_loss(target, sources, warped, disps, uncs, opts)
+    opts = L.LossOptions(automask=False)
+    out = L.total_loss(target, sources, warped, disps, [None] * 4, opts)
     expected = 0
     for s in range(4):
         pe = torch.cat([L.photometric_error(warped[s][k], target) for k in (-1, 1)], 1).min(1, keepdim=True).values
@@ -149,7 +147,7 @@ def test_total_loss_switches_change_the_value():
     target, sources, warped, disps, uncs = _fake_scales()
     g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     full = L.total_loss(target, sources, warped, disps, uncs, L.LossOptions(), g()).total
-    no_unc = L.total_loss(target, sources, warped, disps, uncs, L.LossOptions(uncertainty=False), g()).total
+    no_unc = L.total_loss(target, sources, warped, disps, [None] * 4, L.LossOptions(), g()).total
     no_mask = L.total_loss(target, sources, warped, disps, uncs, L.LossOptions(automask=False), g()).total
     no_second = L.total_loss(target, sources, warped, disps, uncs, L.LossOptions(second_order=False), g()).total
     assert len({round(v.item(), 8) for v in (full, no_unc, no_mask, no_second)}) == 4

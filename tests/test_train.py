@@ -52,8 +52,9 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
                 "--camera-lr", "1e-3", "--camera-warmup", "2", "--camera", "free", "--principal-point", "learned")
     assert r.returncode == 0, r.stderr[-2000:]
     cfg = json.loads((run / "config.json").read_text())
-    assert (cfg["camera"], cfg["principal_point"], cfg["pose_reading"]) == ("free", "learned", "plain")
-    assert cfg["mix"] == "kitti,wild" and cfg["intrinsics"] == "learned" and cfg["width"] == 192
+    m = cfg["model"]  # config.json nests the model's options (and the loss's) under their owners
+    assert (m["camera"], m["principal_point"], m["pose_reading"]) == ("free", "learned", "plain")
+    assert cfg["mix"] == "kitti,wild" and m["intrinsics"] == "learned" and cfg["width"] == 192 and "automask" in cfg["loss"]
     assert ckpt.latest(run).name == "step_00000003.pt"
     assert list((run / "tb").glob("events.out.tfevents.*"))
     recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]

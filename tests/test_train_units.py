@@ -1,6 +1,7 @@
 """Training data pieces: mixing fractions, augmentation sharing, triplets, the config file, clear errors before training."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +17,8 @@ from camless_wild.data.synth import SynthConfig, write_synthetic
 from camless_wild.data.ingest import ingest
 from camless_wild.data.sources import expand_sources
 from camless_wild.errors import CamlessError
-from camless_wild.train.config import TrainConfig
+from camless_wild.train.config import TrainConfig, configure, resolve
+from camless_wild.train.trainer import Trainer
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 
@@ -93,7 +95,7 @@ def test_triplets_stay_inside_segments(tmp_path):
 
 
 def test_config_round_trip_and_bad_config(tmp_path):
-    c = TrainConfig(encoder="resnet18", steps=5)
+    c = configure(encoder="resnet18", steps=5)
     p = tmp_path / "c.json"
     p.write_text(c.to_json())
     assert TrainConfig.load(p) == c
@@ -104,8 +106,10 @@ def test_config_round_trip_and_bad_config(tmp_path):
     with pytest.raises(CamlessError, match="unknown configuration keys: encoderr"):
         TrainConfig.load(p)
     d = TrainConfig()
-    assert (d.encoder, d.pose_encoder, d.upsample, d.uncertainty, d.intrinsics, d.batch_size, d.epochs, d.lr, d.lr_step_epochs,
-            d.width, d.height) == ("resnext50_32x4d", "resnet50", "espcn", True, "learned", 12, 25, 1e-4, 15, 640, 192)
+    m = d.model
+    assert (m.encoder, m.pose_encoder, m.upsample, m.uncertainty, m.intrinsics, m.pretrained, d.batch_size, d.epochs, d.lr,
+            d.lr_step_epochs, d.width, d.height) == ("resnext50_32x4d", "resnet50", "espcn", True, "learned", "imagenet", 12, 25,
+                                                     1e-4, 15, 640, 192)
 
 
 def _train(*args) -> subprocess.CompletedProcess:
@@ -138,12 +142,43 @@ def test_errors_stop_before_training(synthetic, tmp_path):
     bad.mkdir(parents=True)
     (bad / "broken.h5").write_bytes(b"\x89HDF\r\n not really")
     cases.append(((["--data", tmp_path / "b", "--mix", "wild"]), "corrupt or incomplete"))
-    for i, (args, msg) in enumerate(cases):
-        r = _train(*args, "--out", tmp_path / f"run{i}")
-        assert r.returncode == 2, (args, r.stderr[-500:])
-        assert msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr[-500:])
+    for i, (args, msg) in enumerate(cases):  # in-process: the library raises what the CLI prints
+        flags = dict(size="192x64", batch_size=2, encoder="resnet18", pose_encoder="resnet18", pretrained="none", steps=2, workers=0)
+        it = iter(args)
+        for flag, value in zip(it, it):
+            flags[flag.lstrip("-").replace("-", "_")] = [str(value)] if flag == "--data" else value
+        config = flags.pop("config", None)
+        with pytest.raises(CamlessError, match=re.escape(msg)):
+            Trainer(resolve(tmp_path / f"run{i}", False, config, flags), tmp_path / f"run{i}")
         assert not (tmp_path / f"run{i}" / "checkpoints").exists()
+    # the CLI contract, once: an existing run is not overwritten without --resume (exit 2, one error line, no traceback)
     # an existing run is not overwritten without --resume
     assert _train("--data", tmp_path / "d", "--mix", "wild", "--out", tmp_path / "ok").returncode == 0
     r = _train("--data", tmp_path / "d", "--mix", "wild", "--out", tmp_path / "ok")
-    assert r.returncode == 2 and "--resume" in r.stderr
+    assert r.returncode == 2 and "--resume" in r.stderr and r.stderr.count("error:") == 1 and "Traceback" not in r.stderr
+
+
+def test_resolve_flags_over_config_and_type_checked_values(tmp_path):
+    from camless_wild.train.trainer import model_changes
+
+    base = configure(encoder="resnet18", camera="free", steps=7, size="192x64")
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text(base.to_json())
+    # resuming reads the run's own config; flags that are given win, None / empty flags are not given
+    cfg = resolve(tmp_path / "run", True, None, {"steps": 9, "data": [], "lr": None, "automask": False, "out": "x"})
+    assert (cfg.model.encoder, cfg.model.camera, cfg.steps, cfg.loss.automask, cfg.lr) == ("resnet18", "free", 9, False, 1e-4)
+    with pytest.raises(CamlessError, match="no configuration option is called 'steeps'"):
+        resolve(tmp_path / "run", True, None, {"steeps": 3})
+    # what a resume may not change: the model (pretrained aside) and the size
+    assert model_changes(base, configure(encoder="resnet18", camera="free", steps=1, size="192x64", pretrained="none")) == []
+    assert model_changes(base, configure(encoder="resnet18", camera="square", size="256x64")) == [
+        "model.camera 'free' -> 'square'", "width 192 -> 256"]
+    # config.json values are type-checked, naming the key; the flat form of older runs still loads
+    for bad, msg in (({"batch_size": "2"}, 'batch_size must be int, not "2"'), ({"model": {"uncertainty": "no"}}, "model.uncertainty must be bool"),
+                     ({"val_data": "x"}, "val_data must be list"), ({"loss": {"smoothnes_weight": 1}}, "unknown configuration keys: loss.smoothnes_weight")):
+        (tmp_path / "c.json").write_text(json.dumps(bad))
+        with pytest.raises(CamlessError, match=re.escape(msg)):
+            TrainConfig.load(tmp_path / "c.json")
+    old = TrainConfig.from_dict({"encoder": "resnet18", "uncertainty": False, "scales": 4, "smoothness_weight": 0.01, "lr": 1})
+    assert (old.model.encoder, old.model.uncertainty, old.loss.smoothness_weight, old.lr) == ("resnet18", False, 0.01, 1.0)
+    assert isinstance(old.lr, float)

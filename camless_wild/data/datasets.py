@@ -13,7 +13,7 @@ from torch.utils.data import Dataset, Sampler
 
 from camless_wild.data import augment
 from camless_wild.data.frames import image_to_tensor
-from camless_wild.data.shards import ShardReader, list_shards
+from camless_wild.data.shards import ShardReader
 from camless_wild.errors import DataError
 
 OFFSETS = (-1, 0, 1)
@@ -198,9 +198,7 @@ class TripletDataset(Dataset):
             params = augment.draw(g, flip_p=self.flip_p, jitter_p=self.jitter_p)
         else:
             params = augment.AugmentParams.identity()
-        sample = augment.apply(sample, params)
-        sample["dataset"] = d
-        return sample
+        return augment.apply(sample, params)
 
 
 class MixSampler(Sampler):

@@ -8,7 +8,6 @@ i8, segment i4, motion f4 (CORE); optional depth f4 [N, H, W], pose f8 [N, 4, 4]
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import h5py

@@ -120,9 +120,12 @@ class CamLessModel(nn.Module):
         super().__init__()
         options.validate()
         self.options = options
+        init_depth = options.init_depth
+        if init_depth is None and options.pose == "given":
+            init_depth = 10.0  # with the true pose a sigmoid(0) start (~0.2 m) puts every point behind the cameras' motion
         init_disp = None
-        if options.init_depth is not None:
-            init_disp = float(geometry.depth_to_disp(torch.tensor(options.init_depth), options.min_depth, options.max_depth))
+        if init_depth is not None:
+            init_disp = float(geometry.depth_to_disp(torch.tensor(init_depth), options.min_depth, options.max_depth))
         self.depth = DepthNet(options.encoder, options.pretrained, options.upsample, options.uncertainty, init_disp)
         self.pose_camera = PoseCameraNet(options.pose_encoder, options.pretrained, options.camera, options.principal_point,
                                          options.pose_reading)
@@ -191,7 +194,7 @@ class CamLessModel(nn.Module):
     def loss(self, batch: dict, outputs: dict, options: LossOptions | None = None,
              generator: torch.Generator | None = None) -> LossOutput:
         """The multi-scale self-supervised loss on the un-augmented frames."""
-        opts = options or LossOptions(uncertainty=self.options.uncertainty)
+        opts = options or LossOptions()
         color = batch["color"]
         sources = {k: color[k] for k in SOURCE_OFFSETS if k in color}
         uncert = outputs["uncertainty"] if outputs["uncertainty"] is not None else [None] * len(outputs["disp"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -80,3 +81,25 @@ def find_checkpoint(run_or_file: Path) -> Path:
             raise WeightsError(f"run folder {p} has no checkpoints (checkpoints/step_*.pt); train first or pass a .pt file")
         return c
     raise WeightsError(f"{p} is neither a checkpoint file nor a run folder")
+
+
+def training_state(model: torch.nn.Module, optimizer, scheduler, scaler, step: int, epoch: int, nonfinite: int,
+                   config: dict) -> dict:
+    """Everything a resume needs to continue exactly: weights, optimizer/scheduler/scaler state, counters, config, RNG."""
+    return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+            "scaler": scaler.state_dict(), "step": step, "epoch": epoch, "nonfinite": nonfinite, "config": config,
+            "model_options": asdict(model.options), "rng": rng_state()}
+
+
+def restore_training_state(ck: dict, path: Path, model: torch.nn.Module, optimizer, scheduler, scaler) -> None:
+    """The inverse of training_state (the counters are the caller's to read)."""
+    from camless_wild.errors import CamlessError
+
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        raise CamlessError(f"checkpoint {path} does not fit this model ({str(e).splitlines()[0]})") from None
+    optimizer.load_state_dict(ck["optimizer"])
+    scheduler.load_state_dict(ck["scheduler"])
+    scaler.load_state_dict(ck["scaler"])
+    set_rng_state(ck["rng"])

@@ -1,14 +1,24 @@
-"""The training configuration: every METHOD.md knob, saved as RUN/config.json; defaults are the paper's."""
+"""The training configuration: every METHOD.md knob, saved as RUN/config.json; defaults are the paper's.
+
+Nested: `model` (the networks, networks/model.py ModelOptions) and `loss` (losses.py LossOptions) are the options of
+their owners; the rest is data, optimisation and logging. `resolve` turns --resume / --config / flags into one config.
+"""
 
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from camless_wild.errors import ConfigError
+from camless_wild.losses import LossOptions
 from camless_wild.networks.model import ModelOptions
+
+
+def _paper_model() -> ModelOptions:
+    return ModelOptions(pretrained="imagenet")
 
 
 @dataclass
@@ -16,30 +26,14 @@ class TrainConfig:
     # data
     data: list[str] = field(default_factory=lambda: ["data"])
     mix: str = "kitti,wild"
-    val_data: list[str] = field(default_factory=list)  # name=PATH or DIR; validation each epoch when it has ground truth
+    val_data: list[str] = field(default_factory=list)  # name=PATH or DIR, with ground truth: validated each val_every
     width: int = 640
     height: int = 192
     workers: int = field(default_factory=lambda: min(4, os.cpu_count() or 1))
     augment: bool = True
-    # model
-    encoder: str = "resnext50_32x4d"
-    pose_encoder: str = "resnet50"
-    pretrained: str = "imagenet"
-    upsample: str = "espcn"
-    uncertainty: bool = True
-    intrinsics: str = "learned"  # learned | given
-    camera: str = "square"  # square: one focal length in pixels (METHOD.md 2b) | free: fx, fy separate (the paper)
-    principal_point: str = "centre"  # centre: fixed at the image centre | learned (the paper)
-    pose_reading: str = "plain"  # plain (the paper) | focal: pitch, yaw, t_x, t_y read in units of the focal length
-    pose: str = "learned"  # learned | given (from shards with poses, e.g. synthetic)
-    depth: str = "learned"  # learned | given (from shards with depth, e.g. synthetic): a debugging switch
-    per_pair_intrinsics: bool = False
-    init_depth: float | None = None  # initial depth (m) of the depth net; None: 0.2 m (sigmoid 0), or 10 m with --pose given
-    # loss
-    smoothness_weight: float = 1e-3
-    second_order: bool = True
-    automask: bool = True
-    scales: int = 4
+    # the networks and the loss, owned by their modules
+    model: ModelOptions = field(default_factory=_paper_model)
+    loss: LossOptions = field(default_factory=LossOptions)
     # optimisation
     batch_size: int = 12
     epochs: int = 25
@@ -56,44 +50,63 @@ class TrainConfig:
     max_nonfinite: int = 20  # consecutive non-finite losses before the run stops
     # logging and checkpoints
     log_every: int = 10
+    val_every: int | None = None  # steps between validations; None: at every epoch end (the paper)
     image_every: int = 250
     save_every: int = 1000  # steps; plus one checkpoint at every epoch end
     keep_checkpoints: int = 3
 
-    def model_options(self) -> ModelOptions:
-        return ModelOptions(encoder=self.encoder, pose_encoder=self.pose_encoder, pretrained=self.pretrained,
-                            upsample=self.upsample, uncertainty=self.uncertainty, intrinsics=self.intrinsics, camera=self.camera,
-                            principal_point=self.principal_point, pose_reading=self.pose_reading, pose=self.pose, depth=self.depth,
-                            per_pair_intrinsics=self.per_pair_intrinsics,
-                            init_depth=self.init_depth if self.init_depth is not None else (10.0 if self.pose == "given" else None))
-
-    def validate(self) -> None:
+    def validate(self) -> "TrainConfig":
         if self.width % 32 or self.height % 32 or self.width <= 0 or self.height <= 0:
             raise ConfigError(f"size {self.width}x{self.height}: width and height must be positive multiples of 32")
-        if self.batch_size < 1:
-            raise ConfigError("batch size must be >= 1")
-        if self.steps is not None and self.steps < 1:
-            raise ConfigError("--steps must be >= 1")
-        if self.epochs < 1:
-            raise ConfigError("--epochs must be >= 1")
+        for name in ("batch_size", "epochs", "log_every", "save_every", "keep_checkpoints", "max_nonfinite"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, not {getattr(self, name)}")
+        for name in ("steps", "val_every", "epoch_length"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, not {v}")
         if self.lr <= 0 or (self.camera_lr is not None and self.camera_lr <= 0):
             raise ConfigError("--lr and --camera-lr must be positive")
         if self.camera_warmup < 0:
             raise ConfigError("--camera-warmup must be >= 0 steps")
-        if self.scales != 4:
-            raise ConfigError("the decoder has 4 output scales; scales must be 4")
-        self.model_options().validate()
+        if self.workers < 0 or self.image_every < 0:
+            raise ConfigError("--workers and image_every must be >= 0")
+        self.model.validate()
+        return self
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), indent=2) + "\n"
+        return json.dumps(self.to_dict(), indent=2) + "\n"
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
+    def from_dict(cls, d: dict, where: str = "configuration") -> "TrainConfig":
+        """A config from its JSON form (also the flat form of runs before the nested config); ConfigError naming the
+        key when a key is unknown or a value has the wrong type."""
+        d = dict(d)
+        model = dict(d.pop("model", None) or {})
+        loss = dict(d.pop("loss", None) or {})
+        names = {f.name for f in fields(cls)}
+        model_names = {f.name for f in fields(ModelOptions)}
+        loss_names = {f.name for f in fields(LossOptions)}
+        for k in list(d):  # the flat form: model and loss keys at the top level
+            if k not in names and k in model_names:
+                model[k] = d.pop(k)
+            elif k not in names and k in loss_names:
+                loss[k] = d.pop(k)
+        d.pop("scales", None)  # a fixed 4 in every config written before it went
+        if "uncertainty" in loss:
+            loss.pop("uncertainty")  # it follows the model (the loss weights by the head's output)
+        unknown = sorted(set(d) - names) + sorted(f"model.{k}" for k in set(model) - model_names) \
+            + sorted(f"loss.{k}" for k in set(loss) - loss_names)
         if unknown:
-            raise ConfigError(f"unknown configuration keys: {', '.join(unknown)}; see a run's config.json for the valid ones")
-        return cls(**d)
+            raise ConfigError(f"{where}: unknown configuration keys: {', '.join(unknown)}; see a run's config.json for the valid ones")
+        base = cls()
+        m = _typed(ModelOptions, _paper_model(), model, where, "model.")
+        lo = _typed(LossOptions, LossOptions(), loss, where, "loss.")
+        top = _typed(cls, base, d, where, "")
+        return replace(top, model=m, loss=lo)
 
     @classmethod
     def load(cls, path: Path) -> "TrainConfig":
@@ -106,7 +119,79 @@ class TrainConfig:
             raise ConfigError(f"config file {p} is not valid JSON ({e}); fix it or start from a run's config.json") from None
         if not isinstance(d, dict):
             raise ConfigError(f"config file {p} must hold a JSON object")
-        try:
-            return cls.from_dict(d)
-        except TypeError as e:
-            raise ConfigError(f"config file {p}: {e}") from None
+        return cls.from_dict(d, f"config file {p}")
+
+
+def _allowed(annotation: str) -> tuple[type, ...]:
+    """'int | None' -> (int, NoneType); 'list[str]' -> (list,); floats accept ints."""
+    out: list[type] = []
+    for part in annotation.split("|"):
+        part = part.strip()
+        base = part.split("[", 1)[0]
+        t = {"int": int, "float": float, "str": str, "bool": bool, "list": list, "dict": dict, "None": type(None)}.get(base)
+        if t is None:
+            return (object,)
+        out.append(t)
+        if t is float:
+            out.append(int)
+    return tuple(out)
+
+
+def _typed(cls, default, values: dict, where: str, prefix: str):
+    """default with values applied, each type-checked against the dataclass annotation."""
+    hints = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "object") for f in fields(cls)}
+    for k, v in values.items():
+        allowed = _allowed(hints[k])
+        ok = isinstance(v, allowed) and not (isinstance(v, bool) and bool not in allowed)
+        if isinstance(v, list) and "list[str]" in hints[k]:
+            ok = ok and all(isinstance(x, str) for x in v)
+        if not ok:
+            want = hints[k].replace(" | None", " or null")
+            raise ConfigError(f"{where}: {prefix}{k} must be {want}, not {json.dumps(v)}")
+        if isinstance(v, int) and not isinstance(v, bool) and hints[k].split("|")[0].strip() == "float":
+            values[k] = float(v)  # JSON writes 1.0 as 1
+    return replace(default, **values)
+
+
+# --- from the command line -------------------------------------------------------------------------------------------
+NOT_CONFIG = ("out", "resume", "config", "device")  # train's flags that are not configuration
+
+
+def set_option(cfg: TrainConfig, name: str, value: Any) -> None:
+    """Set the option a flag names: a TrainConfig field, a model or loss field (by its own name), or `size` (WxH)."""
+    from camless_wild.data.frames import parse_size
+
+    if name == "size":
+        cfg.width, cfg.height = parse_size(value)
+        return
+    value = list(value) if isinstance(value, (list, tuple)) else value
+    for target in (cfg, cfg.model, cfg.loss):
+        if name in {f.name for f in fields(target)} and not is_dataclass(getattr(target, name)):
+            setattr(target, name, value)
+            return
+    raise ConfigError(f"no configuration option is called '{name}'")
+
+
+def resolve(out: Path, resume: bool, config: Path | None, flags: dict[str, Any]) -> TrainConfig:
+    """The config a `camless train` call means: the run's own config.json when resuming (unless --config), else --config,
+    else the defaults; then every flag that was given (not None, not empty) on top."""
+    out = Path(out)
+    if resume and config is None and (out / "config.json").is_file():
+        cfg = TrainConfig.load(out / "config.json")
+    elif config is not None:
+        cfg = TrainConfig.load(config)
+    else:
+        cfg = TrainConfig()
+    for name, value in flags.items():
+        if name in NOT_CONFIG or value is None or (isinstance(value, (list, tuple)) and not value):
+            continue
+        set_option(cfg, name, value)
+    return cfg
+
+
+def configure(**options: Any) -> TrainConfig:
+    """The defaults with options set by name, as flags would (`configure(encoder="resnet18", camera="free", steps=10)`)."""
+    cfg = TrainConfig()
+    for name, value in options.items():
+        set_option(cfg, name, value)
+    return cfg

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import json
 import signal
 import time
-from dataclasses import asdict
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable
 
@@ -16,14 +15,32 @@ from torch.utils.data import DataLoader
 from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix, resolve_data
 from camless_wild.errors import CamlessError, ConfigError, DataError
 from camless_wild.geometry import disp_to_depth
-from camless_wild.losses import LossOptions
+from camless_wild.losses import LossOutput
 from camless_wild.networks.model import CamLessModel
 from camless_wild.train import checkpoint as ckpt
-from camless_wild.train import distributed as D
+from camless_wild.train import distributed
 from camless_wild.train.config import TrainConfig
+from camless_wild.train.run_log import RunLog
 
-MODEL_KEYS = ("encoder", "pose_encoder", "upsample", "uncertainty", "intrinsics", "camera", "principal_point", "pose_reading", "pose", "depth",
-              "per_pair_intrinsics", "init_depth", "width", "height")
+SEED_STRIDE = 7919  # a prime: the per-step generator seed (seed * SEED_STRIDE + step) never repeats across seeds < 7919 steps apart
+
+
+def model_changes(saved: TrainConfig, cfg: TrainConfig) -> list[str]:
+    """What a resume may not change: config.model (but `pretrained`, which only chose the initial weights) and the size."""
+    out = [f"model.{f.name} {getattr(saved.model, f.name)!r} -> {getattr(cfg.model, f.name)!r}" for f in fields(cfg.model)
+           if f.name != "pretrained" and getattr(saved.model, f.name) != getattr(cfg.model, f.name)]
+    out += [f"{k} {getattr(saved, k)!r} -> {getattr(cfg, k)!r}" for k in ("width", "height") if getattr(saved, k) != getattr(cfg, k)]
+    return out
+
+
+@dataclass
+class StepResult:
+    """One optimizer step: the loss (None when it was not finite and the step was skipped), the model outputs and the loss
+    terms (None when skipped)."""
+
+    loss: float | None
+    outputs: dict
+    terms: LossOutput | None
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -81,7 +98,7 @@ def depth_metrics_on(model: CamLessModel, datasets, cfg: TrainConfig, device: to
 class Trainer:
     def __init__(self, cfg: TrainConfig, run: Path, resume: bool = False, device: str | None = None,
                  on_event: Callable[[str, dict], None] | None = None):
-        self.info = D.setup(device)
+        self.info = distributed.setup(device)
         self.run = Path(run)
         self.on_event = on_event or (lambda kind, d: None)
         cfg.validate()
@@ -92,16 +109,17 @@ class Trainer:
                               f"or choose another --out")
         self.resume_from = existing if resume else None
         self.datasets, self.weights = load_datasets(cfg.data, cfg.mix)
-        if cfg.intrinsics == "given":
+        m = cfg.model
+        if m.intrinsics == "given":
             lacking = [d.name for d in self.datasets if not d.has_intrinsics]
             if lacking:
                 raise DataError(f"--intrinsics given, but dataset(s) {', '.join(lacking)} carry no intrinsics (in-the-wild video "
                                 f"never does); use --intrinsics learned, or mix only kitti / synthetic shards")
-        if cfg.pose == "given":
+        if m.pose == "given":
             lacking = [d.name for d in self.datasets if not d.has_pose]
             if lacking:
                 raise DataError(f"--pose given, but dataset(s) {', '.join(lacking)} carry no poses; only synthetic shards do")
-        if cfg.depth == "given":
+        if m.depth == "given":
             lacking = [d.name for d in self.datasets if not d.has_depth]
             if lacking:
                 raise DataError(f"--depth given, but dataset(s) {', '.join(lacking)} carry no depth; only synthetic shards do")
@@ -109,16 +127,18 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         if cfg.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
-        self.model = CamLessModel(cfg.model_options()).to(self.info.device)
-        self.core = self.model
+        self.model = CamLessModel(m).to(self.info.device)  # the network itself; self.forward is what runs a batch
+        self.forward = self.model
         if self.info.world > 1:
-            unused = (cfg.intrinsics == "given" or cfg.pose == "given" or cfg.depth == "given" or cfg.camera_warmup > 0
-                      or cfg.principal_point == "centre")
-            self.model = torch.nn.parallel.DistributedDataParallel(
-                self.core, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None, find_unused_parameters=unused)
-        cam = self.core.pose_camera.camera
+            # DDP waits for a gradient of every parameter unless told otherwise: with K, pose or depth given, K frozen in the
+            # warm-up, or the principal point held at the centre, some heads get none in a step
+            unused = (m.intrinsics == "given" or m.pose == "given" or m.depth == "given" or cfg.camera_warmup > 0
+                      or m.principal_point == "centre")
+            self.forward = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None, find_unused_parameters=unused)
+        cam = self.model.pose_camera.camera
         cam_bias = [cam.inconv1.bias, cam.inconv2.bias]
-        rest = [p for p in self.core.parameters() if all(p is not b for b in cam_bias)]
+        rest = [p for p in self.model.parameters() if all(p is not b for b in cam_bias)]
         self.optimizer = torch.optim.Adam([{"params": rest, "lr": cfg.lr},
                                            {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr}])
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
@@ -129,8 +149,6 @@ class Trainer:
             else:
                 self.amp_dtype = torch.bfloat16
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
-        self.loss_options = LossOptions(uncertainty=cfg.uncertainty, automask=cfg.automask, second_order=cfg.second_order,
-                                        smoothness_weight=cfg.smoothness_weight)
         self.dataset = TripletDataset(self.datasets, cfg.width, cfg.height, augment_on=cfg.augment)
         self.sampler = MixSampler([len(d) for d in self.datasets], self.weights, cfg.seed, cfg.epoch_length,
                                   self.info.rank, self.info.world)
@@ -143,97 +161,48 @@ class Trainer:
         self.nonfinite = 0
         self.nonfinite_run = 0
         self.stop_requested = False
+        self.log = RunLog(self.run, self.info.main)
         if self.resume_from is not None:
             self._load(self.resume_from)
         if self.info.main:
+            from camless_wild.io import write_text_atomic
+
             self.run.mkdir(parents=True, exist_ok=True)
-            (self.run / "config.json").write_text(cfg.to_json())
-        self.tb = None
+            write_text_atomic(self.run / "config.json", cfg.to_json())
 
     # --- checkpoints -------------------------------------------------------------------------
-    def _payload(self) -> dict:
-        return {"model": self.core.state_dict(), "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                "scaler": self.scaler.state_dict(), "step": self.step, "epoch": self.step // self.per_epoch,
-                "nonfinite": self.nonfinite, "config": asdict(self.cfg), "model_options": asdict(self.core.options),
-                "rng": ckpt.rng_state()}
-
     def save(self) -> Path | None:
         if not self.info.main:
             return None
-        p = ckpt.save(self.run / "checkpoints" / f"step_{self.step:08d}.pt", self._payload())
+        state = ckpt.training_state(self.model, self.optimizer, self.scheduler, self.scaler, step=self.step,
+                                    epoch=self.step // self.per_epoch, nonfinite=self.nonfinite, config=self.cfg.to_dict())
+        p = ckpt.save(self.run / "checkpoints" / f"step_{self.step:08d}.pt", state)
         ckpt.prune(self.run, self.cfg.keep_checkpoints)
         self.on_event("checkpoint", {"path": str(p), "step": self.step})
         return p
 
     def _load(self, path: Path) -> None:
         ck = ckpt.load(path)
-        saved = ck.get("config", {})
-        changed = [k for k in MODEL_KEYS if k in saved and saved[k] != getattr(self.cfg, k)]
+        changed = model_changes(TrainConfig.from_dict(ck.get("config", {}), f"checkpoint {path}"), self.cfg)
         if changed:
-            raise ConfigError(f"--resume: {', '.join(f'{k} {saved[k]!r} -> {getattr(self.cfg, k)!r}' for k in changed)} differ from "
-                              f"the run being resumed; keep them or start a new --out")
-        try:
-            self.core.load_state_dict(ck["model"])
-        except RuntimeError as e:
-            raise CamlessError(f"checkpoint {path} does not fit this model ({str(e).splitlines()[0]})") from None
-        self.optimizer.load_state_dict(ck["optimizer"])
-        self.scheduler.load_state_dict(ck["scheduler"])
-        self.scaler.load_state_dict(ck["scaler"])
+            raise ConfigError(f"--resume: {', '.join(changed)} differ from the run being resumed; keep them or start a new --out")
+        ckpt.restore_training_state(ck, path, self.model, self.optimizer, self.scheduler, self.scaler)
         self.step = int(ck["step"])
         self.nonfinite = int(ck.get("nonfinite", 0))
-        ckpt.set_rng_state(ck["rng"])
-        if self.info.main:
-            self._truncate_metrics(self.step)
-
-    def _truncate_metrics(self, step: int) -> None:
-        """Lines logged after the checkpoint by the interrupted run would be duplicated by the resumed one."""
-        p = self.run / "metrics.jsonl"
-        if not p.exists():
-            return
-        keep = []
-        for line in p.read_text().splitlines():
-            try:
-                if json.loads(line).get("step", 0) <= step:
-                    keep.append(line)
-            except ValueError:
-                continue  # a half-written last line
-        p.write_text("".join(x + "\n" for x in keep))
-
-    # --- logging -------------------------------------------------------------------------------
-    def _log(self, record: dict) -> None:
-        if not self.info.main:
-            return
-        with open(self.run / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(record) + "\n")
-        if self.tb is not None:
-            for k, v in record.items():
-                if isinstance(v, (int, float)) and k not in ("step", "epoch"):
-                    self.tb.add_scalar(k, v, record["step"])
-
-    def _log_images(self, batch: dict, out: dict) -> None:
-        if self.tb is None:
-            return
-        from camless_wild import viz
-
-        disp = out["disp"][0][0, 0].detach().float().cpu().numpy()
-        self.tb.add_image("disparity", viz.colorize(disp), self.step, dataformats="HWC")
-        if out["uncertainty"] is not None:
-            self.tb.add_image("uncertainty", viz.gray(out["uncertainty"][0][0, 0].detach().float().cpu().numpy()), self.step,
-                              dataformats="HWC")
-        self.tb.add_image("input", batch["color"][0][0].cpu(), self.step)
+        self.log.truncate(self.step)
 
     # --- the loop -------------------------------------------------------------------------------
     def _handle_signal(self, signum, frame) -> None:
         self.stop_requested = True
 
-    def train_step(self, batch: dict) -> tuple[float | None, dict]:
+    def train_step(self, batch: dict) -> StepResult:
         cfg = self.cfg
-        gen = torch.Generator(device=self.info.device).manual_seed(cfg.seed * 7919 + self.step)
-        self.core.freeze_camera = self.step < cfg.camera_warmup
+        gen = torch.Generator(device=self.info.device).manual_seed(cfg.seed * SEED_STRIDE + self.step)  # automask tie-breaks
+        self.model.freeze_camera = self.step < cfg.camera_warmup
         with torch.autocast(self.info.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
-            out = self.model(batch)
-            loss = self.core.loss(batch, out, self.loss_options, generator=gen)
-        finite = D.all_true(bool(torch.isfinite(loss.total)), self.info)
+            out = self.forward(batch)
+            terms = self.model.loss(batch, out, cfg.loss, generator=gen)
+        finite = distributed.all_true(bool(torch.isfinite(terms.total)), self.info)
         self.optimizer.zero_grad(set_to_none=True)
         if not finite:
             self.nonfinite += 1
@@ -241,19 +210,27 @@ class Trainer:
             if self.nonfinite_run >= cfg.max_nonfinite:
                 raise CamlessError(f"training diverged: {self.nonfinite_run} non-finite losses in a row at step {self.step}; "
                                    f"lower --lr, or try --no-amp; --resume restarts from the last checkpoint")
-            return None, out
+            return StepResult(None, out, None)
         self.nonfinite_run = 0
-        self.scaler.scale(loss.total).backward()
+        self.scaler.scale(terms.total).backward()
         self.scaler.step(self.optimizer)
         self.scaler.update()
-        return float(loss.total.detach()), {"out": out, "loss": loss}
+        return StepResult(float(terms.total.detach()), out, terms)
+
+    def _record(self, r: StepResult, epoch: int, images: int, seconds: float) -> dict:
+        k = r.outputs["K_norm"].detach().float().mean(0).tolist()
+        rec = {"step": self.step, "epoch": epoch, "loss": r.loss, "lr": self.optimizer.param_groups[0]["lr"],
+               "images_per_s": images / max(seconds, 1e-9), "fx": k[0], "fy": k[1], "cx": k[2], "cy": k[3],
+               "nonfinite_skipped": self.nonfinite}
+        for s, ps in enumerate(r.terms.per_scale):
+            rec[f"loss/photometric_{s}"] = float(ps["photometric"])
+            rec[f"loss/smoothness_{s}"] = float(ps["smoothness"])
+            rec[f"automask_{s}"] = float(ps["automask_fraction"])
+        return rec
 
     def fit(self) -> dict:
         cfg = self.cfg
-        if self.info.main:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(self.run / "tb"), purge_step=self.step if self.step else None)
+        self.log.open(self.step)
         old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
         for s in old:
             signal.signal(s, self._handle_signal)
@@ -270,44 +247,37 @@ class Trainer:
                 self.sampler.set_epoch(epoch, b0 * cfg.batch_size)  # read when the loader starts its next pass
                 for batch in loader:
                     batch = to_device(batch, self.info.device)
-                    value, extra = self.train_step(batch)
+                    r = self.train_step(batch)
                     self.step += 1
                     n_log += cfg.batch_size * self.info.world
                     end_of_epoch = self.step % self.per_epoch == 0
-                    if value is not None and (self.step % cfg.log_every == 0 or self.step == self.total_steps or end_of_epoch):
-                        dt = time.time() - t_log
-                        k = extra["out"]["K_norm"].detach().float().mean(0).tolist()
-                        rec = {"step": self.step, "epoch": epoch, "loss": value, "lr": self.optimizer.param_groups[0]["lr"],
-                               "images_per_s": n_log / max(dt, 1e-9), "fx": k[0], "fy": k[1], "cx": k[2], "cy": k[3],
-                               "nonfinite_skipped": self.nonfinite}
-                        for s, ps in enumerate(extra["loss"].per_scale):
-                            rec[f"loss/photometric_{s}"] = float(ps["photometric"])
-                            rec[f"loss/smoothness_{s}"] = float(ps["smoothness"])
-                            rec[f"automask_{s}"] = float(ps["automask_fraction"])
-                        self._log(rec)
-                        last = rec
+                    if r.loss is not None and (self.step % cfg.log_every == 0 or self.step == self.total_steps or end_of_epoch):
+                        last = self._record(r, epoch, n_log, time.time() - t_log)
+                        self.log.write(last)
                         t_log, n_log = time.time(), 0
-                    if value is not None and self.info.main and cfg.image_every and self.step % cfg.image_every == 0:
-                        self._log_images(batch, extra["out"])
-                    self.on_event("step", {"step": self.step, "loss": value, "epoch": epoch})
+                    if r.loss is not None and cfg.image_every and self.step % cfg.image_every == 0:
+                        out = r.outputs
+                        self.log.images(self.step, batch["color"][0][0], out["disp"][0][0],
+                                        None if out["uncertainty"] is None else out["uncertainty"][0][0])
+                    self.on_event("step", {"step": self.step, "loss": r.loss, "epoch": epoch})
                     if end_of_epoch:
                         self.scheduler.step()  # at the END of the epoch
+                    if cfg.val_every is None and end_of_epoch or cfg.val_every is not None and self.step % cfg.val_every == 0:
                         self._validate(epoch)
-                        self.save()
-                    elif self.step % cfg.save_every == 0:
+                    if end_of_epoch or self.step % cfg.save_every == 0:
                         self.save()
                     if self.step >= self.total_steps or self.stop_requested:
                         break
+            validated = self.step % (cfg.val_every or self.per_epoch) == 0
+            if not validated and not self.stop_requested:
+                self._validate(self.step // self.per_epoch)
             if self.step % self.per_epoch != 0 or self.stop_requested:
-                if not self.stop_requested:
-                    self._validate(self.step // self.per_epoch)
                 self.save()
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
-            if self.tb is not None:
-                self.tb.close()
-            D.barrier(self.info)
+            self.log.close()
+            distributed.barrier(self.info)
         result = {"step": self.step, "total_steps": self.total_steps, "interrupted": self.stop_requested, "last": last,
                   "nonfinite_skipped": self.nonfinite}
         self.on_event("end", result)
@@ -316,8 +286,8 @@ class Trainer:
     def _validate(self, epoch: int) -> None:
         if not self.val_datasets or not self.info.main:
             return
-        m = depth_metrics_on(self.core, self.val_datasets, self.cfg, self.info.device)
+        m = depth_metrics_on(self.model, self.val_datasets, self.cfg, self.info.device)
         if m is not None:
             rec = {"step": self.step, "epoch": epoch, **{f"val/{k}": v for k, v in m.items() if isinstance(v, (int, float))}}
-            self._log(rec)
+            self.log.write(rec)
             self.on_event("val", rec)
