@@ -1,10 +1,13 @@
 """Camera geometry: disparity <-> depth, back-projection, projection, SE(3) and intrinsics.
 
-Pixel convention: pixel (row v, column u) has its centre at integer coordinates (u, v), u in
-0..W-1, v in 0..H-1. Intrinsics K are expressed in those coordinates. Normalised intrinsics are
-(fx/W, fy/H, cx/W, cy/H). Converting pixel coordinates to grid_sample's [-1, 1] range depends on
-`align_corners`; both conversions sample exactly the same image point, so warping results do not
-depend on the flag as long as the same flag is passed to grid_sample.
+Pixel convention, the one used everywhere (warp, renderer, KITTI calibration, resize, crop, flip):
+pixel (row v, column u) has its centre at integer coordinates (u, v), u in 0..W-1, v in 0..H-1, and
+K is expressed in those coordinates. Normalised intrinsics are (fx/W, fy/H, cx/W, cy/H) of an image
+of that size. Under this convention a resize by s (OpenCV's half-pixel alignment) maps u -> s(u + 1/2) - 1/2,
+so cx moves to s(cx + 1/2) - 1/2 (`adjust_intrinsics`), and a horizontal flip maps u -> W - 1 - u, so cx
+moves to W - 1 - cx (`flip_intrinsics`); tested against rendered images and the warp. Converting pixel
+coordinates to grid_sample's [-1, 1] range depends on `align_corners`; both conversions sample exactly
+the same image point, so warping results do not depend on the flag as long as the same flag is passed.
 """
 
 from __future__ import annotations
@@ -181,11 +184,24 @@ def adjust_intrinsics(norm: tuple[float, float, float, float], src_size: tuple[i
     """Normalised intrinsics of an image of src_size (W, H) after resizing by `scale` ((sx, sy) or one
     factor) and cropping (x0, y0, w, h) in resized pixels -> normalised intrinsics of the crop.
 
-    Uses the continuous convention (pixel edges at integers, a resize maps x -> s*x), under which
-    principal points move exactly with the image content.
+    Pixel centres at integers (the module's convention): a resize maps u -> s(u + 1/2) - 1/2, as OpenCV's
+    INTER_AREA / INTER_LINEAR and swscale do, so the principal point moves with the image content.
     """
     w0, h0 = src_size
     sx, sy = (scale, scale) if isinstance(scale, (int, float)) else scale
     fx, fy, cx, cy = norm[0] * w0, norm[1] * h0, norm[2] * w0, norm[3] * h0
     x0, y0, w, h = crop
-    return (fx * sx / w, fy * sy / h, (cx * sx - x0) / w, (cy * sy - y0) / h)
+    return (fx * sx / w, fy * sy / h, (sx * (cx + 0.5) - 0.5 - x0) / w, (sy * (cy + 0.5) - 0.5 - y0) / h)
+
+
+def flip_intrinsics(norm, width: int):
+    """Normalised intrinsics of an image of `width` columns after a horizontal flip: u -> W - 1 - u, so cx -> W - 1 - cx.
+
+    norm: a [..., 4] tensor or a 4-tuple; returns the same kind.
+    """
+    if isinstance(norm, torch.Tensor):
+        out = norm.clone()
+        out[..., 2] = 1.0 - norm[..., 2] - 1.0 / width
+        return out
+    fx, fy, cx, cy = norm
+    return (fx, fy, 1.0 - cx - 1.0 / width, cy)

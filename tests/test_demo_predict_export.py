@@ -76,7 +76,8 @@ def test_calibrate_round_trip_and_output(demo, tmp_path):
     plan = plan_width_crop(256, 96, 192, 64)
     k_src = (0.7, 1.9, 0.52, 0.46)
     k_crop = adjust_intrinsics(k_src, (256, 96), plan.scale, plan.crop)
-    assert k_crop == pytest.approx((0.7 * 256 * 0.75 / 192, 1.9 * 96 * 0.75 / 64, 0.52 * 256 * 0.75 / 192, (0.46 * 96 * 0.75 - 4) / 64))
+    assert k_crop == pytest.approx((0.7 * 256 * 0.75 / 192, 1.9 * 96 * 0.75 / 64, (0.75 * (0.52 * 256 + 0.5) - 0.5) / 192,
+                                    (0.75 * (0.46 * 96 + 0.5) - 0.5 - 4) / 64))
     back = crop_to_source(np.array([k_crop]), (256, 96), plan.scale, plan.crop)[0]
     assert back == pytest.approx(k_src, rel=1e-12)
     video = next((demo / "videos" / "val").glob("*.mp4"))

@@ -150,8 +150,54 @@ def test_adjust_intrinsics_hand_computation():
     out = g.adjust_intrinsics((fx / w0, fy / h0, cx / w0, cy / h0), (w0, h0), s, (0, y0, 640, 192))
     assert out[0] == pytest.approx(fx * s / 640)
     assert out[1] == pytest.approx(fy * s / 192)
-    assert out[2] == pytest.approx(cx * s / 640)
-    assert out[3] == pytest.approx(cy * s / 192)
+    assert out[2] == pytest.approx((s * (cx + 0.5) - 0.5) / 640)  # pixel centres at integers: u -> s(u + 1/2) - 1/2
+    assert out[3] == pytest.approx((s * (cy + 0.5) - 0.5) / 192)
     out2 = g.adjust_intrinsics((0.5, 0.5, 0.5, 0.5), (100, 50), (2.0, 4.0), (10, 20, 180, 160))
-    assert out2 == pytest.approx((100 / 180, 100 / 160, 90 / 180, 80 / 160))
+    # cx = 50 px -> 2 * 50.5 - 0.5 - 10 = 90.5; cy = 25 px -> 4 * 25.5 - 0.5 - 20 = 81.5
+    assert out2 == pytest.approx((100 / 180, 100 / 160, 90.5 / 180, 81.5 / 160))
     assert hr > 192
+
+
+def test_resize_moves_the_principal_point_as_a_rendered_image_does():
+    """The one-pixel question, answered by the renderer (rays through integer pixel centres): a 384x128 render shrunk 2x
+    with INTER_AREA matches a 192x64 render with adjust_intrinsics' K (u -> s(u + 1/2) - 1/2) much better than with the
+    edge convention's K (u -> s u), which is off by a quarter pixel."""
+    from dataclasses import replace
+
+    import cv2
+    import numpy as np
+
+    from camless_wild.data.synth import Renderer, SynthConfig
+
+    big = SynthConfig(width=384, height=128, frames=3, seed=3)
+    shrunk = cv2.resize(Renderer(big).render(1)[0], (192, 64), interpolation=cv2.INTER_AREA).astype(np.float64)
+    k = g.adjust_intrinsics(big.K_norm, (384, 128), 0.5, (0, 0, 192, 64))
+    assert k[0] == pytest.approx(big.fx_norm) and k[2] == pytest.approx(big.cx_norm - 0.25 / 192)
+
+    def rmse(cx: float, cy: float) -> float:
+        img = Renderer(replace(big, width=192, height=64, cx_norm=cx, cy_norm=cy)).render(1)[0].astype(np.float64)
+        return float(np.sqrt(((img - shrunk) ** 2).mean()))
+
+    ours, edges = rmse(k[2], k[3]), rmse(big.cx_norm, big.cy_norm)
+    assert ours < 0.8 * edges, (ours, edges)
+
+
+def test_flipping_image_depth_pose_and_intrinsics_flips_the_warp():
+    """warp(flip(I_s), flip(D), F T F, flip(K)) == flip(warp(I_s, D, T, K)) exactly when cx -> W - 1 - cx (cx -> W - cx,
+    the edge convention, is a pixel off)."""
+    torch.manual_seed(0)
+    b, h, w = 2, 12, 20
+    src = torch.rand(b, 3, h, w, dtype=torch.float64)
+    depth = 2 + torch.rand(b, 1, h, w, dtype=torch.float64)
+    T = g.transformation_from_parameters(0.02 * torch.randn(b, 3, dtype=torch.float64), 0.05 * torch.randn(b, 3, dtype=torch.float64))
+    kn = torch.tensor([[0.6, 1.8, 0.47, 0.52]] * b, dtype=torch.float64)
+    F_ = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
+    ref = g.warp(src, depth, T, g.intrinsics_matrix(kn, h, w)).flip(-1)
+    flipped = g.warp(src.flip(-1), depth.flip(-1), F_ @ T @ F_, g.intrinsics_matrix(g.flip_intrinsics(kn, w), h, w))
+    inside = (slice(None), slice(None), slice(2, -2), slice(2, -2))  # away from the border padding
+    assert torch.allclose(flipped[inside], ref[inside], atol=1e-9)
+    edge = kn.clone()
+    edge[:, 2] = 1 - kn[:, 2]
+    off = g.warp(src.flip(-1), depth.flip(-1), F_ @ T @ F_, g.intrinsics_matrix(edge, h, w))
+    assert (off[inside] - ref[inside]).abs().max() > 1e-3  # vs the 1e-9 above
+    assert g.flip_intrinsics((0.6, 1.8, 0.47, 0.52), 20) == pytest.approx((0.6, 1.8, 1 - 0.47 - 1 / 20, 0.52))

@@ -57,10 +57,12 @@ def test_intrinsics_from_calib_and_after_resize(sample):
     s = 640 / 1242
     assert (crop.resized_w, crop.resized_h, crop.y0) == (640, 193, 0)  # round(375 * 640/1242) = 193, centre crop 0..191
     got = adjust_intrinsics(n, size, crop.scale, crop.crop)
-    assert got == pytest.approx((FX * s / 640, FY * (193 / 375) / 192, CX * s / 640, CY * (193 / 375) / 192), rel=1e-6)
+    sy = 193 / 375
+    assert got == pytest.approx((FX * s / 640, FY * sy / 192, (s * (CX + 0.5) - 0.5) / 640, (sy * (CY + 0.5) - 0.5) / 192), rel=1e-6)
     direct = kitti_prepare.crop_plan("direct", 1242, 375, 640, 192)
     got_d = adjust_intrinsics(n, size, direct.scale, direct.crop)
-    assert got_d == pytest.approx((FX / 1242, FY / 375, CX / 1242, CY / 375), rel=1e-6)  # stretching keeps normalised K
+    # stretching keeps fx/W and fy/H; the principal point moves by half a pixel of each size
+    assert got_d == pytest.approx((FX / 1242, FY / 375, CX / 1242 + 0.5 / 1242 - 0.5 / 640, CY / 375 + 0.5 / 375 - 0.5 / 192), rel=1e-6)
 
 
 def test_split_lists_are_packaged_and_parsed():
@@ -132,7 +134,9 @@ def test_kitti_prepare_on_a_built_tree(tree, tmp_path):
             rh = round(375 * s)  # 97
             y0 = (rh - 96) // 2
             fx, fy, cx, cy = f.attrs["intrinsics_normalized"]
-            assert (fx, fy, cx, cy) == pytest.approx((FX * s / 320, FY * (rh / 375) / 96, CX * s / 320, (CY * rh / 375 - y0) / 96), rel=1e-6)
+            sy = rh / 375  # pixel centres at integers: u -> s(u + 1/2) - 1/2, then the crop
+            assert (fx, fy, cx, cy) == pytest.approx((FX * s / 320, FY * sy / 96, (s * (CX + 0.5) - 0.5) / 320,
+                                                      (sy * (CY + 0.5) - 0.5 - y0) / 96), rel=1e-6)
             assert np.all(np.diff(f["timestamp"][:]) > 0)
     # the stored frame is the real frame, resized and cropped
     with h5py.File(shards["2011_09_26_drive_0002_sync_02"], "r") as f:
@@ -140,11 +144,12 @@ def test_kitti_prepare_on_a_built_tree(tree, tmp_path):
     src = cv2.imread(str(tree / "2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000001.png"))
     ref = cv2.resize(src, (320, 97), interpolation=cv2.INTER_AREA)[0:96].astype(np.float32)
     assert np.abs(got - ref).mean() < 2.0
-    # direct resize: stretched, intrinsics normalised as in the source
+    # direct resize: stretched; fx/W and fy/H as in the source, the principal point moved by half a pixel of each size
     r = camless("kitti", "prepare", tree, "--split", split, "--out", tmp_path / "direct", "--size", "320x96", "--resize", "direct")
     assert r.returncode == 0, r.stderr
     with h5py.File(tmp_path / "direct" / "shards" / "2011_09_26_drive_0002_sync_02.h5", "r") as f:
-        assert tuple(f.attrs["intrinsics_normalized"]) == pytest.approx((FX / 1242, FY / 375, CX / 1242, CY / 375), rel=1e-6)
+        assert tuple(f.attrs["intrinsics_normalized"]) == pytest.approx(
+            (FX / 1242, FY / 375, (CX + 0.5) / 1242 - 0.5 / 320, (CY + 0.5) / 375 - 0.5 / 96), rel=1e-6)
 
 
 def test_kitti_prepare_clear_errors(tree, tmp_path):

@@ -106,10 +106,11 @@ def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
     rend = Renderer(cfg)
     with h5py.File(shard, "r") as f:
         assert f.attrs["kind"] == "synthetic"
-        # hand: width 256 -> 192 (s = 0.75), 96 rows -> 72, centre crop from row 4
+        # hand: width 256 -> 192 (s = 0.75), 96 rows -> 72, centre crop from row 4; pixel centres: u -> s(u + 1/2) - 1/2
         fx, fy, cx, cy = cfg.K_norm
         assert tuple(f.attrs["intrinsics_normalized"]) == pytest.approx(
-            (fx * 256 * 0.75 / 192, fy * 96 * 0.75 / 64, cx * 256 * 0.75 / 192, (cy * 96 * 0.75 - 4) / 64), rel=1e-9)
+            (fx * 256 * 0.75 / 192, fy * 96 * 0.75 / 64, (0.75 * (cx * 256 + 0.5) - 0.5) / 192,
+             (0.75 * (cy * 96 + 0.5) - 0.5 - 4) / 64), rel=1e-9)
         idx = f["source_index"][:]
         assert len(idx) >= 10
         plan = plan_width_crop(256, 96, 192, 64)

@@ -72,7 +72,7 @@ def test_augmentation_shares_one_draw_and_loss_frames_stay_unjittered(synthetic)
         assert bool(s["flipped"]) == p.flip
         if p.flip:
             flipped += 1
-            assert s["K_norm"][2].item() == pytest.approx(1 - plain["K_norm"][2].item())
+            assert s["K_norm"][2].item() == pytest.approx(1 - plain["K_norm"][2].item() - 1 / 192)  # cx -> W - 1 - cx
             assert torch.equal(s["depth"], plain["depth"].flip(-1))
             t0, t1 = plain["T"][1].double(), s["T"][1].double()
             assert t1[0, 3].item() == pytest.approx(-t0[0, 3].item(), abs=1e-6)  # mirrored translation

@@ -3,7 +3,7 @@
 Horizontal flip (p = 0.5) applies to every frame of the sample, the network input and the loss frames alike
 (geometry must stay consistent); colour jitter (brightness, contrast, saturation +-0.2, hue +-0.1, in a random
 order) applies to the network input only. With learned K a flipped image is just another camera; with given K the
-principal point flips (cx -> 1 - cx); given poses are mirrored (T -> F T F, F = diag(-1, 1, 1, 1)).
+principal point flips (cx -> W - 1 - cx in pixels, geometry.flip_intrinsics); given poses are mirrored (T -> F T F, F = diag(-1, 1, 1, 1)).
 """
 
 from __future__ import annotations
@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+
+from camless_wild.geometry import flip_intrinsics
 import torchvision.transforms.functional as TF
 
 
@@ -62,9 +64,7 @@ def apply(sample: dict, p: AugmentParams) -> dict:
     if p.flip:
         sample["color"] = {k: v.flip(-1) for k, v in sample["color"].items()}
         if "K_norm" in sample:
-            k = sample["K_norm"].clone()
-            k[2] = 1.0 - k[2]
-            sample["K_norm"] = k
+            sample["K_norm"] = flip_intrinsics(sample["K_norm"], sample["color"][0].shape[-1])
         if "T" in sample:
             sample["T"] = {k: (FLIP @ t.double() @ FLIP).to(t.dtype) for k, t in sample["T"].items()}
         if "depth" in sample:

@@ -15,6 +15,7 @@ from camless_wild.data import augment
 from camless_wild.data.frames import image_to_tensor
 from camless_wild.data.shards import ShardReader
 from camless_wild.errors import DataError
+from camless_wild.geometry import adjust_intrinsics
 
 OFFSETS = (-1, 0, 1)
 
@@ -53,11 +54,15 @@ class ShardTriplets:
         aspect = 1.0
         for k in OFFSETS:
             img = r.frame(c + k)
+            h0, w0 = img.shape[:2]
             aspect = (height / img.shape[0]) / (width / img.shape[1])  # the stretch of the direct resize (1: aspect kept)
             color[k] = image_to_tensor(img, (width, height))
         out = {"color": color, "pixel_aspect": torch.tensor(aspect, dtype=torch.float32)}
         if self.K_norm is not None:
-            out["K_norm"] = torch.from_numpy(self.K_norm.copy())
+            k = self.K_norm
+            if (w0, h0) != (width, height):  # the direct resize moves the principal point by half a pixel of each size
+                k = np.asarray(adjust_intrinsics(tuple(k), (w0, h0), (width / w0, height / h0), (0, 0, width, height)), np.float32)
+            out["K_norm"] = torch.from_numpy(np.array(k, dtype=np.float32))
         if self.has_pose:
             pt = r.row("pose", c)
             out["T"] = {k: torch.from_numpy(np.linalg.inv(r.row("pose", c + k)) @ pt).float() for k in (-1, 1)}
