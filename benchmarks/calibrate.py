@@ -66,18 +66,34 @@ def main() -> int:
         row["fit_fx"], row["fit_fx_std"], row["fit_windows"] = fit["f_norm"], fit.get("f_norm_std"), fit["windows"]
         row["seconds"] = time.time() - t0
         rows.append(row)
-        Console().print(f"fx/W {fx}: fit {row['fit_fx']:.4f}" + (f", camera net {row['net_fx']:.4f}" if loaded else "") +
-                        f" [{row['seconds']:.0f} s]")
+        Console().print(
+            f"fx/W {fx}: fit {row['fit_fx']:.4f}"
+            + (f", camera net {row['net_fx']:.4f}" if loaded else "")
+            + f" [{row['seconds']:.0f} s]"
+        )
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "calibrate.json").write_text(json.dumps(rows, indent=2))
-    t = Table(title=f"calibrate on unseen cameras: {a.size}, {a.frames} frames at 10 fps, streets {a.street}..; run {a.run or '-'}")
+    t = Table(
+        title=f"calibrate on unseen cameras: {a.size}, {a.frames} frames at 10 fps, streets {a.street}..; run {a.run or '-'}"
+    )
     for c in ("truth fx/W", "cx/W", "cy/H", "camera net fx/W", "error", "fit fx/W (± windows)", "error", "s"):
         t.add_column(c)
     for r in rows:
         tr = r["truth"]
-        net = (f"{r['net_fx']:.4f} ± {r['net_fx_std']:.4f}", f"{100 * (r['net_fx'] / tr[0] - 1):+.1f} %") if "net_fx" in r else ("-", "-")
-        t.add_row(f"{tr[0]:.3f}", f"{tr[2]:.2f}", f"{tr[3]:.2f}", *net, f"{r['fit_fx']:.4f} ± {r['fit_fx_std'] or 0:.4f}",
-                  f"{100 * (r['fit_fx'] / tr[0] - 1):+.1f} %", f"{r['seconds']:.0f}")
+        net = (
+            (f"{r['net_fx']:.4f} ± {r['net_fx_std']:.4f}", f"{100 * (r['net_fx'] / tr[0] - 1):+.1f} %")
+            if "net_fx" in r
+            else ("-", "-")
+        )
+        t.add_row(
+            f"{tr[0]:.3f}",
+            f"{tr[2]:.2f}",
+            f"{tr[3]:.2f}",
+            *net,
+            f"{r['fit_fx']:.4f} ± {r['fit_fx_std'] or 0:.4f}",
+            f"{100 * (r['fit_fx'] / tr[0] - 1):+.1f} %",
+            f"{r['seconds']:.0f}",
+        )
     Console().print(t)
     return 0
 

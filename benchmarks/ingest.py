@@ -30,7 +30,11 @@ def loop_video(src: Path, dst: Path, min_frames: int) -> int:
         s = inp.streams.video[0]
         packets = [p for p in inp.demux(s) if p.size]
         n_src = len(packets)
-        dur = max(p.pts for p in packets) - min(p.pts for p in packets) + (packets[1].pts - packets[0].pts if n_src > 1 else 1)
+        dur = (
+            max(p.pts for p in packets)
+            - min(p.pts for p in packets)
+            + (packets[1].pts - packets[0].pts if n_src > 1 else 1)
+        )
         dur = int(round(float(s.frames and (s.duration or 0)) or dur))
         loops = -(-min_frames // n_src)
         with av.open(str(dst), "w") as out:
@@ -73,7 +77,9 @@ def run_ingest(paths: list[Path], out: Path, workers: int, threads: int, prefetc
 
     srcs = expand_sources([str(p) for p in paths])
     t0 = time.perf_counter()
-    rows, _ = ingest(srcs, out, IngestOptions(decode_threads=threads, prefetch=prefetch), workers=workers, force=True)  # 0 = auto
+    rows, _ = ingest(
+        srcs, out, IngestOptions(decode_threads=threads, prefetch=prefetch), workers=workers, force=True
+    )  # 0 = auto
     dt = time.perf_counter() - t0
     assert all(r.status == "ok" for r in rows), [(r.status, r.error) for r in rows]
     return sum(r.n_decoded for r in rows), dt
@@ -101,7 +107,7 @@ def main() -> None:
         rows = []
         r = a.repeats
         for threads in (cores, 1):
-            k, dt = best(lambda: pure_decode(clip, threads), r)
+            k, dt = best(lambda t=threads: pure_decode(clip, t), r)
             rows.append((f"pure decode + rgb24 ({threads} thread{'s' * (threads > 1)})", 1, k, dt))
         k, dt = best(lambda: pure_decode(clip, cores, skip_nonref=True), r)
         rows.append((f"decode reference frames only (NONREF, {cores} threads)", 1, k, dt))
@@ -110,12 +116,24 @@ def main() -> None:
         k, dt = best(lambda: run_ingest([clip], tmp / "o1s", 1, 1, prefetch=False), r)
         rows.append(("camless ingest, 1 worker confined to 1 thread (1 decoder thread, no prefetch)", 1, k, dt))
         k, dt = best(lambda: run_ingest([clip, clip2], tmp / "o2", 2, 0), r)
-        rows.append((f"camless ingest, 2 workers, 2 sources (auto: {max(1, cores // 2)} decoder thread each)", 2, k, dt))
+        rows.append(
+            (f"camless ingest, 2 workers, 2 sources (auto: {max(1, cores // 2)} decoder thread each)", 2, k, dt)
+        )
         floor = rows[0][2] / rows[0][3]
         floor1 = rows[1][2] / rows[1][3]
-        t = Table(title=f"ingest throughput: {a.video.name} looped ({desc}), 10 fps sampling, 640x192, "
-                        f"{cores} cores {platform.machine()}")
-        for col in ("what", "workers", "frames decoded", "seconds", "source frames/s", "x floor (auto threads)", "x floor (1 thread)"):
+        t = Table(
+            title=f"ingest throughput: {a.video.name} looped ({desc}), 10 fps sampling, 640x192, "
+            f"{cores} cores {platform.machine()}"
+        )
+        for col in (
+            "what",
+            "workers",
+            "frames decoded",
+            "seconds",
+            "source frames/s",
+            "x floor (auto threads)",
+            "x floor (1 thread)",
+        ):
             t.add_column(col)
         for name, w, k, dt in rows:
             fps = k / dt

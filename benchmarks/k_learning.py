@@ -68,20 +68,41 @@ def main() -> int:
     steps = dict(zip((1, 2, 3), (int(x) for x in a.steps.split(","))))
     warm = dict(zip((1, 2, 3), (int(x) for x in a.camera_warmup.split(","))))
     world_dir = a.out / f"world_s{a.street}_fx{a.fx:g}_{rw}x{rh}"
-    world = experiment.make_world(world_dir, experiment.camera(a.street, a.fx, width=rw, height=rh, frames=a.frames),
-                                  experiment.camera(a.street + 100, a.fx, width=rw, height=rh, frames=40), (w, h))
+    world = experiment.make_world(
+        world_dir,
+        experiment.camera(a.street, a.fx, width=rw, height=rh, frames=a.frames),
+        experiment.camera(a.street + 100, a.fx, width=rw, height=rh, frames=40),
+        (w, h),
+    )
     truth = world.truth
     console = Console()
     rows = []
     store = a.out / "k_learning.json"  # every row run into this --out, by run name (reruns replace their row)
     for cam in a.cameras.split(","):
         for rung in (int(x) for x in a.rungs.split(",")):
-            name = (f"s{a.street}fx{a.fx:g}_{rw}x{rh}_{cam}_rung{rung}_{a.pose_reading}_pp{a.principal_point}_lr{a.camera_lr:g}"
-                    f"_warm{warm[rung]}_seed{a.seed}{a.tag}")
-            cfg = experiment.train_config(world, width=w, height=h, batch_size=a.batch, encoder=a.encoder, pose_encoder=a.pose_encoder,
-                                          camera=cam, principal_point=a.principal_point, pose_reading=a.pose_reading,
-                                          camera_lr=a.camera_lr, camera_warmup=warm[rung], steps=steps[rung], seed=a.seed,
-                                          workers=a.workers, log_every=5, val_every=a.val_every, **RUNGS[rung])
+            name = (
+                f"s{a.street}fx{a.fx:g}_{rw}x{rh}_{cam}_rung{rung}_{a.pose_reading}_pp{a.principal_point}_lr{a.camera_lr:g}"
+                f"_warm{warm[rung]}_seed{a.seed}{a.tag}"
+            )
+            cfg = experiment.train_config(
+                world,
+                width=w,
+                height=h,
+                batch_size=a.batch,
+                encoder=a.encoder,
+                pose_encoder=a.pose_encoder,
+                camera=cam,
+                principal_point=a.principal_point,
+                pose_reading=a.pose_reading,
+                camera_lr=a.camera_lr,
+                camera_warmup=warm[rung],
+                steps=steps[rung],
+                seed=a.seed,
+                workers=a.workers,
+                log_every=5,
+                val_every=a.val_every,
+                **RUNGS[rung],
+            )
             t0 = time.time()
             recs, _ = experiment.train(cfg, a.out / name, device=a.device)
             secs = time.time() - t0
@@ -89,32 +110,73 @@ def main() -> int:
             va = [r for r in recs if "val/abs_rel" in r]
             keys = ["fx"] + (["fy"] if cam == "free" else []) + (["cx", "cy"] if a.principal_point == "learned" else [])
             k = tr[-1]
-            row = {"name": name, "street": a.street, "street_fx": a.fx, "size": a.size, "render_size": f"{rw}x{rh}",
-                   "pose_reading": a.pose_reading, "camera_lr": a.camera_lr, "camera_warmup": warm[rung], "seed": a.seed, "camera": cam, "rung": rung, "steps": k["step"], "seconds": secs, "settled_2pc_step": settled_step(tr, truth, keys),
-                   "fx": k["fx"], "fy": k["fy"], "cx": k["cx"], "cy": k["cy"], "truth": truth,
-                   "abs_rel": va[-1]["val/abs_rel"] if va else None, "constant_abs_rel": world.constant_abs_rel,
-                   "curve": [[r["step"], r["fx"], r["fy"], r["cx"], r["cy"]] for r in tr], "config": cfg.to_dict()}
+            row = {
+                "name": name,
+                "street": a.street,
+                "street_fx": a.fx,
+                "size": a.size,
+                "render_size": f"{rw}x{rh}",
+                "pose_reading": a.pose_reading,
+                "camera_lr": a.camera_lr,
+                "camera_warmup": warm[rung],
+                "seed": a.seed,
+                "camera": cam,
+                "rung": rung,
+                "steps": k["step"],
+                "seconds": secs,
+                "settled_2pc_step": settled_step(tr, truth, keys),
+                "fx": k["fx"],
+                "fy": k["fy"],
+                "cx": k["cx"],
+                "cy": k["cy"],
+                "truth": truth,
+                "abs_rel": va[-1]["val/abs_rel"] if va else None,
+                "constant_abs_rel": world.constant_abs_rel,
+                "curve": [[r["step"], r["fx"], r["fy"], r["cx"], r["cy"]] for r in tr],
+                "config": cfg.to_dict(),
+            }
             rows.append(row)
             s = [r["step"] for r in tr]
-            viz.plot_grid(a.out / f"{name}_K.png", {"fx/W": (s, [r["fx"] for r in tr]), "fy/H": (s, [r["fy"] for r in tr]),
-                                                   "cx/W": (s, [r["cx"] for r in tr]), "cy/H": (s, [r["cy"] for r in tr])},
-                          truth={"fx/W": truth[0], "fy/H": truth[1], "cx/W": truth[2], "cy/H": truth[3]},
-                          title=f"{cam} camera, rung {rung}: K over steps (dashed: truth)")
-            console.print(f"{name}: fx/W {k['fx']:.4f} fy/H {k['fy']:.4f} (truth {truth[0]:.3f} {truth[1]:.3f}) "
-                          f"abs_rel {row['abs_rel']} [{secs:.0f} s]")
+            viz.plot_grid(
+                a.out / f"{name}_K.png",
+                {
+                    "fx/W": (s, [r["fx"] for r in tr]),
+                    "fy/H": (s, [r["fy"] for r in tr]),
+                    "cx/W": (s, [r["cx"] for r in tr]),
+                    "cy/H": (s, [r["cy"] for r in tr]),
+                },
+                truth={"fx/W": truth[0], "fy/H": truth[1], "cx/W": truth[2], "cy/H": truth[3]},
+                title=f"{cam} camera, rung {rung}: K over steps (dashed: truth)",
+            )
+            console.print(
+                f"{name}: fx/W {k['fx']:.4f} fy/H {k['fy']:.4f} (truth {truth[0]:.3f} {truth[1]:.3f}) "
+                f"abs_rel {row['abs_rel']} [{secs:.0f} s]"
+            )
             saved = json.loads(store.read_text()) if store.exists() else {}  # re-read: another run may share --out
             saved[name] = row
             tmp = store.with_suffix(".tmp")
             tmp.write_text(json.dumps(saved, indent=2, default=str))
             tmp.replace(store)
-    t = Table(title=f"K ladder: street {a.street}, camera fx/W {a.fx:g}, {a.size} (rendered {rw}x{rh}), batch {a.batch}, "
-                    f"{a.encoder}/{a.pose_encoder}, pose reading {a.pose_reading}, camera lr {a.camera_lr:g}")
+    t = Table(
+        title=f"K ladder: street {a.street}, camera fx/W {a.fx:g}, {a.size} (rendered {rw}x{rh}), batch {a.batch}, "
+        f"{a.encoder}/{a.pose_encoder}, pose reading {a.pose_reading}, camera lr {a.camera_lr:g}"
+    )
     for c in ("camera", "rung", "steps", "s", "within 2 % from", "fx/W", "fy/H", "cx/W", "cy/H", "abs_rel", "constant"):
         t.add_column(c)
     for r in rows:
-        t.add_row(r["camera"], str(r["rung"]), str(r["steps"]), f"{r['seconds']:.0f}", str(r["settled_2pc_step"] or "never"),
-                  f"{r['fx']:.4f}", f"{r['fy']:.4f}", f"{r['cx']:.4f}", f"{r['cy']:.4f}",
-                  "-" if r["abs_rel"] is None else f"{r['abs_rel']:.4f}", f"{r['constant_abs_rel']:.4f}")
+        t.add_row(
+            r["camera"],
+            str(r["rung"]),
+            str(r["steps"]),
+            f"{r['seconds']:.0f}",
+            str(r["settled_2pc_step"] or "never"),
+            f"{r['fx']:.4f}",
+            f"{r['fy']:.4f}",
+            f"{r['cx']:.4f}",
+            f"{r['cy']:.4f}",
+            "-" if r["abs_rel"] is None else f"{r['abs_rel']:.4f}",
+            f"{r['constant_abs_rel']:.4f}",
+        )
     t.add_row("truth", "", "", "", "", *(f"{v:.4f}" for v in truth), "", "")
     console.print(t)
     return 0

@@ -24,7 +24,9 @@ def main() -> int:
     from camless_wild.data.synth import Renderer, SynthConfig
 
     for axis in ("yaw", "pitch", "roll"):
-        ap.add_argument(f"--{axis}", type=float, default=getattr(SynthConfig, f"{axis}_amplitude"), help=f"{axis} amplitude (rad)")
+        ap.add_argument(
+            f"--{axis}", type=float, default=getattr(SynthConfig, f"{axis}_amplitude"), help=f"{axis} amplitude (rad)"
+        )
     ap.add_argument("--pairs", type=int, default=9)
     ap.add_argument("--fit-steps", type=int, default=150)
     ap.add_argument("--seed", type=int, default=0)
@@ -36,7 +38,9 @@ def main() -> int:
     from camless_wild import geometry as G
     from camless_wild.losses import photometric_error
 
-    cfg = SynthConfig(frames=4 * a.pairs + 4, seed=a.seed, yaw_amplitude=a.yaw, pitch_amplitude=a.pitch, roll_amplitude=a.roll)
+    cfg = SynthConfig(
+        frames=4 * a.pairs + 4, seed=a.seed, yaw_amplitude=a.yaw, pitch_amplitude=a.pitch, roll_amplitude=a.roll
+    )
     rend = Renderer(cfg)
     targets = list(range(2, 4 * a.pairs + 2, 4))
     img, dep = {}, {}
@@ -58,7 +62,9 @@ def main() -> int:
         kn = kn0.clone().requires_grad_(True)
         for k in range(steps + 1):
             K, iK = G.intrinsics_matrix(kn, H, W), G.inverse_intrinsics_matrix(kn, H, W)
-            loss = photometric_error(G.warp(img[s], dep[t], G.transformation_from_parameters(aa, tr), K, iK), img[t]).mean()
+            loss = photometric_error(
+                G.warp(img[s], dep[t], G.transformation_from_parameters(aa, tr), K, iK), img[t]
+            ).mean()
             opt.zero_grad()
             kn.grad = None
             loss.backward()
@@ -67,8 +73,10 @@ def main() -> int:
         return float(loss.detach()), kn.grad[0].numpy()
 
     console = Console()
-    land = Table(title=f"best pe over {len(targets)} pairs, pose re-fitted ({a.fit_steps} steps), true depth; "
-                       f"yaw/pitch/roll {a.yaw:g}/{a.pitch:g}/{a.roll:g} rad")
+    land = Table(
+        title=f"best pe over {len(targets)} pairs, pose re-fitted ({a.fit_steps} steps), true depth; "
+        f"yaw/pitch/roll {a.yaw:g}/{a.pitch:g}/{a.roll:g} rad"
+    )
     for c in ("K scale", "fx scaled: pe", "rise", "fy scaled: pe", "rise"):
         land.add_column(c)
     rows = {}
@@ -85,16 +93,27 @@ def main() -> int:
         land.add_row(f"x{sc:g}", *cells)
     console.print(land)
 
-    grad = Table(title="-d pe / d K (positive: towards larger focal length); share of targets pointing towards the truth")
+    grad = Table(
+        title="-d pe / d K (positive: towards larger focal length); share of targets pointing towards the truth"
+    )
     for c in ("K", "pose", "fx/W: -grad", "towards truth", "fy/H: -grad", "towards truth"):
         grad.add_column(c)
-    for name, kn in (("init (0.5, 0.5)", torch.tensor([[0.5, 0.5, *truth[0, 2:].tolist()]])),
-                     ("0.9 x truth", truth * torch.tensor([[0.9, 0.9, 1, 1]])), ("1.1 x truth", truth * torch.tensor([[1.1, 1.1, 1, 1]]))):
+    for name, kn in (
+        ("init (0.5, 0.5)", torch.tensor([[0.5, 0.5, *truth[0, 2:].tolist()]])),
+        ("0.9 x truth", truth * torch.tensor([[0.9, 0.9, 1, 1]])),
+        ("1.1 x truth", truth * torch.tensor([[1.1, 1.1, 1, 1]])),
+    ):
         for steps, pname in ((0, "true"), (a.fit_steps, "re-fitted")):
             g = -np.array([fit(kn, t, steps)[1] for t in targets])
             sign = np.sign(truth[0, :2].numpy() - kn[0, :2].numpy())
-            grad.add_row(name, pname, f"{g[:, 0].mean():+.4f}", f"{np.mean(np.sign(g[:, 0]) == sign[0]):.0%}",
-                         f"{g[:, 1].mean():+.4f}", f"{np.mean(np.sign(g[:, 1]) == sign[1]):.0%}")
+            grad.add_row(
+                name,
+                pname,
+                f"{g[:, 0].mean():+.4f}",
+                f"{np.mean(np.sign(g[:, 0]) == sign[0]):.0%}",
+                f"{g[:, 1].mean():+.4f}",
+                f"{np.mean(np.sign(g[:, 1]) == sign[1]):.0%}",
+            )
     console.print(grad)
     return 0
 

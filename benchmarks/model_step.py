@@ -20,9 +20,11 @@ import time
 
 CONFIGS = {
     "monodepth2-shaped (R18/R18, nearest, no unc., given K)": dict(
-        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, intrinsics="given"),
+        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, intrinsics="given"
+    ),
     "paper (RX50/R50, ESPCN, uncertainty, learned K)": dict(
-        encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True, intrinsics="learned"),
+        encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True, intrinsics="learned"
+    ),
 }
 
 
@@ -53,8 +55,14 @@ def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device
     n_params = sum(p.numel() for p in model.parameters())
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MiB (Linux reports KiB)
     gpu_peak = torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None
-    return {"median_s": statistics.median(times), "min_s": min(times), "params_m": n_params / 1e6,
-            "peak_rss_mib": peak, "gpu_peak_mib": gpu_peak, "threads": torch.get_num_threads()}
+    return {
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "params_m": n_params / 1e6,
+        "peak_rss_mib": peak,
+        "gpu_peak_mib": gpu_peak,
+        "threads": torch.get_num_threads(),
+    }
 
 
 def main() -> None:
@@ -72,15 +80,49 @@ def main() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"model step (forward+backward+Adam), {a.size}, batch {a.batch}, {a.device}, {platform.processor() or platform.machine()}")
-    for col in ("configuration", "params (M)", "median s/step", "min s/step", "images/s", "peak RSS MiB", "GPU peak MiB"):
+    t = Table(
+        title=f"model step (forward+backward+Adam), {a.size}, batch {a.batch}, {a.device}, {platform.processor() or platform.machine()}"
+    )
+    for col in (
+        "configuration",
+        "params (M)",
+        "median s/step",
+        "min s/step",
+        "images/s",
+        "peak RSS MiB",
+        "GPU peak MiB",
+    ):
         t.add_column(col)
     for name in CONFIGS:
-        r = subprocess.run([sys.executable, __file__, "--child", name, "--size", a.size, "--batch", str(a.batch),
-                            "--repeats", str(a.repeats), "--device", a.device], capture_output=True, text=True, check=True)
+        r = subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                "--child",
+                name,
+                "--size",
+                a.size,
+                "--batch",
+                str(a.batch),
+                "--repeats",
+                str(a.repeats),
+                "--device",
+                a.device,
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         m = json.loads(r.stdout.strip().splitlines()[-1])
-        t.add_row(name, f"{m['params_m']:.1f}", f"{m['median_s']:.2f}", f"{m['min_s']:.2f}", f"{a.batch / m['median_s']:.2f}",
-                  f"{m['peak_rss_mib']:.0f}", "-" if m["gpu_peak_mib"] is None else f"{m['gpu_peak_mib']:.0f}")
+        t.add_row(
+            name,
+            f"{m['params_m']:.1f}",
+            f"{m['median_s']:.2f}",
+            f"{m['min_s']:.2f}",
+            f"{a.batch / m['median_s']:.2f}",
+            f"{m['peak_rss_mib']:.0f}",
+            "-" if m["gpu_peak_mib"] is None else f"{m['gpu_peak_mib']:.0f}",
+        )
     Console(width=160).print(t)
 
 

@@ -23,8 +23,12 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 VIDEO = HERE.parent.parent / "shared" / "data" / "videos" / "udacity_lanelines_solidWhiteRight.mp4"
 CONFIGS = {
-    "monodepth2-shaped (R18/R18, nearest, no unc.)": dict(encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False),
-    "paper (RX50/R50, ESPCN, unc., learned K)": dict(encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True),
+    "monodepth2-shaped (R18/R18, nearest, no unc.)": dict(
+        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False
+    ),
+    "paper (RX50/R50, ESPCN, unc., learned K)": dict(
+        encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True
+    ),
 }
 
 
@@ -34,8 +38,20 @@ def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: 
     from camless_wild.train.config import configure
     from camless_wild.train.trainer import Trainer
 
-    cfg = configure(data=[f"wild={data}"], mix="wild", width=w, height=h, batch_size=batch, pretrained="none", steps=steps,
-                    workers=workers, log_every=10**9, save_every=10**9, amp=amp, **CONFIGS[name])
+    cfg = configure(
+        data=[f"wild={data}"],
+        mix="wild",
+        width=w,
+        height=h,
+        batch_size=batch,
+        pretrained="none",
+        steps=steps,
+        workers=workers,
+        log_every=10**9,
+        save_every=10**9,
+        amp=amp,
+        **CONFIGS[name],
+    )
     times = []
     state = {"t": None}
 
@@ -66,8 +82,13 @@ def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: 
     steady = sorted(times[2:]) or sorted(times)
     med = steady[len(steady) // 2]
     comp = sorted(compute[3:]) or sorted(compute)
-    return {"median_s": med, "compute_median_s": comp[len(comp) // 2], "images_per_s": batch / med, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "gpu_peak_mib": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None}
+    return {
+        "median_s": med,
+        "compute_median_s": comp[len(comp) // 2],
+        "images_per_s": batch / med,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "gpu_peak_mib": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None,
+    }
 
 
 def main() -> int:
@@ -94,22 +115,50 @@ def main() -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="camless-ts-data-"))
     ingest(expand_sources([str(VIDEO)]), tmp / "wild", IngestOptions(width=w, height=h))
-    t = Table(title=f"train step incl. data loading ({a.workers} workers), {a.size}, batch {a.batch}, {a.device}"
-                    f"{' AMP' if a.amp else ''}, {platform.machine()}")
+    t = Table(
+        title=f"train step incl. data loading ({a.workers} workers), {a.size}, batch {a.batch}, {a.device}"
+        f"{' AMP' if a.amp else ''}, {platform.machine()}"
+    )
     for c in ("configuration", "median s/step", "of which compute", "images/s", "peak RSS MiB", "GPU peak MiB"):
         t.add_column(c)
     for name in CONFIGS:
         if a.only and not name.startswith(a.only):
             continue
-        r = subprocess.run([sys.executable, __file__, "--child", name, "--data", str(tmp / "wild"), "--size", a.size, "--batch",
-                            str(a.batch), "--steps", str(a.steps), "--device", a.device, "--workers", str(a.workers)]
-                           + (["--amp"] if a.amp else []), capture_output=True, text=True)
+        r = subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                "--child",
+                name,
+                "--data",
+                str(tmp / "wild"),
+                "--size",
+                a.size,
+                "--batch",
+                str(a.batch),
+                "--steps",
+                str(a.steps),
+                "--device",
+                a.device,
+                "--workers",
+                str(a.workers),
+            ]
+            + (["--amp"] if a.amp else []),
+            capture_output=True,
+            text=True,
+        )
         if r.returncode:
             print(r.stderr[-3000:], file=sys.stderr)
             return 1
         m = json.loads(r.stdout.strip().splitlines()[-1])
-        t.add_row(name, f"{m['median_s']:.2f}", f"{m['compute_median_s']:.2f}", f"{m['images_per_s']:.2f}", f"{m['peak_rss_mib']:.0f}",
-                  "-" if m["gpu_peak_mib"] is None else f"{m['gpu_peak_mib']:.0f}")
+        t.add_row(
+            name,
+            f"{m['median_s']:.2f}",
+            f"{m['compute_median_s']:.2f}",
+            f"{m['images_per_s']:.2f}",
+            f"{m['peak_rss_mib']:.0f}",
+            "-" if m["gpu_peak_mib"] is None else f"{m['gpu_peak_mib']:.0f}",
+        )
     Console(width=160).print(t)
     return 0
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -43,16 +43,33 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     out = Path(o.out)
     t0 = time.time()
     timings = {}
-    say(f"1/4 rendering the synthetic world: {o.frames} + {o.val_frames} frames at {o.width}x{o.height}, "
-        f"then ingesting it through camless ingest (decode, static filter, shards)")
+    say(
+        f"1/4 rendering the synthetic world: {o.frames} + {o.val_frames} frames at {o.width}x{o.height}, "
+        f"then ingesting it through camless ingest (decode, static filter, shards)"
+    )
     base = SynthConfig(width=o.width, height=o.height)
-    world = experiment.make_world(out, replace(base, frames=o.frames, seed=o.seed), replace(base, frames=o.val_frames, seed=o.seed + 100))
+    world = experiment.make_world(
+        out, replace(base, frames=o.frames, seed=o.seed), replace(base, frames=o.val_frames, seed=o.seed + 100)
+    )
     timings["render + ingest"] = time.time() - t0
-    say(f"2/4 training the camless model ({o.encoder}/{o.pose_encoder}, ESPCN, uncertainty, learned K) for {o.steps} steps")
+    say(
+        f"2/4 training the camless model ({o.encoder}/{o.pose_encoder}, ESPCN, uncertainty, learned K) for {o.steps} steps"
+    )
     run = out / "run"
-    cfg = experiment.train_config(world, width=o.width, height=o.height, batch_size=o.batch_size, encoder=o.encoder,
-                                  pose_encoder=o.pose_encoder, lr=o.lr, steps=o.steps, seed=o.seed, workers=o.workers,
-                                  log_every=max(1, min(10, o.steps // 10)), val_every=o.val_every)
+    cfg = experiment.train_config(
+        world,
+        width=o.width,
+        height=o.height,
+        batch_size=o.batch_size,
+        encoder=o.encoder,
+        pose_encoder=o.pose_encoder,
+        lr=o.lr,
+        steps=o.steps,
+        seed=o.seed,
+        workers=o.workers,
+        log_every=max(1, min(10, o.steps // 10)),
+        val_every=o.val_every,
+    )
     recs, steps = experiment.train(cfg, run, on_event=on_event)
     timings["train"] = time.time() - t0 - timings["render + ingest"]
     say("3/4 evaluating on the held-out street (depth, ATE, intrinsics)")
@@ -60,7 +77,9 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     res = eval_shards(loaded, [f"{experiment.VAL}={world.val}"])
     write_json(out / "eval.json", res)
     say("4/4 pictures and report")
-    metrics = json.loads((out / "eval.json").read_text())["datasets"][experiment.VAL]  # the report reads the evaluator's JSON
+    metrics = json.loads((out / "eval.json").read_text())["datasets"][
+        experiment.VAL
+    ]  # the report reads the evaluator's JSON
     pics = out / "pictures"
     with ShardReader(list_shards(world.val)[0]) as r:
         n = r.n_frames
@@ -71,7 +90,11 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
             pred = predict_image(loaded, rgb)
             gt_disp = np.where(gt > 0, 1.0 / np.maximum(gt, 1e-6), 0.0)
             vmax = float(np.percentile(pred.disparity, 95))
-            row = [rgb, viz.colorize(pred.disparity, 0, vmax), viz.colorize(gt_disp, 0, float(np.percentile(gt_disp[gt > 0], 95)))]
+            row = [
+                rgb,
+                viz.colorize(pred.disparity, 0, vmax),
+                viz.colorize(gt_disp, 0, float(np.percentile(gt_disp[gt > 0], 95))),
+            ]
             names = ["input", "disparity", "true"]
             if pred.uncertainty is not None:
                 row.append(viz.gray(pred.uncertainty, 0, max(1e-3, float(pred.uncertainty.max()))))
@@ -81,45 +104,76 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
             panels.append((i, names))
     tr = [r for r in recs if "loss" in r]
     va = [r for r in recs if "val/abs_rel" in r]
-    viz.plot_curves(pics / "loss.png", {"training loss": ([r["step"] for r in tr], [r["loss"] for r in tr])}, title="training loss")
+    viz.plot_curves(
+        pics / "loss.png", {"training loss": ([r["step"] for r in tr], [r["loss"] for r in tr])}, title="training loss"
+    )
     steps_k = [r["step"] for r in tr]
-    viz.plot_grid(pics / "intrinsics.png", {name: (steps_k, [r[key] for r in tr]) for name, key in
-                                            (("fx/W", "fx"), ("fy/H", "fy"), ("cx/W", "cx"), ("cy/H", "cy"))},
-                  truth=dict(zip(("fx/W", "fy/H", "cx/W", "cy/H"), world.truth)),
-                  title=f"learned intrinsics during training ({cfg.model.camera} camera, principal point {cfg.model.principal_point}; dashed: truth)")
+    viz.plot_grid(
+        pics / "intrinsics.png",
+        {
+            name: (steps_k, [r[key] for r in tr])
+            for name, key in (("fx/W", "fx"), ("fy/H", "fy"), ("cx/W", "cx"), ("cy/H", "cy"))
+        },
+        truth=dict(zip(("fx/W", "fy/H", "cx/W", "cy/H"), world.truth)),
+        title=f"learned intrinsics during training ({cfg.model.camera} camera, principal point {cfg.model.principal_point}; dashed: truth)",
+    )
     if va:
-        viz.plot_curves(pics / "abs_rel.png", {"held-out abs_rel": ([r["step"] for r in va], [r["val/abs_rel"] for r in va])},
-                        title="held-out depth abs_rel (median scaled)")
+        viz.plot_curves(
+            pics / "abs_rel.png",
+            {"held-out abs_rel": ([r["step"] for r in va], [r["val/abs_rel"] for r in va])},
+            title="held-out depth abs_rel (median scaled)",
+        )
     timings["total"] = time.time() - t0
     init = initial_intrinsics(cfg.model.camera, o.width / o.height)
     write_report(out, o, metrics, world.constant_abs_rel, world.truth, init, panels, bool(va), timings, steps)
-    return {"metrics": metrics, "constant_abs_rel": world.constant_abs_rel, "timings": timings, "report": str(out / "report.md")}
+    return {
+        "metrics": metrics,
+        "constant_abs_rel": world.constant_abs_rel,
+        "timings": timings,
+        "report": str(out / "report.md"),
+    }
 
 
-def write_report(out: Path, o: DemoOptions, m: dict, constant: float, truth, init, panels, have_val: bool, timings: dict, steps: int) -> None:
-    from camless_wild.io import write_text_atomic
+def write_report(
+    out: Path, o: DemoOptions, m: dict, constant: float, truth, init, panels, have_val: bool, timings: dict, steps: int
+) -> None:
     from camless_wild.eval.depth import METRIC_KEYS
+    from camless_wild.io import write_text_atomic
 
     k = m.get("intrinsics", {})
     lines = [
-        "# camless demo", "",
+        "# camless demo",
+        "",
         f"A synthetic street (known camera, depth and poses) rendered at {o.width}x{o.height}, ingested with `camless ingest`, "
         f"trained from scratch for {steps} steps ({o.encoder} depth / {o.pose_encoder} pose encoder, ESPCN + ICNR decoder, "
         f"uncertainty, **intrinsics learned**), evaluated on a held-out street. Numbers below are read from `eval.json`, "
-        f"written by the evaluator (`camless eval shards`).", "",
-        "## Depth on held-out frames (median scaled, 0 < depth < 80 m)", "",
-        "| | " + " | ".join(METRIC_KEYS) + " |", "|---|" + "---|" * len(METRIC_KEYS),
-        "| camless | " + " | ".join(f"{m[x]:.3f}" for x in METRIC_KEYS) + " |", "",
+        f"written by the evaluator (`camless eval shards`).",
+        "",
+        "## Depth on held-out frames (median scaled, 0 < depth < 80 m)",
+        "",
+        "| | " + " | ".join(METRIC_KEYS) + " |",
+        "|---|" + "---|" * len(METRIC_KEYS),
+        "| camless | " + " | ".join(f"{m[x]:.3f}" for x in METRIC_KEYS) + " |",
+        "",
         f"Best constant depth (median scaled) on the same frames: abs_rel {constant:.3f}. "
-        f"Images: {m['n_images']}. Scale ratio median {m.get('scale_median', float('nan')):.3f} ± {m.get('scale_std', float('nan')):.3f}.", "",
+        f"Images: {m['n_images']}. Scale ratio median {m.get('scale_median', float('nan')):.3f} ± {m.get('scale_std', float('nan')):.3f}.",
+        "",
     ]
     if "ate_mean" in m:
         lines += [f"Trajectory: ATE over 5-frame windows {m['ate_mean']:.4f} ± {m['ate_std']:.4f} m.", ""]
     if k:
-        lines += ["## Camera intrinsics (learned, mean ± std over frame pairs)", "", "| | fx/W | fy/H | cx/W | cy/H |", "|---|---|---|---|---|",
-                  "| learned | " + " | ".join(f"{k[x]['mean']:.4f} ± {k[x]['std']:.4f}" for x in ("fx", "fy", "cx", "cy")) + " |",
-                  "| truth | " + " | ".join(f"{v:.4f}" for v in truth) + " |",
-                  "| at init | " + " | ".join(f"{v:.4f}" for v in init) + " |", ""]
+        lines += [
+            "## Camera intrinsics (learned, mean ± std over frame pairs)",
+            "",
+            "| | fx/W | fy/H | cx/W | cy/H |",
+            "|---|---|---|---|---|",
+            "| learned | "
+            + " | ".join(f"{k[x]['mean']:.4f} ± {k[x]['std']:.4f}" for x in ("fx", "fy", "cx", "cy"))
+            + " |",
+            "| truth | " + " | ".join(f"{v:.4f}" for v in truth) + " |",
+            "| at init | " + " | ".join(f"{v:.4f}" for v in init) + " |",
+            "",
+        ]
     lines += ["## Pictures", "", "Input, predicted disparity, true disparity (1/depth; sky black), uncertainty:", ""]
     for i, names in panels:
         lines.append(f"Frame {i}: " + " ".join(f"![{n}](pictures/frame{i:03d}_{n}.png)" for n in names))
@@ -127,7 +181,13 @@ def write_report(out: Path, o: DemoOptions, m: dict, constant: float, truth, ini
     lines += ["## Training", "", "![loss](pictures/loss.png)", "", "![intrinsics](pictures/intrinsics.png)", ""]
     if have_val:
         lines += ["![abs_rel](pictures/abs_rel.png)", ""]
-    lines += ["## Time", "", " | ".join(f"{a}: {b:.0f} s" for a, b in timings.items()), "",
-              "Run it again with more steps (`camless demo --steps 2000`) for a better model; the run folder is `run/` "
-              "(TensorBoard: `tensorboard --logdir run/tb`).", ""]
+    lines += [
+        "## Time",
+        "",
+        " | ".join(f"{a}: {b:.0f} s" for a, b in timings.items()),
+        "",
+        "Run it again with more steps (`camless demo --steps 2000`) for a better model; the run folder is `run/` "
+        "(TensorBoard: `tensorboard --logdir run/tb`).",
+        "",
+    ]
     write_text_atomic(out / "report.md", "\n".join(lines))

@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from camless_wild.data.shards import ShardReader, list_shards
 from camless_wild.data.synth import SynthConfig
 from camless_wild.train.config import TrainConfig, configure
-
 
 TRAIN, VAL = "synthetic", "held_out"  # the dataset names a world's runs and evaluations use
 
@@ -59,13 +58,23 @@ def make_world(out: Path, train: SynthConfig, val: SynthConfig, size: tuple[int,
 def train_config(world: World, **options) -> TrainConfig:
     """A TrainConfig on the world's streets (held-out validation every 100 steps); options set any option by its name
     (a TrainConfig field, or a model / loss field: encoder=..., camera=..., automask=...)."""
-    base = dict(data=[f"{TRAIN}={world.train}"], mix=TRAIN, val_data=[f"{VAL}={world.val}"], pretrained="none",
-                lr_step_epochs=10**9, save_every=10**9, image_every=0, log_every=10, val_every=100)
+    base = dict(
+        data=[f"{TRAIN}={world.train}"],
+        mix=TRAIN,
+        val_data=[f"{VAL}={world.val}"],
+        pretrained="none",
+        lr_step_epochs=10**9,
+        save_every=10**9,
+        image_every=0,
+        log_every=10,
+        val_every=100,
+    )
     return configure(**{**base, **options})
 
 
-def train(cfg: TrainConfig, run: Path, device: str | None = None,
-          on_event: Callable[[str, dict], None] | None = None) -> tuple[list[dict], int]:
+def train(
+    cfg: TrainConfig, run: Path, device: str | None = None, on_event: Callable[[str, dict], None] | None = None
+) -> tuple[list[dict], int]:
     """Train (resuming a run left in `run`); the run's metrics records and the step it ended at."""
     from camless_wild.train.trainer import Trainer
 
@@ -75,7 +84,12 @@ def train(cfg: TrainConfig, run: Path, device: str | None = None,
     return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()], trainer.step
 
 
-def camera(seed: int, fx_norm: float = SynthConfig.fx_norm, cx_norm: float = SynthConfig.cx_norm, cy_norm: float = SynthConfig.cy_norm,
-           **kw) -> SynthConfig:
+def camera(
+    seed: int,
+    fx_norm: float = SynthConfig.fx_norm,
+    cx_norm: float = SynthConfig.cx_norm,
+    cy_norm: float = SynthConfig.cy_norm,
+    **kw,
+) -> SynthConfig:
     """A street of `seed` seen by a camera with these normalised intrinsics (square pixels)."""
     return replace(SynthConfig(), seed=seed, fx_norm=fx_norm, cx_norm=cx_norm, cy_norm=cy_norm, **kw)

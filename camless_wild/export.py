@@ -44,9 +44,19 @@ def modules(loaded: LoadedModel, what: str) -> dict[str, tuple[torch.nn.Module, 
     w, h = loaded.size
     out = {}
     if what in ("depth", "all"):
-        out["depth"] = (DepthExport(loaded.model.depth).eval(), torch.rand(1, 3, h, w), ["image"], ["disparity", "uncertainty"])
+        out["depth"] = (
+            DepthExport(loaded.model.depth).eval(),
+            torch.rand(1, 3, h, w),
+            ["image"],
+            ["disparity", "uncertainty"],
+        )
     if what in ("pose", "all"):
-        out["pose"] = (PoseExport(loaded.model.pose_camera).eval(), torch.rand(1, 6, h, w), ["pair"], ["axisangle", "translation", "intrinsics"])
+        out["pose"] = (
+            PoseExport(loaded.model.pose_camera).eval(),
+            torch.rand(1, 6, h, w),
+            ["pair"],
+            ["axisangle", "translation", "intrinsics"],
+        )
     return out
 
 
@@ -69,8 +79,16 @@ def export(loaded: LoadedModel, fmt: str, out: Path, what: str = "depth") -> lis
         with warnings.catch_warnings(), atomic_output(path) as tmp:
             warnings.simplefilter("ignore")
             if fmt == "onnx":
-                torch.onnx.export(mod, (example,), str(tmp), dynamo=False, input_names=inputs, output_names=outputs, opset_version=17,
-                                  dynamic_axes={inputs[0]: {0: "batch"}, **{o: {0: "batch"} for o in outputs}})
+                torch.onnx.export(
+                    mod,
+                    (example,),
+                    str(tmp),
+                    dynamo=False,
+                    input_names=inputs,
+                    output_names=outputs,
+                    opset_version=17,
+                    dynamic_axes={inputs[0]: {0: "batch"}, **{o: {0: "batch"} for o in outputs}},
+                )
             else:
                 with torch.no_grad():
                     torch.jit.save(torch.jit.trace(mod, example), str(tmp))

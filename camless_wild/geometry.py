@@ -51,7 +51,9 @@ def backproject(depth: torch.Tensor, inv_K: torch.Tensor) -> torch.Tensor:
     return rays * depth.reshape(b, 1, h * w)
 
 
-def project(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor, eps: float = 1e-7) -> tuple[torch.Tensor, torch.Tensor]:
+def project(
+    points: torch.Tensor, K: torch.Tensor, T: torch.Tensor, eps: float = 1e-7
+) -> tuple[torch.Tensor, torch.Tensor]:
     """points [B,3,N] in the target camera, K [B,3,3], T [B,4,4] target->source.
 
     Returns pixel coordinates [B,2,N] in the source image and the source-camera depth [B,1,N].
@@ -138,7 +140,9 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def transformation_from_parameters(axisangle: torch.Tensor, translation: torch.Tensor, invert: bool = False) -> torch.Tensor:
+def transformation_from_parameters(
+    axisangle: torch.Tensor, translation: torch.Tensor, invert: bool = False
+) -> torch.Tensor:
     """(axis-angle [B,3], translation [B,3]) -> 4x4 [B,4,4] mapping x to R x + t; `invert` gives R^T (x - t)."""
     R = axis_angle_to_matrix(axisangle)
     t = translation.unsqueeze(-1)
@@ -168,19 +172,27 @@ def intrinsics_matrix(norm: torch.Tensor, height: int, width: int) -> torch.Tens
     fx, fy, cx, cy = norm.unbind(-1)
     z = torch.zeros_like(fx)
     o = torch.ones_like(fx)
-    return torch.stack([fx * width, z, cx * width, z, fy * height, cy * height, z, z, o], -1).reshape(*norm.shape[:-1], 3, 3)
+    return torch.stack([fx * width, z, cx * width, z, fy * height, cy * height, z, z, o], -1).reshape(
+        *norm.shape[:-1], 3, 3
+    )
 
 
 def inverse_intrinsics_matrix(norm: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Closed-form K^-1 [B,3,3] = [[1/fx, 0, -cx/fx], [0, 1/fy, -cy/fy], [0, 0, 1]] in pixels of H x W."""
-    fx, fy, cx, cy = (norm * torch.tensor([width, height, width, height], dtype=norm.dtype, device=norm.device)).unbind(-1)
+    fx, fy, cx, cy = (norm * torch.tensor([width, height, width, height], dtype=norm.dtype, device=norm.device)).unbind(
+        -1
+    )
     z = torch.zeros_like(fx)
     o = torch.ones_like(fx)
     return torch.stack([1 / fx, z, -cx / fx, z, 1 / fy, -cy / fy, z, z, o], -1).reshape(*norm.shape[:-1], 3, 3)
 
 
-def adjust_intrinsics(norm: tuple[float, float, float, float], src_size: tuple[int, int], scale: float | tuple[float, float],
-                      crop: tuple[int, int, int, int]) -> tuple[float, float, float, float]:
+def adjust_intrinsics(
+    norm: tuple[float, float, float, float],
+    src_size: tuple[int, int],
+    scale: float | tuple[float, float],
+    crop: tuple[int, int, int, int],
+) -> tuple[float, float, float, float]:
     """Normalised intrinsics of an image of src_size (W, H) after resizing by `scale` ((sx, sy) or one
     factor) and cropping (x0, y0, w, h) in resized pixels -> normalised intrinsics of the crop.
 

@@ -4,9 +4,9 @@ The one inference path under eval, predict, calibrate, export and the demo."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, fields
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 import torch
@@ -43,7 +43,9 @@ def load_model(run_or_checkpoint: Path, device: str | None = None) -> LoadedMode
         opts.pretrained = "none"  # the weights come from the checkpoint
         cfg = TrainConfig.from_dict(ck.get("config", {}), f"checkpoint {path}")
     except (KeyError, TypeError, ValueError) as e:
-        raise WeightsError(f"checkpoint {path} has no usable model description ({e}); it was not written by camless train") from None
+        raise WeightsError(
+            f"checkpoint {path} has no usable model description ({e}); it was not written by camless train"
+        ) from None
     model = CamLessModel(opts)
     missing, unexpected = [], []
     try:
@@ -51,11 +53,15 @@ def load_model(run_or_checkpoint: Path, device: str | None = None) -> LoadedMode
         missing, unexpected = list(res.missing_keys), list(res.unexpected_keys)
     except RuntimeError as e:
         n = str(e).count("size mismatch")
-        raise WeightsError(f"checkpoint {path} does not fit a {opts.encoder}/{opts.pose_encoder} model ({n} weights of other shapes); "
-                           f"it was written for another architecture, or the file was edited") from None
+        raise WeightsError(
+            f"checkpoint {path} does not fit a {opts.encoder}/{opts.pose_encoder} model ({n} weights of other shapes); "
+            f"it was written for another architecture, or the file was edited"
+        ) from None
     if missing or unexpected:
-        raise WeightsError(f"checkpoint {path} does not fit a {opts.encoder}/{opts.pose_encoder} model: {len(missing)} weights missing, "
-                           f"{len(unexpected)} unexpected (e.g. {(missing or unexpected)[0]})")
+        raise WeightsError(
+            f"checkpoint {path} does not fit a {opts.encoder}/{opts.pose_encoder} model: {len(missing)} weights missing, "
+            f"{len(unexpected)} unexpected (e.g. {(missing or unexpected)[0]})"
+        )
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model.to(dev).eval()
     return LoadedModel(model, cfg, path, int(ck.get("step", 0)), dev)
@@ -70,18 +76,23 @@ def scaled_disparity(disp: torch.Tensor, min_depth: float, max_depth: float) -> 
 def post_process_disparity(disp: np.ndarray) -> np.ndarray:
     """monodepth2's flip post-processing: [B, H, W] of stacked (disp, flipped disp) halves -> blended [B/2, H, W]."""
     n = disp.shape[0] // 2
-    l, r = disp[:n], disp[n:, :, ::-1]
-    _, h, w = l.shape
-    m = 0.5 * (l + r)
+    left, right = disp[:n], disp[n:, :, ::-1]
+    _, h, w = left.shape
+    m = 0.5 * (left + right)
     lx, _ = np.meshgrid(np.linspace(0, 1, w), np.linspace(0, 1, h))
     l_mask = (1.0 - np.clip(20 * (lx - 0.05), 0, 1))[None]
     r_mask = l_mask[:, :, ::-1]
-    return r_mask * l + l_mask * r + (1.0 - l_mask - r_mask) * m
+    return r_mask * left + l_mask * right + (1.0 - l_mask - r_mask) * m
 
 
 @torch.no_grad()
-def predict_disparity(loaded: LoadedModel, images: Iterable[np.ndarray], batch_size: int = 8, post_process: bool = False,
-                      with_uncertainty: bool = False) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
+def predict_disparity(
+    loaded: LoadedModel,
+    images: Iterable[np.ndarray],
+    batch_size: int = 8,
+    post_process: bool = False,
+    with_uncertainty: bool = False,
+) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
     """RGB uint8 images (any size) -> (scaled disparity at the train size, uncertainty or None), in order.
 
     Scaled disparity = 1 / depth for the model's depth range (what the protocol resizes to the ground truth).
@@ -96,7 +107,11 @@ def predict_disparity(loaded: LoadedModel, images: Iterable[np.ndarray], batch_s
             x = torch.cat([x, x.flip(-1)])
         out = loaded.model.depth(x)
         disp = scaled_disparity(out["disp"][0], opts.min_depth, opts.max_depth)[:, 0].float().cpu().numpy()
-        unc = out["uncertainty"][0][:, 0].float().cpu().numpy() if (with_uncertainty and out["uncertainty"] is not None) else None
+        unc = (
+            out["uncertainty"][0][:, 0].float().cpu().numpy()
+            if (with_uncertainty and out["uncertainty"] is not None)
+            else None
+        )
         if post_process:
             disp = post_process_disparity(disp)
             if unc is not None:
@@ -114,7 +129,9 @@ def predict_disparity(loaded: LoadedModel, images: Iterable[np.ndarray], batch_s
 
 
 @torch.no_grad()
-def predict_pairs(loaded: LoadedModel, frames: Iterable[np.ndarray], batch_size: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def predict_pairs(
+    loaded: LoadedModel, frames: Iterable[np.ndarray], batch_size: int = 8
+) -> tuple[np.ndarray, np.ndarray]:
     """Consecutive RGB frames -> (T_{i -> i+1} [N-1, 4, 4], normalised K per pair [N-1, 4]) from the pose and camera nets.
 
     Frames of another size are resized directly; a square-pixel camera model then gets the stretch as pixel aspect.

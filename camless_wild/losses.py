@@ -36,7 +36,9 @@ def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = A
 
 
 def min_reprojection(
-    reprojection: torch.Tensor, identity: torch.Tensor | None = None, noise: float = AUTOMASK_NOISE,
+    reprojection: torch.Tensor,
+    identity: torch.Tensor | None = None,
+    noise: float = AUTOMASK_NOISE,
     generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-pixel minimum over sources and the auto-mask.
@@ -48,7 +50,9 @@ def min_reprojection(
     min_reproj = reprojection.min(1, keepdim=True).values
     if identity is None:
         return min_reproj, torch.ones_like(min_reproj)
-    ident = identity + noise * torch.randn(identity.shape, generator=generator, device=identity.device, dtype=identity.dtype)
+    ident = identity + noise * torch.randn(
+        identity.shape, generator=generator, device=identity.device, dtype=identity.dtype
+    )
     min_ident = ident.min(1, keepdim=True).values
     return min_reproj, (min_ident > min_reproj).to(min_reproj.dtype)
 
@@ -136,11 +140,19 @@ def total_loss(
             pix = min_pe
         photo = (mask * pix).mean()
         disp = disps[s]
-        img = target if disp.shape[-2:] == target.shape[-2:] else F.interpolate(target, size=disp.shape[-2:], mode="area")
+        img = (
+            target if disp.shape[-2:] == target.shape[-2:] else F.interpolate(target, size=disp.shape[-2:], mode="area")
+        )
         smooth = smoothness_loss(disp, img, options.second_order)
         weight = options.smoothness_weight / (2**s)
         scale_total = photo + weight * smooth
-        per_scale.append({"photometric": photo.detach(), "smoothness": smooth.detach(), "total": scale_total.detach(),
-                          "automask_fraction": mask.mean().detach()})
+        per_scale.append(
+            {
+                "photometric": photo.detach(),
+                "smoothness": smooth.detach(),
+                "total": scale_total.detach(),
+                "automask_fraction": mask.mean().detach(),
+            }
+        )
         total = total + scale_total
     return LossOutput(total=total / n, per_scale=per_scale)

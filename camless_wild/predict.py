@@ -3,18 +3,18 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 import cv2
 import numpy as np
 import torch
 
 from camless_wild import viz
+from camless_wild.data.frames import image_to_tensor
 from camless_wild.data.video import VIDEO_EXTENSIONS
 from camless_wild.errors import DataError, SourceError
-from camless_wild.data.frames import image_to_tensor
 from camless_wild.inference import LoadedModel, scaled_disparity
 from camless_wild.io import atomic_output, atomic_replace
 
@@ -45,7 +45,7 @@ def predict_image(loaded: LoadedModel, rgb: np.ndarray, scale: float = 1.0) -> P
     rh = max(h, int(round(H0 * w / W0)))
     resized = cv2.resize(rgb, (w, rh), interpolation=cv2.INTER_AREA if w < W0 else cv2.INTER_LINEAR)
     starts = windows(rh, h)
-    x = torch.stack([image_to_tensor(resized[s:s + h]) for s in starts])
+    x = torch.stack([image_to_tensor(resized[s : s + h]) for s in starts])
     out = loaded.model.depth(x.to(loaded.device))
     opts = loaded.model.options
     disp = scaled_disparity(out["disp"][0], opts.min_depth, opts.max_depth)[:, 0].cpu().numpy()
@@ -54,12 +54,16 @@ def predict_image(loaded: LoadedModel, rgb: np.ndarray, scale: float = 1.0) -> P
     acc_u = np.zeros((rh, w), np.float64)
     cnt = np.zeros((rh, 1), np.float64)
     for i, s in enumerate(starts):
-        acc[s:s + h] += disp[i]
+        acc[s : s + h] += disp[i]
         if unc is not None:
-            acc_u[s:s + h] += unc[i]
-        cnt[s:s + h] += 1
+            acc_u[s : s + h] += unc[i]
+        cnt[s : s + h] += 1
     d = cv2.resize((acc / cnt).astype(np.float32), (W0, H0), interpolation=cv2.INTER_LINEAR)
-    u = cv2.resize((acc_u / cnt).astype(np.float32), (W0, H0), interpolation=cv2.INTER_LINEAR) if unc is not None else None
+    u = (
+        cv2.resize((acc_u / cnt).astype(np.float32), (W0, H0), interpolation=cv2.INTER_LINEAR)
+        if unc is not None
+        else None
+    )
     return Prediction(d, u, (scale / d).astype(np.float32))
 
 
@@ -99,8 +103,14 @@ def video_frames(path: Path, fps: float | None) -> Iterator[tuple[int, np.ndarra
         yield i, np.ascontiguousarray(bgr[..., ::-1]), info.fps or 25.0
 
 
-def predict(loaded: LoadedModel, inputs: list[str], out: Path, scale: float = 1.0, fps: float | None = None,
-            on_item: Callable[[str, str], None] | None = None) -> dict:
+def predict(
+    loaded: LoadedModel,
+    inputs: list[str],
+    out: Path,
+    scale: float = 1.0,
+    fps: float | None = None,
+    on_item: Callable[[str, str], None] | None = None,
+) -> dict:
     """Every input -> files in out/; a file that cannot be read is reported and skipped."""
     import av
 

@@ -38,8 +38,14 @@ class Tracks:
     size: tuple[int, int]  # (W, H) of the frames tracked
 
 
-def track_features(gray: list[np.ndarray], max_corners: int = 400, min_distance: int = 6, fb_max: float = 0.5,
-                   min_length: int = 4, anchor_refine: bool = True) -> Tracks:
+def track_features(
+    gray: list[np.ndarray],
+    max_corners: int = 400,
+    min_distance: int = 6,
+    fb_max: float = 0.5,
+    min_length: int = 4,
+    anchor_refine: bool = True,
+) -> Tracks:
     """Grayscale uint8 frames [H, W] -> tracks of at least min_length frames."""
     h, w = gray[0].shape
     lk = dict(winSize=(15, 15), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
@@ -64,7 +70,9 @@ def track_features(gray: list[np.ndarray], max_corners: int = 400, min_distance:
                     sel = [k for k, t in enumerate(active) if ok[k] and tracks[t][0][0] == fa]
                     pa = np.array([tracks[active[k]][0][1:] for k in sel], np.float32).reshape(-1, 1, 2)
                     guess = b[sel].reshape(-1, 1, 2).copy()
-                    ref, st3, _ = cv2.calcOpticalFlowPyrLK(gray[fa], g, pa, guess, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+                    ref, st3, _ = cv2.calcOpticalFlowPyrLK(
+                        gray[fa], g, pa, guess, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk
+                    )
                     ref = ref.reshape(-1, 2)
                     close = (st3.ravel() == 1) & (np.linalg.norm(ref - b[sel], axis=1) < 1.0)
                     b[np.array(sel)[close]] = ref[close]
@@ -79,7 +87,7 @@ def track_features(gray: list[np.ndarray], max_corners: int = 400, min_distance:
             for t in active:
                 cv2.circle(mask, (int(tracks[t][-1][1]), int(tracks[t][-1][2])), min_distance, 0, -1)
             new = cv2.goodFeaturesToTrack(g, max_corners - len(active), 0.01, min_distance, mask=mask, blockSize=5)
-            for p in ([] if new is None else new.reshape(-1, 2)):
+            for p in [] if new is None else new.reshape(-1, 2):
                 tracks.append([(i, float(p[0]), float(p[1]))])
                 active.append(len(tracks) - 1)
         prev = g
@@ -198,11 +206,24 @@ def bundle_adjust(tr: Tracks, f_start: float, iterations: int = 60, init_poses: 
     # columns: 0 = log f, 1 + 6 (i - 1) .. = pose of frame i >= 1, 1 + 6 (n - 1) + j = track j
     P = 1 + 6 * (n - 1) + T
     ar6 = torch.arange(6)
-    cols = torch.cat([torch.zeros(M, 1, dtype=torch.long),
-                      1 + 6 * (torch.tensor(o_frame)[:, None] - 1) + ar6, 1 + 6 * (torch.tensor(a_frame)[:, None] - 1) + ar6,
-                      (1 + 6 * (n - 1) + torch.tensor(o_track))[:, None]], 1)  # [M, 14]
-    live = torch.cat([torch.ones(M, 1, dtype=torch.bool), (torch.tensor(o_frame) > 0)[:, None].expand(M, 6),
-                      (torch.tensor(a_frame) > 0)[:, None].expand(M, 6), torch.ones(M, 1, dtype=torch.bool)], 1)
+    cols = torch.cat(
+        [
+            torch.zeros(M, 1, dtype=torch.long),
+            1 + 6 * (torch.tensor(o_frame)[:, None] - 1) + ar6,
+            1 + 6 * (torch.tensor(a_frame)[:, None] - 1) + ar6,
+            (1 + 6 * (n - 1) + torch.tensor(o_track))[:, None],
+        ],
+        1,
+    )  # [M, 14]
+    live = torch.cat(
+        [
+            torch.ones(M, 1, dtype=torch.bool),
+            (torch.tensor(o_frame) > 0)[:, None].expand(M, 6),
+            (torch.tensor(a_frame) > 0)[:, None].expand(M, 6),
+            torch.ones(M, 1, dtype=torch.bool),
+        ],
+        1,
+    )
     cols = torch.where(live, cols, torch.zeros_like(cols))
     of, af, ot = torch.tensor(o_frame), torch.tensor(a_frame), torch.tensor(o_track)
     res_fn = vmap(_residual, in_dims=(None, 0, 0, 0, 0, 0, None))
@@ -223,7 +244,11 @@ def bundle_adjust(tr: Tracks, f_start: float, iterations: int = 60, init_poses: 
         wt = torch.where(e < HUBER_PX, torch.ones_like(e), HUBER_PX / e.clamp_min(1e-12))
         Hb = torch.einsum("m,mai,maj->mij", wt, J, J)
         gb = torch.einsum("m,mai,ma->mi", wt, J, r)
-        H = torch.zeros(P * P, dtype=dt).index_add_(0, (cols[:, :, None] * P + cols[:, None, :]).reshape(-1), Hb.reshape(-1)).reshape(P, P)
+        H = (
+            torch.zeros(P * P, dtype=dt)
+            .index_add_(0, (cols[:, :, None] * P + cols[:, None, :]).reshape(-1), Hb.reshape(-1))
+            .reshape(P, P)
+        )
         g = torch.zeros(P, dtype=dt).index_add_(0, cols.reshape(-1), gb.reshape(-1))
         qs = slice(1 + 6 * (n - 1), P)
         H[qs, qs] += prior_w / T**2
@@ -236,7 +261,7 @@ def bundle_adjust(tr: Tracks, f_start: float, iterations: int = 60, init_poses: 
             step = torch.linalg.solve(H + lam * torch.diag(diag), -g)
             lf2 = log_f + step[0]
             ps2 = poses.clone()
-            ps2[1:] += step[1:1 + 6 * (n - 1)].reshape(n - 1, 6)
+            ps2[1:] += step[1 : 1 + 6 * (n - 1)].reshape(n - 1, 6)
             lq2 = log_q + step[qs]
             r2, e2, c2 = evaluate(lf2, ps2, lq2)
             if c2 < cost:
@@ -254,31 +279,51 @@ def bundle_adjust(tr: Tracks, f_start: float, iterations: int = 60, init_poses: 
     return Fit(float(log_f.exp()), cost / max(M, 1), rms, M, T, f_start / w)
 
 
-WINDOW = 40  # frames per bundle adjustment: shorter windows see too little rotation (f/W 0.52-0.71 on 20 frames, measured)
+WINDOW = (
+    40  # frames per bundle adjustment: shorter windows see too little rotation (f/W 0.52-0.71 on 20 frames, measured)
+)
 
 
-def self_calibrate(frames_rgb: list[np.ndarray], window: int = WINDOW, max_width: int = 640,
-                   starts: tuple[float, ...] = FOCAL_STARTS) -> dict:
+def self_calibrate(
+    frames_rgb: list[np.ndarray], window: int = WINDOW, max_width: int = 640, starts: tuple[float, ...] = FOCAL_STARTS
+) -> dict:
     """RGB frames of one camera (square pixels, centred principal point) -> f/W per window of frames and their median."""
     h0, w0 = frames_rgb[0].shape[:2]
     s = min(1.0, max_width / w0)
     size = (int(round(w0 * s)), int(round(h0 * s)))
-    gray = [cv2.cvtColor(cv2.resize(f, size, interpolation=cv2.INTER_AREA) if s < 1 else f, cv2.COLOR_RGB2GRAY) for f in frames_rgb]
+    gray = [
+        cv2.cvtColor(cv2.resize(f, size, interpolation=cv2.INTER_AREA) if s < 1 else f, cv2.COLOR_RGB2GRAY)
+        for f in frames_rgb
+    ]
     n = len(gray)
     spans = [(a, min(a + window, n)) for a in range(0, max(n - window // 2, 1), window)]
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # deterministic: with 2 threads, round-off led one window's LM to another minimum (measured)
+    torch.set_num_threads(
+        1
+    )  # deterministic: with 2 threads, round-off led one window's LM to another minimum (measured)
     try:
         fits = _fit_windows(gray, spans, size, starts)
     finally:
         torch.set_num_threads(threads)
     if not fits:
-        return {"f_norm": float("nan"), "windows": [], "reason": "fewer than 20 feature tracks in every window of frames"}
+        return {
+            "f_norm": float("nan"),
+            "windows": [],
+            "reason": "fewer than 20 feature tracks in every window of frames",
+        }
     f = np.array([x["f_norm"] for x in fits])
-    return {"f_norm": float(np.median(f)), "f_norm_std": float(f.std()), "windows": fits, "window": window, "tracked_size": list(size)}
+    return {
+        "f_norm": float(np.median(f)),
+        "f_norm_std": float(f.std()),
+        "windows": fits,
+        "window": window,
+        "tracked_size": list(size),
+    }
 
 
-def _fit_windows(gray: list[np.ndarray], spans: list[tuple[int, int]], size: tuple[int, int], starts: tuple[float, ...]) -> list[dict]:
+def _fit_windows(
+    gray: list[np.ndarray], spans: list[tuple[int, int]], size: tuple[int, int], starts: tuple[float, ...]
+) -> list[dict]:
     fits = []
     for a, b in spans:
         if b - a < 10:
@@ -288,6 +333,13 @@ def _fit_windows(gray: list[np.ndarray], spans: list[tuple[int, int]], size: tup
             continue
         runs = [bundle_adjust(tr, x * size[0]) for x in starts]
         best = min(runs, key=lambda x: x.cost)
-        fits.append({"frames": [a, b], "f_norm": best.f / size[0], "rms_px": best.rms_px, "n_tracks": tr.n_tracks,
-                     "starts": {f"{x.start:.2f}": x.f / size[0] for x in runs}})
+        fits.append(
+            {
+                "frames": [a, b],
+                "f_norm": best.f / size[0],
+                "rms_px": best.rms_px,
+                "n_tracks": tr.n_tracks,
+                "starts": {f"{x.start:.2f}": x.f / size[0] for x in runs},
+            }
+        )
     return fits

@@ -12,7 +12,9 @@ _CTRL = np.array([[0, 0, 4], [81, 18, 124], [183, 55, 121], [252, 137, 97], [252
 LUT = np.stack([np.interp(np.linspace(0, 4, 256), np.arange(5), _CTRL[:, c]) for c in range(3)], 1).astype(np.uint8)
 
 
-def colorize(values: np.ndarray, vmin: float | None = None, vmax: float | None = None, percentile: float = 95.0) -> np.ndarray:
+def colorize(
+    values: np.ndarray, vmin: float | None = None, vmax: float | None = None, percentile: float = 95.0
+) -> np.ndarray:
     """[H,W] floats -> [H,W,3] uint8 RGB; default range 0 .. the given percentile (as monodepth2 shows disparity)."""
     v = values.astype(np.float32)
     lo = float(np.nanmin(v)) if vmin is None else vmin
@@ -39,8 +41,14 @@ def save_png(path: Path, rgb: np.ndarray) -> Path:
     return path
 
 
-def plot_curves(path: Path, series: dict[str, tuple[list[float], list[float]]], title: str = "", size: tuple[int, int] = (720, 300),
-                hlines: dict[str, float] | None = None, ylabel: str = "") -> Path:
+def plot_curves(
+    path: Path,
+    series: dict[str, tuple[list[float], list[float]]],
+    title: str = "",
+    size: tuple[int, int] = (720, 300),
+    hlines: dict[str, float] | None = None,
+    ylabel: str = "",
+) -> Path:
     """A small line plot drawn with OpenCV (no plotting library needed): {label: (x, y)} on shared axes."""
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)
@@ -85,8 +93,13 @@ def plot_curves(path: Path, series: dict[str, tuple[list[float], list[float]]], 
     return save_png(path, img[..., ::-1].copy())  # drawn in BGR
 
 
-def plot_grid(path: Path, series: dict[str, tuple[list[float], list[float]]], truth: dict[str, float] | None = None,
-              title: str = "", panel: tuple[int, int] = (420, 220)) -> Path:
+def plot_grid(
+    path: Path,
+    series: dict[str, tuple[list[float], list[float]]],
+    truth: dict[str, float] | None = None,
+    title: str = "",
+    panel: tuple[int, int] = (420, 220),
+) -> Path:
     """One small plot per series, each on its own axes with its own dashed truth line, two panels a row."""
     import tempfile
 
@@ -99,7 +112,7 @@ def plot_grid(path: Path, series: dict[str, tuple[list[float], list[float]]], tr
             panels.append(cv2.imread(str(p))[..., ::-1])
     if len(panels) % 2:
         panels.append(np.full_like(panels[0], 255))
-    rows = [np.concatenate(panels[i:i + 2], 1) for i in range(0, len(panels), 2)]
+    rows = [np.concatenate(panels[i : i + 2], 1) for i in range(0, len(panels), 2)]
     head = np.full((26, rows[0].shape[1], 3), 255, np.uint8)
     cv2.putText(head, title, (10, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return save_png(path, np.concatenate([head] + rows, 0))

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 
 err = Console(stderr=True)
 
@@ -20,6 +28,13 @@ def out() -> Console:
 def bar(label: str, total: int | None, *columns: ProgressColumn) -> tuple[Progress, int]:
     """A progress bar on stderr: label, bar, done/total (or the given columns), elapsed, ETA."""
     cols = columns or (MofNCompleteColumn(),)
-    p = Progress(TextColumn(f"[bold]{label}"), BarColumn(), *cols, TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                 console=err)
+    p = Progress(
+        TextColumn(f"[bold]{label}"),
+        BarColumn(),
+        *cols,
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=err,
+    )
     return p, p.add_task(label, total=total)

@@ -14,8 +14,12 @@ commands = typer.Typer()  # registered by camless_cli.app
 
 @commands.command(epilog="Examples:\n\n  camless demo\n\n  camless demo --out demo --steps 2000 --size 320x96")
 def demo(
-    out: Path = typer.Option(Path("demo"), "--out", "-o", help="Folder for the videos, shards, run, pictures and report.md."),
-    steps: int = typer.Option(500, min=1, help="Training steps (500: about 8 minutes in all on 2 CPU cores at 192x64)."),
+    out: Path = typer.Option(
+        Path("demo"), "--out", "-o", help="Folder for the videos, shards, run, pictures and report.md."
+    ),
+    steps: int = typer.Option(
+        500, min=1, help="Training steps (500: about 8 minutes in all on 2 CPU cores at 192x64)."
+    ),
     size: str = typer.Option("192x64", help="Frame size WxH."),
     frames: int = typer.Option(200, min=10, help="Frames of the training street."),
     seed: int = typer.Option(0),
@@ -26,9 +30,16 @@ def demo(
 
     w, h = parse_size(size)
     console = Console(stderr=True)
-    progress = Progress(TextColumn("[bold]train"), BarColumn(), TextColumn("step {task.completed}/{task.total}"),
-                        TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                        console=console)
+    progress = Progress(
+        TextColumn("[bold]train"),
+        BarColumn(),
+        TextColumn("step {task.completed}/{task.total}"),
+        TextColumn("loss {task.fields[loss]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=console,
+    )
     task = progress.add_task("train", total=steps, loss="-")
 
     def on_event(kind, d):
@@ -39,8 +50,11 @@ def demo(
         elif kind == "end":
             progress.stop()
 
-    res = run_demo(DemoOptions(out=out, steps=steps, width=w, height=h, frames=frames, seed=seed), say=lambda s: console.print(s),
-                   on_event=on_event)
+    res = run_demo(
+        DemoOptions(out=out, steps=steps, width=w, height=h, frames=frames, seed=seed),
+        say=lambda s: console.print(s),
+        on_event=on_event,
+    )
     m = res["metrics"]
     t = Table(title="camless demo: held-out street")
     t.add_column("quantity")
@@ -51,7 +65,10 @@ def demo(
         t.add_row("ATE 5-frame", f"{m['ate_mean']:.4f} ± {m['ate_std']:.4f}")
     if "intrinsics" in m:
         k = m["intrinsics"]
-        t.add_row("learned fx/W fy/H (truth)", f"{k['fx']['mean']:.3f} {k['fy']['mean']:.3f} ({k['fx']['reference']:.3f} {k['fy']['reference']:.3f})")
+        t.add_row(
+            "learned fx/W fy/H (truth)",
+            f"{k['fx']['mean']:.3f} {k['fy']['mean']:.3f} ({k['fx']['reference']:.3f} {k['fy']['reference']:.3f})",
+        )
     t.add_row("time", f"{res['timings']['total']:.0f} s")
     Console().print(t)
     Console().print(f"report: {res['report']}")

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
+from typing import Optional
 
 import typer
 
 from camless_cli.console import bar, err, out
+
 group = typer.Typer(help="Evaluate a run or checkpoint with the published protocols.", no_args_is_help=True)
 
 
@@ -24,9 +25,20 @@ def _finish(result: dict, json_path: Optional[Path], tables: list) -> None:
             out().print(f"results -> {json_path}")
 
 
-def _depth(run: Path, kitti: Path, split: str, benchmark: bool, gt: Optional[Path], post_process: bool,
-           save_predictions: Optional[Path], json_path: Optional[Path], skip_missing: bool, device: Optional[str],
-           predictions: Optional[Path] = None, median_scaling: bool = True) -> None:
+def _depth(
+    run: Path,
+    kitti: Path,
+    split: str,
+    benchmark: bool,
+    gt: Optional[Path],
+    post_process: bool,
+    save_predictions: Optional[Path],
+    json_path: Optional[Path],
+    skip_missing: bool,
+    device: Optional[str],
+    predictions: Optional[Path] = None,
+    median_scaling: bool = True,
+) -> None:
     from camless_wild.eval.protocols import kitti_depth
     from camless_wild.eval.report import depth_table
     from camless_wild.inference import load_model
@@ -34,9 +46,20 @@ def _depth(run: Path, kitti: Path, split: str, benchmark: bool, gt: Optional[Pat
     loaded = None if predictions is not None else load_model(run, device)
     p, task = bar("eval", None)
     with p:
-        res = kitti_depth(loaded, kitti, split, benchmark, gt, post_process, save_predictions, skip_missing,
-                          progress=lambda k: p.advance(task, k), predictions=predictions, median_scaling=median_scaling,
-                          on_total=lambda n: p.update(task, total=n))
+        res = kitti_depth(
+            loaded,
+            kitti,
+            split,
+            benchmark,
+            gt,
+            post_process,
+            save_predictions,
+            skip_missing,
+            progress=lambda k: p.advance(task, k),
+            predictions=predictions,
+            median_scaling=median_scaling,
+            on_total=lambda n: p.update(task, total=n),
+        )
     who = f"{loaded.path.name}, step {loaded.step}" if loaded else f"predictions {predictions}"
     title = f"KITTI {'Eigen improved GT' if benchmark else 'Eigen'} ({res['n_images']} images), {who}"
     _finish(res, json_path, [depth_table(title, {"camless": res})])
@@ -44,26 +67,52 @@ def _depth(run: Path, kitti: Path, split: str, benchmark: bool, gt: Optional[Pat
         err.print(f"[yellow]{res['n_skipped']} split frames skipped[/] (missing files)")
 
 
-@group.command("kitti-eigen", epilog="Example:\n\n  camless eval kitti-eigen runs/camless --kitti /data/kitti_raw --json eigen.json")
+@group.command(
+    "kitti-eigen",
+    epilog="Example:\n\n  camless eval kitti-eigen runs/camless --kitti /data/kitti_raw --json eigen.json",
+)
 def kitti_eigen(
     run: Path = typer.Argument(..., help="Run folder (its latest checkpoint) or a checkpoint file."),
     kitti: Path = typer.Option(..., help="KITTI raw root."),
-    gt: Optional[Path] = typer.Option(None, help="Ground truth from camless kitti export-gt (default: computed from velodyne)."),
+    gt: Optional[Path] = typer.Option(
+        None, help="Ground truth from camless kitti export-gt (default: computed from velodyne)."
+    ),
     split_file: Optional[Path] = typer.Option(None, help="Split file (default: the 697 Eigen test frames)."),
     post_process: bool = typer.Option(False, "--post-process", help="monodepth2's flip post-processing."),
     save_predictions: Optional[Path] = typer.Option(None, help="Write the disparities (.npy) here."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
-    skip_missing: bool = typer.Option(False, "--skip-missing", help="Evaluate the frames present, report the rest as skipped."),
+    skip_missing: bool = typer.Option(
+        False, "--skip-missing", help="Evaluate the frames present, report the rest as skipped."
+    ),
     device: Optional[str] = typer.Option(None, help="cpu or cuda."),
-    predictions: Optional[Path] = typer.Option(None, help="Evaluate external disparities (.npy [N,h,w] or a folder) instead; RUN is ignored."),
-    median_scaling: bool = typer.Option(True, "--median-scaling/--no-median-scaling", help="Per-image median scaling (monocular)."),
+    predictions: Optional[Path] = typer.Option(
+        None, help="Evaluate external disparities (.npy [N,h,w] or a folder) instead; RUN is ignored."
+    ),
+    median_scaling: bool = typer.Option(
+        True, "--median-scaling/--no-median-scaling", help="Per-image median scaling (monocular)."
+    ),
 ) -> None:
     """KITTI Eigen split, velodyne ground truth (depth = velodyne x), Garg crop, per-image median scaling."""
-    _depth(run, kitti, str(split_file) if split_file else "eigen", False, gt, post_process, save_predictions, json_path, skip_missing,
-           device, predictions, median_scaling)
+    _depth(
+        run,
+        kitti,
+        str(split_file) if split_file else "eigen",
+        False,
+        gt,
+        post_process,
+        save_predictions,
+        json_path,
+        skip_missing,
+        device,
+        predictions,
+        median_scaling,
+    )
 
 
-@group.command("kitti-eigen-benchmark", epilog="Example:\n\n  camless eval kitti-eigen-benchmark runs/camless --kitti /data/kitti_raw")
+@group.command(
+    "kitti-eigen-benchmark",
+    epilog="Example:\n\n  camless eval kitti-eigen-benchmark runs/camless --kitti /data/kitti_raw",
+)
 def kitti_eigen_benchmark(
     run: Path = typer.Argument(..., help="Run folder or checkpoint file."),
     kitti: Path = typer.Option(..., help="KITTI raw root with data_depth_annotated/."),
@@ -76,15 +125,27 @@ def kitti_eigen_benchmark(
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """KITTI Eigen frames with the improved (annotated) ground truth."""
-    _depth(run, kitti, str(split_file) if split_file else "eigen_benchmark", True, gt, post_process, save_predictions, json_path,
-           skip_missing, device)
+    _depth(
+        run,
+        kitti,
+        str(split_file) if split_file else "eigen_benchmark",
+        True,
+        gt,
+        post_process,
+        save_predictions,
+        json_path,
+        skip_missing,
+        device,
+    )
 
 
 def _seqs(text: str) -> list[str]:
     return [f"{int(s):02d}" for s in text.split(",") if s.strip()]
 
 
-@group.command("kitti-odom", epilog="Example:\n\n  camless eval kitti-odom runs/camless --odom /data/kitti_odometry --seq 09,10")
+@group.command(
+    "kitti-odom", epilog="Example:\n\n  camless eval kitti-odom runs/camless --odom /data/kitti_odometry --seq 09,10"
+)
 def kitti_odom(
     run: Path = typer.Argument(...),
     odom: Path = typer.Option(..., help="KITTI odometry root (sequences/, poses/)."),
@@ -102,24 +163,33 @@ def kitti_odom(
     with p:
         res = kitti_odometry(loaded, odom, _seqs(seq), progress=lambda k: p.advance(task, k))
     t = ate_table(f"KITTI odometry ATE (5-frame windows), {loaded.path.name}", res["sequences"], "sequence", pairs=True)
-    _finish(res, json_path, [t, intrinsics_table("learned intrinsics", {s: r["intrinsics"] for s, r in res["sequences"].items()})])
+    _finish(
+        res,
+        json_path,
+        [t, intrinsics_table("learned intrinsics", {s: r["intrinsics"] for s, r in res["sequences"].items()})],
+    )
 
 
-@group.command("intrinsics", epilog="Examples:\n\n  camless eval intrinsics runs/camless --odom /data/kitti_odometry --seq 09,10\n\n"
-                                       "  camless eval intrinsics runs/camless --video clip.mp4 --reference 0.58,1.92,0.5,0.5")
+@group.command(
+    "intrinsics",
+    epilog="Examples:\n\n  camless eval intrinsics runs/camless --odom /data/kitti_odometry --seq 09,10\n\n"
+    "  camless eval intrinsics runs/camless --video clip.mp4 --reference 0.58,1.92,0.5,0.5",
+)
 def intrinsics(
     run: Path = typer.Argument(...),
     odom: Optional[Path] = typer.Option(None, help="KITTI odometry root."),
     seq: str = typer.Option("09,10"),
-    video: Optional[Path] = typer.Option(None, help="Any video: estimate its camera (normalised to the original frames)."),
+    video: Optional[Path] = typer.Option(
+        None, help="Any video: estimate its camera (normalised to the original frames)."
+    ),
     reference: Optional[str] = typer.Option(None, help="fx/W,fy/H,cx/W,cy/H to compare with (for --video)."),
     json_path: Optional[Path] = typer.Option(None, "--json"),
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """Mean and std of the learned fx/W, fy/H, cx/W, cy/H over all pairs, against the calibration or a reference."""
     from camless_wild.errors import ConfigError
-    from camless_wild.inference import load_model
     from camless_wild.eval.report import intrinsics_table
+    from camless_wild.inference import load_model
 
     loaded = load_model(run, device)
     if (odom is None) == (video is None):
@@ -129,8 +199,15 @@ def intrinsics(
 
         ref = parse_intrinsics(reference) if reference else None
         res = calibrate_video(loaded, video, reference=ref)
-        _finish(res, json_path, [intrinsics_table(f"intrinsics of {video.name} (normalised to the original frames)",
-                                                  {video.name: res["normalized"]})])
+        _finish(
+            res,
+            json_path,
+            [
+                intrinsics_table(
+                    f"intrinsics of {video.name} (normalised to the original frames)", {video.name: res["normalized"]}
+                )
+            ],
+        )
         return
     from camless_wild.eval.protocols import kitti_odometry
 
@@ -138,14 +215,19 @@ def intrinsics(
     with p:
         res = kitti_odometry(loaded, odom, _seqs(seq), progress=lambda k: p.advance(task, k))
     out = {s: r["intrinsics"] for s, r in res["sequences"].items()}
-    _finish({"sequences": out, "checkpoint": res["checkpoint"], "config": res["config"]}, json_path,
-            [intrinsics_table("learned intrinsics vs calibration", out)])
+    _finish(
+        {"sequences": out, "checkpoint": res["checkpoint"], "config": res["config"]},
+        json_path,
+        [intrinsics_table("learned intrinsics vs calibration", out)],
+    )
 
 
 @group.command("shards", epilog="Example:\n\n  camless eval shards runs/camless --data data/synthetic_val")
 def shards(
     run: Path = typer.Argument(...),
-    data: List[str] = typer.Option(..., help="Dataset folder(s) (or name=PATH) whose shards carry ground truth (synthetic)."),
+    data: list[str] = typer.Option(
+        ..., help="Dataset folder(s) (or name=PATH) whose shards carry ground truth (synthetic)."
+    ),
     json_path: Optional[Path] = typer.Option(None, "--json"),
     device: Optional[str] = typer.Option(None),
 ) -> None:
@@ -158,8 +240,10 @@ def shards(
     p, task = bar("eval shards", None)
     with p:
         res = run_shards(loaded, list(data), progress=lambda k: p.advance(task, k))
-    tables = [depth_table(f"depth on shards with ground truth, {loaded.path.name}", res["datasets"]),
-              ate_table("ATE (5-frame windows)", res["datasets"])]
+    tables = [
+        depth_table(f"depth on shards with ground truth, {loaded.path.name}", res["datasets"]),
+        ate_table("ATE (5-frame windows)", res["datasets"]),
+    ]
     ints = {n: r["intrinsics"] for n, r in res["datasets"].items() if "intrinsics" in r}
     if ints:
         tables.append(intrinsics_table("learned intrinsics vs truth", ints))

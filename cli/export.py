@@ -10,8 +10,10 @@ from rich.console import Console
 commands = typer.Typer()  # registered by camless_cli.app
 
 
-@commands.command(epilog="Examples:\n\n  camless export runs/camless --format onnx --out depth.onnx\n\n"
-                    "  camless export runs/camless --format torchscript --out camless.pt --what all")
+@commands.command(
+    epilog="Examples:\n\n  camless export runs/camless --format onnx --out depth.onnx\n\n"
+    "  camless export runs/camless --format torchscript --out camless.pt --what all"
+)
 def export(
     run: Path = typer.Argument(..., help="Run folder or checkpoint file."),
     format: str = typer.Option(..., "--format", help="onnx or torchscript."),
@@ -19,7 +21,8 @@ def export(
     what: str = typer.Option("depth", help="depth (disparity + uncertainty), pose (pose + camera) or all."),
 ) -> None:
     """Export the depth net and/or the pose+camera net for deployment."""
-    from camless_wild.export import check_options, export as run_export
+    from camless_wild.export import check_options
+    from camless_wild.export import export as run_export
     from camless_wild.inference import load_model
 
     check_options(format, what)  # before the model loads

@@ -28,7 +28,9 @@ def info() -> None:
     t = Table(title="camless installation", show_header=False)
     t.add_row("camless", __version__)
     t.add_row("torch / torchvision", f"{torch.__version__} / {torchvision.__version__}")
-    t.add_row("PyAV / FFmpeg", f"{av.__version__} / {'.'.join(map(str, av.library_versions['libavcodec']))} (libavcodec)")
+    t.add_row(
+        "PyAV / FFmpeg", f"{av.__version__} / {'.'.join(map(str, av.library_versions['libavcodec']))} (libavcodec)"
+    )
     t.add_row("OpenCV / h5py / yt-dlp", f"{cv2.__version__} / {h5py.__version__} / {yt_dlp.version.__version__}")
     cuda = f"{torch.cuda.device_count()} x {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else "none"
     t.add_row("CUDA devices", cuda)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import List, Optional
+from typing import Optional
 
 import typer
 from rich.console import Console
@@ -27,15 +27,23 @@ Examples:
 
 @commands.command(epilog=EXAMPLE)
 def ingest(
-    sources: List[str] = typer.Argument(..., help="URL lists (.txt one per line, .csv with a url column), URLs, video files or folders."),
+    sources: list[str] = typer.Argument(
+        ..., help="URL lists (.txt one per line, .csv with a url column), URLs, video files or folders."
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="Dataset folder: shards/, manifest.csv, stats.json."),
     fps: float = typer.Option(10.0, help="Frames per second to sample, by timestamp."),
     size: str = typer.Option("640x192", help="Stored frame size WxH (resize to the width, centre crop)."),
-    min_motion: float = typer.Option(1.0, help="Keep a frame when the median flow from the last kept one reaches this (px at --size)."),
+    min_motion: float = typer.Option(
+        1.0, help="Keep a frame when the median flow from the last kept one reaches this (px at --size)."
+    ),
     workers: int = typer.Option(1, min=1, help="Parallel worker processes (or Dask workers of a local cluster)."),
     executor: str = typer.Option("local", help="local (process pool) or dask."),
-    scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address, e.g. tcp://HOST:8786; without it a local cluster."),
-    retry_failed: bool = typer.Option(False, "--retry-failed", help="Process sources that failed in an earlier run again."),
+    scheduler: Optional[str] = typer.Option(
+        None, help="Dask scheduler address, e.g. tcp://HOST:8786; without it a local cluster."
+    ),
+    retry_failed: bool = typer.Option(
+        False, "--retry-failed", help="Process sources that failed in an earlier run again."
+    ),
     force: bool = typer.Option(False, "--force", help="Redo every source, even finished ones."),
     cookies: Optional[Path] = typer.Option(None, help="Netscape cookies file for yt-dlp (sites with bot checks)."),
     max_height: int = typer.Option(720, help="Download the best single-file video up to this height."),
@@ -52,29 +60,47 @@ def ingest(
 
     from camless_wild.data.download import DownloadOptions
     from camless_wild.data.frames import parse_size
-    from camless_wild.data.ingest import IngestOptions, ingest as run
+    from camless_wild.data.ingest import IngestOptions
+    from camless_wild.data.ingest import ingest as run
     from camless_wild.data.motion import MotionOptions
     from camless_wild.data.sources import expand_sources
 
     w, h = parse_size(size)
-    options = IngestOptions(fps=fps, width=w, height=h, motion=replace(MotionOptions(), min_motion=min_motion),
-                            download=DownloadOptions(max_height=max_height, cookies=str(cookies) if cookies else None,
-                                                     sleep_s=sleep, rate_limit=rate_limit),
-                            keep_raw=keep_raw).validate()
+    options = IngestOptions(
+        fps=fps,
+        width=w,
+        height=h,
+        motion=replace(MotionOptions(), min_motion=min_motion),
+        download=DownloadOptions(
+            max_height=max_height, cookies=str(cookies) if cookies else None, sleep_s=sleep, rate_limit=rate_limit
+        ),
+        keep_raw=keep_raw,
+    ).validate()
     srcs = expand_sources(sources)
     console = Console(stderr=True)
     state = {"frames": 0, "t0": time.time()}
-    progress = Progress(TextColumn("[bold]ingest"), BarColumn(), MofNCompleteColumn(), TextColumn("sources"),
-                        TextColumn("{task.fields[fps]:>7.1f} frames/s"), TimeElapsedColumn(), TextColumn("ETA"),
-                        TimeRemainingColumn(), console=console, transient=False)
+    progress = Progress(
+        TextColumn("[bold]ingest"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("sources"),
+        TextColumn("{task.fields[fps]:>7.1f} frames/s"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    )
     task = progress.add_task("ingest", total=0, fps=0.0)
 
-    def on_plan(plan) -> None:
-        progress.update(task, total=len(plan.todo))
-        skipped = plan.skipped_ok + plan.skipped_failed + plan.adopted
+    def on_resume(work) -> None:
+        progress.update(task, total=len(work.todo))
+        skipped = work.skipped_ok + work.skipped_failed + work.adopted
         if skipped:
-            console.print(f"resuming: {plan.skipped_ok + plan.adopted} sources already done, {plan.skipped_failed} failed earlier "
-                          f"(--retry-failed to redo them), {len(plan.todo)} to process")
+            console.print(
+                f"resuming: {work.skipped_ok + work.adopted} sources already done, {work.skipped_failed} failed earlier "
+                f"(--retry-failed to redo them), {len(work.todo)} to process"
+            )
 
     def on_frames(n: int) -> None:
         state["frames"] += n
@@ -83,11 +109,24 @@ def ingest(
     def on_done(row) -> None:
         progress.advance(task)
         if row.status != "ok":
-            progress.console.print(f"[yellow]{row.status}[/] {escape(row.source)}: {escape(row.error)}", highlight=False, soft_wrap=True)
+            progress.console.print(
+                f"[yellow]{row.status}[/] {escape(row.source)}: {escape(row.error)}", highlight=False, soft_wrap=True
+            )
 
     with progress:
-        rows, stats = run(srcs, out, options, workers=workers, executor=executor, scheduler=scheduler,
-                          retry_failed=retry_failed, force=force, on_plan=on_plan, on_done=on_done, on_frames=on_frames)
+        rows, stats = run(
+            srcs,
+            out,
+            options,
+            workers=workers,
+            executor=executor,
+            scheduler=scheduler,
+            retry_failed=retry_failed,
+            force=force,
+            on_resume=on_resume,
+            on_done=on_done,
+            on_frames=on_frames,
+        )
     t = Table(title=f"ingest summary: {out}")
     for c in ("status", "sources", "frames kept", "segments"):
         t.add_column(c, justify="right" if c != "status" else "left")
@@ -96,4 +135,6 @@ def ingest(
             mine = [r for r in rows if r.status == status]
             t.add_row(status, str(n), str(sum(r.n_kept for r in mine)), str(sum(r.n_segments for r in mine)))
     Console().print(t)
-    Console().print(f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; manifest: {out / 'manifest.csv'}")
+    Console().print(
+        f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; manifest: {out / 'manifest.csv'}"
+    )

@@ -8,12 +8,15 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-commands = typer.Typer()  # registered by camless_cli.app
 from camless_wild.data.synth import SynthConfig
 
+commands = typer.Typer()  # registered by camless_cli.app
 
-@commands.command(epilog="Examples:\n\n  camless synth --out data/synth --frames 200 --size 192x64 --seed 0\n\n"
-                    "  camless ingest data/synth --out data/synthetic --size 192x64")
+
+@commands.command(
+    epilog="Examples:\n\n  camless synth --out data/synth --frames 200 --size 192x64 --seed 0\n\n"
+    "  camless ingest data/synth --out data/synthetic --size 192x64"
+)
 def synth(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for <name>.mp4 and <name>.npz."),
     frames: int = typer.Option(100, min=3, help="Number of frames."),
@@ -25,8 +28,11 @@ def synth(
     cy: float = typer.Option(0.46, help="Principal point cy/H."),
     yaw: float = typer.Option(SynthConfig.yaw_amplitude, help="Amplitude (rad) of the heading oscillation (turns)."),
     pitch: float = typer.Option(SynthConfig.pitch_amplitude, help="Amplitude (rad) of the pitch oscillation."),
-    roll: float = typer.Option(SynthConfig.roll_amplitude, help="Amplitude (rad) of the roll oscillation. Focal lengths are observable only "
-                                           "through rotation: raise these to make learned intrinsics identifiable."),
+    roll: float = typer.Option(
+        SynthConfig.roll_amplitude,
+        help="Amplitude (rad) of the roll oscillation. Focal lengths are observable only "
+        "through rotation: raise these to make learned intrinsics identifiable.",
+    ),
     name: str = typer.Option(None, help="File stem (default synth_s<seed>_<W>x<H>_<N>)."),
 ) -> None:
     """Render a synthetic driving sequence (known camera, depth and poses) as H.264 mp4 + npz ground truth."""
@@ -34,13 +40,33 @@ def synth(
     from camless_wild.data.synth import write_synthetic
 
     w, h = parse_size(size, multiple=2, minimum=16)  # H.264 with 4:2:0 chroma
-    cfg = SynthConfig(width=w, height=h, frames=frames, seed=seed, fps=fps, fx_norm=fx, cx_norm=cx, cy_norm=cy,
-                      yaw_amplitude=yaw, pitch_amplitude=pitch, roll_amplitude=roll)
-    p = Progress(TextColumn("[bold]synth"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("ETA"),
-                 TimeRemainingColumn(), console=Console(stderr=True))
+    cfg = SynthConfig(
+        width=w,
+        height=h,
+        frames=frames,
+        seed=seed,
+        fps=fps,
+        fx_norm=fx,
+        cx_norm=cx,
+        cy_norm=cy,
+        yaw_amplitude=yaw,
+        pitch_amplitude=pitch,
+        roll_amplitude=roll,
+    )
+    p = Progress(
+        TextColumn("[bold]synth"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+    )
     task = p.add_task("synth", total=frames)
     with p:
         mp4, npz = write_synthetic(out, cfg, name, progress=lambda k: p.advance(task, k))
     fxn, fyn, cxn, cyn = cfg.K_norm
-    Console().print(f"{frames} frames {w}x{h} -> {mp4}\nground truth (depth, poses, K) -> {npz}\n"
-                    f"camera: fx/W {fxn:.4f}  fy/H {fyn:.4f}  cx/W {cxn:.4f}  cy/H {cyn:.4f}")
+    Console().print(
+        f"{frames} frames {w}x{h} -> {mp4}\nground truth (depth, poses, K) -> {npz}\n"
+        f"camera: fx/W {fxn:.4f}  fy/H {fyn:.4f}  cx/W {cxn:.4f}  cy/H {cyn:.4f}"
+    )

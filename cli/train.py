@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import List, Optional
+from typing import Optional
 
 import typer
 from rich.console import Console
@@ -29,7 +29,9 @@ Examples:
 @commands.command(epilog=EXAMPLE)
 def train(
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.json, checkpoints/, metrics.jsonl, tb/."),
-    data: Optional[List[str]] = typer.Option(None, help="DIR with one sub-folder per dataset, or name=PATH (repeatable)."),
+    data: Optional[list[str]] = typer.Option(
+        None, help="DIR with one sub-folder per dataset, or name=PATH (repeatable)."
+    ),
     mix: Optional[str] = typer.Option(None, help="kitti,wild (by size) or kitti:0.7,wild:0.3 (probabilities)."),
     config: Optional[Path] = typer.Option(None, help="Start from this config.json; flags override it."),
     epochs: Optional[int] = typer.Option(None, help="Epochs (paper: 25)."),
@@ -40,29 +42,49 @@ def train(
     pose_encoder: Optional[str] = typer.Option(None, help="Pose encoder (resnet50, resnet18, ...)."),
     pretrained: Optional[str] = typer.Option(None, help="none | imagenet | PATH to a torchvision state dict."),
     upsample: Optional[str] = typer.Option(None, help="espcn (paper) or nearest (monodepth2 ablation)."),
-    uncertainty: Optional[bool] = typer.Option(None, "--uncertainty/--no-uncertainty", help="Uncertainty head and loss (eq. 3)."),
+    uncertainty: Optional[bool] = typer.Option(
+        None, "--uncertainty/--no-uncertainty", help="Uncertainty head and loss (eq. 3)."
+    ),
     intrinsics: Optional[str] = typer.Option(None, help="learned (camless) or given (from shard metadata)."),
-    camera: Optional[str] = typer.Option(None, help="Camera model: square (one focal length in pixels; default) or free "
-                                                    "(fx, fy separate, the paper)."),
-    principal_point: Optional[str] = typer.Option(None, help="centre (fixed at the image centre; default) or learned (the paper)."),
-    pose_reading: Optional[str] = typer.Option(None, help="plain (the paper; default) or focal (pitch, yaw and lateral translation "
-                                                          "in units of the learned focal length)."),
-    pose: Optional[str] = typer.Option(None, help="learned, or given (true poses of synthetic shards; for debugging data)."),
-    depth: Optional[str] = typer.Option(None, help="learned, or given (true depth of synthetic shards; for debugging K)."),
+    camera: Optional[str] = typer.Option(
+        None, help="Camera model: square (one focal length in pixels; default) or free (fx, fy separate, the paper)."
+    ),
+    principal_point: Optional[str] = typer.Option(
+        None, help="centre (fixed at the image centre; default) or learned (the paper)."
+    ),
+    pose_reading: Optional[str] = typer.Option(
+        None,
+        help="plain (the paper; default) or focal (pitch, yaw and lateral translation "
+        "in units of the learned focal length).",
+    ),
+    pose: Optional[str] = typer.Option(
+        None, help="learned, or given (true poses of synthetic shards; for debugging data)."
+    ),
+    depth: Optional[str] = typer.Option(
+        None, help="learned, or given (true depth of synthetic shards; for debugging K)."
+    ),
     lr: Optional[float] = typer.Option(None, help="Learning rate (paper: 1e-4, x0.1 after 15 epochs)."),
     camera_lr: Optional[float] = typer.Option(None, help="Learning rate of the camera heads' biases (default: --lr)."),
-    camera_warmup: Optional[int] = typer.Option(None, help="Steps during which K stays at its init before the camera net "
-                                                           "learns (default 0, the paper)."),
+    camera_warmup: Optional[int] = typer.Option(
+        None, help="Steps during which K stays at its init before the camera net learns (default 0, the paper)."
+    ),
     seed: Optional[int] = typer.Option(None, help="Seed of initialisation, data order and augmentation."),
     workers: Optional[int] = typer.Option(None, help="DataLoader worker processes."),
-    amp: Optional[bool] = typer.Option(None, "--amp/--no-amp", help="Mixed precision (bf16, or fp16 with loss scaling)."),
-    val_data: Optional[List[str]] = typer.Option(None, "--val", help="Validation data with ground truth (name=PATH or DIR), "
-                                                                    "evaluated each epoch (or each --val-every steps)."),
+    amp: Optional[bool] = typer.Option(
+        None, "--amp/--no-amp", help="Mixed precision (bf16, or fp16 with loss scaling)."
+    ),
+    val_data: Optional[list[str]] = typer.Option(
+        None,
+        "--val",
+        help="Validation data with ground truth (name=PATH or DIR), evaluated each epoch (or each --val-every steps).",
+    ),
     val_every: Optional[int] = typer.Option(None, help="Validate every N steps instead of at each epoch end."),
     save_every: Optional[int] = typer.Option(None, help="Checkpoint every N steps (and at every epoch end)."),
     log_every: Optional[int] = typer.Option(None, help="Log every N steps."),
     epoch_length: Optional[int] = typer.Option(None, help="Samples per epoch (default: the mixed datasets' size)."),
-    deterministic: Optional[bool] = typer.Option(None, "--deterministic/--nondeterministic", help="Deterministic kernels."),
+    deterministic: Optional[bool] = typer.Option(
+        None, "--deterministic/--nondeterministic", help="Deterministic kernels."
+    ),
     device: Optional[str] = typer.Option(None, help="cpu or cuda (default: cuda when available)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
 ) -> None:
@@ -74,10 +96,18 @@ def train(
 
     cfg = resolve(out, resume, config, flags)
     console = Console(stderr=True)
-    progress = Progress(TextColumn("[bold]train"), TextColumn("epoch {task.fields[epoch]}"), BarColumn(),
-                        TextColumn("step {task.completed}/{task.total}"), TextColumn("{task.fields[ips]:.1f} img/s"),
-                        TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                        console=console)
+    progress = Progress(
+        TextColumn("[bold]train"),
+        TextColumn("epoch {task.fields[epoch]}"),
+        BarColumn(),
+        TextColumn("step {task.completed}/{task.total}"),
+        TextColumn("{task.fields[ips]:.1f} img/s"),
+        TextColumn("loss {task.fields[loss]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=console,
+    )
     task = progress.add_task("train", total=1, epoch=0, ips=0.0, loss="-")
     state = {"t": time.time(), "n": 0}
 
@@ -89,11 +119,18 @@ def train(
         elif kind == "step":
             state["n"] += cfg.batch_size
             ips = state["n"] / max(1e-9, time.time() - state["t"])
-            progress.update(task, completed=d["step"], epoch=d["epoch"], ips=ips,
-                            loss="-" if d["loss"] is None else f"{d['loss']:.4f}")
+            progress.update(
+                task,
+                completed=d["step"],
+                epoch=d["epoch"],
+                ips=ips,
+                loss="-" if d["loss"] is None else f"{d['loss']:.4f}",
+            )
         elif kind == "val":
-            console.print(f"validation at step {d['step']}: abs_rel {d.get('val/abs_rel', float('nan')):.4f}  "
-                          f"delta1 {d.get('val/delta1', float('nan')):.3f}")
+            console.print(
+                f"validation at step {d['step']}: abs_rel {d.get('val/abs_rel', float('nan')):.4f}  "
+                f"delta1 {d.get('val/delta1', float('nan')):.3f}"
+            )
 
     trainer = Trainer(cfg, out, resume=resume, device=device, on_event=on_event)
     if not trainer.info.main:
@@ -117,5 +154,7 @@ def train(
     t.add_row("non-finite steps skipped", str(result["nonfinite_skipped"]))
     Console().print(t)
     if result["interrupted"]:
-        console.print(f"[yellow]interrupted[/]: checkpoint saved at step {result['step']}; rerun with --resume to continue")
+        console.print(
+            f"[yellow]interrupted[/]: checkpoint saved at step {result['step']}; rerun with --resume to continue"
+        )
         raise typer.Exit(130)

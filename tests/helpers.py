@@ -41,7 +41,7 @@ def moving_texture(n: int, width: int, height: int, speed: float = 4.0, seed: in
     import cv2
 
     tex = cv2.resize((big * 255).astype(np.uint8), (big.shape[1] * 4, big.shape[0] * 4), interpolation=cv2.INTER_CUBIC)
-    return [np.ascontiguousarray(tex[:height, int(i * speed):int(i * speed) + width]) for i in range(n)]
+    return [np.ascontiguousarray(tex[:height, int(i * speed) : int(i * speed) + width]) for i in range(n)]
 
 
 def encode_mp4(path: Path, frames: list[np.ndarray], fps: int = 25, faststart: bool = False) -> Path:
@@ -71,7 +71,7 @@ def real_frames_1242x375(video: Path, n: int) -> list[np.ndarray]:
             h = int(round(img.shape[0] * 1242 / img.shape[1]))
             img = cv2.resize(img, (1242, h), interpolation=cv2.INTER_AREA)
             y0 = (h - 375) // 2
-            out.append(np.ascontiguousarray(img[y0:y0 + 375]))
+            out.append(np.ascontiguousarray(img[y0 : y0 + 375]))
             if len(out) == n:
                 break
     return out

@@ -19,10 +19,15 @@ def _randomise(net: torch.nn.Module, seed: int = 0) -> None:
             p.copy_(torch.randn(p.shape, generator=g) * 0.5)
 
 
-@pytest.mark.parametrize("camera,pp,expected", [("free", "learned", (0.5, 0.5, 0.5, 0.5)),
-                                                ("square", "centre", (0.5, 0.5 * 640 / 192, 0.5, 0.5)),
-                                                ("square", "learned", (0.5, 0.5 * 640 / 192, 0.5, 0.5)),
-                                                ("free", "centre", (0.5, 0.5, 0.5, 0.5))])
+@pytest.mark.parametrize(
+    "camera,pp,expected",
+    [
+        ("free", "learned", (0.5, 0.5, 0.5, 0.5)),
+        ("square", "centre", (0.5, 0.5 * 640 / 192, 0.5, 0.5)),
+        ("square", "learned", (0.5, 0.5 * 640 / 192, 0.5, 0.5)),
+        ("free", "centre", (0.5, 0.5, 0.5, 0.5)),
+    ],
+)
 def test_initial_camera_for_any_input(camera, pp, expected):
     net = CameraNet(512, camera, pp)
     for scale in (0.0, 1.0, 50.0):
@@ -32,10 +37,14 @@ def test_initial_camera_for_any_input(camera, pp, expected):
 
 
 def test_free_camera_starts_exactly_at_the_papers_values():
-    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", camera="free", principal_point="learned"))
+    model = CamLessModel(
+        ModelOptions(encoder="resnet18", pose_encoder="resnet18", camera="free", principal_point="learned")
+    )
     color = {k: torch.rand(2, 3, 64, 192) for k in (-1, 0, 1)}
     out = model({"color": color, "color_aug": color})
-    assert torch.allclose(out["K_norm"], torch.full((2, 4), 0.5), rtol=1e-6, atol=0)  # softplus^-1 round trip: float32 ulps
+    assert torch.allclose(
+        out["K_norm"], torch.full((2, 4), 0.5), rtol=1e-6, atol=0
+    )  # softplus^-1 round trip: float32 ulps
 
 
 @pytest.mark.parametrize("aspect", [1.0, 10 / 9])
@@ -43,7 +52,9 @@ def test_square_camera_keeps_fy_equal_fx_in_pixels(aspect):
     """Random weights: fy_px = fx_px * pixel_aspect for every pair, in the model's K at every decoder scale's warp, and in the
     original frame after calibrate's resize/crop mapping (uniform scale, centre crop)."""
     torch.manual_seed(1)
-    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False))
+    model = CamLessModel(
+        ModelOptions(encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False)
+    )
     _randomise(model.pose_camera.camera)
     h, w = 64, 192
     color = {k: torch.rand(3, 3, h, w) for k in (-1, 0, 1)}

@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from conftest import shared_data
 
 from camless_wild.calibrate import crop_to_source
 from camless_wild.data.frames import plan_width_crop
 from camless_wild.geometry import adjust_intrinsics
-from conftest import shared_data
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 
@@ -76,8 +76,14 @@ def test_calibrate_round_trip_and_output(demo, tmp_path):
     plan = plan_width_crop(256, 96, 192, 64)
     k_src = (0.7, 1.9, 0.52, 0.46)
     k_crop = adjust_intrinsics(k_src, (256, 96), plan.scale, plan.crop)
-    assert k_crop == pytest.approx((0.7 * 256 * 0.75 / 192, 1.9 * 96 * 0.75 / 64, (0.75 * (0.52 * 256 + 0.5) - 0.5) / 192,
-                                    (0.75 * (0.46 * 96 + 0.5) - 0.5 - 4) / 64))
+    assert k_crop == pytest.approx(
+        (
+            0.7 * 256 * 0.75 / 192,
+            1.9 * 96 * 0.75 / 64,
+            (0.75 * (0.52 * 256 + 0.5) - 0.5) / 192,
+            (0.75 * (0.46 * 96 + 0.5) - 0.5 - 4) / 64,
+        )
+    )
     back = crop_to_source(np.array([k_crop]), (256, 96), plan.scale, plan.crop)[0]
     assert back == pytest.approx(k_src, rel=1e-12)
     video = next((demo / "videos" / "val").glob("*.mp4"))
@@ -90,7 +96,9 @@ def test_calibrate_round_trip_and_output(demo, tmp_path):
     assert c["pixels"]["cy"]["std"] == pytest.approx(c["normalized"]["cy"]["std"] * 64)
 
 
-@pytest.mark.parametrize("size,crop", [((320, 64), [64, 0, 192, 64]), ((192, 128), [0, 32, 192, 64]), ((640, 192), [10, 0, 192, 64])])
+@pytest.mark.parametrize(
+    "size,crop", [((320, 64), [64, 0, 192, 64]), ((192, 128), [0, 32, 192, 64]), ((640, 192), [10, 0, 192, 64])]
+)
 def test_calibrate_any_aspect(demo, tmp_path, size, crop):
     """A wider, a taller and a 640x192 video (the shard size) for a run trained at 192x64: resize to cover, centre crop,
     K mapped back to the video's own pixels, where the square camera keeps fx = fy."""
@@ -103,7 +111,9 @@ def test_calibrate_any_aspect(demo, tmp_path, size, crop):
     assert c["source_size"] == list(size) and c["crop"] == crop and c["n_pairs"] == 7
     s = c["resize_scale"]
     assert c["pixels"]["fx"]["mean"] == pytest.approx(c["crop_normalized"]["fx"]["mean"] * 192 / s[0], rel=1e-6)
-    assert c["pixels"]["fy"]["mean"] == pytest.approx(c["pixels"]["fx"]["mean"] * s[0] / s[1], rel=1e-5)  # square pixels
+    assert c["pixels"]["fy"]["mean"] == pytest.approx(
+        c["pixels"]["fx"]["mean"] * s[0] / s[1], rel=1e-5
+    )  # square pixels
     # the centred principal point of the crop is the frame's centre, up to the crop's whole-pixel offset
     assert c["pixels"]["cx"]["mean"] == pytest.approx(size[0] / 2, abs=0.5 / s[0] + 1e-6)
     assert c["pixels"]["cy"]["mean"] == pytest.approx(size[1] / 2, abs=0.5 / s[1] + 1e-6)
@@ -114,7 +124,9 @@ def test_calibrate_fit(demo, tmp_path):
     point. At 320x96 the fit is coarse (measured +22.5 % on this street; 640x192 accuracy is in BENCHMARKS.md)."""
     from camless_wild.data.synth import SynthConfig, write_synthetic
 
-    video, _ = write_synthetic(tmp_path, SynthConfig(width=320, height=96, frames=50, seed=7, fx_norm=0.7, cx_norm=0.5, cy_norm=0.5))
+    video, _ = write_synthetic(
+        tmp_path, SynthConfig(width=320, height=96, frames=50, seed=7, fx_norm=0.7, cx_norm=0.5, cy_norm=0.5)
+    )
     r = camless("calibrate", demo / "run", video, "--fit", "--json", tmp_path / "c.json")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "fit, pixels" in r.stdout

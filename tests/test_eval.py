@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import shared_data
 
 from camless_wild.data.kitti import groundtruth, layout
 from camless_wild.eval import pose as P
 from camless_wild.eval.depth import compute_errors, evaluate_depth, garg_mask
 from camless_wild.eval.protocols import kitti_depth
-from conftest import shared_data
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
@@ -70,10 +70,14 @@ def _gt(sample):
 def test_full_evaluator_on_the_real_frame(sample, one_frame, tmp_path):
     gt = _gt(sample)
     valid = gt > 0
-    disp = np.where(valid, 1.0 / np.where(valid, gt, 1.0), 1.0).astype(np.float32)  # prediction = ground truth, at its size
+    disp = np.where(valid, 1.0 / np.where(valid, gt, 1.0), 1.0).astype(
+        np.float32
+    )  # prediction = ground truth, at its size
     np.save(tmp_path / "same.npy", disp[None])
     np.save(tmp_path / "twice.npy", (disp / 2)[None])
-    np.save(tmp_path / "const.npy", np.full((1, 192, 640), 1 / 7.0, np.float32))  # a constant depth of 7 m at the network size
+    np.save(
+        tmp_path / "const.npy", np.full((1, 192, 640), 1 / 7.0, np.float32)
+    )  # a constant depth of 7 m at the network size
     same = kitti_depth(None, sample, str(one_frame), predictions=tmp_path / "same.npy")
     assert same["abs_rel"] < 1e-6 and same["delta1"] == 1.0 and same["n_images"] == 1
     twice = kitti_depth(None, sample, str(one_frame), predictions=tmp_path / "twice.npy")
@@ -96,7 +100,9 @@ def test_eigen_benchmark_mask_is_monodepth2s_on_the_real_annotated_frame(sample,
     ln = layout.SplitLine(DRIVE, 5, 2)
     gt = groundtruth.read_depth_png(k.annotated(ln)).astype(np.float64)
     rng = np.random.default_rng(0)
-    pred = (np.where(gt > 0, gt, 20.0) * rng.uniform(0.7, 1.4, gt.shape)).astype(np.float32)  # a noisy prediction at GT size
+    pred = (np.where(gt > 0, gt, 20.0) * rng.uniform(0.7, 1.4, gt.shape)).astype(
+        np.float32
+    )  # a noisy prediction at GT size
     np.save(tmp_path / "p.npy", (1.0 / pred)[None])
     res = kitti_depth(None, sample, str(one_frame), benchmark=True, predictions=tmp_path / "p.npy")
     m = gt > 0
@@ -144,22 +150,57 @@ def test_ate_on_real_odometry_poses():
 def run(tmp_path_factory) -> Path:
     """A real checkpoint: camless synth -> camless ingest -> camless train (a few steps)."""
     root = tmp_path_factory.mktemp("evalrun")
-    assert camless("synth", "--out", root / "video", "--frames", "16", "--size", "192x64", "--seed", "9").returncode == 0
+    assert (
+        camless("synth", "--out", root / "video", "--frames", "16", "--size", "192x64", "--seed", "9").returncode == 0
+    )
     assert camless("ingest", root / "video", "--out", root / "data" / "synthetic", "--size", "192x64").returncode == 0
-    r = camless("train", "--data", root / "data", "--mix", "synthetic", "--size", "192x64", "--batch-size", "2", "--encoder",
-                "resnet18", "--pose-encoder", "resnet18", "--pretrained", "none", "--steps", "2", "--workers", "0", "--out", root / "run")
+    r = camless(
+        "train",
+        "--data",
+        root / "data",
+        "--mix",
+        "synthetic",
+        "--size",
+        "192x64",
+        "--batch-size",
+        "2",
+        "--encoder",
+        "resnet18",
+        "--pose-encoder",
+        "resnet18",
+        "--pretrained",
+        "none",
+        "--steps",
+        "2",
+        "--workers",
+        "0",
+        "--out",
+        root / "run",
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     return root
 
 
 def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
-    r = camless("eval", "kitti-eigen", run / "run", "--kitti", sample, "--split-file", one_frame, "--json", tmp_path / "k.json")
+    r = camless(
+        "eval", "kitti-eigen", run / "run", "--kitti", sample, "--split-file", one_frame, "--json", tmp_path / "k.json"
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     j = json.loads((tmp_path / "k.json").read_text())
     assert all(np.isfinite(j[k]) for k in KEYS) and j["n_images"] == 1 and j["split"] == str(one_frame)
     assert j["checkpoint"].endswith("step_00000002.pt") and j["config"]["model"]["encoder"] == "resnet18"
     assert "abs_rel" in r.stdout and "δ<1.25" in r.stdout
-    r = camless("eval", "kitti-eigen-benchmark", run / "run", "--kitti", sample, "--split-file", one_frame, "--json", tmp_path / "b.json")
+    r = camless(
+        "eval",
+        "kitti-eigen-benchmark",
+        run / "run",
+        "--kitti",
+        sample,
+        "--split-file",
+        one_frame,
+        "--json",
+        tmp_path / "b.json",
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((tmp_path / "b.json").read_text())["ground_truth"] == "annotated"
     r = camless("eval", "shards", run / "run", "--data", run / "data" / "synthetic", "--json", tmp_path / "s.json")
@@ -172,10 +213,23 @@ def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
 
 def test_missing_files_are_counted(run, sample, tmp_path):
     split = tmp_path / "split.txt"
-    split.write_text(f"{DRIVE} 0000000005 l\n{DRIVE} 0000000006 l\n{DRIVE} 0000000007 l\n2011_09_26/2011_09_26_drive_0002_sync 1 l\n")
+    split.write_text(
+        f"{DRIVE} 0000000005 l\n{DRIVE} 0000000006 l\n{DRIVE} 0000000007 l\n2011_09_26/2011_09_26_drive_0002_sync 1 l\n"
+    )
     r = camless("eval", "kitti-eigen", run / "run", "--kitti", sample, "--split-file", split)
     assert r.returncode == 2 and "3 of 4 split frames" in r.stderr and "0000000006.png" in r.stderr
-    r = camless("eval", "kitti-eigen", run / "run", "--kitti", sample, "--split-file", split, "--skip-missing", "--json", tmp_path / "j.json")
+    r = camless(
+        "eval",
+        "kitti-eigen",
+        run / "run",
+        "--kitti",
+        sample,
+        "--split-file",
+        split,
+        "--skip-missing",
+        "--json",
+        tmp_path / "j.json",
+    )
     assert r.returncode == 0 and "3 split frames skipped" in r.stderr
     j = json.loads((tmp_path / "j.json").read_text())
     assert j["n_images"] == 1 and j["n_skipped"] == 3
@@ -194,10 +248,19 @@ def test_foreign_or_corrupt_checkpoints_are_clear_errors(run, sample, one_frame,
     from camless_wild.errors import CamlessError
     from camless_wild.inference import load_model
 
-    for f, msg in (("other.pt", "does not fit a resnet50"), ("torchvision.pt", "not a camless checkpoint"),
-                   ("corrupt.pt", "cannot be read"), ("nowhere", "neither a checkpoint file nor a run folder")):
+    for f, msg in (
+        ("other.pt", "does not fit a resnet50"),
+        ("torchvision.pt", "not a camless checkpoint"),
+        ("corrupt.pt", "cannot be read"),
+        ("nowhere", "neither a checkpoint file nor a run folder"),
+    ):
         with pytest.raises(CamlessError, match=msg):
             load_model(tmp_path / f, "cpu")
     # the CLI contract, once: exit 2 and one error line, no traceback
     r = camless("eval", "kitti-eigen", tmp_path / "corrupt.pt", "--kitti", sample, "--split-file", one_frame)
-    assert r.returncode == 2 and r.stderr.count("error:") == 1 and "cannot be read" in r.stderr and "Traceback" not in r.stderr
+    assert (
+        r.returncode == 2
+        and r.stderr.count("error:") == 1
+        and "cannot be read" in r.stderr
+        and "Traceback" not in r.stderr
+    )

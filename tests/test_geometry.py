@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from camless_wild import geometry as g
 from camless_wild.losses import photometric_error
 
+
 @pytest.fixture(autouse=True)
 def float64():
     """These derivations are checked in double precision; other test modules keep float32."""
@@ -95,8 +96,14 @@ PLANE_D = 6.0
 def texture(X: torch.Tensor) -> torch.Tensor:
     """Smooth colour on 3D points [..., 3] -> [..., 3] in [0, 1]."""
     x, y = X[..., 0], X[..., 1]
-    return torch.stack([0.5 + 0.4 * torch.sin(1.3 * x + 0.4 * y), 0.5 + 0.4 * torch.cos(0.9 * y - 0.5 * x),
-                        0.5 + 0.3 * torch.sin(0.7 * x + 1.1 * y)], -1)
+    return torch.stack(
+        [
+            0.5 + 0.4 * torch.sin(1.3 * x + 0.4 * y),
+            0.5 + 0.4 * torch.cos(0.9 * y - 0.5 * x),
+            0.5 + 0.3 * torch.sin(0.7 * x + 1.1 * y),
+        ],
+        -1,
+    )
 
 
 def render(K: torch.Tensor, T_cam_from_target: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -120,7 +127,9 @@ def test_warp_reproduces_textured_plane(align_corners):
     source, _ = render(K, T, h, w)
     warped = g.warp(source, depth, T[None], K[None], align_corners=align_corners)
     uv, z = g.project(g.backproject(depth, torch.linalg.inv(K)[None]), K[None], T[None])
-    inside = ((uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1) & (z[:, 0] > 0)).reshape(1, 1, h, w)
+    inside = ((uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1) & (z[:, 0] > 0)).reshape(
+        1, 1, h, w
+    )
     assert inside.float().mean() > 0.6
     pe = photometric_error(warped, target)
     assert pe[inside].mean().item() < 1e-3
@@ -189,7 +198,9 @@ def test_flipping_image_depth_pose_and_intrinsics_flips_the_warp():
     b, h, w = 2, 12, 20
     src = torch.rand(b, 3, h, w, dtype=torch.float64)
     depth = 2 + torch.rand(b, 1, h, w, dtype=torch.float64)
-    T = g.transformation_from_parameters(0.02 * torch.randn(b, 3, dtype=torch.float64), 0.05 * torch.randn(b, 3, dtype=torch.float64))
+    T = g.transformation_from_parameters(
+        0.02 * torch.randn(b, 3, dtype=torch.float64), 0.05 * torch.randn(b, 3, dtype=torch.float64)
+    )
     kn = torch.tensor([[0.6, 1.8, 0.47, 0.52]] * b, dtype=torch.float64)
     F_ = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
     ref = g.warp(src, depth, T, g.intrinsics_matrix(kn, h, w)).flip(-1)

@@ -11,14 +11,14 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import shared_data
+from helpers import HttpServer, encode_mp4, moving_texture
 
 from camless_wild.data.download import DownloadOptions
 from camless_wild.data.frames import decode_jpeg
 from camless_wild.data.ingest import IngestOptions, ingest
 from camless_wild.data.motion import MotionOptions
 from camless_wild.data.sources import expand_sources
-from conftest import shared_data
-from helpers import HttpServer, encode_mp4, moving_texture
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 VEHICLE = "udacity_vehicle_detection_test_video.mp4"
@@ -43,8 +43,12 @@ def shard_content(out: Path) -> dict:
     res = {}
     for p in sorted((out / "shards").glob("*.h5")):
         with h5py.File(p, "r") as f:
-            res[p.stem] = ([bytes(x) for x in f["frames"]], f["timestamp"][:].tolist(), f["source_index"][:].tolist(),
-                           f["segment"][:].tolist())
+            res[p.stem] = (
+                [bytes(x) for x in f["frames"]],
+                f["timestamp"][:].tolist(),
+                f["source_index"][:].tolist(),
+                f["segment"][:].tolist(),
+            )
     return res
 
 
@@ -118,8 +122,11 @@ def test_kill_minus_9_then_resume_equals_uninterrupted_run(tmp_path):
     ref = tmp_path / "ref"
     assert camless("ingest", clips, "--out", ref, "--workers", "2").returncode == 0
     out = tmp_path / "out"
-    p = subprocess.Popen([CAMLESS, "ingest", str(clips), "--out", str(out), "--workers", "2"],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [CAMLESS, "ingest", str(clips), "--out", str(out), "--workers", "2"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and len(list((out / "shards").glob("*.h5"))) < 2:
         time.sleep(0.05)
@@ -180,20 +187,48 @@ def test_bad_inputs_each_get_their_status_while_good_ones_succeed(tmp_path):
     with HttpServer(www) as srv:
         u = srv.url
         lst = tmp_path / "list.txt"
-        lst.write_text("\n".join([
-            "# good ones and bad ones", "", f"{u}/good.mp4", f"{u}/missing.mp4", "ftp://127.0.0.1/x.mp4", f"{u}/text.mp4",
-            f"{u}/empty.mp4", f"{u}/trunc_front.mp4", f"{u}/trunc_end.mp4", f"{u}/corrupt_mid.mp4", f"{u}/short.mp4",
-            f"{u}/portrait.mp4", str(tmp_path / "static.mp4"), str(tmp_path / "nowhere.mp4"), "  ", f"{u}/good.mp4",
-            "# trailing comment", str(shared_data("videos", HIGHWAY)),
-        ]) + "\n")
+        lst.write_text(
+            "\n".join(
+                [
+                    "# good ones and bad ones",
+                    "",
+                    f"{u}/good.mp4",
+                    f"{u}/missing.mp4",
+                    "ftp://127.0.0.1/x.mp4",
+                    f"{u}/text.mp4",
+                    f"{u}/empty.mp4",
+                    f"{u}/trunc_front.mp4",
+                    f"{u}/trunc_end.mp4",
+                    f"{u}/corrupt_mid.mp4",
+                    f"{u}/short.mp4",
+                    f"{u}/portrait.mp4",
+                    str(tmp_path / "static.mp4"),
+                    str(tmp_path / "nowhere.mp4"),
+                    "  ",
+                    f"{u}/good.mp4",
+                    "# trailing comment",
+                    str(shared_data("videos", HIGHWAY)),
+                ]
+            )
+            + "\n"
+        )
         r = camless("ingest", lst, "--out", tmp_path / "out", "--workers", "2")
     assert r.returncode == 0, r.stderr
     rows = by_name(manifest(tmp_path / "out"))
     assert len(rows) == 13
     expected = {
-        "good.mp4": "ok", HIGHWAY: "ok", "missing.mp4": "unavailable", "x.mp4": "download_failed", "text.mp4": "invalid_video",
-        "empty.mp4": "invalid_video", "trunc_front.mp4": "truncated", "trunc_end.mp4": "truncated", "short.mp4": "too_short",
-        "portrait.mp4": "invalid_video", "static.mp4": "too_static", "nowhere.mp4": "unavailable",
+        "good.mp4": "ok",
+        HIGHWAY: "ok",
+        "missing.mp4": "unavailable",
+        "x.mp4": "download_failed",
+        "text.mp4": "invalid_video",
+        "empty.mp4": "invalid_video",
+        "trunc_front.mp4": "truncated",
+        "trunc_end.mp4": "truncated",
+        "short.mp4": "too_short",
+        "portrait.mp4": "invalid_video",
+        "static.mp4": "too_static",
+        "nowhere.mp4": "unavailable",
     }
     got = {k: rows[k].status for k in expected}
     assert got == expected
@@ -216,7 +251,9 @@ def test_help_has_an_example_and_empty_list_is_an_error(tmp_path):
     empty = tmp_path / "urls.txt"
     empty.write_text("# nothing yet\n\n")
     r = camless("ingest", empty, "--out", tmp_path / "out")  # the CLI contract, once
-    assert r.returncode == 2 and "no sources" in r.stderr and r.stderr.count("error:") == 1 and "Traceback" not in r.stderr
+    assert (
+        r.returncode == 2 and "no sources" in r.stderr and r.stderr.count("error:") == 1 and "Traceback" not in r.stderr
+    )
     from camless_wild.data.frames import parse_size
     from camless_wild.errors import CamlessError
 
@@ -224,9 +261,12 @@ def test_help_has_an_example_and_empty_list_is_an_error(tmp_path):
         expand_sources([str(tmp_path / "nope.txt")])
     with pytest.raises(CamlessError, match="multiples of 32"):
         parse_size("640x100")
-    for bad, msg in ((dict(fps=0), "--fps must be positive"), (dict(width=100), "multiple of 32"),
-                     (dict(motion=MotionOptions(min_motion=-1)), "--min-motion"),
-                     (dict(download=DownloadOptions(cookies=str(tmp_path / "no_cookies.txt"))), "cookies file")):
+    for bad, msg in (
+        (dict(fps=0), "--fps must be positive"),
+        (dict(width=100), "multiple of 32"),
+        (dict(motion=MotionOptions(min_motion=-1)), "--min-motion"),
+        (dict(download=DownloadOptions(cookies=str(tmp_path / "no_cookies.txt"))), "cookies file"),
+    ):
         with pytest.raises(CamlessError, match=msg):
             ingest([], tmp_path / "out2", IngestOptions(**bad))
     assert not (tmp_path / "out2").exists()  # refused before any work

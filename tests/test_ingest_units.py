@@ -5,6 +5,7 @@ from fractions import Fraction
 import av
 import numpy as np
 import pytest
+from helpers import moving_texture
 
 from camless_wild.data import download as dl
 from camless_wild.data.frames import apply_plan, parse_size, plan_width_crop
@@ -12,12 +13,16 @@ from camless_wild.data.motion import MotionFilter, MotionOptions
 from camless_wild.data.sources import expand_sources, make_source, normalise_url
 from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 from camless_wild.errors import CamlessError
-from helpers import moving_texture
 
 
 def test_youtube_forms_share_a_uid_and_generic_basenames_do_not():
-    forms = ["https://www.youtube.com/watch?v=sF0wXxZwISw", "https://youtu.be/sF0wXxZwISw", "youtu.be/sF0wXxZwISw",
-             "HTTPS://WWW.YOUTUBE.COM/watch?v=sF0wXxZwISw&t=10#frag", "https://m.youtube.com/shorts/sF0wXxZwISw"]
+    forms = [
+        "https://www.youtube.com/watch?v=sF0wXxZwISw",
+        "https://youtu.be/sF0wXxZwISw",
+        "youtu.be/sF0wXxZwISw",
+        "HTTPS://WWW.YOUTUBE.COM/watch?v=sF0wXxZwISw&t=10#frag",
+        "https://m.youtube.com/shorts/sF0wXxZwISw",
+    ]
     assert len({make_source(f).uid for f in forms}) == 1
     a, b = make_source("http://a.example/x/video.mp4"), make_source("http://a.example/y/video.mp4")
     assert a.uid != b.uid and len(a.uid) == 16
@@ -39,7 +44,11 @@ def test_list_parsing_comments_blanks_duplicates_and_csv(tmp_path):
     assert [s.source for s in expand_sources([str(lst)])] == ["http://h/a.mp4", "http://h/b.mp4"]
     csv = tmp_path / "urls.csv"
     csv.write_text("id,URL\n1,http://h/a.mp4\n2,http://h/c.mp4\n")
-    assert [s.source for s in expand_sources([str(csv), str(lst)])] == ["http://h/a.mp4", "http://h/c.mp4", "http://h/b.mp4"]
+    assert [s.source for s in expand_sources([str(csv), str(lst)])] == [
+        "http://h/a.mp4",
+        "http://h/c.mp4",
+        "http://h/b.mp4",
+    ]
     bad = tmp_path / "bad.csv"
     bad.write_text("link\nhttp://h/a.mp4\n")
     with pytest.raises(CamlessError, match="no 'url' column"):
@@ -54,16 +63,19 @@ def test_list_parsing_comments_blanks_duplicates_and_csv(tmp_path):
         expand_sources([str(tmp_path / "nothing.mp4")])
 
 
-@pytest.mark.parametrize("text,status", [
-    ("ERROR: [youtube] abc: Sign in to confirm you're not a bot. Use --cookies-from-browser", "rate_limited"),
-    ("ERROR: unable to download video data: HTTP Error 429: Too Many Requests", "rate_limited"),
-    ("ERROR: [generic] x: Unable to download webpage: HTTP Error 404: Not Found", "unavailable"),
-    ("ERROR: [youtube] abc: Private video. Sign in if you've been granted access", "unavailable"),
-    ("ERROR: [youtube] abc: Video unavailable. This video has been removed by the uploader", "unavailable"),
-    ("WARNING: [youtube] No supported JavaScript runtime could be found", "download_failed"),
-    ("ERROR: Unsupported URL: http://example.com/page", "unavailable"),
-    ("ERROR: Connection reset by peer", "download_failed"),
-])
+@pytest.mark.parametrize(
+    "text,status",
+    [
+        ("ERROR: [youtube] abc: Sign in to confirm you're not a bot. Use --cookies-from-browser", "rate_limited"),
+        ("ERROR: unable to download video data: HTTP Error 429: Too Many Requests", "rate_limited"),
+        ("ERROR: [generic] x: Unable to download webpage: HTTP Error 404: Not Found", "unavailable"),
+        ("ERROR: [youtube] abc: Private video. Sign in if you've been granted access", "unavailable"),
+        ("ERROR: [youtube] abc: Video unavailable. This video has been removed by the uploader", "unavailable"),
+        ("WARNING: [youtube] No supported JavaScript runtime could be found", "download_failed"),
+        ("ERROR: Unsupported URL: http://example.com/page", "unavailable"),
+        ("ERROR: Connection reset by peer", "download_failed"),
+    ],
+)
 def test_error_messages_map_to_statuses(text, status):
     got, advice, _ = dl.classify(text, None)
     assert got == status and advice

@@ -8,12 +8,12 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+from conftest import shared_data
+from helpers import build_kitti_tree
 
 from camless_wild.data.kitti import groundtruth, layout
 from camless_wild.data.kitti import prepare as kitti_prepare
 from camless_wild.errors import CamlessError
-from conftest import shared_data
-from helpers import build_kitti_tree
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
@@ -58,11 +58,15 @@ def test_intrinsics_from_calib_and_after_resize(sample):
     assert (crop.resized_w, crop.resized_h, crop.y0) == (640, 193, 0)  # round(375 * 640/1242) = 193, centre crop 0..191
     got = adjust_intrinsics(n, size, crop.scale, crop.crop)
     sy = 193 / 375
-    assert got == pytest.approx((FX * s / 640, FY * sy / 192, (s * (CX + 0.5) - 0.5) / 640, (sy * (CY + 0.5) - 0.5) / 192), rel=1e-6)
+    assert got == pytest.approx(
+        (FX * s / 640, FY * sy / 192, (s * (CX + 0.5) - 0.5) / 640, (sy * (CY + 0.5) - 0.5) / 192), rel=1e-6
+    )
     direct = kitti_prepare.crop_plan("direct", 1242, 375, 640, 192)
     got_d = adjust_intrinsics(n, size, direct.scale, direct.crop)
     # stretching keeps fx/W and fy/H; the principal point moves by half a pixel of each size
-    assert got_d == pytest.approx((FX / 1242, FY / 375, CX / 1242 + 0.5 / 1242 - 0.5 / 640, CY / 375 + 0.5 / 375 - 0.5 / 192), rel=1e-6)
+    assert got_d == pytest.approx(
+        (FX / 1242, FY / 375, CX / 1242 + 0.5 / 1242 - 0.5 / 640, CY / 375 + 0.5 / 375 - 0.5 / 192), rel=1e-6
+    )
 
 
 def test_split_lists_are_packaged_and_parsed():
@@ -90,7 +94,11 @@ def test_export_gt_cli_and_missing_files(sample, tmp_path):
     assert int((ann[0] > 0).sum()) == 90839
     split.write_text(f"{DRIVE} 0000000005 l\n{DRIVE} 0000000006 l\n{DRIVE} 0000000007 l\n")
     r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt2.npz")
-    assert r.returncode == 2 and "2 of 3 split frames have no velodyne ground truth" in r.stderr and "0000000006.bin" in r.stderr
+    assert (
+        r.returncode == 2
+        and "2 of 3 split frames have no velodyne ground truth" in r.stderr
+        and "0000000006.bin" in r.stderr
+    )
     r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt2.npz", "--skip-missing")
     assert r.returncode == 0 and "2 skipped" in r.stdout
     assert len(groundtruth.load_gt(tmp_path / "gt2.npz")[0]) == 1
@@ -98,30 +106,43 @@ def test_export_gt_cli_and_missing_files(sample, tmp_path):
 
 @pytest.fixture(scope="module")
 def tree(tmp_path_factory, sample) -> Path:
-    return build_kitti_tree(tmp_path_factory.mktemp("kitti"), sample, shared_data("videos", "udacity_lanelines_solidWhiteRight.mp4"))
+    return build_kitti_tree(
+        tmp_path_factory.mktemp("kitti"), sample, shared_data("videos", "udacity_lanelines_solidWhiteRight.mp4")
+    )
 
 
 def test_kitti_prepare_on_a_built_tree(tree, tmp_path):
     split = tmp_path / "split.txt"
-    split.write_text("\n".join([
-        "2011_09_26/2011_09_26_drive_0001_sync 0 l",   # no t-1: skipped
-        "2011_09_26/2011_09_26_drive_0001_sync 3 l",
-        "2011_09_26/2011_09_26_drive_0001_sync 4 l",
-        "2011_09_26/2011_09_26_drive_0001_sync 8 l",
-        "2011_09_26/2011_09_26_drive_0001_sync 9 l",   # no t+1: skipped
-        "2011_09_26/2011_09_26_drive_0001_sync 5 r",
-        "2011_09_26/2011_09_26_drive_0002_sync 1 l",
-        "2011_09_26/2011_09_26_drive_0002_sync 2 l",   # frame 3 missing: skipped
-    ]) + "\n")
+    split.write_text(
+        "\n".join(
+            [
+                "2011_09_26/2011_09_26_drive_0001_sync 0 l",  # no t-1: skipped
+                "2011_09_26/2011_09_26_drive_0001_sync 3 l",
+                "2011_09_26/2011_09_26_drive_0001_sync 4 l",
+                "2011_09_26/2011_09_26_drive_0001_sync 8 l",
+                "2011_09_26/2011_09_26_drive_0001_sync 9 l",  # no t+1: skipped
+                "2011_09_26/2011_09_26_drive_0001_sync 5 r",
+                "2011_09_26/2011_09_26_drive_0002_sync 1 l",
+                "2011_09_26/2011_09_26_drive_0002_sync 2 l",  # frame 3 missing: skipped
+            ]
+        )
+        + "\n"
+    )
     out = tmp_path / "kitti"
     r = camless("kitti", "prepare", tree, "--split", split, "--out", out, "--size", "320x96")
     assert r.returncode == 0, r.stderr
     assert "3 of 8 targets skipped" in r.stdout
     shards = {p.stem: p for p in (out / "shards").glob("*.h5")}
-    assert set(shards) == {"2011_09_26_drive_0001_sync_02", "2011_09_26_drive_0001_sync_03", "2011_09_26_drive_0002_sync_02"}
-    expect = {"2011_09_26_drive_0001_sync_02": ([2, 3, 4, 5, 7, 8, 9], [0, 0, 0, 0, 1, 1, 1], [0, 1, 1, 0, 0, 1, 0], 2),
-              "2011_09_26_drive_0001_sync_03": ([4, 5, 6], [0, 0, 0], [0, 1, 0], 0),
-              "2011_09_26_drive_0002_sync_02": ([0, 1, 2], [0, 0, 0], [0, 1, 0], 1)}
+    assert set(shards) == {
+        "2011_09_26_drive_0001_sync_02",
+        "2011_09_26_drive_0001_sync_03",
+        "2011_09_26_drive_0002_sync_02",
+    }
+    expect = {
+        "2011_09_26_drive_0001_sync_02": ([2, 3, 4, 5, 7, 8, 9], [0, 0, 0, 0, 1, 1, 1], [0, 1, 1, 0, 0, 1, 0], 2),
+        "2011_09_26_drive_0001_sync_03": ([4, 5, 6], [0, 0, 0], [0, 1, 0], 0),
+        "2011_09_26_drive_0002_sync_02": ([0, 1, 2], [0, 0, 0], [0, 1, 0], 1),
+    }
     for name, (idx, seg, tgt, skipped) in expect.items():
         with h5py.File(shards[name], "r") as f:
             assert f["source_index"][:].tolist() == idx
@@ -135,8 +156,9 @@ def test_kitti_prepare_on_a_built_tree(tree, tmp_path):
             y0 = (rh - 96) // 2
             fx, fy, cx, cy = f.attrs["intrinsics_normalized"]
             sy = rh / 375  # pixel centres at integers: u -> s(u + 1/2) - 1/2, then the crop
-            assert (fx, fy, cx, cy) == pytest.approx((FX * s / 320, FY * sy / 96, (s * (CX + 0.5) - 0.5) / 320,
-                                                      (sy * (CY + 0.5) - 0.5 - y0) / 96), rel=1e-6)
+            assert (fx, fy, cx, cy) == pytest.approx(
+                (FX * s / 320, FY * sy / 96, (s * (CX + 0.5) - 0.5) / 320, (sy * (CY + 0.5) - 0.5 - y0) / 96), rel=1e-6
+            )
             assert np.all(np.diff(f["timestamp"][:]) > 0)
     # the stored frame is the real frame, resized and cropped
     with h5py.File(shards["2011_09_26_drive_0002_sync_02"], "r") as f:
@@ -145,20 +167,44 @@ def test_kitti_prepare_on_a_built_tree(tree, tmp_path):
     ref = cv2.resize(src, (320, 97), interpolation=cv2.INTER_AREA)[0:96].astype(np.float32)
     assert np.abs(got - ref).mean() < 2.0
     # direct resize: stretched; fx/W and fy/H as in the source, the principal point moved by half a pixel of each size
-    r = camless("kitti", "prepare", tree, "--split", split, "--out", tmp_path / "direct", "--size", "320x96", "--resize", "direct")
+    r = camless(
+        "kitti",
+        "prepare",
+        tree,
+        "--split",
+        split,
+        "--out",
+        tmp_path / "direct",
+        "--size",
+        "320x96",
+        "--resize",
+        "direct",
+    )
     assert r.returncode == 0, r.stderr
     with h5py.File(tmp_path / "direct" / "shards" / "2011_09_26_drive_0002_sync_02.h5", "r") as f:
         assert tuple(f.attrs["intrinsics_normalized"]) == pytest.approx(
-            (FX / 1242, FY / 375, (CX + 0.5) / 1242 - 0.5 / 320, (CY + 0.5) / 375 - 0.5 / 96), rel=1e-6)
+            (FX / 1242, FY / 375, (CX + 0.5) / 1242 - 0.5 / 320, (CY + 0.5) / 375 - 0.5 / 96), rel=1e-6
+        )
 
 
 def test_kitti_prepare_clear_errors(tree, tmp_path):
     split = tmp_path / "split.txt"
-    split.write_text("2011_09_26/2011_09_26_drive_0001_sync 3 l\n2011_09_28/2011_09_28_drive_0001_sync 3 l\n"
-                     "2011_09_26/2011_09_26_drive_0099_sync 3 l\n")
+    split.write_text(
+        "2011_09_26/2011_09_26_drive_0001_sync 3 l\n2011_09_28/2011_09_28_drive_0001_sync 3 l\n"
+        "2011_09_26/2011_09_26_drive_0099_sync 3 l\n"
+    )
     with pytest.raises(CamlessError, match="2 of 3 drives named by the split are missing") as e:
         kitti_prepare.prepare(tree, str(split), tmp_path / "o")
-    assert "2011_09_26/2011_09_26_drive_0099_sync" in str(e.value) and "2011_09_28/2011_09_28_drive_0001_sync" in str(e.value)
+    assert "2011_09_26/2011_09_26_drive_0099_sync" in str(e.value) and "2011_09_28/2011_09_28_drive_0001_sync" in str(
+        e.value
+    )
     assert not (tmp_path / "o" / "shards").exists() or not list((tmp_path / "o" / "shards").iterdir())
-    r = camless("kitti", "prepare", tmp_path / "nowhere", "--split", split, "--out", tmp_path / "o")  # the CLI contract, once
-    assert r.returncode == 2 and r.stderr.count("error:") == 1 and "KITTI root" in r.stderr and "does not exist" in r.stderr
+    r = camless(
+        "kitti", "prepare", tmp_path / "nowhere", "--split", split, "--out", tmp_path / "o"
+    )  # the CLI contract, once
+    assert (
+        r.returncode == 2
+        and r.stderr.count("error:") == 1
+        and "KITTI root" in r.stderr
+        and "does not exist" in r.stderr
+    )

@@ -30,13 +30,28 @@ def best_constant_abs_rel(gts: list[np.ndarray]) -> float:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> experiment.World:
     base = SynthConfig(width=192, height=64)
-    return experiment.make_world(tmp_path_factory.mktemp("world"), replace(base, frames=100, seed=0),
-                                 replace(base, frames=30, seed=100))
+    return experiment.make_world(
+        tmp_path_factory.mktemp("world"), replace(base, frames=100, seed=0), replace(base, frames=30, seed=100)
+    )
 
 
 def _cfg(world: experiment.World, **kw) -> TrainConfig:
-    return experiment.train_config(world, **{**dict(width=192, height=64, batch_size=4, encoder="resnet18", pose_encoder="resnet18",
-                                                    workers=0, log_every=5, val_every=25), **kw})
+    return experiment.train_config(
+        world,
+        **{
+            **dict(
+                width=192,
+                height=64,
+                batch_size=4,
+                encoder="resnet18",
+                pose_encoder="resnet18",
+                workers=0,
+                log_every=5,
+                val_every=25,
+            ),
+            **kw,
+        },
+    )
 
 
 def test_true_pose_and_K_fed_beat_constant_depth_by_30_percent(world, tmp_path):
@@ -83,8 +98,20 @@ def test_rung1_true_depth_and_pose_fed_the_square_camera_reaches_the_truth(world
     not hold yet: that it then *stays* within 2 % (issue 11 bar 6). At camera lr 1e-2 it overshoots to ~0.76 and wobbles
     +-5 % (BENCHMARKS.md, the ladder)."""
     truth = SynthConfig(width=192, height=64).K_norm
-    t = Trainer(_cfg(world, depth="given", pose="given", camera_lr=1e-2, steps=80, val_data=[], log_every=2, uncertainty=False,
-                     upsample="nearest"), tmp_path / "run")
+    t = Trainer(
+        _cfg(
+            world,
+            depth="given",
+            pose="given",
+            camera_lr=1e-2,
+            steps=80,
+            val_data=[],
+            log_every=2,
+            uncertainty=False,
+            upsample="nearest",
+        ),
+        tmp_path / "run",
+    )
     t.fit()
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if '"fx"' in x]
     assert recs[0]["fx"] < 0.52

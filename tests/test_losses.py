@@ -13,11 +13,13 @@ def ssim_reference(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     out = np.zeros_like(x)
     for i in range(x.shape[0]):
         for j in range(x.shape[1]):
-            a, b = xp[i:i + 3, j:j + 3].ravel(), yp[i:i + 3, j:j + 3].ravel()
+            a, b = xp[i : i + 3, j : j + 3].ravel(), yp[i : i + 3, j : j + 3].ravel()
             ma, mb = a.mean(), b.mean()
             va, vb = ((a - ma) ** 2).mean(), ((b - mb) ** 2).mean()
             cov = ((a - ma) * (b - mb)).mean()
-            s = ((2 * ma * mb + L.SSIM_C1) * (2 * cov + L.SSIM_C2)) / ((ma**2 + mb**2 + L.SSIM_C1) * (va + vb + L.SSIM_C2))
+            s = ((2 * ma * mb + L.SSIM_C1) * (2 * cov + L.SSIM_C2)) / (
+                (ma**2 + mb**2 + L.SSIM_C1) * (va + vb + L.SSIM_C2)
+            )
             out[i, j] = np.clip((1 - s) / 2, 0, 1)
     return out
 
@@ -49,7 +51,7 @@ def test_5x5_example_against_reference():
 
 def test_photometric_error_averages_channels():
     x, y = torch.rand(1, 3, 5, 5), torch.rand(1, 3, 5, 5)
-    per_channel = [L.photometric_error(x[:, c:c + 1], y[:, c:c + 1]) for c in range(3)]
+    per_channel = [L.photometric_error(x[:, c : c + 1], y[:, c : c + 1]) for c in range(3)]
     assert torch.allclose(L.photometric_error(x, y), sum(per_channel) / 3, atol=1e-6)
 
 
@@ -99,7 +101,9 @@ def test_second_order_term_zero_for_linear_and_positive_for_quadratic():
     second_quad = L.smoothness_loss(quad, img, True) - L.smoothness_loss(quad, img, False)
     assert second_quad.item() > 1e-3
     # hand: dxx of d* = 0.04 / mean(d) on the (6 x 6) interior; the other second-order terms are 0; dx terms averaged over 6x7
-    assert second_quad.item() == pytest.approx((0.04 / quad.mean()).item(), rel=1e-6)  # 1e-7 guard in the mean normalisation
+    assert second_quad.item() == pytest.approx(
+        (0.04 / quad.mean()).item(), rel=1e-6
+    )  # 1e-7 guard in the mean normalisation
 
 
 def test_smoothness_hand_computation_and_edge_weights():
@@ -108,7 +112,9 @@ def test_smoothness_hand_computation_and_edge_weights():
     d = disp / 3.0  # mean disparity 3
     dx = torch.tensor([abs(d[0, 0, 0, 1] - d[0, 0, 0, 0]) * np.exp(-0.5), abs(d[0, 0, 1, 1] - d[0, 0, 1, 0])]).mean()
     dy = torch.tensor([abs(d[0, 0, 1, 0] - d[0, 0, 0, 0]), abs(d[0, 0, 1, 1] - d[0, 0, 0, 1]) * np.exp(-0.5)]).mean()
-    assert L.smoothness_loss(disp, img, second_order=False).item() == pytest.approx((dx + dy).item(), rel=1e-6)  # 1e-7 guard in the mean normalisation
+    assert L.smoothness_loss(disp, img, second_order=False).item() == pytest.approx(
+        (dx + dy).item(), rel=1e-6
+    )  # 1e-7 guard in the mean normalisation
 
 
 def test_smoothness_invariant_to_disparity_scale():

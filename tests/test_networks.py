@@ -11,7 +11,7 @@ import torch.nn.functional as F
 import torchvision.models as tvm
 
 from camless_wild import CamlessError
-from camless_wild.networks import CamLessModel, CameraNet, DepthDecoder, ESPCNUpsample, ModelOptions, ResnetEncoder
+from camless_wild.networks import CameraNet, CamLessModel, DepthDecoder, ESPCNUpsample, ModelOptions, ResnetEncoder
 from camless_wild.networks.camera_net import INIT_INTRINSICS
 
 
@@ -35,11 +35,15 @@ def test_icnr_block_equals_conv_plus_nearest_upsampling():
     torch.nn.init.kaiming_normal_(block.upconv.weight)
     with torch.no_grad():
         rand = block.shuffle(F.relu(block.upconv(z)))
-        near2 = F.interpolate(F.relu(F.conv2d(z, block.upconv.weight[::4], block.upconv.bias[::4], padding=1)), scale_factor=2)
+        near2 = F.interpolate(
+            F.relu(F.conv2d(z, block.upconv.weight[::4], block.upconv.bias[::4], padding=1)), scale_factor=2
+        )
     assert (rand - near2).abs().max().item() > 1e-2
 
 
-@pytest.mark.parametrize("name,expected", [("resnext50_32x4d", 22_979_904), ("resnet50", 23_508_032), ("resnet18", 11_176_512)])
+@pytest.mark.parametrize(
+    "name,expected", [("resnext50_32x4d", 22_979_904), ("resnet50", 23_508_032), ("resnet18", 11_176_512)]
+)
 def test_encoder_parameter_counts(name, expected):
     enc = ResnetEncoder(name, "none")
     ref = getattr(tvm, name)(weights=None)
@@ -96,7 +100,12 @@ def test_depth_decoder_variants_shapes():
     for up in ("espcn", "nearest"):
         for unc in (True, False):
             out = DepthDecoder(ch, up, unc)(feats)
-            assert [tuple(d.shape) for d in out["disp"]] == [(2, 1, 64, 96), (2, 1, 32, 48), (2, 1, 16, 24), (2, 1, 8, 12)]
+            assert [tuple(d.shape) for d in out["disp"]] == [
+                (2, 1, 64, 96),
+                (2, 1, 32, 48),
+                (2, 1, 16, 24),
+                (2, 1, 8, 12),
+            ]
             assert (out["uncertainty"] is None) == (not unc)
             assert all(((d > 0) & (d < 1)).all() for d in out["disp"])
 
@@ -127,14 +136,28 @@ def test_full_paper_model_forward_backward_640x192():
     assert not no_grad, no_grad[:5]
     assert all(torch.isfinite(p.grad).all() for p in model.parameters())
     # every module reached: the camera heads' weights start at zero but get gradients at once
-    for mod in (model.depth.encoder, model.depth.decoder, model.pose_camera.encoder, model.pose_camera.pose,
-                model.pose_camera.camera.inconv1, model.pose_camera.camera.inconv2):
+    for mod in (
+        model.depth.encoder,
+        model.depth.decoder,
+        model.pose_camera.encoder,
+        model.pose_camera.pose,
+        model.pose_camera.camera.inconv1,
+        model.pose_camera.camera.inconv2,
+    ):
         assert sum(p.grad.abs().sum().item() for p in mod.parameters()) > 0, mod.__class__.__name__
 
 
 def test_given_intrinsics_and_pose_are_used():
-    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", intrinsics="given", pose="given",
-                                      upsample="nearest", uncertainty=False))
+    model = CamLessModel(
+        ModelOptions(
+            encoder="resnet18",
+            pose_encoder="resnet18",
+            intrinsics="given",
+            pose="given",
+            upsample="nearest",
+            uncertainty=False,
+        )
+    )
     batch = _batch(1, 64, 96)
     batch["K_norm"] = torch.tensor([[0.6, 1.8, 0.5, 0.5]])
     batch["T"] = {k: torch.eye(4)[None] for k in (-1, 1)}
@@ -178,11 +201,20 @@ def test_pretrained_imagenet_without_network_fails_fast(tmp_path):
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()
-    env = dict(os.environ, TORCH_HOME=str(tmp_path), https_proxy=f"http://127.0.0.1:{port}", http_proxy=f"http://127.0.0.1:{port}",
-               HTTPS_PROXY=f"http://127.0.0.1:{port}", no_proxy="", NO_PROXY="")
-    code = ("from camless_wild.networks import ResnetEncoder\n"
-            "from camless_wild import CamlessError\n"
-            "try:\n    ResnetEncoder('resnet18', 'imagenet')\nexcept CamlessError as e:\n    print('CAMLESS', e)\n")
+    env = dict(
+        os.environ,
+        TORCH_HOME=str(tmp_path),
+        https_proxy=f"http://127.0.0.1:{port}",
+        http_proxy=f"http://127.0.0.1:{port}",
+        HTTPS_PROXY=f"http://127.0.0.1:{port}",
+        no_proxy="",
+        NO_PROXY="",
+    )
+    code = (
+        "from camless_wild.networks import ResnetEncoder\n"
+        "from camless_wild import CamlessError\n"
+        "try:\n    ResnetEncoder('resnet18', 'imagenet')\nexcept CamlessError as e:\n    print('CAMLESS', e)\n"
+    )
     t0 = time.time()
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert time.time() - t0 < 30

@@ -14,7 +14,9 @@ def _scene(f=448.0, size=(640, 192), n=30, seed=0):
     rng = np.random.default_rng(seed)
     w, h = size
     K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
-    pts = np.stack([rng.choice([-1, 1], 600) * rng.uniform(3, 12, 600), rng.uniform(-6, 1.5, 600), rng.uniform(2, 80, 600)], 1)
+    pts = np.stack(
+        [rng.choice([-1, 1], 600) * rng.uniform(3, 12, 600), rng.uniform(-6, 1.5, 600), rng.uniform(2, 80, 600)], 1
+    )
     world_to_cam = []
     x = z = 0.0
     for i in range(n):
@@ -61,8 +63,15 @@ def test_residual_is_zero_at_the_truth_by_hand():
     q = Rm @ X + t
     uv_o = torch.tensor([f * q[0] / q[2] + 320, f * q[1] / q[2] + 96], dtype=torch.float64)
     pose_i = torch.tensor([*rv, *t], dtype=torch.float64)
-    r = selfcalib._residual(torch.tensor(np.log(f), dtype=torch.float64), pose_i, torch.zeros(6, dtype=torch.float64),
-                            torch.tensor(np.log(1 / z), dtype=torch.float64), uv_a, uv_o, centre)
+    r = selfcalib._residual(
+        torch.tensor(np.log(f), dtype=torch.float64),
+        pose_i,
+        torch.zeros(6, dtype=torch.float64),
+        torch.tensor(np.log(1 / z), dtype=torch.float64),
+        uv_a,
+        uv_o,
+        centre,
+    )
     assert r.abs().max().item() < 1e-9
 
 
@@ -71,7 +80,9 @@ def test_bundle_adjustment_recovers_the_focal_length(noise):
     tr, _ = _scene()
     assert tr.n_tracks > 150
     rng = np.random.default_rng(1)
-    noisy = selfcalib.Tracks(tr.frame, tr.track, tr.uv + rng.normal(0, noise, tr.uv.shape), tr.n_frames, tr.n_tracks, tr.size)
+    noisy = selfcalib.Tracks(
+        tr.frame, tr.track, tr.uv + rng.normal(0, noise, tr.uv.shape), tr.n_frames, tr.n_tracks, tr.size
+    )
     for start in (0.45, 1.1):
         fit = selfcalib.bundle_adjust(noisy, start * 640)
         assert fit.f / 448.0 == pytest.approx(1.0, abs=0.005 if noise == 0 else 0.02), (start, fit)

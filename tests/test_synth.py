@@ -58,7 +58,9 @@ def test_poses_depth_and_K_are_consistent_under_the_library_warp():
         pts = g.backproject(depth.clamp_min(1e-3), torch.linalg.inv(K))
         uv, z = g.project(pts, K, T)
         grid = g.pixels_to_grid(uv, 64, 192, True)
-        seen = torch.nn.functional.grid_sample(torch.tensor(src_depth).double()[None, None], grid, mode="nearest", align_corners=True)
+        seen = torch.nn.functional.grid_sample(
+            torch.tensor(src_depth).double()[None, None], grid, mode="nearest", align_corners=True
+        )
         z = z.reshape(1, 1, 64, 192)
         inside = ((uv[:, 0] >= 0) & (uv[:, 0] <= 191) & (uv[:, 1] >= 0) & (uv[:, 1] <= 63)).reshape(1, 1, 64, 192)
         visible = inside & (depth > 0) & ((seen - z).abs() < 0.05 * z)  # not occluded in the source
@@ -95,11 +97,34 @@ def test_mp4_round_trip_and_seeds(tmp_path):
 
 
 def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
-    r = subprocess.run([CAMLESS, "synth", "--out", str(tmp_path / "video"), "--frames", "14", "--size", "256x96", "--seed", "4",
-                        "--pitch", "0.05", "--roll", "0.04"], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            CAMLESS,
+            "synth",
+            "--out",
+            str(tmp_path / "video"),
+            "--frames",
+            "14",
+            "--size",
+            "256x96",
+            "--seed",
+            "4",
+            "--pitch",
+            "0.05",
+            "--roll",
+            "0.04",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
-    r = subprocess.run([CAMLESS, "ingest", str(tmp_path / "video"), "--out", str(tmp_path / "data"), "--size", "192x64"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [CAMLESS, "ingest", str(tmp_path / "video"), "--out", str(tmp_path / "data"), "--size", "192x64"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     shard = next((tmp_path / "data" / "shards").glob("*.h5"))
     cfg = SynthConfig(width=256, height=96, frames=14, seed=4, pitch_amplitude=0.05, roll_amplitude=0.04)
@@ -109,8 +134,14 @@ def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
         # hand: width 256 -> 192 (s = 0.75), 96 rows -> 72, centre crop from row 4; pixel centres: u -> s(u + 1/2) - 1/2
         fx, fy, cx, cy = cfg.K_norm
         assert tuple(f.attrs["intrinsics_normalized"]) == pytest.approx(
-            (fx * 256 * 0.75 / 192, fy * 96 * 0.75 / 64, (0.75 * (cx * 256 + 0.5) - 0.5) / 192,
-             (0.75 * (cy * 96 + 0.5) - 0.5 - 4) / 64), rel=1e-9)
+            (
+                fx * 256 * 0.75 / 192,
+                fy * 96 * 0.75 / 64,
+                (0.75 * (cx * 256 + 0.5) - 0.5) / 192,
+                (0.75 * (cy * 96 + 0.5) - 0.5 - 4) / 64,
+            ),
+            rel=1e-9,
+        )
         idx = f["source_index"][:]
         assert len(idx) >= 10
         plan = plan_width_crop(256, 96, 192, 64)
@@ -120,9 +151,12 @@ def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
             assert np.allclose(f["pose"][k], rend.poses[idx[k]])
             stored = decode_jpeg(f["frames"][k]).astype(np.float32)
             from camless_wild.data.frames import apply_plan
+
             assert np.abs(stored - apply_plan(img, plan).astype(np.float32)).mean() < 6.0
 
 
 def test_synth_cli_errors(tmp_path):
-    r = subprocess.run([CAMLESS, "synth", "--out", str(tmp_path), "--size", "15x9"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [CAMLESS, "synth", "--out", str(tmp_path), "--size", "15x9"], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 2 and "even and at least 16" in r.stderr

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import shared_data
+from helpers import build_kitti_tree
 
 from camless_wild.data.datasets import TripletDataset, open_dataset
 from camless_wild.data.ingest import ingest
@@ -19,19 +21,32 @@ from camless_wild.data.kitti.prepare import prepare
 from camless_wild.data.sources import expand_sources
 from camless_wild.networks import CamLessModel, ModelOptions
 from camless_wild.train import checkpoint as ckpt
-from conftest import shared_data
-from helpers import build_kitti_tree
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
-SMALL = ["--size", "192x64", "--batch-size", "2", "--encoder", "resnet18", "--pose-encoder", "resnet18", "--pretrained", "none",
-         "--workers", "0"]
+SMALL = [
+    "--size",
+    "192x64",
+    "--batch-size",
+    "2",
+    "--encoder",
+    "resnet18",
+    "--pose-encoder",
+    "resnet18",
+    "--pretrained",
+    "none",
+    "--workers",
+    "0",
+]
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
     """DIR/wild from the real videos (ingested at 320x96) and DIR/kitti from a KITTI-layout tree of real frames."""
     root = tmp_path_factory.mktemp("data")
-    vids = [str(shared_data("videos", v)) for v in ("udacity_vehicle_detection_test_video.mp4", "udacity_lanelines_solidWhiteRight.mp4")]
+    vids = [
+        str(shared_data("videos", v))
+        for v in ("udacity_vehicle_detection_test_video.mp4", "udacity_lanelines_solidWhiteRight.mp4")
+    ]
     from camless_wild.data.ingest import IngestOptions
 
     ingest(expand_sources(vids), root / "wild", IngestOptions(width=320, height=96))
@@ -48,13 +63,38 @@ def camless(*args, **kw):
 
 def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     run = tmp_path / "run"
-    r = camless("train", "--data", data, "--mix", "kitti,wild", *SMALL, "--steps", "3", "--out", run, "--log-every", "1",
-                "--camera-lr", "1e-3", "--camera-warmup", "2", "--camera", "free", "--principal-point", "learned")
+    r = camless(
+        "train",
+        "--data",
+        data,
+        "--mix",
+        "kitti,wild",
+        *SMALL,
+        "--steps",
+        "3",
+        "--out",
+        run,
+        "--log-every",
+        "1",
+        "--camera-lr",
+        "1e-3",
+        "--camera-warmup",
+        "2",
+        "--camera",
+        "free",
+        "--principal-point",
+        "learned",
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     cfg = json.loads((run / "config.json").read_text())
     m = cfg["model"]  # config.json nests the model's options (and the loss's) under their owners
     assert (m["camera"], m["principal_point"], m["pose_reading"]) == ("free", "learned", "plain")
-    assert cfg["mix"] == "kitti,wild" and m["intrinsics"] == "learned" and cfg["width"] == 192 and "automask" in cfg["loss"]
+    assert (
+        cfg["mix"] == "kitti,wild"
+        and m["intrinsics"] == "learned"
+        and cfg["width"] == 192
+        and "automask" in cfg["loss"]
+    )
     assert ckpt.latest(run).name == "step_00000003.pt"
     assert list((run / "tb").glob("events.out.tfevents.*"))
     recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
@@ -66,8 +106,11 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     assert cfg["camera_lr"] == 1e-3 and [g["lr"] for g in ck["optimizer"]["param_groups"]] == [1e-4, 1e-3]
     # --camera-warmup 2: steps 1-2 leave the camera net untouched, step 3 is its first Adam step (|delta| = lr per element)
     assert cfg["camera_warmup"] == 2 and all(abs(x["fx"] - 0.5) < 1e-6 and abs(x["fy"] - 0.5) < 1e-6 for x in recs)
-    init = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", camera="free",
-                                     principal_point="learned")).state_dict()
+    init = CamLessModel(
+        ModelOptions(
+            encoder="resnet18", pose_encoder="resnet18", pretrained="none", camera="free", principal_point="learned"
+        )
+    ).state_dict()
     for key in ("pose_camera.camera.inconv1.bias", "pose_camera.camera.inconv2.bias"):
         delta = (ck["model"][key] - init[key]).abs()
         assert torch.allclose(delta, torch.full_like(delta, 1e-3), rtol=1e-3), (key, delta)
@@ -97,11 +140,26 @@ def _weights(run: Path) -> dict:
 
 
 def test_resume_after_a_real_kill_gives_the_same_weights(data, tmp_path):
-    args = ["--data", data, "--mix", "kitti,wild", *SMALL, "--steps", "12", "--save-every", "4", "--deterministic", "--seed", "5"]
+    args = [
+        "--data",
+        data,
+        "--mix",
+        "kitti,wild",
+        *SMALL,
+        "--steps",
+        "12",
+        "--save-every",
+        "4",
+        "--deterministic",
+        "--seed",
+        "5",
+    ]
     straight = tmp_path / "straight"
     assert camless("train", *args, "--out", straight).returncode == 0
     run = tmp_path / "interrupted"
-    p = subprocess.Popen([CAMLESS, "train", *map(str, args), "--out", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [CAMLESS, "train", *map(str, args), "--out", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.time() + 300
     while time.time() < deadline and not (run / "checkpoints" / "step_00000004.pt").exists():
         time.sleep(0.02)
@@ -126,9 +184,25 @@ def test_torchrun_two_processes_keep_identical_parameters(data, tmp_path):
     s.close()
     torchrun = str(Path(sys.executable).with_name("torchrun"))
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    r = subprocess.run([torchrun, "--nproc_per_node", "2", "--master_addr", "127.0.0.1", "--master_port", str(port),
-                        str(Path(__file__).with_name("ddp_train.py")), str(data / "wild"), str(tmp_path)],
-                       capture_output=True, text=True, timeout=600, env=env, cwd=str(Path(__file__).parent))
+    r = subprocess.run(
+        [
+            torchrun,
+            "--nproc_per_node",
+            "2",
+            "--master_addr",
+            "127.0.0.1",
+            "--master_port",
+            str(port),
+            str(Path(__file__).with_name("ddp_train.py")),
+            str(data / "wild"),
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+        cwd=str(Path(__file__).parent),
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     a, b = torch.load(tmp_path / "rank0.pt", weights_only=True), torch.load(tmp_path / "rank1.pt", weights_only=True)
     torch.manual_seed(0)

@@ -13,9 +13,9 @@ import torch
 
 from camless_wild.data import augment
 from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix
-from camless_wild.data.synth import SynthConfig, write_synthetic
 from camless_wild.data.ingest import ingest
 from camless_wild.data.sources import expand_sources
+from camless_wild.data.synth import SynthConfig, write_synthetic
 from camless_wild.errors import CamlessError
 from camless_wild.train.config import TrainConfig, configure, resolve
 from camless_wild.train.trainer import Trainer
@@ -43,7 +43,10 @@ def test_mix_with_weights_draws_the_requested_fractions():
     assert sorted((d, i) for d, i, _ in e0) == [(0, i) for i in range(30)] + [(1, i) for i in range(70)]
     assert e0 != e1 and e0 == p.draws(0)
     # ranks get disjoint shares of the same epoch; a resume start skips what was consumed
-    r0, r1 = MixSampler([30, 70], None, 3, rank=0, world=2).draws(0), MixSampler([30, 70], None, 3, rank=1, world=2).draws(0)
+    r0, r1 = (
+        MixSampler([30, 70], None, 3, rank=0, world=2).draws(0),
+        MixSampler([30, 70], None, 3, rank=1, world=2).draws(0),
+    )
     assert len(r0) == len(r1) == 50 and not set(r0) & set(r1)
     p.set_epoch(1, start=40)
     assert list(p) == e1[40:]
@@ -68,7 +71,9 @@ def test_augmentation_shares_one_draw_and_loss_frames_stay_unjittered(synthetic)
         ref = {k: v.flip(-1) if p.flip else v for k, v in plain["color"].items()}
         for k in (-1, 0, 1):
             assert torch.equal(s["color"][k], ref[k])  # the loss sees un-jittered frames (flipped with the sample)
-            assert torch.allclose(s["color_aug"][k], augment.jitter(ref[k], p), atol=1e-6)  # the same jitter on all three
+            assert torch.allclose(
+                s["color_aug"][k], augment.jitter(ref[k], p), atol=1e-6
+            )  # the same jitter on all three
         assert bool(s["flipped"]) == p.flip
         if p.flip:
             flipped += 1
@@ -82,8 +87,8 @@ def test_augmentation_shares_one_draw_and_loss_frames_stay_unjittered(synthetic)
 
 
 def test_triplets_stay_inside_segments(tmp_path):
-    from camless_wild.data.shards import ShardWriter
     from camless_wild.data.frames import encode_jpeg
+    from camless_wild.data.shards import ShardWriter
 
     w = ShardWriter(tmp_path / "s" / "shards" / "x.h5", {"kind": "wild", "crop": [0, 0, 64, 32]})
     img = encode_jpeg(np.zeros((32, 64, 3), np.uint8))
@@ -107,14 +112,40 @@ def test_config_round_trip_and_bad_config(tmp_path):
         TrainConfig.load(p)
     d = TrainConfig()
     m = d.model
-    assert (m.encoder, m.pose_encoder, m.upsample, m.uncertainty, m.intrinsics, m.pretrained, d.batch_size, d.epochs, d.lr,
-            d.lr_step_epochs, d.width, d.height) == ("resnext50_32x4d", "resnet50", "espcn", True, "learned", "imagenet", 12, 25,
-                                                     1e-4, 15, 640, 192)
+    assert (
+        m.encoder,
+        m.pose_encoder,
+        m.upsample,
+        m.uncertainty,
+        m.intrinsics,
+        m.pretrained,
+        d.batch_size,
+        d.epochs,
+        d.lr,
+        d.lr_step_epochs,
+        d.width,
+        d.height,
+    ) == ("resnext50_32x4d", "resnet50", "espcn", True, "learned", "imagenet", 12, 25, 1e-4, 15, 640, 192)
 
 
 def _train(*args) -> subprocess.CompletedProcess:
-    base = ["train", "--size", "192x64", "--batch-size", "2", "--encoder", "resnet18", "--pose-encoder", "resnet18",
-            "--pretrained", "none", "--steps", "2", "--workers", "0"]
+    base = [
+        "train",
+        "--size",
+        "192x64",
+        "--batch-size",
+        "2",
+        "--encoder",
+        "resnet18",
+        "--pose-encoder",
+        "resnet18",
+        "--pretrained",
+        "none",
+        "--steps",
+        "2",
+        "--workers",
+        "0",
+    ]
     return subprocess.run([CAMLESS, *base, *map(str, args)], capture_output=True, text=True, timeout=300)
 
 
@@ -122,7 +153,10 @@ def test_errors_stop_before_training(synthetic, tmp_path):
     wild = tmp_path / "d" / "wild"
     (wild / "shards").mkdir(parents=True)
     for f in (synthetic / "synthetic" / "shards").glob("*.h5"):
-        with h5py.File(f, "r") as src, h5py.File(wild / "shards" / f.name, "w") as dst:  # the same frames, no intrinsics
+        with (
+            h5py.File(f, "r") as src,
+            h5py.File(wild / "shards" / f.name, "w") as dst,
+        ):  # the same frames, no intrinsics
             for k in ("frames", "timestamp", "source_index", "segment", "motion"):
                 src.copy(k, dst)
             for k, v in src.attrs.items():
@@ -143,7 +177,15 @@ def test_errors_stop_before_training(synthetic, tmp_path):
     (bad / "broken.h5").write_bytes(b"\x89HDF\r\n not really")
     cases.append(((["--data", tmp_path / "b", "--mix", "wild"]), "corrupt or incomplete"))
     for i, (args, msg) in enumerate(cases):  # in-process: the library raises what the CLI prints
-        flags = dict(size="192x64", batch_size=2, encoder="resnet18", pose_encoder="resnet18", pretrained="none", steps=2, workers=0)
+        flags = dict(
+            size="192x64",
+            batch_size=2,
+            encoder="resnet18",
+            pose_encoder="resnet18",
+            pretrained="none",
+            steps=2,
+            workers=0,
+        )
         it = iter(args)
         for flag, value in zip(it, it):
             flags[flag.lstrip("-").replace("-", "_")] = [str(value)] if flag == "--data" else value
@@ -155,7 +197,9 @@ def test_errors_stop_before_training(synthetic, tmp_path):
     # an existing run is not overwritten without --resume
     assert _train("--data", tmp_path / "d", "--mix", "wild", "--out", tmp_path / "ok").returncode == 0
     r = _train("--data", tmp_path / "d", "--mix", "wild", "--out", tmp_path / "ok")
-    assert r.returncode == 2 and "--resume" in r.stderr and r.stderr.count("error:") == 1 and "Traceback" not in r.stderr
+    assert (
+        r.returncode == 2 and "--resume" in r.stderr and r.stderr.count("error:") == 1 and "Traceback" not in r.stderr
+    )
 
 
 def test_resolve_flags_over_config_and_type_checked_values(tmp_path):
@@ -166,19 +210,41 @@ def test_resolve_flags_over_config_and_type_checked_values(tmp_path):
     (tmp_path / "run" / "config.json").write_text(base.to_json())
     # resuming reads the run's own config; flags that are given win, None / empty flags are not given
     cfg = resolve(tmp_path / "run", True, None, {"steps": 9, "data": [], "lr": None, "automask": False, "out": "x"})
-    assert (cfg.model.encoder, cfg.model.camera, cfg.steps, cfg.loss.automask, cfg.lr) == ("resnet18", "free", 9, False, 1e-4)
+    assert (cfg.model.encoder, cfg.model.camera, cfg.steps, cfg.loss.automask, cfg.lr) == (
+        "resnet18",
+        "free",
+        9,
+        False,
+        1e-4,
+    )
     with pytest.raises(CamlessError, match="no configuration option is called 'steeps'"):
         resolve(tmp_path / "run", True, None, {"steeps": 3})
     # what a resume may not change: the model (pretrained aside) and the size
-    assert model_changes(base, configure(encoder="resnet18", camera="free", steps=1, size="192x64", pretrained="none")) == []
+    assert (
+        model_changes(base, configure(encoder="resnet18", camera="free", steps=1, size="192x64", pretrained="none"))
+        == []
+    )
     assert model_changes(base, configure(encoder="resnet18", camera="square", size="256x64")) == [
-        "model.camera 'free' -> 'square'", "width 192 -> 256"]
+        "model.camera 'free' -> 'square'",
+        "width 192 -> 256",
+    ]
     # config.json values are type-checked, naming the key; the flat form of older runs still loads
-    for bad, msg in (({"batch_size": "2"}, 'batch_size must be int, not "2"'), ({"model": {"uncertainty": "no"}}, "model.uncertainty must be bool"),
-                     ({"val_data": "x"}, "val_data must be list"), ({"loss": {"smoothnes_weight": 1}}, "unknown configuration keys: loss.smoothnes_weight")):
+    for bad, msg in (
+        ({"batch_size": "2"}, 'batch_size must be int, not "2"'),
+        ({"model": {"uncertainty": "no"}}, "model.uncertainty must be bool"),
+        ({"val_data": "x"}, "val_data must be list"),
+        ({"loss": {"smoothnes_weight": 1}}, "unknown configuration keys: loss.smoothnes_weight"),
+    ):
         (tmp_path / "c.json").write_text(json.dumps(bad))
         with pytest.raises(CamlessError, match=re.escape(msg)):
             TrainConfig.load(tmp_path / "c.json")
-    old = TrainConfig.from_dict({"encoder": "resnet18", "uncertainty": False, "scales": 4, "smoothness_weight": 0.01, "lr": 1})
-    assert (old.model.encoder, old.model.uncertainty, old.loss.smoothness_weight, old.lr) == ("resnet18", False, 0.01, 1.0)
+    old = TrainConfig.from_dict(
+        {"encoder": "resnet18", "uncertainty": False, "scales": 4, "smoothness_weight": 0.01, "lr": 1}
+    )
+    assert (old.model.encoder, old.model.uncertainty, old.loss.smoothness_weight, old.lr) == (
+        "resnet18",
+        False,
+        0.01,
+        1.0,
+    )
     assert isinstance(old.lr, float)

@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torchvision.transforms.functional as TF
 
 from camless_wild.geometry import flip_intrinsics
-import torchvision.transforms.functional as TF
 
 
 @dataclass(frozen=True)
@@ -26,12 +26,19 @@ class AugmentParams:
     hue: float
 
     @staticmethod
-    def identity() -> "AugmentParams":
+    def identity() -> AugmentParams:
         return AugmentParams(False, (0, 1, 2, 3), 1.0, 1.0, 1.0, 0.0)
 
 
-def draw(g: torch.Generator, flip_p: float = 0.5, brightness: float = 0.2, contrast: float = 0.2, saturation: float = 0.2,
-         hue: float = 0.1, jitter_p: float = 1.0) -> AugmentParams:
+def draw(
+    g: torch.Generator,
+    flip_p: float = 0.5,
+    brightness: float = 0.2,
+    contrast: float = 0.2,
+    saturation: float = 0.2,
+    hue: float = 0.1,
+    jitter_p: float = 1.0,
+) -> AugmentParams:
     """One draw from the sample's own generator (reproducible whatever the worker or resume point)."""
     u = torch.rand(6, generator=g).tolist()
     order = tuple(torch.randperm(4, generator=g).tolist())
@@ -39,7 +46,9 @@ def draw(g: torch.Generator, flip_p: float = 0.5, brightness: float = 0.2, contr
     if u[5] >= jitter_p:
         return AugmentParams(flip, (0, 1, 2, 3), 1.0, 1.0, 1.0, 0.0)
     lerp = lambda a, x: 1 - a + 2 * a * x  # noqa: E731  uniform in [1-a, 1+a]
-    return AugmentParams(flip, order, lerp(brightness, u[1]), lerp(contrast, u[2]), lerp(saturation, u[3]), hue * (2 * u[4] - 1))
+    return AugmentParams(
+        flip, order, lerp(brightness, u[1]), lerp(contrast, u[2]), lerp(saturation, u[3]), hue * (2 * u[4] - 1)
+    )
 
 
 def jitter(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:

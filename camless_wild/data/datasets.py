@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -55,13 +55,17 @@ class ShardTriplets:
         for k in OFFSETS:
             img = r.frame(c + k)
             h0, w0 = img.shape[:2]
-            aspect = (height / img.shape[0]) / (width / img.shape[1])  # the stretch of the direct resize (1: aspect kept)
+            aspect = (height / img.shape[0]) / (
+                width / img.shape[1]
+            )  # the stretch of the direct resize (1: aspect kept)
             color[k] = image_to_tensor(img, (width, height))
         out = {"color": color, "pixel_aspect": torch.tensor(aspect, dtype=torch.float32)}
         if self.K_norm is not None:
             k = self.K_norm
             if (w0, h0) != (width, height):  # the direct resize moves the principal point by half a pixel of each size
-                k = np.asarray(adjust_intrinsics(tuple(k), (w0, h0), (width / w0, height / h0), (0, 0, width, height)), np.float32)
+                k = np.asarray(
+                    adjust_intrinsics(tuple(k), (w0, h0), (width / w0, height / h0), (0, 0, width, height)), np.float32
+                )
             out["K_norm"] = torch.from_numpy(np.array(k, dtype=np.float32))
         if self.has_pose:
             pt = r.row("pose", c)
@@ -127,7 +131,9 @@ def resolve_data(data: list[str]) -> dict[str, Path]:
             continue
         root = Path(item)
         if not root.is_dir():
-            raise DataError(f"--data {root} does not exist; pass the folder that holds one sub-folder per dataset (e.g. data/wild)")
+            raise DataError(
+                f"--data {root} does not exist; pass the folder that holds one sub-folder per dataset (e.g. data/wild)"
+            )
         if (root / "shards").is_dir() or list(root.glob("*.h5")):
             out[root.name] = root
             continue
@@ -135,7 +141,9 @@ def resolve_data(data: list[str]) -> dict[str, Path]:
             if sub.is_dir() and ((sub / "shards").is_dir() or list(sub.glob("*.h5"))):
                 out[sub.name] = sub
     if not out:
-        raise DataError(f"no datasets found in --data {' '.join(data)}; each dataset is a folder with shards/ (from camless ingest)")
+        raise DataError(
+            f"no datasets found in --data {' '.join(data)}; each dataset is a folder with shards/ (from camless ingest)"
+        )
     return out
 
 
@@ -148,7 +156,9 @@ def parse_mix(spec: str, available: list[str]) -> dict[str, float | None]:
     for it in items:
         name, _, w = it.partition(":")
         if name not in available:
-            raise DataError(f"--mix names '{name}', which is not among the datasets found: {', '.join(available) or 'none'}")
+            raise DataError(
+                f"--mix names '{name}', which is not among the datasets found: {', '.join(available) or 'none'}"
+            )
         if w:
             try:
                 out[name] = float(w)
@@ -172,15 +182,29 @@ def parse_mix(spec: str, available: list[str]) -> dict[str, float | None]:
 class TripletDataset(Dataset):
     """Keys are (dataset id, index, augmentation seed) tuples from MixSampler."""
 
-    def __init__(self, datasets: list[NamedDataset], width: int, height: int, augment_on: bool = True,
-                 flip_p: float = 0.5, jitter_p: float = 1.0):
+    def __init__(
+        self,
+        datasets: list[NamedDataset],
+        width: int,
+        height: int,
+        augment_on: bool = True,
+        flip_p: float = 0.5,
+        jitter_p: float = 1.0,
+    ):
         self.datasets = datasets
         self.width, self.height = width, height
         self.augment_on = augment_on
         self.flip_p, self.jitter_p = flip_p, jitter_p
         # a batch mixes datasets: keep only the optional keys that every mixed dataset provides
-        self.drop = {k for k, ok in (("K_norm", all(d.has_intrinsics for d in datasets)), ("T", all(d.has_pose for d in datasets)),
-                                     ("depth", all(d.has_depth for d in datasets))) if not ok}
+        self.drop = {
+            k
+            for k, ok in (
+                ("K_norm", all(d.has_intrinsics for d in datasets)),
+                ("T", all(d.has_pose for d in datasets)),
+                ("depth", all(d.has_depth for d in datasets)),
+            )
+            if not ok
+        }
 
     def __len__(self) -> int:
         return sum(len(d) for d in self.datasets)
@@ -188,7 +212,7 @@ class TripletDataset(Dataset):
     def __getitem__(self, key) -> dict:
         if isinstance(key, int):  # plain indexing (evaluation): no augmentation
             d, key = 0, key
-            for d, ds in enumerate(self.datasets):
+            for d, ds in enumerate(self.datasets):  # noqa: B007 (d is the dataset found, read after the loop)
                 if key < len(ds):
                     break
                 key -= len(ds)
@@ -213,8 +237,15 @@ class MixSampler(Sampler):
     its probability and a sample uniformly. `start` skips draws already consumed (exact resume).
     """
 
-    def __init__(self, sizes: list[int], weights: list[float] | None, seed: int, epoch_length: int | None = None,
-                 rank: int = 0, world: int = 1):
+    def __init__(
+        self,
+        sizes: list[int],
+        weights: list[float] | None,
+        seed: int,
+        epoch_length: int | None = None,
+        rank: int = 0,
+        world: int = 1,
+    ):
         self.sizes, self.weights = sizes, weights
         self.seed, self.rank, self.world = seed, rank, world
         self.epoch_length = epoch_length or sum(sizes)
@@ -240,10 +271,10 @@ class MixSampler(Sampler):
         seeds = torch.randint(0, 2**62, (len(pairs),), generator=g).tolist()
         out = [(d, i, s) for (d, i), s in zip(pairs, seeds)]
         per_rank = len(out) // self.world
-        return out[self.rank:per_rank * self.world:self.world]
+        return out[self.rank : per_rank * self.world : self.world]
 
     def __iter__(self) -> Iterator:
-        return iter(self.draws(self.epoch)[self.start:])
+        return iter(self.draws(self.epoch)[self.start :])
 
     def __len__(self) -> int:
         return max(0, self.epoch_length // self.world - self.start)

@@ -62,26 +62,53 @@ def classify(message: str, http_status: int | None) -> tuple[str, str, bool]:
     """yt-dlp error text -> (status, advice, transient)."""
     m = message
     if http_status == 429 or re.search(r"\b429\b|Too Many Requests", m):
-        return "rate_limited", "the site is rate-limiting this machine (HTTP 429): wait, then rerun with --retry-failed and a --sleep", False
+        return (
+            "rate_limited",
+            "the site is rate-limiting this machine (HTTP 429): wait, then rerun with --retry-failed and a --sleep",
+            False,
+        )
     if re.search(r"Sign in to confirm|not a bot|confirm your age|cookies", m, re.I):
-        return "rate_limited", "the site asks for a sign-in or bot check: export your browser cookies and pass --cookies FILE, then --retry-failed", False
+        return (
+            "rate_limited",
+            "the site asks for a sign-in or bot check: export your browser cookies and pass --cookies FILE, then --retry-failed",
+            False,
+        )
     if re.search(r"JavaScript runtime|js_runtimes|n challenge|nsig|signature extraction", m, re.I):
-        return "download_failed", "yt-dlp needs a JavaScript runtime for this site: install deno, or node >= 20, then rerun with --retry-failed", False
+        return (
+            "download_failed",
+            "yt-dlp needs a JavaScript runtime for this site: install deno, or node >= 20, then rerun with --retry-failed",
+            False,
+        )
     if http_status in (401, 403, 404, 410) or re.search(
-            r"HTTP Error (401|403|404|410)|Video unavailable|Private video|has been removed|is not available|"
-            r"not available in your country|members-only|account .* terminated|Unsupported URL|no video formats", m, re.I):
-        return "unavailable", "the video is not available at this URL (removed, private, blocked or not a video page): remove it from the list", False
+        r"HTTP Error (401|403|404|410)|Video unavailable|Private video|has been removed|is not available|"
+        r"not available in your country|members-only|account .* terminated|Unsupported URL|no video formats",
+        m,
+        re.I,
+    ):
+        return (
+            "unavailable",
+            "the video is not available at this URL (removed, private, blocked or not a video page): remove it from the list",
+            False,
+        )
     if re.search(r"Did not get any data blocks|downloaded file is empty", m, re.I):
         return "invalid_video", "the server sent an empty file: check the URL", False
     if re.search(r"Requested format is not available", m, re.I):
-        return "unavailable", "no single-file video format is offered (camless cannot merge separate audio/video without ffmpeg)", False
+        return (
+            "unavailable",
+            "no single-file video format is offered (camless cannot merge separate audio/video without ffmpeg)",
+            False,
+        )
     return "download_failed", "the download failed (network or site error): rerun with --retry-failed", True
 
 
 def find_download(raw_dir: Path, uid: str) -> Path | None:
     """A completed earlier download of this uid (not a .part or .ytdl leftover)."""
     for p in sorted(raw_dir.glob(f"{uid}.*")):
-        if p.suffix not in (".part", ".ytdl", ".tmp") and not p.name.endswith((".part", ".ytdl")) and ".part-Frag" not in p.name:
+        if (
+            p.suffix not in (".part", ".ytdl", ".tmp")
+            and not p.name.endswith((".part", ".ytdl"))
+            and ".part-Frag" not in p.name
+        ):
             return p
     return None
 
@@ -136,7 +163,9 @@ def download(url: str, uid: str, raw_dir: Path, options: DownloadOptions = Downl
             if not path.is_file():
                 path = find_download(raw_dir, uid) or path
             if not path.is_file():
-                raise SourceError("download_failed", f"{url}: yt-dlp reported success but wrote no file; rerun with --retry-failed")
+                raise SourceError(
+                    "download_failed", f"{url}: yt-dlp reported success but wrote no file; rerun with --retry-failed"
+                )
             return path
         except SourceError:
             raise

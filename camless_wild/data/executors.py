@@ -10,7 +10,8 @@ from __future__ import annotations
 import os
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 Task = Callable[[Any, Callable[[int], None] | None], Any]
 
@@ -59,8 +60,14 @@ def run_serial(task: Task, items: list, on_done: Callable[[Any, Any], None], on_
         on_done(item, task(item, on_frames))
 
 
-def run_local(task: Task, items: list, workers: int, on_done: Callable[[Any, Any], None],
-              on_failed: Callable[[Any, str], None], on_frames: Callable[[int], None]) -> None:
+def run_local(
+    task: Task,
+    items: list,
+    workers: int,
+    on_done: Callable[[Any, Any], None],
+    on_failed: Callable[[Any, str], None],
+    on_frames: Callable[[int], None],
+) -> None:
     """Supervised pool of spawned worker processes, one item at a time each: a crashed worker costs only the item it held."""
     if workers <= 1:
         run_serial(task, items, on_done, on_frames)
@@ -103,7 +110,7 @@ def run_local(task: Task, items: list, workers: int, on_done: Callable[[Any, Any
                 handle(results.get(timeout=0.5))
             except queue.Empty:
                 pass
-            for w, (p, tq, item) in list(slots.items()):
+            for w, (p, _tq, item) in list(slots.items()):
                 if item is None or p.is_alive():
                     continue
                 while True:  # messages it sent before dying come first
@@ -112,19 +119,29 @@ def run_local(task: Task, items: list, workers: int, on_done: Callable[[Any, Any
                     except queue.Empty:
                         break
                 if slots[w][2] is item:
-                    on_failed(item, f"the worker crashed (exit code {p.exitcode}) on this source; the file is probably damaged")
+                    on_failed(
+                        item,
+                        f"the worker crashed (exit code {p.exitcode}) on this source; the file is probably damaged",
+                    )
                     start(w)
                     assign(w)
     finally:
-        for p, tq, _ in slots.values():
+        for p, _tq, _ in slots.values():
             if p.is_alive():
                 p.terminate()
         for p, _, _ in slots.values():
             p.join(timeout=5)
 
 
-def run_dask(task: Task, items: list, workers: int, scheduler: str | None, on_done: Callable[[Any, Any], None],
-             on_failed: Callable[[Any, str], None], key: Callable[[Any], str] = str) -> None:
+def run_dask(
+    task: Task,
+    items: list,
+    workers: int,
+    scheduler: str | None,
+    on_done: Callable[[Any, Any], None],
+    on_failed: Callable[[Any, str], None],
+    key: Callable[[Any], str] = str,
+) -> None:
     """The same task on a Dask cluster (a local one on loopback when no scheduler is given)."""
     try:
         from distributed import Client, LocalCluster, as_completed
@@ -136,8 +153,14 @@ def run_dask(task: Task, items: list, workers: int, scheduler: str | None, on_do
     if scheduler:
         client = Client(scheduler, timeout="30s")
     else:
-        cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=40)
+        cluster = LocalCluster(
+            n_workers=max(1, workers),
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=40,
+        )
         client = Client(cluster)
     try:
         futures = {client.submit(task, item, None, key=key(item), pure=False): item for item in items}
@@ -158,9 +181,17 @@ def run_dask(task: Task, items: list, workers: int, scheduler: str | None, on_do
 EXECUTORS = ("local", "dask")
 
 
-def run(executor: str, task: Task, items: list, workers: int, on_done: Callable[[Any, Any], None],
-        on_failed: Callable[[Any, str], None], on_frames: Callable[[int], None] | None = None, scheduler: str | None = None,
-        key: Callable[[Any], str] = str) -> None:
+def run(
+    executor: str,
+    task: Task,
+    items: list,
+    workers: int,
+    on_done: Callable[[Any, Any], None],
+    on_failed: Callable[[Any, str], None],
+    on_frames: Callable[[int], None] | None = None,
+    scheduler: str | None = None,
+    key: Callable[[Any], str] = str,
+) -> None:
     """Run task over items on the named executor (local | dask)."""
     frames = on_frames or (lambda n: None)
     if executor == "local":

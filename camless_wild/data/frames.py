@@ -82,8 +82,10 @@ def apply_plan(image: np.ndarray, plan: CropPlan) -> np.ndarray:
     """HxWxC uint8 at the source size -> the planned crop (INTER_AREA when shrinking, INTER_LINEAR when enlarging)."""
     if (image.shape[1], image.shape[0]) != (plan.resized_w, plan.resized_h):
         shrink = plan.resized_w < image.shape[1]
-        image = cv2.resize(image, (plan.resized_w, plan.resized_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-    return np.ascontiguousarray(image[plan.y0:plan.y0 + plan.h, plan.x0:plan.x0 + plan.w])
+        image = cv2.resize(
+            image, (plan.resized_w, plan.resized_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+        )
+    return np.ascontiguousarray(image[plan.y0 : plan.y0 + plan.h, plan.x0 : plan.x0 + plan.w])
 
 
 def encode_jpeg(bgr: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:

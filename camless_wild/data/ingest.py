@@ -11,13 +11,13 @@ import functools
 import os
 import time
 import traceback
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterator
 
+from camless_wild.data import executors, resume
 from camless_wild.data.download import DownloadOptions, download
 from camless_wild.data.frames import encode_jpeg
-from camless_wild.data import executors, resume
 from camless_wild.data.manifest import ManifestRow, write_stats
 from camless_wild.data.motion import MotionFilter, MotionOptions
 from camless_wild.data.shards import SHARD_DIR, ShardWriter
@@ -39,17 +39,21 @@ class IngestOptions:
     decode_threads: int = 0  # per source; 0: cores / workers for the local pool, FFmpeg's choice on Dask
     prefetch: bool = True  # decode in a thread ahead of the per-frame work (pays off when a core is spare)
 
-    def validate(self) -> "IngestOptions":
+    def validate(self) -> IngestOptions:
         """ConfigError for options no source could satisfy; returns self."""
         if not self.fps > 0:
             raise ConfigError(f"--fps must be positive, not {self.fps}")
         for name, v in (("width", self.width), ("height", self.height)):
             if v <= 0 or v % 32:
-                raise ConfigError(f"--size: the {name} must be a positive multiple of 32 (the encoder downsamples 32x), not {v}")
+                raise ConfigError(
+                    f"--size: the {name} must be a positive multiple of 32 (the encoder downsamples 32x), not {v}"
+                )
         if self.motion.min_motion < 0:
             raise ConfigError(f"--min-motion must be >= 0, not {self.motion.min_motion}")
         if self.motion.min_segment < 3:
-            raise ConfigError(f"the minimum segment must be >= 3 frames (a training triplet), not {self.motion.min_segment}")
+            raise ConfigError(
+                f"the minimum segment must be >= 3 frames (a training triplet), not {self.motion.min_segment}"
+            )
         if self.decode_threads < 0:
             raise ConfigError(f"decode threads must be >= 0, not {self.decode_threads}")
         cookies = self.download.cookies
@@ -81,8 +85,13 @@ def _segment_flush(writer: ShardWriter, seg: dict, min_len: int) -> int:
     return n
 
 
-def filter_into(frames: Iterator[tuple[float, int, object]], stats: DecodeStats, motion: MotionOptions, writer: ShardWriter,
-                on_frames: Callable[[int], None] | None = None) -> FilterCounts:
+def filter_into(
+    frames: Iterator[tuple[float, int, object]],
+    stats: DecodeStats,
+    motion: MotionOptions,
+    writer: ShardWriter,
+    on_frames: Callable[[int], None] | None = None,
+) -> FilterCounts:
     """The decode-and-filter loop: (t, source index, BGR frame) in time order -> moving segments appended to writer.
 
     A decode error (frames lost) or a cut/gap/static run ends a segment; segments shorter than motion.min_segment are dropped.
@@ -128,7 +137,9 @@ def sidecar_datasets(video: Path, plan, source_index) -> dict:
     return sidecar.datasets_for(video, plan, source_index)
 
 
-def process_source(src: Source, out: str | Path, options: IngestOptions, on_frames: Callable[[int], None] | None = None) -> ManifestRow:
+def process_source(
+    src: Source, out: str | Path, options: IngestOptions, on_frames: Callable[[int], None] | None = None
+) -> ManifestRow:
     """Download (URLs), decode, subsample, resize+crop, drop static frames, write the shard. Never raises for bad input."""
     import cv2
 
@@ -154,9 +165,17 @@ def process_source(src: Source, out: str | Path, options: IngestOptions, on_fram
         info = probe(path, name)
         plan = check_geometry(info, name, options.width, options.height)
         attrs = {
-            "source": src.source, "uid": src.uid, "kind": "wild", "fps": options.fps, "source_fps": info.fps,
-            "source_size": [info.width, info.height], "crop": list(plan.crop), "resize_scale": plan.scale[0],
-            "resized_size": [plan.resized_w, plan.resized_h], "codec": info.codec, **options.motion.as_attrs(),
+            "source": src.source,
+            "uid": src.uid,
+            "kind": "wild",
+            "fps": options.fps,
+            "source_fps": info.fps,
+            "source_size": [info.width, info.height],
+            "crop": list(plan.crop),
+            "resize_scale": plan.scale[0],
+            "resized_size": [plan.resized_w, plan.resized_h],
+            "codec": info.codec,
+            **options.motion.as_attrs(),
         }
         attrs.update(sidecar_attrs(path, plan))
         stats = DecodeStats()
@@ -169,14 +188,23 @@ def process_source(src: Source, out: str | Path, options: IngestOptions, on_fram
         row.n_decoded = stats.n_decoded
         check_truncation(info, stats, name)
         if n_candidates < options.motion.min_segment:
-            raise SourceError("too_short", f"{name} gives only {n_candidates} frames at {options.fps:g} fps "
-                                           f"(need {options.motion.min_segment}); use longer clips")
+            raise SourceError(
+                "too_short",
+                f"{name} gives only {n_candidates} frames at {options.fps:g} fps "
+                f"(need {options.motion.min_segment}); use longer clips",
+            )
         if kept == 0:
             if n_static >= 0.5 * n_candidates:
-                raise SourceError("too_static", f"{name}: {n_static} of {n_candidates} frames move less than "
-                                                f"{options.motion.min_motion:g} px; no moving segment of >= {options.motion.min_segment} frames")
-            raise SourceError("too_short", f"{name}: no segment of >= {options.motion.min_segment} moving frames "
-                                           f"between scene cuts ({n_candidates} frames at {options.fps:g} fps)")
+                raise SourceError(
+                    "too_static",
+                    f"{name}: {n_static} of {n_candidates} frames move less than "
+                    f"{options.motion.min_motion:g} px; no moving segment of >= {options.motion.min_segment} frames",
+                )
+            raise SourceError(
+                "too_short",
+                f"{name}: no segment of >= {options.motion.min_segment} moving frames "
+                f"between scene cuts ({n_candidates} frames at {options.fps:g} fps)",
+            )
         row.n_kept, row.n_segments = kept, writer.segments
         row.seconds = time.time() - t0
         notes = []
@@ -187,8 +215,16 @@ def process_source(src: Source, out: str | Path, options: IngestOptions, on_fram
         extra = sidecar_datasets(path, plan, writer.source_index) if attrs.get("kind") == "synthetic" else {}
         for key, value in extra.items():
             writer.add_dataset(key, value)
-        writer.commit({"n_decoded": stats.n_decoded, "n_candidates": n_candidates, "n_static": n_static,
-                       "decode_errors": stats.decode_errors, "seconds": row.seconds, "note": row.error})
+        writer.commit(
+            {
+                "n_decoded": stats.n_decoded,
+                "n_candidates": n_candidates,
+                "n_static": n_static,
+                "decode_errors": stats.decode_errors,
+                "seconds": row.seconds,
+                "note": row.error,
+            }
+        )
         writer = None
         row.shard = str(Path(SHARD_DIR) / f"{src.uid}.h5")
     except SourceError as e:
@@ -196,11 +232,17 @@ def process_source(src: Source, out: str | Path, options: IngestOptions, on_fram
     except Exception as e:  # a bug or an unexpected library failure costs only this source
         tb = traceback.extract_tb(e.__traceback__)[-1]
         row.status = "invalid_video"
-        row.error = f"unexpected {type(e).__name__}: {str(e)[:200]} (at {Path(tb.filename).name}:{tb.lineno}); please report it"
+        row.error = (
+            f"unexpected {type(e).__name__}: {str(e)[:200]} (at {Path(tb.filename).name}:{tb.lineno}); please report it"
+        )
     finally:
         if writer is not None:
             writer.abort()
-        if downloaded is not None and not options.keep_raw and row.status in ("ok", "invalid_video", "truncated", "too_static", "too_short"):
+        if (
+            downloaded is not None
+            and not options.keep_raw
+            and row.status in ("ok", "invalid_video", "truncated", "too_static", "too_short")
+        ):
             downloaded.unlink(missing_ok=True)
     if row.status != "ok":
         row.n_kept = row.n_segments = 0
@@ -213,10 +255,19 @@ def _task(src: Source, on_frames: Callable[[int], None] | None, out: str, option
     return process_source(src, out, options, on_frames)
 
 
-def ingest(sources: list[Source], out: Path, options: IngestOptions = IngestOptions(), workers: int = 1,
-           executor: str = "local", scheduler: str | None = None, retry_failed: bool = False, force: bool = False,
-           on_plan: Callable[[resume.Resume], None] | None = None, on_done: Callable[[ManifestRow], None] | None = None,
-           on_frames: Callable[[int], None] | None = None) -> tuple[list[ManifestRow], dict]:
+def ingest(
+    sources: list[Source],
+    out: Path,
+    options: IngestOptions = IngestOptions(),
+    workers: int = 1,
+    executor: str = "local",
+    scheduler: str | None = None,
+    retry_failed: bool = False,
+    force: bool = False,
+    on_resume: Callable[[resume.Resume], None] | None = None,
+    on_done: Callable[[ManifestRow], None] | None = None,
+    on_frames: Callable[[int], None] | None = None,
+) -> tuple[list[ManifestRow], dict]:
     """Run (or resume) an ingest into `out`. Returns the manifest rows of this run's sources and the stats."""
     options.validate()
     if executor not in executors.EXECUTORS:
@@ -226,8 +277,8 @@ def ingest(sources: list[Source], out: Path, options: IngestOptions = IngestOpti
     t0 = time.time()
     resume.clean_temporaries(out, (f"{RAW_DIR}/*.part", f"{RAW_DIR}/*.ytdl"))
     work = resume.scan(sources, out, retry_failed, force)
-    if on_plan:
-        on_plan(work)
+    if on_resume:
+        on_resume(work)
     rec = resume.Recorder(out, sources, work)
     rec.flush()
 
@@ -245,7 +296,9 @@ def ingest(sources: list[Source], out: Path, options: IngestOptions = IngestOpti
         options = replace(options, decode_threads=max(1, cores // busy), prefetch=options.prefetch and busy < cores)
     if work.todo:
         task = functools.partial(_task, out=str(out), options=options)
-        executors.run(executor, task, work.todo, workers, done, failed, on_frames, scheduler, key=lambda s: f"ingest-{s.uid}")
+        executors.run(
+            executor, task, work.todo, workers, done, failed, on_frames, scheduler, key=lambda s: f"ingest-{s.uid}"
+        )
     rows = rec.ordered()
     stats = write_stats(out / "stats.json", rows, options.describe(), time.time() - t0)
     wanted = {s.uid for s in sources}

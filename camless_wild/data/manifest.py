@@ -12,7 +12,16 @@ from pathlib import Path
 from camless_wild import __version__
 from camless_wild.io import write_text_atomic
 
-STATUSES = ("ok", "download_failed", "rate_limited", "unavailable", "invalid_video", "truncated", "too_static", "too_short")
+STATUSES = (
+    "ok",
+    "download_failed",
+    "rate_limited",
+    "unavailable",
+    "invalid_video",
+    "truncated",
+    "too_static",
+    "too_short",
+)
 
 
 @dataclass
@@ -45,9 +54,17 @@ def read_manifest(path: Path) -> dict[str, ManifestRow]:
         for r in csv.DictReader(f):
             try:
                 rows[r["uid"]] = ManifestRow(
-                    uid=r["uid"], source=r["source"], status=r["status"], error=r.get("error", "") or "",
-                    attempts=int(r.get("attempts") or 0), n_decoded=int(r.get("n_decoded") or 0), n_kept=int(r.get("n_kept") or 0),
-                    n_segments=int(r.get("n_segments") or 0), shard=r.get("shard", "") or "", seconds=float(r.get("seconds") or 0))
+                    uid=r["uid"],
+                    source=r["source"],
+                    status=r["status"],
+                    error=r.get("error", "") or "",
+                    attempts=int(r.get("attempts") or 0),
+                    n_decoded=int(r.get("n_decoded") or 0),
+                    n_kept=int(r.get("n_kept") or 0),
+                    n_segments=int(r.get("n_segments") or 0),
+                    shard=r.get("shard", "") or "",
+                    seconds=float(r.get("seconds") or 0),
+                )
             except (KeyError, ValueError):
                 continue  # a damaged row is treated as not done
     return rows

@@ -10,7 +10,9 @@ import numpy as np
 
 @dataclass(frozen=True)
 class MotionOptions:
-    min_motion: float = 1.0  # px at the target size: keep a frame when the median flow from the last kept frame reaches it
+    min_motion: float = (
+        1.0  # px at the target size: keep a frame when the median flow from the last kept frame reaches it
+    )
     flow_downscale: int = 2  # flow runs on grayscale frames downscaled by this factor; magnitudes are scaled back
     cut_residual: float = 0.12  # mean |I - warp(I_last)| (0..1 gray) above this is a scene cut
     max_gap_s: float = 2.0  # a larger time gap to the last kept frame starts a new segment

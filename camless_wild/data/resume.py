@@ -7,9 +7,10 @@ a valid shard of that uid exists without a row (a run killed between the shard's
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 from camless_wild.data.manifest import ManifestRow, read_manifest, write_manifest
 from camless_wild.data.shards import SHARD_DIR, ShardReader
@@ -39,9 +40,18 @@ def row_from_shard(item: Item, out: Path, matches: Callable[[dict], bool] | None
         a = r.attrs
     if a.get("uid") != item.uid or (matches is not None and not matches(a)):
         return None
-    return ManifestRow(uid=item.uid, source=item.source, status="ok", error=a.get("note", "") or "", attempts=1,
-                       n_decoded=int(a.get("n_decoded", a["n_frames"])), n_kept=int(a["n_frames"]),
-                       n_segments=int(a["n_segments"]), shard=str(Path(SHARD_DIR) / p.name), seconds=float(a.get("seconds", 0.0)))
+    return ManifestRow(
+        uid=item.uid,
+        source=item.source,
+        status="ok",
+        error=a.get("note", "") or "",
+        attempts=1,
+        n_decoded=int(a.get("n_decoded", a["n_frames"])),
+        n_kept=int(a["n_frames"]),
+        n_segments=int(a["n_segments"]),
+        shard=str(Path(SHARD_DIR) / p.name),
+        seconds=float(a.get("seconds", 0.0)),
+    )
 
 
 @dataclass
@@ -55,8 +65,13 @@ class Resume:
     adopted: int = 0
 
 
-def scan(items: list[Item], out: Path, retry_failed: bool = False, force: bool = False,
-         matches: Callable[[dict], bool] | None = None) -> Resume:
+def scan(
+    items: list[Item],
+    out: Path,
+    retry_failed: bool = False,
+    force: bool = False,
+    matches: Callable[[dict], bool] | None = None,
+) -> Resume:
     """ok rows with a valid (and, given `matches(attrs)`, matching) shard are kept, failed rows too unless retry_failed;
     force redoes everything."""
     out = Path(out)

@@ -54,16 +54,22 @@ class ShardWriter:
         for k, v in attrs.items():
             if v is None:
                 continue
-            if isinstance(v, (dict, list)) and not (isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v)):
+            if isinstance(v, (dict, list)) and not (
+                isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v)
+            ):
                 v = json.dumps(v)
             self.f.attrs[k] = v
 
-    def add_segment(self, jpegs: list[np.ndarray], timestamps: list[float], source_index: list[int], motion: list[float]) -> None:
+    def add_segment(
+        self, jpegs: list[np.ndarray], timestamps: list[float], source_index: list[int], motion: list[float]
+    ) -> None:
         n = len(jpegs)
         if n == 0:
             return
         if not (len(timestamps) == len(source_index) == len(motion) == n):
-            raise ValueError(f"a segment of {n} frames with {len(timestamps)} timestamps, {len(source_index)} indices, {len(motion)} motions")
+            raise ValueError(
+                f"a segment of {n} frames with {len(timestamps)} timestamps, {len(source_index)} indices, {len(motion)} motions"
+            )
         a, b = self.n, self.n + n
         for d in self.d.values():
             d.resize((b,))
@@ -86,7 +92,13 @@ class ShardWriter:
             raise ValueError(f"{name}: {len(data)} rows for {self.n} frames")
         data = np.asarray(data, dtype=OPTIONAL[name])
         chunks = (1,) + tuple(data.shape[1:]) if data.ndim > 1 else None
-        self.f.create_dataset(name, data=data, chunks=chunks, compression="gzip" if data.ndim > 2 else None, compression_opts=4 if data.ndim > 2 else None)
+        self.f.create_dataset(
+            name,
+            data=data,
+            chunks=chunks,
+            compression="gzip" if data.ndim > 2 else None,
+            compression_opts=4 if data.ndim > 2 else None,
+        )
 
     def commit(self, attrs: dict | None = None) -> Path:
         if attrs:
@@ -139,7 +151,9 @@ class ShardReader:
             try:
                 self._f = h5py.File(self.path, "r")
             except (OSError, KeyError) as e:
-                raise DataError(f"shard {self.path} cannot be read ({e}); delete it and rerun the command that made it") from None
+                raise DataError(
+                    f"shard {self.path} cannot be read ({e}); delete it and rerun the command that made it"
+                ) from None
         return self._f
 
     def close(self) -> None:
@@ -147,7 +161,7 @@ class ShardReader:
             self._f.close()
             self._f = None
 
-    def __enter__(self) -> "ShardReader":
+    def __enter__(self) -> ShardReader:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -230,7 +244,9 @@ def read_attrs(path: Path) -> dict:
         try:
             return dict(r.attrs)
         except (OSError, KeyError) as e:
-            raise DataError(f"shard {path} cannot be read ({e}); delete it and rerun the command that made it") from None
+            raise DataError(
+                f"shard {path} cannot be read ({e}); delete it and rerun the command that made it"
+            ) from None
 
 
 def validate_shard(path: Path, expected_frames: int | None = None) -> bool:

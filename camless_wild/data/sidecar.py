@@ -37,15 +37,19 @@ def attrs_for(video: Path, plan: CropPlan) -> dict:
         w, h = (int(v) for v in z["size"])
     if (w, h) != (plan.src_w, plan.src_h):
         return {}
-    return {"kind": "synthetic", "intrinsics_normalized": list(adjust_intrinsics(k, (w, h), plan.scale, plan.crop)),
-            "intrinsics_source_normalized": list(k), "ground_truth": str(p)}
+    return {
+        "kind": "synthetic",
+        "intrinsics_normalized": list(adjust_intrinsics(k, (w, h), plan.scale, plan.crop)),
+        "intrinsics_source_normalized": list(k),
+        "ground_truth": str(p),
+    }
 
 
 def crop_depth(depth: np.ndarray, plan: CropPlan) -> np.ndarray:
     """A depth map at the source size -> the stored crop (nearest neighbour keeps 0 = invalid exact)."""
     if (depth.shape[1], depth.shape[0]) != (plan.resized_w, plan.resized_h):
         depth = cv2.resize(depth, (plan.resized_w, plan.resized_h), interpolation=cv2.INTER_NEAREST)
-    return np.ascontiguousarray(depth[plan.y0:plan.y0 + plan.h, plan.x0:plan.x0 + plan.w])
+    return np.ascontiguousarray(depth[plan.y0 : plan.y0 + plan.h, plan.x0 : plan.x0 + plan.w])
 
 
 def datasets_for(video: Path, plan: CropPlan, source_index: np.ndarray) -> dict[str, np.ndarray]:
@@ -56,4 +60,7 @@ def datasets_for(video: Path, plan: CropPlan, source_index: np.ndarray) -> dict[
     with np.load(p, allow_pickle=False) as z:
         depth, poses = z["depth"], z["poses"]
     idx = np.asarray(source_index, dtype=np.int64)
-    return {"depth": np.stack([crop_depth(depth[i], plan) for i in idx]).astype(np.float32), "pose": poses[idx].astype(np.float64)}
+    return {
+        "depth": np.stack([crop_depth(depth[i], plan) for i in idx]).astype(np.float32),
+        "pose": poses[idx].astype(np.float64),
+    }

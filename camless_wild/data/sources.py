@@ -59,8 +59,13 @@ def make_source(text: str, base: Path | None = None) -> Source:
             return make_source(urlsplit(text).path)
         if scheme not in ACCEPTED_SCHEMES:
             norm = text
-            return Source(uid_for(norm), norm, "refused", f"unsupported URL scheme '{scheme}://': camless accepts http(s) URLs "
-                                                            f"and local paths; download it yourself and pass the file")
+            return Source(
+                uid_for(norm),
+                norm,
+                "refused",
+                f"unsupported URL scheme '{scheme}://': camless accepts http(s) URLs "
+                f"and local paths; download it yourself and pass the file",
+            )
         norm = normalise_url(text)
         return Source(uid_for(norm), norm, "url")
     p = Path(text).expanduser()
@@ -76,8 +81,10 @@ def _read_list(path: Path) -> list[str]:
             reader = csv.DictReader(f)
             cols = {c.lower().strip(): c for c in (reader.fieldnames or [])}
             if "url" not in cols:
-                raise DataError(f"{path} has no 'url' column (columns: {', '.join(reader.fieldnames or []) or 'none'}); "
-                                f"add a header line with a url column")
+                raise DataError(
+                    f"{path} has no 'url' column (columns: {', '.join(reader.fieldnames or []) or 'none'}); "
+                    f"add a header line with a url column"
+                )
             return [r[cols["url"]] for r in reader if (r.get(cols["url"]) or "").strip()]
     lines = []
     for line in path.read_text(errors="replace").splitlines():
@@ -98,7 +105,9 @@ def expand_sources(args: list[str]) -> list[Source]:
         if p.is_dir():
             vids = sorted(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in VIDEO_EXTENSIONS)
             if not vids:
-                raise DataError(f"folder {p} holds no video files ({', '.join(sorted(VIDEO_EXTENSIONS))}); point at the videos")
+                raise DataError(
+                    f"folder {p} holds no video files ({', '.join(sorted(VIDEO_EXTENSIONS))}); point at the videos"
+                )
             out += [make_source(str(v)) for v in vids]
         elif p.suffix.lower() in (".txt", ".csv", ".list"):
             if not p.is_file():
@@ -115,5 +124,7 @@ def expand_sources(args: list[str]) -> list[Source]:
             seen.add(s.uid)
             unique.append(s)
     if not unique:
-        raise DataError(f"no sources in {' '.join(args)}: the list is empty (only blank or # comment lines); add URLs or paths")
+        raise DataError(
+            f"no sources in {' '.join(args)}: the list is empty (only blank or # comment lines); add URLs or paths"
+        )
     return unique

@@ -87,7 +87,9 @@ class World:
             z, rows = -30.0, []
             while z < length + 250:
                 L = rng.uniform(6, 16)
-                rows.append((z, z + L, rng.uniform(7.0, 13.0), CAM_HEIGHT - rng.uniform(5, 16), *rng.uniform(0.25, 0.85, 3)))
+                rows.append(
+                    (z, z + L, rng.uniform(7.0, 13.0), CAM_HEIGHT - rng.uniform(5, 16), *rng.uniform(0.25, 0.85, 3))
+                )
                 z += L
             a = np.array(rows)
             self.blocks.append((side, a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4:7]))
@@ -169,7 +171,9 @@ class World:
         return t, kind, obj, axis
 
     # --- shading -------------------------------------------------------------------------------
-    def shade(self, o: np.ndarray, d: np.ndarray, t: np.ndarray, kind: np.ndarray, obj: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    def shade(
+        self, o: np.ndarray, d: np.ndarray, t: np.ndarray, kind: np.ndarray, obj: np.ndarray, axis: np.ndarray
+    ) -> np.ndarray:
         n = len(d)
         col = np.zeros((n, 3), np.float32)
         p = o[None] + np.where(np.isfinite(t), t, 0)[:, None] * d
@@ -200,7 +204,7 @@ class World:
             side_i = obj[m] >> 20
             bidx = obj[m] & ((1 << 20) - 1)
             colours = np.zeros((m.sum(), 3), np.float32)
-            for si, (side, *_rest, cols) in enumerate(self.blocks):
+            for si, (_side, *_rest, cols) in enumerate(self.blocks):
                 sel = side_i == si
                 colours[sel] = cols[bidx[sel]]
             u = p[m, 2] if k == FACADE else p[m, 0]
@@ -321,9 +325,17 @@ def write_synthetic(out_dir: Path, cfg: SynthConfig, name: str | None = None, pr
         for p in s.encode():
             c.mux(p)
     tmp_npz = out_dir / f"{stem}.tmp.npz"
-    np.savez_compressed(tmp_npz, camless_synthetic=np.array(1), depth=depths, poses=r.poses, K=cfg.K,
-                        K_normalized=np.array(cfg.K_norm), fps=np.array(cfg.fps), size=np.array([cfg.width, cfg.height]),
-                        config=np.array(json.dumps(asdict(cfg))))
+    np.savez_compressed(
+        tmp_npz,
+        camless_synthetic=np.array(1),
+        depth=depths,
+        poses=r.poses,
+        K=cfg.K,
+        K_normalized=np.array(cfg.K_norm),
+        fps=np.array(cfg.fps),
+        size=np.array([cfg.width, cfg.height]),
+        config=np.array(json.dumps(asdict(cfg))),
+    )
     atomic_replace(tmp_npz, npz)
     atomic_replace(tmp_mp4, mp4)
     return mp4, npz

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import av
 import numpy as np
@@ -41,13 +41,21 @@ def _open(path: Path, name: str | None = None):
     except av.error.InvalidDataError:
         size = path.stat().st_size if path.exists() else 0
         if size == 0:
-            raise SourceError("invalid_video", f"{name} is empty (0 bytes); re-download it or remove it from the list") from None
+            raise SourceError(
+                "invalid_video", f"{name} is empty (0 bytes); re-download it or remove it from the list"
+            ) from None
         head = path.read_bytes()[:64]
         if head[4:8] == b"ftyp":
-            raise SourceError("truncated", f"{name} is an MP4 without its index (moov atom): the file was cut short; re-download it") from None
-        raise SourceError("invalid_video", f"{name} is not a video FFmpeg can read ({size} bytes); check the URL or file") from None
+            raise SourceError(
+                "truncated", f"{name} is an MP4 without its index (moov atom): the file was cut short; re-download it"
+            ) from None
+        raise SourceError(
+            "invalid_video", f"{name} is not a video FFmpeg can read ({size} bytes); check the URL or file"
+        ) from None
     except av.error.FFmpegError as e:
-        raise SourceError("invalid_video", f"{name} cannot be opened ({e.__class__.__name__}: {e.strerror or e}); check the file") from None
+        raise SourceError(
+            "invalid_video", f"{name} cannot be opened ({e.__class__.__name__}: {e.strerror or e}); check the file"
+        ) from None
 
 
 def probe(path: Path, name: str | None = None) -> VideoInfo:
@@ -65,7 +73,9 @@ def _info(c, name: str) -> VideoInfo:
         raise SourceError("invalid_video", f"{name}: the video stream has no frame size; the file is damaged")
     rate = s.average_rate or s.guessed_rate or s.base_rate
     fps = float(rate) if rate else 0.0
-    duration = float(s.duration * s.time_base) if s.duration and s.time_base else (c.duration / 1e6 if c.duration else 0.0)
+    duration = (
+        float(s.duration * s.time_base) if s.duration and s.time_base else (c.duration / 1e6 if c.duration else 0.0)
+    )
     declared = int(s.frames or 0)
     if not declared and duration and fps:
         declared = int(round(duration * fps))
@@ -84,16 +94,24 @@ def _info(c, name: str) -> VideoInfo:
 def check_geometry(info: VideoInfo, name: str, out_w: int, out_h: int) -> CropPlan:
     """Landscape video whose width-resize fills the crop; otherwise an invalid_video error that says why."""
     if info.height > info.width:
-        raise SourceError("invalid_video", f"{name} is a portrait video ({info.width}x{info.height}); camless needs landscape driving video "
-                                           f"that a {out_w}x{out_h} crop can cover; remove it from the list")
+        raise SourceError(
+            "invalid_video",
+            f"{name} is a portrait video ({info.width}x{info.height}); camless needs landscape driving video "
+            f"that a {out_w}x{out_h} crop can cover; remove it from the list",
+        )
     plan = plan_width_crop(info.width, info.height, out_w, out_h)
     if plan is None:
-        raise SourceError("invalid_video", f"{name} is too wide ({info.width}x{info.height}) to fill a {out_w}x{out_h} crop after "
-                                           f"resizing to width {out_w}; use a --size with a wider aspect ratio or remove it")
+        raise SourceError(
+            "invalid_video",
+            f"{name} is too wide ({info.width}x{info.height}) to fill a {out_w}x{out_h} crop after "
+            f"resizing to width {out_w}; use a --size with a wider aspect ratio or remove it",
+        )
     return plan
 
 
-def iter_subsampled(path: Path, fps: float, plan: CropPlan, stats: DecodeStats, rotation: int = 0, threads: int = 0) -> Iterator[tuple[float, int, np.ndarray]]:
+def iter_subsampled(
+    path: Path, fps: float, plan: CropPlan, stats: DecodeStats, rotation: int = 0, threads: int = 0
+) -> Iterator[tuple[float, int, np.ndarray]]:
     """Decode all frames, keep the first frame at or after each 1/fps tick (by timestamp), resized and cropped.
 
     Yields (timestamp s, source frame index, BGR uint8 [h, w, 3]). Per-packet decode errors are counted and skipped.
@@ -133,7 +151,9 @@ def iter_subsampled(path: Path, fps: float, plan: CropPlan, stats: DecodeStats, 
                 if slot <= last_slot:
                     continue
                 last_slot = slot
-                img = frame.reformat(width=plan.resized_w, height=plan.resized_h, format="bgr24", interpolation="AREA").to_ndarray()
+                img = frame.reformat(
+                    width=plan.resized_w, height=plan.resized_h, format="bgr24", interpolation="AREA"
+                ).to_ndarray()
                 if rotation == 180:
                     img = img[::-1, ::-1]
                 yield t, index, apply_plan(img, plan)
@@ -142,10 +162,16 @@ def iter_subsampled(path: Path, fps: float, plan: CropPlan, stats: DecodeStats, 
 def check_truncation(info: VideoInfo, stats: DecodeStats, name: str) -> None:
     """Fewer decoded frames than the container declares (beyond a small tolerance) means the file was cut short."""
     if info.declared_frames and stats.n_decoded < 0.95 * info.declared_frames - 2:
-        raise SourceError("truncated", f"{name} ends after {stats.n_decoded} of {info.declared_frames} declared frames "
-                                       f"(cut short or damaged); re-download it")
+        raise SourceError(
+            "truncated",
+            f"{name} ends after {stats.n_decoded} of {info.declared_frames} declared frames "
+            f"(cut short or damaged); re-download it",
+        )
     if stats.n_decoded == 0:
-        raise SourceError("invalid_video", f"{name}: no frame could be decoded ({stats.decode_errors} packet errors); the file is damaged")
+        raise SourceError(
+            "invalid_video",
+            f"{name}: no frame could be decoded ({stats.decode_errors} packet errors); the file is damaged",
+        )
 
 
 def prefetch(items: Iterator, depth: int = 16) -> Iterator:

@@ -41,8 +41,15 @@ def disp_to_gt_size(scaled_disp: np.ndarray, height: int, width: int) -> np.ndar
     return 1.0 / d
 
 
-def evaluate_depth(gts: list[np.ndarray], preds: list[np.ndarray], median_scaling: bool = True, garg_crop: bool = True,
-                   min_depth: float = MIN_EVAL_DEPTH, max_depth: float = MAX_EVAL_DEPTH, mask: str = "range") -> dict:
+def evaluate_depth(
+    gts: list[np.ndarray],
+    preds: list[np.ndarray],
+    median_scaling: bool = True,
+    garg_crop: bool = True,
+    min_depth: float = MIN_EVAL_DEPTH,
+    max_depth: float = MAX_EVAL_DEPTH,
+    mask: str = "range",
+) -> dict:
     """gts and preds: depth maps of equal sizes per image. Averages per-image metrics; reports the scale ratios.
 
     mask "range": min_depth < gt < max_depth (and the Garg crop if garg_crop), monodepth2's rule for the `eigen` split;

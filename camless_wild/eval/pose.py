@@ -37,5 +37,5 @@ def ate_windows(pred_local: np.ndarray, gt_local: np.ndarray, track_length: int 
         raise ValueError(f"{len(pred_local)} predicted and {len(gt_local)} ground-truth relative poses")
     out = []
     for i in range(len(gt_local)):
-        out.append(ate(chain_xyz(gt_local[i:i + track_length - 1]), chain_xyz(pred_local[i:i + track_length - 1])))
+        out.append(ate(chain_xyz(gt_local[i : i + track_length - 1]), chain_xyz(pred_local[i : i + track_length - 1])))
     return np.array(out)

@@ -2,21 +2,20 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
 
+from camless_wild.data.datasets import open_dataset, resolve_data
 from camless_wild.data.kitti.groundtruth import load_gt, read_depth_png, velodyne_depth
 from camless_wild.data.kitti.layout import KittiOdometry, KittiRaw, normalise_K, read_split
-from camless_wild.data.datasets import open_dataset, resolve_data
 from camless_wild.data.shards import ShardReader
 from camless_wild.errors import DataError
 from camless_wild.eval.depth import METRIC_KEYS, disp_to_gt_size, evaluate_depth
-from camless_wild.inference import LoadedModel, describe, intrinsics_summary, predict_disparity, predict_pairs
 from camless_wild.eval.pose import ate_windows, local_from_global
-
+from camless_wild.inference import LoadedModel, describe, intrinsics_summary, predict_disparity, predict_pairs
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -27,8 +26,10 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 
 def _missing_error(what: str, missing: list[str], total: int) -> DataError:
-    return DataError(f"{len(missing)} of {total} split frames have no {what} (first: {', '.join(missing[:3])}); "
-                     f"add them, or pass --skip-missing to evaluate the rest")
+    return DataError(
+        f"{len(missing)} of {total} split frames have no {what} (first: {', '.join(missing[:3])}); "
+        f"add them, or pass --skip-missing to evaluate the rest"
+    )
 
 
 def load_predictions(path: Path, n: int) -> list[np.ndarray]:
@@ -47,10 +48,21 @@ def load_predictions(path: Path, n: int) -> list[np.ndarray]:
     return [np.asarray(a, dtype=np.float32) for a in arrs]
 
 
-def kitti_depth(loaded: LoadedModel | None, root: Path, split: str, benchmark: bool = False, gt_file: Path | None = None,
-                post_process: bool = False, save_predictions: Path | None = None, skip_missing: bool = False,
-                progress: Callable[[int], None] | None = None, batch_size: int = 8, predictions: Path | None = None,
-                median_scaling: bool = True, on_total: Callable[[int], None] | None = None) -> dict:
+def kitti_depth(
+    loaded: LoadedModel | None,
+    root: Path,
+    split: str,
+    benchmark: bool = False,
+    gt_file: Path | None = None,
+    post_process: bool = False,
+    save_predictions: Path | None = None,
+    skip_missing: bool = False,
+    progress: Callable[[int], None] | None = None,
+    batch_size: int = 8,
+    predictions: Path | None = None,
+    median_scaling: bool = True,
+    on_total: Callable[[int], None] | None = None,
+) -> dict:
     """Eigen protocol (METHOD.md section 5): direct resize to the train size, disparity resized to the GT size, Garg crop,
     1e-3 < gt < 80, per-image median scaling, clamp. benchmark=True uses the annotated (improved) ground truth with
     monodepth2's mask for it: gt > 0, no crop, no cap on the mask (the prediction is still clamped to [1e-3, 80]).
@@ -63,8 +75,10 @@ def kitti_depth(loaded: LoadedModel | None, root: Path, split: str, benchmark: b
     if gt_file is not None:
         gts, names = load_gt(gt_file)
         if len(gts) != len(lines):
-            raise DataError(f"{gt_file} holds {len(gts)} ground-truth maps but the split names {len(lines)} frames; "
-                            f"export the ground truth for the same split")
+            raise DataError(
+                f"{gt_file} holds {len(gts)} ground-truth maps but the split names {len(lines)} frames; "
+                f"export the ground truth for the same split"
+            )
     images, missing, keep = [], [], []
     for i, ln in enumerate(lines):
         p = kitti.image(ln.folder, ln.frame, ln.cam)
@@ -108,11 +122,30 @@ def kitti_depth(loaded: LoadedModel | None, root: Path, split: str, benchmark: b
     if not gt_list:
         raise DataError("no split frame could be evaluated")
     # monodepth2's evaluate_depth.py: the Garg crop and 1e-3 < gt < 80 for `eigen`; gt > 0 alone for the annotated GT
-    m = evaluate_depth(gt_list, preds, median_scaling=median_scaling, garg_crop=not benchmark, mask="positive" if benchmark else "range")
-    who = describe(loaded) if loaded is not None else {"checkpoint": None, "predictions": str(predictions), "config": None}
-    return {**{k: m[k] for k in METRIC_KEYS}, "scale_median": m.get("scale_median"), "scale_std": m.get("scale_std"),
-            "n_images": m["n_images"], "n_skipped": len(lines) - len(keep), "split": split, "median_scaling": median_scaling,
-            "ground_truth": "annotated" if benchmark else "velodyne", "post_process": post_process, **who}
+    m = evaluate_depth(
+        gt_list,
+        preds,
+        median_scaling=median_scaling,
+        garg_crop=not benchmark,
+        mask="positive" if benchmark else "range",
+    )
+    who = (
+        describe(loaded)
+        if loaded is not None
+        else {"checkpoint": None, "predictions": str(predictions), "config": None}
+    )
+    return {
+        **{k: m[k] for k in METRIC_KEYS},
+        "scale_median": m.get("scale_median"),
+        "scale_std": m.get("scale_std"),
+        "n_images": m["n_images"],
+        "n_skipped": len(lines) - len(keep),
+        "split": split,
+        "median_scaling": median_scaling,
+        "ground_truth": "annotated" if benchmark else "velodyne",
+        "post_process": post_process,
+        **who,
+    }
 
 
 def _odom_frames(odom: KittiOdometry, seq: str, n: int, cam: int = 2):
@@ -123,7 +156,9 @@ def _odom_frames(odom: KittiOdometry, seq: str, n: int, cam: int = 2):
         yield _read_rgb(p)
 
 
-def kitti_odometry(loaded: LoadedModel, root: Path, seqs: list[str], progress: Callable[[int], None] | None = None) -> dict:
+def kitti_odometry(
+    loaded: LoadedModel, root: Path, seqs: list[str], progress: Callable[[int], None] | None = None
+) -> dict:
     """ATE over 5-frame windows per sequence (mean, std), plus the per-pair intrinsics, against poses/XX.txt and calib.txt."""
     odom = KittiOdometry(root)
     out = {"sequences": {}, **describe(loaded)}
@@ -132,13 +167,19 @@ def kitti_odometry(loaded: LoadedModel, root: Path, seqs: list[str], progress: C
         n = len(gt)
         missing = [i for i in range(n) if odom.image(seq, i) is None]
         if missing:
-            raise DataError(f"sequence {seq}: {len(missing)} of {n} images missing (first: {missing[:3]}); the poses file has {n} lines")
+            raise DataError(
+                f"sequence {seq}: {len(missing)} of {n} images missing (first: {missing[:3]}); the poses file has {n} lines"
+            )
         T, Kn = predict_pairs(loaded, _progress(_odom_frames(odom, seq, n), progress))
         ates = ate_windows(T, local_from_global(gt))
         first = _read_rgb(odom.image(seq, 0))
         calib = normalise_K(odom.intrinsics(seq), (first.shape[1], first.shape[0]))
-        out["sequences"][seq] = {"ate_mean": float(ates.mean()), "ate_std": float(ates.std()), "n_pairs": int(len(T)),
-                                 "intrinsics": intrinsics_summary(Kn, calib)}
+        out["sequences"][seq] = {
+            "ate_mean": float(ates.mean()),
+            "ate_std": float(ates.std()),
+            "n_pairs": int(len(T)),
+            "intrinsics": intrinsics_summary(Kn, calib),
+        }
     return out
 
 
@@ -149,14 +190,18 @@ def _progress(it, progress):
         yield x
 
 
-def shards(loaded: LoadedModel, data: list[str], progress: Callable[[int], None] | None = None, batch_size: int = 8) -> dict:
+def shards(
+    loaded: LoadedModel, data: list[str], progress: Callable[[int], None] | None = None, batch_size: int = 8
+) -> dict:
     """Depth (median scaled, 0 < gt < 80, no crop), ATE and intrinsics against shards that carry ground truth."""
     paths = resolve_data(data)
     out = {"datasets": {}, **describe(loaded)}
     for name, root in paths.items():
         ds = open_dataset(name, root)
         if not ds.has_depth:
-            raise DataError(f"dataset '{name}' has no ground-truth depth in its shards (only synthetic shards do); use eval kitti-*")
+            raise DataError(
+                f"dataset '{name}' has no ground-truth depth in its shards (only synthetic shards do); use eval kitti-*"
+            )
         gts, preds, ates, ks, refs = [], [], [], [], []
         for shard in ds.shards:
             with ShardReader(shard.path) as r:
@@ -180,8 +225,12 @@ def shards(loaded: LoadedModel, data: list[str], progress: Callable[[int], None]
                     ates.append(ate_windows(T, local_from_global(pose[idx])))
             refs.append(ref)
         m = evaluate_depth(gts, preds, median_scaling=True, garg_crop=False)
-        res = {**{k: m[k] for k in METRIC_KEYS}, "scale_median": m.get("scale_median"), "scale_std": m.get("scale_std"),
-               "n_images": m["n_images"]}
+        res = {
+            **{k: m[k] for k in METRIC_KEYS},
+            "scale_median": m.get("scale_median"),
+            "scale_std": m.get("scale_std"),
+            "n_images": m["n_images"],
+        }
         if ates:
             a = np.concatenate(ates)
             res["ate_mean"], res["ate_std"] = float(a.mean()), float(a.std())

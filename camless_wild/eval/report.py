@@ -7,11 +7,18 @@ from pathlib import Path
 
 from rich.table import Table
 
-from camless_wild.io import write_text_atomic
 from camless_wild.eval.depth import METRIC_KEYS
+from camless_wild.io import write_text_atomic
 
-HEADERS = {"abs_rel": "abs_rel", "sq_rel": "sq_rel", "rmse": "rmse", "rmse_log": "rmse_log", "delta1": "δ<1.25",
-           "delta2": "δ<1.25²", "delta3": "δ<1.25³"}
+HEADERS = {
+    "abs_rel": "abs_rel",
+    "sq_rel": "sq_rel",
+    "rmse": "rmse",
+    "rmse_log": "rmse_log",
+    "delta1": "δ<1.25",
+    "delta2": "δ<1.25²",
+    "delta3": "δ<1.25³",
+}
 
 
 def depth_table(title: str, rows: dict[str, dict]) -> Table:
@@ -32,10 +39,18 @@ def intrinsics_table(title: str, rows: dict[str, dict]) -> Table:
     for c in ("", "fx/W", "fy/H", "cx/W", "cy/H", "pairs"):
         t.add_column(c, justify="right" if c else "left")
     for name, s in rows.items():
-        t.add_row(f"{name} learned", *[f"{s[k]['mean']:.4f} ± {s[k]['std']:.4f}" for k in ("fx", "fy", "cx", "cy")], str(s["n_pairs"]))
+        t.add_row(
+            f"{name} learned",
+            *[f"{s[k]['mean']:.4f} ± {s[k]['std']:.4f}" for k in ("fx", "fy", "cx", "cy")],
+            str(s["n_pairs"]),
+        )
         if "reference" in s["fx"]:
             t.add_row(f"{name} reference", *[f"{s[k]['reference']:.4f}" for k in ("fx", "fy", "cx", "cy")], "")
-            t.add_row(f"{name} error", *[f"{s[k]['abs_error']:.4f} ({s[k]['pct_error']:.1f} %)" for k in ("fx", "fy", "cx", "cy")], "")
+            t.add_row(
+                f"{name} error",
+                *[f"{s[k]['abs_error']:.4f} ({s[k]['pct_error']:.1f} %)" for k in ("fx", "fy", "cx", "cy")],
+                "",
+            )
     return t
 
 

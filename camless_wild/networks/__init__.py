@@ -6,5 +6,16 @@ from camless_wild.networks.encoders import ENCODERS, ResnetEncoder
 from camless_wild.networks.model import CamLessModel, DepthNet, ModelOptions, PoseCameraNet
 from camless_wild.networks.pose_decoder import PoseDecoder
 
-__all__ = ["CameraNet", "DepthDecoder", "ESPCNUpsample", "icnr_", "ENCODERS", "ResnetEncoder", "CamLessModel",
-           "DepthNet", "ModelOptions", "PoseCameraNet", "PoseDecoder"]
+__all__ = [
+    "CameraNet",
+    "DepthDecoder",
+    "ESPCNUpsample",
+    "icnr_",
+    "ENCODERS",
+    "ResnetEncoder",
+    "CamLessModel",
+    "DepthNet",
+    "ModelOptions",
+    "PoseCameraNet",
+    "PoseDecoder",
+]

@@ -19,7 +19,9 @@ CAMERA_MODELS = ("square", "free")
 PRINCIPAL_POINTS = ("centre", "learned")
 INIT_INTRINSICS = (0.5, 0.5, 0.5, 0.5)  # the paper's init (Gordon et al.): fx = W/2, fy = H/2, cx = W/2, cy = H/2
 FOCAL_EPS = 1e-4  # softplus can underflow to 0; keep focal lengths strictly positive
-HEAD_SCALE = 0.01  # the heads' weights act scaled by 0.01 (like the pose head's x0.01): Adam then moves K by ~1e-3 a step
+HEAD_SCALE = (
+    0.01  # the heads' weights act scaled by 0.01 (like the pose head's x0.01): Adam then moves K by ~1e-3 a step
+)
 
 
 def _softplus_inverse(y: float) -> float:
@@ -55,7 +57,9 @@ class CameraNet(nn.Module):
             for m in (self.inconv1, self.inconv2):
                 m.weight.zero_()
             f = INIT_INTRINSICS[:2]
-            self.inconv1.bias.copy_(torch.tensor([_softplus_inverse(f[0] - FOCAL_EPS), _softplus_inverse(f[1] - FOCAL_EPS)]))
+            self.inconv1.bias.copy_(
+                torch.tensor([_softplus_inverse(f[0] - FOCAL_EPS), _softplus_inverse(f[1] - FOCAL_EPS)])
+            )
             self.inconv2.bias.copy_(torch.tensor(INIT_INTRINSICS[2:]))
 
     def forward(self, feature: torch.Tensor, ratio: float | torch.Tensor = 1.0) -> torch.Tensor:
@@ -64,7 +68,9 @@ class CameraNet(nn.Module):
         f = F.conv2d(x, self.inconv1.weight * HEAD_SCALE, self.inconv1.bias, padding=1)
         focal = (F.softplus(f) + FOCAL_EPS).mean(dim=(2, 3))
         if self.camera == "square":
-            r = torch.as_tensor(ratio, dtype=focal.dtype, device=focal.device).reshape(-1, 1)  # [1,1] or [B,1]: broadcasts
+            r = torch.as_tensor(ratio, dtype=focal.dtype, device=focal.device).reshape(
+                -1, 1
+            )  # [1,1] or [B,1]: broadcasts
             focal = torch.cat([focal[:, :1], focal[:, :1] * r], 1)
         if self.principal_point == "learned":
             centre = F.conv2d(x, self.inconv2.weight * HEAD_SCALE, self.inconv2.bias, padding=1).mean(dim=(2, 3))

@@ -63,7 +63,9 @@ class DepthDecoder(nn.Module):
     disp_uncert_i 3x3 -> sigmoid at levels 4..1. Output s in 0..3 has size input/2^s.
     """
 
-    def __init__(self, num_ch_enc: list[int], upsample: str = "espcn", uncertainty: bool = True, init_disp: float | None = None):
+    def __init__(
+        self, num_ch_enc: list[int], upsample: str = "espcn", uncertainty: bool = True, init_disp: float | None = None
+    ):
         super().__init__()
         if upsample not in ("espcn", "nearest"):
             raise ValueError(f"upsample must be espcn or nearest, not {upsample}")

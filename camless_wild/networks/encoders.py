@@ -58,7 +58,9 @@ def load_state_dict_file(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     try:
         sd = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise WeightsError(f"cannot read weights file {p} ({type(e).__name__}); it must be a torch state dict saved with torch.save") from None
+        raise WeightsError(
+            f"cannot read weights file {p} ({type(e).__name__}); it must be a torch state dict saved with torch.save"
+        ) from None
     if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
         sd = sd["state_dict"]
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
@@ -101,8 +103,14 @@ class ResnetEncoder(nn.Module):
         missing = [k for k in own if k not in sd]
         wrong = [k for k in own if k in sd and sd[k].shape != own[k].shape]
         if missing or wrong:
-            detail = f"{len(missing)} missing (e.g. {missing[:2]})" if missing else f"{len(wrong)} with other shapes (e.g. {wrong[:2]})"
-            raise WeightsError(f"pretrained {source} does not fit encoder {self.name}: {detail}; pass weights of a torchvision {self.name}")
+            detail = (
+                f"{len(missing)} missing (e.g. {missing[:2]})"
+                if missing
+                else f"{len(wrong)} with other shapes (e.g. {wrong[:2]})"
+            )
+            raise WeightsError(
+                f"pretrained {source} does not fit encoder {self.name}: {detail}; pass weights of a torchvision {self.name}"
+            )
         self.load_state_dict({k: sd[k] for k in own})
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:

@@ -30,9 +30,13 @@ class ModelOptions:
     intrinsics: str = "learned"  # learned | given (batch["K_norm"])
     camera: str = "square"  # square (one focal length in pixels) | free (the paper: fx, fy separate); METHOD.md 2b
     principal_point: str = "centre"  # centre (fixed) | learned (the paper)
-    pose_reading: str = "plain"  # plain (the paper) | focal: pitch, yaw, t_x, t_y in units of the focal length vs its init
+    pose_reading: str = (
+        "plain"  # plain (the paper) | focal: pitch, yaw, t_x, t_y in units of the focal length vs its init
+    )
     pose: str = "learned"  # learned | given (batch["T"]); given is for debugging data that has poses
-    depth: str = "learned"  # learned | given (batch["depth"], 0 = sky -> max_depth); a debugging switch for the K ladder
+    depth: str = (
+        "learned"  # learned | given (batch["depth"], 0 = sky -> max_depth); a debugging switch for the K ladder
+    )
     per_pair_intrinsics: bool = False  # keep one K per pair instead of averaging over the sample
     min_depth: float = geometry.MIN_DEPTH
     max_depth: float = geometry.MAX_DEPTH
@@ -42,13 +46,15 @@ class ModelOptions:
     def validate(self) -> None:
         check_encoder_name(self.encoder)
         check_encoder_name(self.pose_encoder)
-        for name, value, allowed in [("upsample", self.upsample, ("espcn", "nearest")),
-                                     ("intrinsics", self.intrinsics, ("learned", "given")),
-                                     ("camera", self.camera, CAMERA_MODELS),
-                                     ("principal_point", self.principal_point, PRINCIPAL_POINTS),
-                                     ("pose_reading", self.pose_reading, POSE_READINGS),
-                                     ("pose", self.pose, ("learned", "given")),
-                                     ("depth", self.depth, ("learned", "given"))]:
+        for name, value, allowed in [
+            ("upsample", self.upsample, ("espcn", "nearest")),
+            ("intrinsics", self.intrinsics, ("learned", "given")),
+            ("camera", self.camera, CAMERA_MODELS),
+            ("principal_point", self.principal_point, PRINCIPAL_POINTS),
+            ("pose_reading", self.pose_reading, POSE_READINGS),
+            ("pose", self.pose, ("learned", "given")),
+            ("depth", self.depth, ("learned", "given")),
+        ]:
             if value not in allowed:
                 raise ConfigError(f"{name} must be one of {', '.join(allowed)}, not '{value}'")
         if self.init_depth is not None and not self.min_depth < self.init_depth < self.max_depth:
@@ -63,7 +69,9 @@ class DepthNet(nn.Module):
     def __init__(self, encoder: str, pretrained: str, upsample: str, uncertainty: bool, init_disp: float | None = None):
         super().__init__()
         self.encoder = ResnetEncoder(encoder, pretrained, num_input_images=1)
-        self.decoder = DepthDecoder(self.encoder.num_ch_enc, upsample=upsample, uncertainty=uncertainty, init_disp=init_disp)
+        self.decoder = DepthDecoder(
+            self.encoder.num_ch_enc, upsample=upsample, uncertainty=uncertainty, init_disp=init_disp
+        )
 
     def forward(self, image: torch.Tensor) -> dict[str, list[torch.Tensor] | None]:
         return self.decoder(self.encoder(image))
@@ -78,8 +86,14 @@ class PoseCameraNet(nn.Module):
     pixel_aspect (float or [B]): fy_px / fx_px of a square-pixel scene in the input (the training resize's stretch).
     """
 
-    def __init__(self, encoder: str, pretrained: str, camera: str = "square", principal_point: str = "centre",
-                 pose_reading: str = "plain"):
+    def __init__(
+        self,
+        encoder: str,
+        pretrained: str,
+        camera: str = "square",
+        principal_point: str = "centre",
+        pose_reading: str = "plain",
+    ):
         super().__init__()
         self.encoder = ResnetEncoder(encoder, pretrained, num_input_images=2)
         ch = self.encoder.num_ch_enc[-1]
@@ -88,7 +102,9 @@ class PoseCameraNet(nn.Module):
         self.pose_reading = pose_reading
         self.freeze_camera = False  # set during --camera-warmup: K stays what the camera net gives, no gradient
 
-    def forward(self, pair: torch.Tensor, pixel_aspect: float | torch.Tensor = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self, pair: torch.Tensor, pixel_aspect: float | torch.Tensor = 1.0
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         feat = self.encoder(pair)[-1]
         axisangle, translation = self.pose(feat)
         ratio = pixel_aspect * pair.shape[-1] / pair.shape[-2]
@@ -122,13 +138,16 @@ class CamLessModel(nn.Module):
         self.options = options
         init_depth = options.init_depth
         if init_depth is None and options.pose == "given":
-            init_depth = 10.0  # with the true pose a sigmoid(0) start (~0.2 m) puts every point behind the cameras' motion
+            init_depth = (
+                10.0  # with the true pose a sigmoid(0) start (~0.2 m) puts every point behind the cameras' motion
+            )
         init_disp = None
         if init_depth is not None:
             init_disp = float(geometry.depth_to_disp(torch.tensor(init_depth), options.min_depth, options.max_depth))
         self.depth = DepthNet(options.encoder, options.pretrained, options.upsample, options.uncertainty, init_disp)
-        self.pose_camera = PoseCameraNet(options.pose_encoder, options.pretrained, options.camera, options.principal_point,
-                                         options.pose_reading)
+        self.pose_camera = PoseCameraNet(
+            options.pose_encoder, options.pretrained, options.camera, options.principal_point, options.pose_reading
+        )
 
     @property
     def freeze_camera(self) -> bool:
@@ -138,7 +157,9 @@ class CamLessModel(nn.Module):
     def freeze_camera(self, value: bool) -> None:
         self.pose_camera.freeze_camera = bool(value)
 
-    def predict_pose(self, color_aug: dict[int, torch.Tensor], pixel_aspect: float | torch.Tensor = 1.0) -> dict[str, dict[int, torch.Tensor]]:
+    def predict_pose(
+        self, color_aug: dict[int, torch.Tensor], pixel_aspect: float | torch.Tensor = 1.0
+    ) -> dict[str, dict[int, torch.Tensor]]:
         """Pairs in temporal order ([I_-1, I_t], [I_t, I_+1]); the earlier pair's transform is inverted."""
         out: dict[str, dict[int, torch.Tensor]] = {"axisangle": {}, "translation": {}, "T": {}, "K_pairs": {}}
         for k in SOURCE_OFFSETS:
@@ -148,6 +169,8 @@ class CamLessModel(nn.Module):
             aa, tr, kn = self.pose_camera(torch.cat(pair, 1), pixel_aspect)
             out["axisangle"][k] = aa
             out["translation"][k] = tr
+            # T_{t->s}: maps points in the target camera (frame 0) into the source camera k (monodepth2's convention). The
+            # net reads a pair in temporal order, so its output is T_{earlier->later}: the -1 pair's is inverted.
             out["T"][k] = geometry.transformation_from_parameters(aa, tr, invert=k < 0)
             out["K_pairs"][k] = kn
         return out
@@ -179,20 +202,33 @@ class CamLessModel(nn.Module):
         given_depth = None
         if self.options.depth == "given":
             gt = batch["depth"]
-            given_depth = torch.where(gt > 0, gt.clamp(self.options.min_depth, self.options.max_depth), torch.full_like(gt, self.options.max_depth))
+            given_depth = torch.where(
+                gt > 0,
+                gt.clamp(self.options.min_depth, self.options.max_depth),
+                torch.full_like(gt, self.options.max_depth),
+            )
         for disp in out["disp"]:
             if given_depth is not None:
                 depth = given_depth
             else:
-                d = disp if disp.shape[-2:] == (h, w) else F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False)
+                d = (
+                    disp
+                    if disp.shape[-2:] == (h, w)
+                    else F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False)
+                )
                 depth = geometry.disp_to_depth(d, self.options.min_depth, self.options.max_depth)
             out["depth"].append(depth)
-            out["warped"].append({k: geometry.warp(color[k], depth, out["T"][k], Ks[k], inv_Ks[k], self.options.align_corners)
-                                  for k in sources})
+            out["warped"].append(
+                {
+                    k: geometry.warp(color[k], depth, out["T"][k], Ks[k], inv_Ks[k], self.options.align_corners)
+                    for k in sources
+                }
+            )
         return out
 
-    def loss(self, batch: dict, outputs: dict, options: LossOptions | None = None,
-             generator: torch.Generator | None = None) -> LossOutput:
+    def loss(
+        self, batch: dict, outputs: dict, options: LossOptions | None = None, generator: torch.Generator | None = None
+    ) -> LossOutput:
         """The multi-scale self-supervised loss on the un-augmented frames."""
         opts = options or LossOptions()
         color = batch["color"]

@@ -27,6 +27,9 @@ def rng_state() -> dict:
 
 def set_rng_state(st: dict) -> None:
     torch.set_rng_state(st["torch"])
+    # the tuples are the formats of random.getstate(), (version 3, 625 words, gauss_next), and of np.random.get_state(),
+    # ("MT19937", 624 words, position, has_gauss, cached_gaussian); a cached normal deviate is not kept (has_gauss 0).
+    # The words travel as int64 tensors so that the checkpoint loads with weights_only=True.
     random.setstate((3, tuple(st["python"]), st["python_pos"]))
     np.random.set_state(("MT19937", st["numpy"].numpy().astype(np.uint32), st["numpy_pos"], 0, 0.0))
     if "cuda" in st and torch.cuda.is_available():
@@ -48,8 +51,10 @@ def load(path: Path) -> dict:
     try:
         ck = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise WeightsError(f"checkpoint {p} cannot be read ({type(e).__name__}); it is damaged or not a camless checkpoint: "
-                           f"use another one from the run's checkpoints/ folder") from None
+        raise WeightsError(
+            f"checkpoint {p} cannot be read ({type(e).__name__}); it is damaged or not a camless checkpoint: "
+            f"use another one from the run's checkpoints/ folder"
+        ) from None
     if not isinstance(ck, dict) or ck.get("format") != FORMAT or "model" not in ck:
         raise WeightsError(f"{p} is not a camless checkpoint (made by camless train)")
     return ck
@@ -78,17 +83,29 @@ def find_checkpoint(run_or_file: Path) -> Path:
     if p.is_dir():
         c = latest(p)
         if c is None:
-            raise WeightsError(f"run folder {p} has no checkpoints (checkpoints/step_*.pt); train first or pass a .pt file")
+            raise WeightsError(
+                f"run folder {p} has no checkpoints (checkpoints/step_*.pt); train first or pass a .pt file"
+            )
         return c
     raise WeightsError(f"{p} is neither a checkpoint file nor a run folder")
 
 
-def training_state(model: torch.nn.Module, optimizer, scheduler, scaler, step: int, epoch: int, nonfinite: int,
-                   config: dict) -> dict:
+def training_state(
+    model: torch.nn.Module, optimizer, scheduler, scaler, step: int, epoch: int, nonfinite: int, config: dict
+) -> dict:
     """Everything a resume needs to continue exactly: weights, optimizer/scheduler/scaler state, counters, config, RNG."""
-    return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "scaler": scaler.state_dict(), "step": step, "epoch": epoch, "nonfinite": nonfinite, "config": config,
-            "model_options": asdict(model.options), "rng": rng_state()}
+    return {
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "scaler": scaler.state_dict(),
+        "step": step,
+        "epoch": epoch,
+        "nonfinite": nonfinite,
+        "config": config,
+        "model_options": asdict(model.options),
+        "rng": rng_state(),
+    }
 
 
 def restore_training_state(ck: dict, path: Path, model: torch.nn.Module, optimizer, scheduler, scaler) -> None:

@@ -55,7 +55,7 @@ class TrainConfig:
     save_every: int = 1000  # steps; plus one checkpoint at every epoch end
     keep_checkpoints: int = 3
 
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         if self.width % 32 or self.height % 32 or self.width <= 0 or self.height <= 0:
             raise ConfigError(f"size {self.width}x{self.height}: width and height must be positive multiples of 32")
         for name in ("batch_size", "epochs", "log_every", "save_every", "keep_checkpoints", "max_nonfinite"):
@@ -81,7 +81,7 @@ class TrainConfig:
         return json.dumps(self.to_dict(), indent=2) + "\n"
 
     @classmethod
-    def from_dict(cls, d: dict, where: str = "configuration") -> "TrainConfig":
+    def from_dict(cls, d: dict, where: str = "configuration") -> TrainConfig:
         """A config from its JSON form (also the flat form of runs before the nested config); ConfigError naming the
         key when a key is unknown or a value has the wrong type."""
         d = dict(d)
@@ -98,10 +98,15 @@ class TrainConfig:
         d.pop("scales", None)  # a fixed 4 in every config written before it went
         if "uncertainty" in loss:
             loss.pop("uncertainty")  # it follows the model (the loss weights by the head's output)
-        unknown = sorted(set(d) - names) + sorted(f"model.{k}" for k in set(model) - model_names) \
+        unknown = (
+            sorted(set(d) - names)
+            + sorted(f"model.{k}" for k in set(model) - model_names)
             + sorted(f"loss.{k}" for k in set(loss) - loss_names)
+        )
         if unknown:
-            raise ConfigError(f"{where}: unknown configuration keys: {', '.join(unknown)}; see a run's config.json for the valid ones")
+            raise ConfigError(
+                f"{where}: unknown configuration keys: {', '.join(unknown)}; see a run's config.json for the valid ones"
+            )
         base = cls()
         m = _typed(ModelOptions, _paper_model(), model, where, "model.")
         lo = _typed(LossOptions, LossOptions(), loss, where, "loss.")
@@ -109,14 +114,16 @@ class TrainConfig:
         return replace(top, model=m, loss=lo)
 
     @classmethod
-    def load(cls, path: Path) -> "TrainConfig":
+    def load(cls, path: Path) -> TrainConfig:
         p = Path(path)
         if not p.is_file():
             raise ConfigError(f"config file {p} does not exist")
         try:
             d = json.loads(p.read_text())
         except (ValueError, UnicodeDecodeError) as e:
-            raise ConfigError(f"config file {p} is not valid JSON ({e}); fix it or start from a run's config.json") from None
+            raise ConfigError(
+                f"config file {p} is not valid JSON ({e}); fix it or start from a run's config.json"
+            ) from None
         if not isinstance(d, dict):
             raise ConfigError(f"config file {p} must hold a JSON object")
         return cls.from_dict(d, f"config file {p}")
@@ -128,7 +135,9 @@ def _allowed(annotation: str) -> tuple[type, ...]:
     for part in annotation.split("|"):
         part = part.strip()
         base = part.split("[", 1)[0]
-        t = {"int": int, "float": float, "str": str, "bool": bool, "list": list, "dict": dict, "None": type(None)}.get(base)
+        t = {"int": int, "float": float, "str": str, "bool": bool, "list": list, "dict": dict, "None": type(None)}.get(
+            base
+        )
         if t is None:
             return (object,)
         out.append(t)

@@ -64,7 +64,9 @@ class RunLog:
 
         self.tb.add_image("disparity", viz.colorize(disp[0].detach().float().cpu().numpy()), step, dataformats="HWC")
         if uncertainty is not None:
-            self.tb.add_image("uncertainty", viz.gray(uncertainty[0].detach().float().cpu().numpy()), step, dataformats="HWC")
+            self.tb.add_image(
+                "uncertainty", viz.gray(uncertainty[0].detach().float().cpu().numpy()), step, dataformats="HWC"
+            )
         self.tb.add_image("input", color.cpu(), step)
 
     def records(self) -> list[dict]:

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -27,9 +27,16 @@ SEED_STRIDE = 7919  # a prime: the per-step generator seed (seed * SEED_STRIDE +
 
 def model_changes(saved: TrainConfig, cfg: TrainConfig) -> list[str]:
     """What a resume may not change: config.model (but `pretrained`, which only chose the initial weights) and the size."""
-    out = [f"model.{f.name} {getattr(saved.model, f.name)!r} -> {getattr(cfg.model, f.name)!r}" for f in fields(cfg.model)
-           if f.name != "pretrained" and getattr(saved.model, f.name) != getattr(cfg.model, f.name)]
-    out += [f"{k} {getattr(saved, k)!r} -> {getattr(cfg, k)!r}" for k in ("width", "height") if getattr(saved, k) != getattr(cfg, k)]
+    out = [
+        f"model.{f.name} {getattr(saved.model, f.name)!r} -> {getattr(cfg.model, f.name)!r}"
+        for f in fields(cfg.model)
+        if f.name != "pretrained" and getattr(saved.model, f.name) != getattr(cfg.model, f.name)
+    ]
+    out += [
+        f"{k} {getattr(saved, k)!r} -> {getattr(cfg, k)!r}"
+        for k in ("width", "height")
+        if getattr(saved, k) != getattr(cfg, k)
+    ]
     return out
 
 
@@ -67,7 +74,9 @@ def load_datasets(specs: list[str], mix: str | None):
     return [open_dataset(n, paths[n]) for n in names], weights
 
 
-def depth_metrics_on(model: CamLessModel, datasets, cfg: TrainConfig, device: torch.device, max_images: int = 64) -> dict | None:
+def depth_metrics_on(
+    model: CamLessModel, datasets, cfg: TrainConfig, device: torch.device, max_images: int = 64
+) -> dict | None:
     """Median-scaled depth metrics on validation frames with ground truth (no crop; 0 < gt < 80)."""
     from camless_wild.eval.depth import evaluate_depth
 
@@ -81,7 +90,7 @@ def depth_metrics_on(model: CamLessModel, datasets, cfg: TrainConfig, device: to
     model.eval()
     with torch.no_grad():
         for s in range(0, len(idx), 8):
-            items = [data[int(i)] for i in idx[s:s + 8]]
+            items = [data[int(i)] for i in idx[s : s + 8]]
             img = torch.stack([it["color"][0] for it in items]).to(device)
             disp = model.depth(img)["disp"][0]
             depth = disp_to_depth(disp, model.options.min_depth, model.options.max_depth)
@@ -96,8 +105,14 @@ def depth_metrics_on(model: CamLessModel, datasets, cfg: TrainConfig, device: to
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, run: Path, resume: bool = False, device: str | None = None,
-                 on_event: Callable[[str, dict], None] | None = None):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        run: Path,
+        resume: bool = False,
+        device: str | None = None,
+        on_event: Callable[[str, dict], None] | None = None,
+    ):
         self.info = distributed.setup(device)
         self.run = Path(run)
         self.on_event = on_event or (lambda kind, d: None)
@@ -105,24 +120,32 @@ class Trainer:
         self.cfg = cfg
         existing = ckpt.latest(self.run)
         if existing is not None and not resume:
-            raise ConfigError(f"{self.run} already holds a training run (checkpoints/); pass --resume to continue it, "
-                              f"or choose another --out")
+            raise ConfigError(
+                f"{self.run} already holds a training run (checkpoints/); pass --resume to continue it, "
+                f"or choose another --out"
+            )
         self.resume_from = existing if resume else None
         self.datasets, self.weights = load_datasets(cfg.data, cfg.mix)
         m = cfg.model
         if m.intrinsics == "given":
             lacking = [d.name for d in self.datasets if not d.has_intrinsics]
             if lacking:
-                raise DataError(f"--intrinsics given, but dataset(s) {', '.join(lacking)} carry no intrinsics (in-the-wild video "
-                                f"never does); use --intrinsics learned, or mix only kitti / synthetic shards")
+                raise DataError(
+                    f"--intrinsics given, but dataset(s) {', '.join(lacking)} carry no intrinsics (in-the-wild video "
+                    f"never does); use --intrinsics learned, or mix only kitti / synthetic shards"
+                )
         if m.pose == "given":
             lacking = [d.name for d in self.datasets if not d.has_pose]
             if lacking:
-                raise DataError(f"--pose given, but dataset(s) {', '.join(lacking)} carry no poses; only synthetic shards do")
+                raise DataError(
+                    f"--pose given, but dataset(s) {', '.join(lacking)} carry no poses; only synthetic shards do"
+                )
         if m.depth == "given":
             lacking = [d.name for d in self.datasets if not d.has_depth]
             if lacking:
-                raise DataError(f"--depth given, but dataset(s) {', '.join(lacking)} carry no depth; only synthetic shards do")
+                raise DataError(
+                    f"--depth given, but dataset(s) {', '.join(lacking)} carry no depth; only synthetic shards do"
+                )
         self.val_datasets = load_datasets(cfg.val_data, None)[0] if cfg.val_data else []
         torch.manual_seed(cfg.seed)
         if cfg.deterministic:
@@ -132,16 +155,30 @@ class Trainer:
         if self.info.world > 1:
             # DDP waits for a gradient of every parameter unless told otherwise: with K, pose or depth given, K frozen in the
             # warm-up, or the principal point held at the centre, some heads get none in a step
-            unused = (m.intrinsics == "given" or m.pose == "given" or m.depth == "given" or cfg.camera_warmup > 0
-                      or m.principal_point == "centre")
+            unused = (
+                m.intrinsics == "given"
+                or m.pose == "given"
+                or m.depth == "given"
+                or cfg.camera_warmup > 0
+                or m.principal_point == "centre"
+            )
             self.forward = torch.nn.parallel.DistributedDataParallel(
-                self.model, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None, find_unused_parameters=unused)
+                self.model,
+                device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None,
+                find_unused_parameters=unused,
+            )
         cam = self.model.pose_camera.camera
         cam_bias = [cam.inconv1.bias, cam.inconv2.bias]
         rest = [p for p in self.model.parameters() if all(p is not b for b in cam_bias)]
-        self.optimizer = torch.optim.Adam([{"params": rest, "lr": cfg.lr},
-                                           {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr}])
-        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": rest, "lr": cfg.lr},
+                {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr},
+            ]
+        )
+        self.scheduler = torch.optim.lr_scheduler.StepLR(
+            self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma
+        )
         self.amp_dtype = None
         if cfg.amp:
             if self.info.device.type == "cuda":
@@ -150,12 +187,15 @@ class Trainer:
                 self.amp_dtype = torch.bfloat16
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
         self.dataset = TripletDataset(self.datasets, cfg.width, cfg.height, augment_on=cfg.augment)
-        self.sampler = MixSampler([len(d) for d in self.datasets], self.weights, cfg.seed, cfg.epoch_length,
-                                  self.info.rank, self.info.world)
+        self.sampler = MixSampler(
+            [len(d) for d in self.datasets], self.weights, cfg.seed, cfg.epoch_length, self.info.rank, self.info.world
+        )
         self.per_epoch = (self.sampler.epoch_length // self.info.world) // cfg.batch_size
         if self.per_epoch < 1:
-            raise DataError(f"{self.sampler.epoch_length} training triplets cannot fill one batch of {cfg.batch_size} per process; "
-                            f"use a smaller --batch-size or more data")
+            raise DataError(
+                f"{self.sampler.epoch_length} training triplets cannot fill one batch of {cfg.batch_size} per process; "
+                f"use a smaller --batch-size or more data"
+            )
         self.total_steps = cfg.steps if cfg.steps is not None else cfg.epochs * self.per_epoch
         self.step = 0
         self.nonfinite = 0
@@ -174,8 +214,16 @@ class Trainer:
     def save(self) -> Path | None:
         if not self.info.main:
             return None
-        state = ckpt.training_state(self.model, self.optimizer, self.scheduler, self.scaler, step=self.step,
-                                    epoch=self.step // self.per_epoch, nonfinite=self.nonfinite, config=self.cfg.to_dict())
+        state = ckpt.training_state(
+            self.model,
+            self.optimizer,
+            self.scheduler,
+            self.scaler,
+            step=self.step,
+            epoch=self.step // self.per_epoch,
+            nonfinite=self.nonfinite,
+            config=self.cfg.to_dict(),
+        )
         p = ckpt.save(self.run / "checkpoints" / f"step_{self.step:08d}.pt", state)
         ckpt.prune(self.run, self.cfg.keep_checkpoints)
         self.on_event("checkpoint", {"path": str(p), "step": self.step})
@@ -185,7 +233,9 @@ class Trainer:
         ck = ckpt.load(path)
         changed = model_changes(TrainConfig.from_dict(ck.get("config", {}), f"checkpoint {path}"), self.cfg)
         if changed:
-            raise ConfigError(f"--resume: {', '.join(changed)} differ from the run being resumed; keep them or start a new --out")
+            raise ConfigError(
+                f"--resume: {', '.join(changed)} differ from the run being resumed; keep them or start a new --out"
+            )
         ckpt.restore_training_state(ck, path, self.model, self.optimizer, self.scheduler, self.scaler)
         self.step = int(ck["step"])
         self.nonfinite = int(ck.get("nonfinite", 0))
@@ -197,9 +247,13 @@ class Trainer:
 
     def train_step(self, batch: dict) -> StepResult:
         cfg = self.cfg
-        gen = torch.Generator(device=self.info.device).manual_seed(cfg.seed * SEED_STRIDE + self.step)  # automask tie-breaks
+        gen = torch.Generator(device=self.info.device).manual_seed(
+            cfg.seed * SEED_STRIDE + self.step
+        )  # automask tie-breaks
         self.model.freeze_camera = self.step < cfg.camera_warmup
-        with torch.autocast(self.info.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
+        with torch.autocast(
+            self.info.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None
+        ):
             out = self.forward(batch)
             terms = self.model.loss(batch, out, cfg.loss, generator=gen)
         finite = distributed.all_true(bool(torch.isfinite(terms.total)), self.info)
@@ -208,8 +262,10 @@ class Trainer:
             self.nonfinite += 1
             self.nonfinite_run += 1
             if self.nonfinite_run >= cfg.max_nonfinite:
-                raise CamlessError(f"training diverged: {self.nonfinite_run} non-finite losses in a row at step {self.step}; "
-                                   f"lower --lr, or try --no-amp; --resume restarts from the last checkpoint")
+                raise CamlessError(
+                    f"training diverged: {self.nonfinite_run} non-finite losses in a row at step {self.step}; "
+                    f"lower --lr, or try --no-amp; --resume restarts from the last checkpoint"
+                )
             return StepResult(None, out, None)
         self.nonfinite_run = 0
         self.scaler.scale(terms.total).backward()
@@ -219,9 +275,18 @@ class Trainer:
 
     def _record(self, r: StepResult, epoch: int, images: int, seconds: float) -> dict:
         k = r.outputs["K_norm"].detach().float().mean(0).tolist()
-        rec = {"step": self.step, "epoch": epoch, "loss": r.loss, "lr": self.optimizer.param_groups[0]["lr"],
-               "images_per_s": images / max(seconds, 1e-9), "fx": k[0], "fy": k[1], "cx": k[2], "cy": k[3],
-               "nonfinite_skipped": self.nonfinite}
+        rec = {
+            "step": self.step,
+            "epoch": epoch,
+            "loss": r.loss,
+            "lr": self.optimizer.param_groups[0]["lr"],
+            "images_per_s": images / max(seconds, 1e-9),
+            "fx": k[0],
+            "fy": k[1],
+            "cx": k[2],
+            "cy": k[3],
+            "nonfinite_skipped": self.nonfinite,
+        }
         for s, ps in enumerate(r.terms.per_scale):
             rec[f"loss/photometric_{s}"] = float(ps["photometric"])
             rec[f"loss/smoothness_{s}"] = float(ps["smoothness"])
@@ -237,10 +302,18 @@ class Trainer:
         last: dict = {}
         t_log, n_log = time.time(), 0
         self.on_event("start", {"step": self.step, "total": self.total_steps, "per_epoch": self.per_epoch})
-        loader = DataLoader(self.dataset, batch_size=cfg.batch_size, sampler=self.sampler, num_workers=cfg.workers,
-                            drop_last=True, pin_memory=self.info.device.type == "cuda", persistent_workers=cfg.workers > 0,
-                            multiprocessing_context="spawn" if cfg.workers else None, prefetch_factor=4 if cfg.workers else None,
-                            generator=torch.Generator().manual_seed(cfg.seed))
+        loader = DataLoader(
+            self.dataset,
+            batch_size=cfg.batch_size,
+            sampler=self.sampler,
+            num_workers=cfg.workers,
+            drop_last=True,
+            pin_memory=self.info.device.type == "cuda",
+            persistent_workers=cfg.workers > 0,
+            multiprocessing_context="spawn" if cfg.workers else None,
+            prefetch_factor=4 if cfg.workers else None,
+            generator=torch.Generator().manual_seed(cfg.seed),
+        )
         try:
             while self.step < self.total_steps and not self.stop_requested:
                 epoch, b0 = divmod(self.step, self.per_epoch)
@@ -251,18 +324,29 @@ class Trainer:
                     self.step += 1
                     n_log += cfg.batch_size * self.info.world
                     end_of_epoch = self.step % self.per_epoch == 0
-                    if r.loss is not None and (self.step % cfg.log_every == 0 or self.step == self.total_steps or end_of_epoch):
+                    if r.loss is not None and (
+                        self.step % cfg.log_every == 0 or self.step == self.total_steps or end_of_epoch
+                    ):
                         last = self._record(r, epoch, n_log, time.time() - t_log)
                         self.log.write(last)
                         t_log, n_log = time.time(), 0
                     if r.loss is not None and cfg.image_every and self.step % cfg.image_every == 0:
                         out = r.outputs
-                        self.log.images(self.step, batch["color"][0][0], out["disp"][0][0],
-                                        None if out["uncertainty"] is None else out["uncertainty"][0][0])
+                        self.log.images(
+                            self.step,
+                            batch["color"][0][0],
+                            out["disp"][0][0],
+                            None if out["uncertainty"] is None else out["uncertainty"][0][0],
+                        )
                     self.on_event("step", {"step": self.step, "loss": r.loss, "epoch": epoch})
                     if end_of_epoch:
                         self.scheduler.step()  # at the END of the epoch
-                    if cfg.val_every is None and end_of_epoch or cfg.val_every is not None and self.step % cfg.val_every == 0:
+                    if (
+                        cfg.val_every is None
+                        and end_of_epoch
+                        or cfg.val_every is not None
+                        and self.step % cfg.val_every == 0
+                    ):
                         self._validate(epoch)
                     if end_of_epoch or self.step % cfg.save_every == 0:
                         self.save()
@@ -278,8 +362,13 @@ class Trainer:
                 signal.signal(s, h)
             self.log.close()
             distributed.barrier(self.info)
-        result = {"step": self.step, "total_steps": self.total_steps, "interrupted": self.stop_requested, "last": last,
-                  "nonfinite_skipped": self.nonfinite}
+        result = {
+            "step": self.step,
+            "total_steps": self.total_steps,
+            "interrupted": self.stop_requested,
+            "last": last,
+            "nonfinite_skipped": self.nonfinite,
+        }
         self.on_event("end", result)
         return result
 
@@ -288,6 +377,10 @@ class Trainer:
             return
         m = depth_metrics_on(self.model, self.val_datasets, self.cfg, self.info.device)
         if m is not None:
-            rec = {"step": self.step, "epoch": epoch, **{f"val/{k}": v for k, v in m.items() if isinstance(v, (int, float))}}
+            rec = {
+                "step": self.step,
+                "epoch": epoch,
+                **{f"val/{k}": v for k, v in m.items() if isinstance(v, (int, float))},
+            }
             self.log.write(rec)
             self.on_event("val", rec)

@@ -10,6 +10,7 @@ import numpy as np
 from camless_wild.data.kitti.layout import KittiRaw, read_calib_file, read_split
 from camless_wild.errors import DataError
 
+
 def load_velodyne(path: Path) -> np.ndarray:
     if not path.is_file():
         raise DataError(f"velodyne scan {path} is missing")
@@ -60,11 +61,12 @@ def read_depth_png(path: Path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
     if img is None or img.dtype != np.uint16:
         raise DataError(f"{path} is not a 16-bit KITTI depth PNG")
-    return (img.astype(np.float32) / 256.0)
+    return img.astype(np.float32) / 256.0
 
 
-def export_gt(root: Path, split: str, out: Path, source: str = "auto", skip_missing: bool = False,
-              progress=None, on_total=None) -> dict:
+def export_gt(
+    root: Path, split: str, out: Path, source: str = "auto", skip_missing: bool = False, progress=None, on_total=None
+) -> dict:
     """`camless kitti export-gt`: ground truth depth per split line into an npz (depth_00000, ... at original size).
 
     source: velodyne (Eigen, depth = velodyne x), annotated (improved ground truth PNGs) or auto (annotated for the
@@ -82,13 +84,22 @@ def export_gt(root: Path, split: str, out: Path, source: str = "auto", skip_miss
         raise DataError(f"ground truth source must be velodyne, annotated or auto, not '{source}'")
     missing = []
     for ln in lines:
-        need = [kitti.velodyne(ln), kitti.calib_dir(ln) / "calib_cam_to_cam.txt"] if source == "velodyne" else [kitti.annotated(ln)]
+        need = (
+            [kitti.velodyne(ln), kitti.calib_dir(ln) / "calib_cam_to_cam.txt"]
+            if source == "velodyne"
+            else [kitti.annotated(ln)]
+        )
         if any(p is None or not Path(p).is_file() for p in need):
             missing.append(ln)
     if missing and not skip_missing:
-        first = [str(kitti.velodyne(m) if source == "velodyne" else f"{m.folder} {m.frame:010d} image_0{m.cam}") for m in missing[:3]]
-        raise DataError(f"{len(missing)} of {len(lines)} split frames have no {source} ground truth under {kitti.root} "
-                        f"(first: {', '.join(first)}); add the files or pass --skip-missing")
+        first = [
+            str(kitti.velodyne(m) if source == "velodyne" else f"{m.folder} {m.frame:010d} image_0{m.cam}")
+            for m in missing[:3]
+        ]
+        raise DataError(
+            f"{len(missing)} of {len(lines)} split frames have no {source} ground truth under {kitti.root} "
+            f"(first: {', '.join(first)}); add the files or pass --skip-missing"
+        )
     skip = set(missing)
     arrays: dict[str, np.ndarray] = {}
     files = []

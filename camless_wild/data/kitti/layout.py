@@ -87,7 +87,9 @@ def read_split(name_or_path: str) -> list[SplitLine]:
 def read_calib_file(path: Path) -> dict[str, np.ndarray]:
     """KITTI `key: numbers` calibration files -> arrays (non-numeric values skipped)."""
     if not path.is_file():
-        raise DataError(f"calibration file {path} is missing; KITTI raw needs DATE/calib_cam_to_cam.txt and calib_velo_to_cam.txt")
+        raise DataError(
+            f"calibration file {path} is missing; KITTI raw needs DATE/calib_cam_to_cam.txt and calib_velo_to_cam.txt"
+        )
     data = {}
     for line in path.read_text().splitlines():
         if ":" not in line:
@@ -119,7 +121,9 @@ class KittiRaw:
     def __init__(self, root: Path):
         self.root = Path(root)
         if not self.root.is_dir():
-            raise DataError(f"KITTI root {self.root} does not exist; pass the folder that holds the DATE folders (e.g. 2011_09_26)")
+            raise DataError(
+                f"KITTI root {self.root} does not exist; pass the folder that holds the DATE folders (e.g. 2011_09_26)"
+            )
 
     def image(self, folder: str, frame: int, cam: int) -> Path | None:
         base = self.root / folder / f"image_0{cam}" / "data"
@@ -146,8 +150,16 @@ class KittiRaw:
 
     def annotated(self, line: SplitLine) -> Path | None:
         for sub in ("train", "val"):
-            p = (self.root / "data_depth_annotated" / sub / line.drive / "proj_depth" / "groundtruth" / f"image_0{line.cam}"
-                 / f"{line.frame:010d}.png")
+            p = (
+                self.root
+                / "data_depth_annotated"
+                / sub
+                / line.drive
+                / "proj_depth"
+                / "groundtruth"
+                / f"image_0{line.cam}"
+                / f"{line.frame:010d}.png"
+            )
             if p.is_file():
                 return p
         return None
@@ -198,5 +210,3 @@ def read_poses(path: Path) -> np.ndarray:
     out = np.tile(np.eye(4), (len(a), 1, 1))
     out[:, :3, :] = a
     return out
-
-

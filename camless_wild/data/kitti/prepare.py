@@ -23,6 +23,7 @@ from camless_wild.data.shards import SHARD_DIR, ShardWriter, read_attrs
 from camless_wild.errors import DataError
 from camless_wild.geometry import adjust_intrinsics
 
+
 def crop_plan(resize: str, src_w: int, src_h: int, out_w: int, out_h: int) -> CropPlan:
     """--resize crop (width kept, centre crop of the height: in the wild) or direct (stretch: monodepth2)."""
     if resize == "direct":
@@ -30,7 +31,9 @@ def crop_plan(resize: str, src_w: int, src_h: int, out_w: int, out_h: int) -> Cr
     if resize == "crop":
         plan = plan_width_crop(src_w, src_h, out_w, out_h)
         if plan is None:
-            raise DataError(f"a {src_w}x{src_h} image cannot fill a {out_w}x{out_h} crop at width {out_w}; use --resize direct")
+            raise DataError(
+                f"a {src_w}x{src_h} image cannot fill a {out_w}x{out_h} crop at width {out_w}; use --resize direct"
+            )
         return plan
     raise DataError(f"--resize must be crop or direct, not '{resize}'")
 
@@ -74,14 +77,17 @@ def drive_jobs(kitti: KittiRaw, lines: list[SplitLine]) -> list[DriveJob]:
         groups.setdefault((ln.folder, ln.cam), []).append(ln.frame)
     missing = sorted({f for (f, c) in groups if not (kitti.root / f / f"image_0{c}" / "data").is_dir()})
     if missing:
-        raise DataError(f"{len(missing)} of {len({f for f, _ in groups})} drives named by the split are missing under {kitti.root}: "
-                        f"{', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}; download them or use a split file that "
-                        f"lists only the drives you have")
+        raise DataError(
+            f"{len(missing)} of {len({f for f, _ in groups})} drives named by the split are missing under {kitti.root}: "
+            f"{', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}; download them or use a split file that "
+            f"lists only the drives you have"
+        )
     return [DriveJob(f, c, tuple(sorted(set(t)))) for (f, c), t in sorted(groups.items())]
 
 
-def prepare_drive(job: DriveJob, on_frames, kitti_root: str, out: str, resize: str, width: int, height: int,
-                  split_name: str) -> ManifestRow:
+def prepare_drive(
+    job: DriveJob, on_frames, kitti_root: str, out: str, resize: str, width: int, height: int, split_name: str
+) -> ManifestRow:
     """One shard for one drive and camera: targets with both neighbours, stored as segments of consecutive frames.
 
     Raises DataError for unreadable images (the whole prepare stops: a damaged KITTI tree is the user's to fix).
@@ -94,19 +100,39 @@ def prepare_drive(job: DriveJob, on_frames, kitti_root: str, out: str, resize: s
     skipped = len(job.targets) - len(kept_targets)
     needed = sorted({i for t in kept_targets for i in (t - 1, t, t + 1)})
     if not needed:
-        return ManifestRow(uid=job.uid, source=job.source, status="too_short", attempts=1, seconds=time.time() - t0,
-                           error=f"none of {len(job.targets)} targets has both neighbour frames")
+        return ManifestRow(
+            uid=job.uid,
+            source=job.source,
+            status="too_short",
+            attempts=1,
+            seconds=time.time() - t0,
+            error=f"none of {len(job.targets)} targets has both neighbour frames",
+        )
     K, size = raw_intrinsics(kitti.root / job.folder.split("/")[0], job.cam)
     first = cv2.imread(str(avail[needed[0]]), cv2.IMREAD_COLOR)
     src_h, src_w = first.shape[:2]
     plan = crop_plan(resize, src_w, src_h, width, height)
     norm = adjust_intrinsics(normalise_K(K, (src_w, src_h)), (src_w, src_h), plan.scale, plan.crop)
     stamps = kitti.timestamps(job.folder, job.cam)
-    attrs = {"source": str(kitti.root / job.folder), "uid": job.uid, "kind": "kitti", "fps": 10.0, "source_size": [src_w, src_h],
-             "crop": list(plan.crop), "resize_scale": plan.scale[0], "resize_scale_xy": list(plan.scale), "resize": resize,
-             "resized_size": [plan.resized_w, plan.resized_h], "intrinsics_normalized": list(norm),
-             "intrinsics_source_normalized": list(normalise_K(K, (src_w, src_h))), "split": split_name, "camera": job.cam,
-             "drive": job.folder, "n_targets": len(job.targets), "n_skipped_targets": skipped}
+    attrs = {
+        "source": str(kitti.root / job.folder),
+        "uid": job.uid,
+        "kind": "kitti",
+        "fps": 10.0,
+        "source_size": [src_w, src_h],
+        "crop": list(plan.crop),
+        "resize_scale": plan.scale[0],
+        "resize_scale_xy": list(plan.scale),
+        "resize": resize,
+        "resized_size": [plan.resized_w, plan.resized_h],
+        "intrinsics_normalized": list(norm),
+        "intrinsics_source_normalized": list(normalise_K(K, (src_w, src_h))),
+        "split": split_name,
+        "camera": job.cam,
+        "drive": job.folder,
+        "n_targets": len(job.targets),
+        "n_skipped_targets": skipped,
+    }
     writer = ShardWriter(shard_path(Path(out), job), attrs)
     targets = set(kept_targets)
     is_target = []
@@ -130,8 +156,17 @@ def prepare_drive(job: DriveJob, on_frames, kitti_root: str, out: str, resize: s
     except BaseException:
         writer.abort()
         raise
-    return ManifestRow(uid=job.uid, source=job.source, status="ok", attempts=1, n_decoded=len(needed), n_kept=len(needed),
-                       n_segments=writer.segments, shard=str(Path(SHARD_DIR) / path.name), seconds=time.time() - t0)
+    return ManifestRow(
+        uid=job.uid,
+        source=job.source,
+        status="ok",
+        attempts=1,
+        n_decoded=len(needed),
+        n_kept=len(needed),
+        n_segments=writer.segments,
+        shard=str(Path(SHARD_DIR) / path.name),
+        seconds=time.time() - t0,
+    )
 
 
 @dataclass
@@ -145,8 +180,17 @@ class DriveSummary:
     shard: str
 
 
-def prepare(root: Path, split: str, out: Path, resize: str = "crop", size: tuple[int, int] = (640, 192), workers: int = 1,
-            force: bool = False, on_jobs=None, on_done=None) -> tuple[list[DriveSummary], dict]:
+def prepare(
+    root: Path,
+    split: str,
+    out: Path,
+    resize: str = "crop",
+    size: tuple[int, int] = (640, 192),
+    workers: int = 1,
+    force: bool = False,
+    on_jobs=None,
+    on_done=None,
+) -> tuple[list[DriveSummary], dict]:
     """`camless kitti prepare`: one shard per drive and camera under out/shards, plus manifest.csv and stats.json.
 
     Resumable: a shard of the same split, resize and size is kept. on_jobs(n) is told the number of drives first.
@@ -183,8 +227,9 @@ def prepare(root: Path, split: str, out: Path, resize: str = "crop", size: tuple
     def failed(job: DriveJob, message: str) -> None:
         raise DataError(f"kitti prepare of {job.source} failed: {message}")
 
-    task = functools.partial(prepare_drive, kitti_root=str(kitti.root), out=str(out), resize=resize, width=w, height=h,
-                             split_name=split_name)
+    task = functools.partial(
+        prepare_drive, kitti_root=str(kitti.root), out=str(out), resize=resize, width=w, height=h, split_name=split_name
+    )
     executors.run("local", task, work.todo, workers if len(work.todo) > 1 else 1, done, failed)
     mine = {j.uid for j in jobs}
     rows = [r for r in rec.ordered() if r.uid in mine]
@@ -192,11 +237,17 @@ def prepare(root: Path, split: str, out: Path, resize: str = "crop", size: tuple
     for job, r in zip(jobs, rows):
         if r.shard:
             a = read_attrs(out / r.shard)
-            summaries.append(DriveSummary(job.source, int(a["n_targets"]), int(a["n_skipped_targets"]), int(a["n_frames"]), r.shard))
+            summaries.append(
+                DriveSummary(job.source, int(a["n_targets"]), int(a["n_skipped_targets"]), int(a["n_frames"]), r.shard)
+            )
         else:
             summaries.append(DriveSummary(job.source, len(job.targets), len(job.targets), 0, ""))
-    stats = write_stats(out / "stats.json", rec.ordered(), {"kind": "kitti", "split": split_name, "resize": resize, "size": [w, h]},
-                        time.time() - t0)
+    stats = write_stats(
+        out / "stats.json",
+        rec.ordered(),
+        {"kind": "kitti", "split": split_name, "resize": resize, "size": [w, h]},
+        time.time() - t0,
+    )
     stats["n_targets"] = sum(x.n_targets for x in summaries)
     stats["n_skipped_targets"] = sum(x.n_skipped for x in summaries)
     return summaries, stats
