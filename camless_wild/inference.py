@@ -34,6 +34,9 @@ class LoadedModel:
 
 def load_model(run_or_checkpoint: Path, device: str | None = None) -> LoadedModel:
     """A run folder (its latest checkpoint) or a checkpoint file -> the model in eval mode; clear errors otherwise."""
+    from camless_wild.device import resolve_device
+
+    dev = resolve_device(device)  # before any work
     path = ckpt.find_checkpoint(Path(run_or_checkpoint))
     ck = ckpt.load(path)
     try:
@@ -62,7 +65,6 @@ def load_model(run_or_checkpoint: Path, device: str | None = None) -> LoadedMode
             f"checkpoint {path} does not fit a {opts.encoder}/{opts.pose_encoder} model: {len(missing)} weights missing, "
             f"{len(unexpected)} unexpected (e.g. {(missing or unexpected)[0]})"
         )
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model.to(dev).eval()
     return LoadedModel(model, cfg, path, int(ck.get("step", 0)), dev)
 

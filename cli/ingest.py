@@ -50,11 +50,13 @@ def ingest(
     keep_raw: bool = typer.Option(False, "--keep-raw/--delete-raw", help="Keep downloaded videos in OUT/raw/."),
     sleep: float = typer.Option(0.0, help="Polite pause (s) between requests to a site."),
     rate_limit: Optional[str] = typer.Option(None, help="Download rate limit, e.g. 2M (bytes/s)."),
+    strict: bool = typer.Option(False, "--strict", help="Exit non-zero when any source failed (default: only when none ended ok)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the summary as JSON (- for stdout)."),
 ) -> None:
     """Download and ingest videos: decode, subsample, resize+crop, drop static frames, write one HDF5 shard per source.
 
     Resumable: rerunning the same command skips finished sources. Failed sources get a status and a one-line reason in
-    OUT/manifest.csv.
+    OUT/manifest.csv. Exit status 1 when no source ended ok (with --strict: when any failed), so `ingest && train` stops.
     """
     from dataclasses import replace
 
@@ -127,6 +129,13 @@ def ingest(
             on_done=on_done,
             on_frames=on_frames,
         )
+    failed = [r for r in rows if r.status != "ok"]
+    if json_path is not None:
+        from camless_wild.eval.report import write_json
+
+        summary = {"out": str(out), "sources": len(rows), "ok": len(rows) - len(failed), "failed": len(failed),
+                   "by_status": stats["by_status"], "n_frames": stats["n_frames"], "manifest": str(out / "manifest.csv")}
+        write_json(Path("/dev/stdout") if str(json_path) == "-" else json_path, summary)
     t = Table(title=f"ingest summary: {out}")
     for c in ("status", "sources", "frames kept", "segments"):
         t.add_column(c, justify="right" if c != "status" else "left")
@@ -134,7 +143,15 @@ def ingest(
         if n:
             mine = [r for r in rows if r.status == status]
             t.add_row(status, str(n), str(sum(r.n_kept for r in mine)), str(sum(r.n_segments for r in mine)))
-    Console().print(t)
-    Console().print(
-        f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; manifest: {out / 'manifest.csv'}"
-    )
+    report = console if json_path is not None and str(json_path) == "-" else Console()  # stdout carries the JSON
+    report.print(t)
+    report.print(f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; manifest: {out / 'manifest.csv'}")
+    if rows and (len(failed) == len(rows) or (strict and failed)):
+        console.print(
+            f"[bold red]error:[/] {len(failed)} of {len(rows)} sources failed"
+            + ("" if strict else " and none ended ok")
+            + f"; see {escape(str(out / 'manifest.csv'))} for each reason",
+            highlight=False,
+            soft_wrap=True,
+        )
+        raise typer.Exit(1)

@@ -23,23 +23,34 @@ def predict(
         1.0, help="Multiply the relative depth by this to make it metric (e.g. from a known height)."
     ),
     fps: Optional[float] = typer.Option(None, help="For videos: sample at this rate (default: every frame)."),
-    device: Optional[str] = typer.Option(None),
+    save: str = typer.Option(
+        "disp,unc,depth",
+        help="What to write per frame: disp (PNG), unc (uncertainty PNG), depth (float16 .npy; one [N,H,W] array per video).",
+    ),
+    device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:N or mps (default: cuda when available)."),
 ) -> None:
-    """Colour-mapped disparity and uncertainty PNGs and depth .npy per frame, at the input resolution; videos also get a
-    side-by-side mp4."""
+    """Colour-mapped disparity and uncertainty PNGs and relative depth per image or frame, at the input resolution, and a
+    side-by-side picture (images) or mp4 (videos) of input, disparity and uncertainty."""
+    from camless_cli.console import bar
     from camless_wild.inference import load_model
+    from camless_wild.predict import parse_save
     from camless_wild.predict import predict as run_predict
 
+    keys = parse_save(save)
     loaded = load_model(run, device)
     console = Console(stderr=True)
-    res = run_predict(
-        loaded,
-        list(inputs),
-        out,
-        scale,
-        fps,
-        on_item=lambda p, s: console.print(f"{escape(p)}: {escape(s)}", highlight=False),
-    )
+    progress, task = bar("predict", None)
+    progress.update(task, description="predict")
+
+    def on_frame(name: str, done: int, expected: int) -> None:
+        progress.update(task, completed=done, total=expected or None)
+
+    def on_item(p: str, status: str) -> None:
+        progress.console.print(f"{escape(p)}: {escape(status)}", highlight=False)
+        progress.update(task, completed=0, total=None)
+
+    with progress:
+        res = run_predict(loaded, list(inputs), out, scale, fps, keys, on_item=on_item, on_frame=on_frame)
     Console().print(
         f"{res['images']} images, {res['videos']} videos ({res['frames']} frames) -> {out}; {res['files']} files"
         + (f"; {len(res['skipped'])} skipped" if res["skipped"] else "")

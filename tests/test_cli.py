@@ -52,3 +52,29 @@ def test_module_entry_points_register_every_command():
     for mod in ("camless_cli", "camless_cli.app"):
         r = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0 and "train" in r.stdout and "ingest" in r.stdout, (mod, r.stdout[-500:])
+
+
+def test_messages_keep_square_brackets(tmp_path):
+    """Rich markup would eat '[dashcam]' and '[dask]': the error line is printed escaped."""
+    run_dir = tmp_path / "drive [dashcam]"
+    r = run("eval", "kitti-eigen", str(run_dir), "--kitti", str(tmp_path))
+    assert r.returncode == 2 and "drive [dashcam]" in r.stderr, r.stderr
+
+
+def test_device_is_checked_for_every_command(tmp_path):
+    import pytest
+    import torch
+
+    from camless_wild.device import resolve_device
+    from camless_wild.errors import CamlessError
+
+    assert resolve_device("cpu").type == "cpu" and resolve_device(None).type in ("cpu", "cuda")
+    for bad in ("gpu", "cuda:x", "tpu"):
+        with pytest.raises(CamlessError, match="--device must be one of cpu, cuda, cuda:N, mps"):
+            resolve_device(bad)
+    missing = "cuda:99" if torch.cuda.is_available() else "cuda"
+    with pytest.raises(CamlessError, match="CUDA GPU"):
+        resolve_device(missing)
+    # the CLI contract: train refuses before it reads any data (before: trained on the CPU silently)
+    r = run("train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r"), "--device", "gpu")
+    assert r.returncode == 2 and "--device must be one of" in r.stderr and r.stderr.count("error:") == 1, r.stderr

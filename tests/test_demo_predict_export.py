@@ -61,14 +61,64 @@ def test_predict_on_wild_frames_and_a_real_video(demo, tmp_path):
         disp = cv2.imread(str(tmp_path / "out" / f"{f.stem}_disp.png"))
         assert disp.shape[:2] == (h, w)
         assert cv2.imread(str(tmp_path / "out" / f"{f.stem}_uncertainty.png")).shape[:2] == (h, w)
-    frames = sorted((tmp_path / "out" / video.stem).glob("*_depth.npy"))
-    assert len(frames) == 8  # 1.52 s at 5 fps
-    assert np.load(frames[0]).shape == (720, 1280)
+        assert d.dtype == np.float16 and cv2.imread(str(tmp_path / "out" / f"{f.stem}_side_by_side.png")).shape == (
+            h,
+            3 * w,
+            3,
+        )
+    depth = np.load(tmp_path / "out" / f"{video.stem}_depth.npy")  # one float16 array per video
+    assert depth.shape == (8, 720, 1280) and depth.dtype == np.float16  # 1.52 s at 5 fps
+    assert len(list((tmp_path / "out" / video.stem).glob("*_disp.png"))) == 8
+    assert "frames" in r.stderr or "predict" in r.stderr  # the progress bar
     import av
 
     with av.open(str(tmp_path / "out" / f"{video.stem}_side_by_side.mp4")) as c:
-        s = c.streams.video[0]
-        assert (s.width, s.height) == (2560, 720) and sum(1 for _ in c.decode(s)) == 8
+        s = c.streams.video[0]  # input | disparity | uncertainty
+        assert (s.width, s.height) == (3840, 720) and sum(1 for _ in c.decode(s)) == 8
+    # only what --save asks for; a file that is neither an image nor a video is refused with one line
+    r = camless(
+        "predict", demo / "run", inputs / "broken.jpg", video, "--out", tmp_path / "o2", "--fps", "5", "--save", "disp"
+    )
+    assert (
+        r.returncode == 0 and not list((tmp_path / "o2").rglob("*.npy")) and list((tmp_path / "o2").rglob("*_disp.png"))
+    )
+    (tmp_path / "calib.txt").write_text("P2: 1 0 0\n")
+    r = camless("predict", demo / "run", tmp_path / "calib.txt", "--out", tmp_path / "o3")
+    assert r.returncode == 2 and "neither an image" in r.stderr and r.stderr.count("error:") == 1
+    r = camless("predict", demo / "run", video, "--out", tmp_path / "o3", "--save", "disp,normals")
+    assert r.returncode == 2 and "--save takes" in r.stderr
+
+
+def test_predict_has_no_seams(demo):
+    """A tall vertical gradient (720 rows -> 216 at the train width, where crops of the train height would need four
+    windows): the whole-frame pass has no steps; the windowed average it replaced, computed here as the control, has."""
+    import math
+
+    import torch
+
+    from camless_wild.data.frames import image_to_tensor
+    from camless_wild.inference import load_model, scaled_disparity
+    from camless_wild.predict import predict_image
+
+    loaded = load_model(demo / "run", "cpu")
+    g = np.linspace(0, 255, 720)[:, None, None].repeat(640, 1).repeat(3, 2).astype(np.uint8)
+    rows = predict_image(loaded, g).disparity.mean(1).astype(np.float64)
+    w, h = loaded.size
+    rh = round(720 * w / 640)
+    resized = cv2.resize(g, (w, rh), interpolation=cv2.INTER_AREA)
+    n = math.ceil(rh / h)
+    starts = [round(i * (rh - h) / (n - 1)) for i in range(n)]
+    with torch.no_grad():
+        out = loaded.model.depth(torch.stack([image_to_tensor(resized[s : s + h]) for s in starts]))
+    disp = scaled_disparity(out["disp"][0], loaded.model.options.min_depth, loaded.model.options.max_depth)[
+        :, 0
+    ].numpy()
+    acc, cnt = np.zeros((rh, w)), np.zeros((rh, 1))
+    for i, s in enumerate(starts):
+        acc[s : s + h] += disp[i]
+        cnt[s : s + h] += 1
+    windowed = cv2.resize((acc / cnt).astype(np.float32), (640, 720)).mean(1).astype(np.float64)
+    assert np.abs(np.diff(rows)).max() < 0.2 * np.abs(np.diff(windowed)).max()
 
 
 def test_calibrate_round_trip_and_output(demo, tmp_path):

@@ -288,3 +288,26 @@ def test_retry_failed_and_force(tmp_path):
         assert m.status[0] == "ok" and m.attempts[0] == 2
         camless("ingest", lst, "--out", tmp_path / "out", "--force")
         assert manifest(tmp_path / "out").attempts[0] == 3
+
+
+def test_exit_status_strict_and_json_summary_on_stdout(tmp_path):
+    """No source ok -> exit 1 (so `ingest && train` stops) with the manifest written; --strict: any failure -> exit 1;
+    --json - puts the summary on stdout, the table goes to stderr."""
+    import json
+
+    missing = tmp_path / "missing.mp4"
+    only_bad = tmp_path / "bad.txt"
+    only_bad.write_text(f"{missing}\n")
+    r = camless("ingest", only_bad, "--out", tmp_path / "a", "--size", "320x96")
+    assert r.returncode == 1 and "none ended ok" in r.stderr and (tmp_path / "a" / "manifest.csv").is_file(), r.stderr
+    good = encode_mp4(tmp_path / "good.mp4", moving_texture(30, 640, 360, speed=5.0))
+    mixed = tmp_path / "mixed.txt"
+    mixed.write_text(f"{good}\n{missing}\n")
+    r = camless("ingest", mixed, "--out", tmp_path / "b", "--size", "320x96", "--json", "-")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert (summary["sources"], summary["ok"], summary["failed"]) == (2, 1, 1) and summary["by_status"][
+        "unavailable"
+    ] == 1
+    r = camless("ingest", mixed, "--out", tmp_path / "b", "--size", "320x96", "--strict")
+    assert r.returncode == 1 and "1 of 2 sources failed" in r.stderr
