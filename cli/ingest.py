@@ -50,7 +50,9 @@ def ingest(
     keep_raw: bool = typer.Option(False, "--keep-raw/--delete-raw", help="Keep downloaded videos in OUT/raw/."),
     sleep: float = typer.Option(0.0, help="Polite pause (s) between requests to a site."),
     rate_limit: Optional[str] = typer.Option(None, help="Download rate limit, e.g. 2M (bytes/s)."),
-    strict: bool = typer.Option(False, "--strict", help="Exit non-zero when any source failed (default: only when none ended ok)."),
+    strict: bool = typer.Option(
+        False, "--strict", help="Exit non-zero when any source failed (default: only when none ended ok)."
+    ),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the summary as JSON (- for stdout)."),
 ) -> None:
     """Download and ingest videos: decode, subsample, resize+crop, drop static frames, write one HDF5 shard per source.
@@ -133,8 +135,15 @@ def ingest(
     if json_path is not None:
         from camless_wild.eval.report import write_json
 
-        summary = {"out": str(out), "sources": len(rows), "ok": len(rows) - len(failed), "failed": len(failed),
-                   "by_status": stats["by_status"], "n_frames": stats["n_frames"], "manifest": str(out / "manifest.csv")}
+        summary = {
+            "out": str(out),
+            "sources": len(rows),
+            "ok": len(rows) - len(failed),
+            "failed": len(failed),
+            "by_status": stats["by_status"],
+            "n_frames": stats["n_frames"],
+            "manifest": str(out / "manifest.csv"),
+        }
         write_json(Path("/dev/stdout") if str(json_path) == "-" else json_path, summary)
     t = Table(title=f"ingest summary: {out}")
     for c in ("status", "sources", "frames kept", "segments"):
