@@ -6,8 +6,9 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
+
+from camless_cli.console import emit
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -23,13 +24,12 @@ def calibrate(
         help="Also fit the focal length to this video: feature tracks and a bundle "
         "adjustment over windows of 40 frames (square pixels, centred principal point).",
     ),
-    json_path: Optional[Path] = typer.Option(None, "--json"),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result as JSON (- for stdout)."),
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """The camera's fx, fy, cx, cy in pixels of the original video and normalised: the camera net's, mean ± std over frame
     pairs, and with --fit a test-time fit to the video itself."""
     from camless_wild.calibrate import calibrate_video
-    from camless_wild.eval.report import write_json
     from camless_wild.inference import load_model
 
     loaded = load_model(run, device)
@@ -57,6 +57,4 @@ def calibrate(
         )
     elif "fit" in res:
         t.add_row("fit", res["fit"].get("reason", "no result"), "", "", "")
-    Console().print(t)
-    if json_path:
-        write_json(json_path, res)
+    emit(res, json_path, [t])

@@ -38,3 +38,20 @@ def bar(label: str, total: int | None, *columns: ProgressColumn) -> tuple[Progre
         console=err,
     )
     return p, p.add_task(label, total=total)
+
+
+def emit(result: dict, json_path, tables: list) -> None:
+    """Tables to stdout and, with --json FILE, the result as JSON there; with --json -, the JSON alone on stdout (the
+    tables go to stderr), so `camless ... --json - | jq` works."""
+    from pathlib import Path
+
+    from camless_wild.eval.report import write_json
+
+    to_stdout = json_path is not None and str(json_path) == "-"
+    for t in tables:
+        (err if to_stdout else out()).print(t)
+    if to_stdout:
+        write_json(Path("/dev/stdout"), result)
+    elif json_path is not None:
+        write_json(Path(json_path), result)
+        out().print(f"results -> {json_path}")

@@ -7,22 +7,13 @@ from typing import Optional
 
 import typer
 
-from camless_cli.console import bar, err, out
+from camless_cli.console import bar, emit, err
 
 group = typer.Typer(help="Evaluate a run or checkpoint with the published protocols.", no_args_is_help=True)
 
 
 def _finish(result: dict, json_path: Optional[Path], tables: list) -> None:
-    from camless_wild.eval.report import write_json
-
-    to_stdout = json_path is not None and str(json_path) == "-"
-    if not to_stdout:
-        for t in tables:
-            out().print(t)
-    if json_path is not None:
-        write_json(Path("/dev/stdout") if to_stdout else json_path, result)
-        if not to_stdout:
-            out().print(f"results -> {json_path}")
+    emit(result, json_path, tables)
 
 
 def _depth(

@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
-from rich.console import Console
 from rich.table import Table
+
+from camless_cli.console import emit
 
 commands = typer.Typer()  # registered by camless_cli.app
 
 
 @commands.command()
-def info() -> None:
+def info(
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the same facts as JSON (- for stdout)."),
+) -> None:
     """Show versions of camless and its engines, the compute devices and the available encoders.
 
     Example: camless info
@@ -25,15 +31,28 @@ def info() -> None:
     from camless_wild import __version__
     from camless_wild.networks.encoders import ENCODERS
 
+    facts = {
+        "camless": __version__,
+        "torch": torch.__version__,
+        "torchvision": torchvision.__version__,
+        "pyav": av.__version__,
+        "libavcodec": ".".join(map(str, av.library_versions["libavcodec"])),
+        "opencv": cv2.__version__,
+        "h5py": h5py.__version__,
+        "yt_dlp": yt_dlp.version.__version__,
+        "cuda_devices": [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
+        if torch.cuda.is_available()
+        else [],
+        "cpu_threads": torch.get_num_threads(),
+        "encoders": list(ENCODERS),
+    }
     t = Table(title="camless installation", show_header=False)
     t.add_row("camless", __version__)
-    t.add_row("torch / torchvision", f"{torch.__version__} / {torchvision.__version__}")
-    t.add_row(
-        "PyAV / FFmpeg", f"{av.__version__} / {'.'.join(map(str, av.library_versions['libavcodec']))} (libavcodec)"
-    )
-    t.add_row("OpenCV / h5py / yt-dlp", f"{cv2.__version__} / {h5py.__version__} / {yt_dlp.version.__version__}")
-    cuda = f"{torch.cuda.device_count()} x {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else "none"
-    t.add_row("CUDA devices", cuda)
-    t.add_row("CPU threads", str(torch.get_num_threads()))
+    t.add_row("torch / torchvision", f"{facts['torch']} / {facts['torchvision']}")
+    t.add_row("PyAV / FFmpeg", f"{facts['pyav']} / {facts['libavcodec']} (libavcodec)")
+    t.add_row("OpenCV / h5py / yt-dlp", f"{facts['opencv']} / {facts['h5py']} / {facts['yt_dlp']}")
+    cuda = facts["cuda_devices"]
+    t.add_row("CUDA devices", f"{len(cuda)} x {cuda[0]}" if cuda else "none")
+    t.add_row("CPU threads", str(facts["cpu_threads"]))
     t.add_row("encoders", ", ".join(ENCODERS))
-    Console().print(t)
+    emit(facts, json_path, [t])

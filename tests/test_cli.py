@@ -78,3 +78,25 @@ def test_device_is_checked_for_every_command(tmp_path):
     # the CLI contract: train refuses before it reads any data (before: trained on the CPU silently)
     r = run("train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r"), "--device", "gpu")
     assert r.returncode == 2 and "--device must be one of" in r.stderr and r.stderr.count("error:") == 1, r.stderr
+
+
+def test_json_to_stdout_and_the_atomic_writer_keeps_special_files(tmp_path):
+    import json
+    import os
+    import stat
+    import threading
+
+    from camless_wild.io import write_text_atomic
+
+    r = run("info", "--json", "-")
+    assert r.returncode == 0 and json.loads(r.stdout)["camless"] == __version__ and "camless installation" in r.stderr
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(open(fifo).read()))
+    reader.start()
+    write_text_atomic(fifo, '{"a": 1}\n')  # a temp file renamed over it would replace the pipe
+    reader.join(timeout=10)
+    assert got == ['{"a": 1}\n'] and stat.S_ISFIFO(os.stat(fifo).st_mode)
+    write_text_atomic(tmp_path / "f.json", "x")
+    assert (tmp_path / "f.json").read_text() == "x" and not list(tmp_path.glob("*.tmp*"))

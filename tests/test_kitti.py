@@ -208,3 +208,27 @@ def test_kitti_prepare_clear_errors(tree, tmp_path):
         and "KITTI root" in r.stderr
         and "does not exist" in r.stderr
     )
+
+
+def test_a_crafted_ground_truth_file_cannot_run_code(tmp_path):
+    """monodepth2's gt_depths.npz is a pickled object array; a pickle can run code. load_gt rebuilds numpy arrays only."""
+    import os
+
+    gts = [np.random.rand(5, 7).astype(np.float32), np.random.rand(4, 9).astype(np.float32)]
+    arr = np.empty(2, dtype=object)
+    arr[0], arr[1] = gts
+    np.savez_compressed(tmp_path / "gt_depths.npz", data=arr)  # the shape monodepth2 writes
+    got, _ = groundtruth.load_gt(tmp_path / "gt_depths.npz")
+    assert [g.shape for g in got] == [(5, 7), (4, 9)] and np.array_equal(got[1], gts[1])
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    evil = np.empty(1, dtype=object)
+    evil[0] = Payload()
+    np.savez(tmp_path / "evil.npz", data=evil)
+    with pytest.raises(CamlessError, match="pickled objects other than depth arrays"):
+        groundtruth.load_gt(tmp_path / "evil.npz")
+    assert not marker.exists()

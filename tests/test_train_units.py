@@ -248,3 +248,27 @@ def test_resolve_flags_over_config_and_type_checked_values(tmp_path):
         1.0,
     )
     assert isinstance(old.lr, float)
+
+
+def test_damaged_frames_are_detected_not_trained_on(synthetic, tmp_path):
+    """200 bytes overwritten inside every 5th JPEG (JPEG decoding would tolerate it): the per-frame checksum turns it into
+    one clear error naming the shard and the frame, before any step is taken."""
+    import shutil
+
+    from camless_wild.data.shards import ShardReader
+
+    data = tmp_path / "d" / "wild"
+    shutil.copytree(synthetic / "synthetic", data)
+    shard = next((data / "shards").glob("*.h5"))
+    with h5py.File(shard, "r+") as f:
+        for i in range(0, len(f["frames"]), 5):
+            jpeg = np.asarray(f["frames"][i]).copy()
+            jpeg[400:600] = 7
+            f["frames"][i] = jpeg
+    with ShardReader(shard) as r:
+        r.frame(1)  # intact frames still read
+        with pytest.raises(CamlessError, match=f"frame 5 of {re.escape(str(shard))} is damaged"):
+            r.frame(5)
+    r = _train("--data", tmp_path / "d", "--mix", "wild", "--out", tmp_path / "run")
+    assert r.returncode == 2 and "is damaged" in r.stderr and shard.name in r.stderr, r.stderr[-800:]
+    assert not (tmp_path / "run" / "checkpoints").exists()

@@ -8,6 +8,7 @@ i8, segment i4, motion f4 (CORE); optional depth f4 [N, H, W], pose f8 [N, 4, 4]
 from __future__ import annotations
 
 import json
+import zlib
 from pathlib import Path
 
 import h5py
@@ -22,6 +23,7 @@ KINDS = ("wild", "kitti", "synthetic")
 CORE = {"frames": None, "timestamp": "f8", "source_index": "i8", "segment": "i4", "motion": "f4"}  # None: vlen uint8
 SHARD_DIR = "shards"  # DATASET/shards/<name>.h5 beside manifest.csv and stats.json
 OPTIONAL = {"depth": "f4", "pose": "f8", "is_target": "u1"}
+CHECKSUM = "crc32"  # u4 per frame: zlib.crc32 of the JPEG bytes (shards of schema 1 written before it have none)
 
 
 class ShardWriter:
@@ -44,6 +46,7 @@ class ShardWriter:
             "source_index": self.f.create_dataset("source_index", (0,), maxshape=(None,), dtype="i8", chunks=(1024,)),
             "segment": self.f.create_dataset("segment", (0,), maxshape=(None,), dtype="i4", chunks=(1024,)),
             "motion": self.f.create_dataset("motion", (0,), maxshape=(None,), dtype="f4", chunks=(1024,)),
+            CHECKSUM: self.f.create_dataset(CHECKSUM, (0,), maxshape=(None,), dtype="u4", chunks=(1024,)),
         }
         base = {"schema_version": SCHEMA_VERSION, "package_version": __version__}
         self.set_attrs({**base, **attrs})
@@ -80,6 +83,7 @@ class ShardWriter:
         self.d["source_index"][a:b] = source_index
         self.d["segment"][a:b] = self.segments
         self.d["motion"][a:b] = motion
+        self.d[CHECKSUM][a:b] = [zlib.crc32(memoryview(j)) for j in jpegs]
         self.n = b
         self.segments += 1
         self.source_index.extend(int(i) for i in source_index)
@@ -144,6 +148,7 @@ class ShardReader:
         self.path = Path(path)
         self._f: h5py.File | None = None
         self._attrs: dict | None = None
+        self._crc = None  # the checksum dataset, False when the shard has none
 
     # -- file handling
     def _file(self) -> h5py.File:
@@ -160,6 +165,7 @@ class ShardReader:
         if self._f is not None:
             self._f.close()
             self._f = None
+        self._crc = None
 
     def __enter__(self) -> ShardReader:
         return self
@@ -169,7 +175,7 @@ class ShardReader:
 
     def __getstate__(self) -> dict:
         d = dict(self.__dict__)
-        d["_f"] = None
+        d["_f"] = d["_crc"] = None
         return d
 
     # -- contents
@@ -211,10 +217,20 @@ class ShardReader:
         return np.asarray(self._file()[name][i])
 
     def jpeg(self, i: int) -> np.ndarray:
-        return np.asarray(self._file()["frames"][i], dtype=np.uint8)
+        """The stored JPEG bytes of frame i, checked against the frame's checksum where the shard has one."""
+        f = self._file()
+        data = np.asarray(f["frames"][i], dtype=np.uint8)
+        if self._crc is None:
+            self._crc = f[CHECKSUM] if CHECKSUM in f else False
+        if self._crc is not False and zlib.crc32(memoryview(data)) != int(self._crc[i]):
+            raise DataError(
+                f"frame {i} of {self.path} is damaged (its checksum does not match); re-create the shard "
+                f"(camless ingest --force, or kitti prepare --force)"
+            )
+        return data
 
     def frame(self, i: int, rgb: bool = True) -> np.ndarray:
-        """Frame i decoded, HxWx3 uint8 (RGB by default); DataError naming the shard and frame when it does not decode."""
+        """Frame i decoded, HxWx3 uint8 (RGB by default); DataError naming the shard and frame when it is damaged."""
         from camless_wild.data.frames import decode_jpeg
 
         try:

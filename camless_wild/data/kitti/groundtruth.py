@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -120,6 +122,41 @@ def export_gt(
     return {"n_images": len(files), "n_skipped": len(missing), "source": source, "out": str(out)}
 
 
+_ARRAY_PICKLE = {  # what a pickled numpy object array of arrays needs, and nothing that could run code
+    ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"),
+    ("numpy._core.multiarray", "scalar"),
+    ("numpy", "ndarray"),
+    ("numpy", "dtype"),
+}
+
+
+class _ArraysOnly(pickle.Unpickler):
+    def find_class(self, module: str, name: str):
+        if (module, name) not in _ARRAY_PICKLE:
+            raise pickle.UnpicklingError(f"{module}.{name}")
+        return super().find_class(module, name)
+
+
+def _object_arrays(path: Path, key: str) -> np.ndarray:
+    """monodepth2's gt_depths.npz stores `data` as a pickled object array of depth maps. Read it with an unpickler that
+    only rebuilds numpy arrays: a crafted file cannot run code."""
+    with zipfile.ZipFile(path) as zf, zf.open(f"{key}.npy") as f:
+        version = np.lib.format.read_magic(f)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        _, _, dtype = read_header(f)
+        if not dtype.hasobject:
+            raise DataError(f"{path}: '{key}' is not an object array")
+        try:
+            return _ArraysOnly(f).load()
+        except (pickle.UnpicklingError, AttributeError, EOFError, TypeError, ValueError) as e:
+            raise DataError(
+                f"{path} holds pickled objects other than depth arrays ({e}); it is not a ground-truth file "
+                f"camless or monodepth2 wrote, so it is not read"
+            ) from None
+
+
 def load_gt(path: Path) -> tuple[list[np.ndarray], list[str]]:
     """Ground truth written by export_gt (also reads monodepth2's gt_depths.npz `data` arrays)."""
     if not Path(path).is_file():
@@ -131,6 +168,5 @@ def load_gt(path: Path) -> tuple[list[np.ndarray], list[str]]:
         keys = sorted(k for k in z.files if k.startswith("depth_"))
         return [z[k] for k in keys], [str(x) for x in z["files"]]
     except ValueError:
-        z = np.load(path, allow_pickle=True)  # monodepth2's object array; only for files the user points at
-        data = z["data"]
+        data = _object_arrays(Path(path), "data")  # monodepth2's object array, without unpickling arbitrary objects
         return [np.asarray(d, dtype=np.float32) for d in data], []
