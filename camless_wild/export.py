@@ -11,7 +11,7 @@ from camless_wild.errors import ConfigError
 from camless_wild.inference import LoadedModel
 from camless_wild.io import atomic_output
 
-FORMATS = ("onnx", "torchscript")
+FORMATS = ("onnx", "torchscript", "weights")  # weights: the whole model for camless itself (predict, eval, calibrate)
 WHAT = ("depth", "pose", "all")
 
 
@@ -60,17 +60,44 @@ def modules(loaded: LoadedModel, what: str) -> dict[str, tuple[torch.nn.Module, 
     return out
 
 
+def export_weights(loaded: LoadedModel, out: Path) -> Path:
+    """The model's weights with its options and config, loadable with weights_only=True: a fraction of a training
+    checkpoint (no optimizer state), accepted wherever a run or checkpoint is."""
+    from dataclasses import asdict
+
+    from camless_wild.train import checkpoint as ckpt
+
+    state = {k: v.detach().cpu() for k, v in loaded.model.state_dict().items()}
+    payload = {
+        "format": ckpt.WEIGHTS_FORMAT,
+        "model": state,
+        "model_options": asdict(loaded.model.options),
+        "config": loaded.config.to_dict(),
+        "step": loaded.step,
+    }
+    with atomic_output(Path(out)) as tmp, open(tmp, "wb") as f:
+        torch.save(payload, f)
+    return Path(out)
+
+
 def check_options(fmt: str, what: str) -> None:
     if fmt not in FORMATS:
         raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, not '{fmt}'")
     if what not in WHAT:
         raise ConfigError(f"--what must be one of {', '.join(WHAT)}, not '{what}'")
+    if fmt == "onnx":
+        try:
+            import onnx  # noqa: F401  (torch's exporter writes through it)
+        except ImportError:
+            raise ConfigError("--format onnx needs the export extra: pip install 'camless-wild[export]'") from None
 
 
 def export(loaded: LoadedModel, fmt: str, out: Path, what: str = "depth") -> list[Path]:
     """Write the requested nets; with what=all, OUT gets _depth / _pose before its suffix."""
     check_options(fmt, what)
     out = Path(out)
+    if fmt == "weights":
+        return [export_weights(loaded, out)]
     out.parent.mkdir(parents=True, exist_ok=True)
     loaded.model.cpu().eval()
     written = []

@@ -12,11 +12,14 @@ commands = typer.Typer()  # registered by camless_cli.app
 
 @commands.command(
     epilog="Examples:\n\n  camless export runs/camless --format onnx --out depth.onnx\n\n"
-    "  camless export runs/camless --format torchscript --out camless.pt --what all"
+    "  camless export runs/camless --format torchscript --out camless.pt --what all\n\n"
+    "  camless export runs/camless --format weights --out camless_weights.pt   # for camless predict / eval / calibrate"
 )
 def export(
     run: Path = typer.Argument(..., help="Run folder or checkpoint file."),
-    format: str = typer.Option(..., "--format", help="onnx or torchscript."),
+    format: str = typer.Option(
+        ..., "--format", help="onnx, torchscript, or weights (for camless predict / eval / calibrate)."
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="Output file (with --what all: _depth and _pose are added)."),
     what: str = typer.Option("depth", help="depth (disparity + uncertainty), pose (pose + camera) or all."),
 ) -> None:

@@ -20,8 +20,8 @@ from camless_wild.geometry import adjust_intrinsics
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 
 
-def camless(*args):
-    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900)
+def camless(*args, **kw):
+    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -218,3 +218,36 @@ def test_export_parity(demo, tmp_path, fmt):
 def test_export_wrong_format_is_a_clear_error(demo, tmp_path):
     r = camless("export", demo / "run", "--format", "tflite", "--out", tmp_path / "x")
     assert r.returncode == 2 and "--format must be one of onnx, torchscript" in r.stderr
+
+
+def test_weights_export_round_trip_and_the_onnx_extra(demo, tmp_path):
+    """--format weights: a fraction of the training checkpoint, loads wherever a run does, predicts the same."""
+    import torch
+
+    from camless_wild.inference import load_model
+    from camless_wild.predict import predict_image
+    from camless_wild.train import checkpoint as ckpt
+
+    r = camless("export", demo / "run", "--format", "weights", "--out", tmp_path / "w.pt")
+    assert r.returncode == 0, r.stderr[-1500:]
+    full = ckpt.latest(demo / "run")
+    assert (tmp_path / "w.pt").stat().st_size < 0.6 * full.stat().st_size  # no optimizer state
+    a, b = load_model(demo / "run", "cpu"), load_model(tmp_path / "w.pt", "cpu")
+    assert b.config == a.config and b.step == a.step
+    img = (np.random.default_rng(0).random((64, 192, 3)) * 255).astype(np.uint8)
+    assert np.array_equal(predict_image(a, img).disparity, predict_image(b, img).disparity)
+    assert all(torch.equal(a.model.state_dict()[k], v) for k, v in b.model.state_dict().items())
+    video = next((demo / "videos" / "val").glob("*.mp4"))
+    r = camless("calibrate", tmp_path / "w.pt", video)
+    assert r.returncode == 0, r.stderr[-1500:]
+    # without the [export] extra, --format onnx is one line naming it (a package `onnx` that fails to import stands in)
+    fake = tmp_path / "no_onnx" / "onnx"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise ImportError('onnx is not installed')\n")
+    import os
+
+    env = {**os.environ, "PYTHONPATH": str(fake.parent)}
+    r = camless("export", demo / "run", "--format", "onnx", "--out", tmp_path / "m.onnx", env=env)
+    assert r.returncode == 2 and "pip install 'camless-wild[export]'" in r.stderr and r.stderr.count("error:") == 1, (
+        r.stderr
+    )

@@ -13,6 +13,9 @@ from camless_wild.errors import WeightsError
 from camless_wild.io import atomic_output
 
 FORMAT = "camless-checkpoint-1"
+WEIGHTS_FORMAT = (
+    "camless-weights-1"  # `camless export --format weights`: model weights, options and config, no training state
+)
 
 
 def rng_state() -> dict:
@@ -55,8 +58,8 @@ def load(path: Path) -> dict:
             f"checkpoint {p} cannot be read ({type(e).__name__}); it is damaged or not a camless checkpoint: "
             f"use another one from the run's checkpoints/ folder"
         ) from None
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT or "model" not in ck:
-        raise WeightsError(f"{p} is not a camless checkpoint (made by camless train)")
+    if not isinstance(ck, dict) or ck.get("format") not in (FORMAT, WEIGHTS_FORMAT) or "model" not in ck:
+        raise WeightsError(f"{p} is not a camless checkpoint (made by camless train) or weights file (camless export)")
     return ck
 
 
