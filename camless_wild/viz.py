@@ -7,9 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-# a perceptual dark-to-bright map (magma-like) as 5 control points, interpolated to 256 entries
-_CTRL = np.array([[0, 0, 4], [81, 18, 124], [183, 55, 121], [252, 137, 97], [252, 253, 191]], np.float32)
-LUT = np.stack([np.interp(np.linspace(0, 4, 256), np.arange(5), _CTRL[:, c]) for c in range(3)], 1).astype(np.uint8)
+# magma, the perceptual map monodepth2 shows disparity with (OpenCV's 256-entry table), as RGB
+LUT = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_MAGMA)[:, 0, ::-1].copy()
 
 
 def colorize(

@@ -251,3 +251,12 @@ def test_weights_export_round_trip_and_the_onnx_extra(demo, tmp_path):
     assert r.returncode == 2 and "pip install 'camless-wild[export]'" in r.stderr and r.stderr.count("error:") == 1, (
         r.stderr
     )
+
+
+def test_disparity_colour_map_is_magma():
+    from camless_wild import viz
+
+    assert viz.LUT.shape == (256, 3) and viz.LUT[0].tolist() == [0, 0, 4] and viz.LUT[255].tolist() == [252, 253, 191]
+    luma = viz.LUT.astype(float) @ [0.299, 0.587, 0.114]
+    assert np.all(np.diff(luma) > -1.0)  # dark to bright, as monodepth2's pictures
+    assert viz.colorize(np.array([[0.0, 1.0]]), 0.0, 1.0).tolist() == [[[0, 0, 4], [252, 253, 191]]]
