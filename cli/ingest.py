@@ -28,7 +28,8 @@ Examples:
 @commands.command(epilog=EXAMPLE)
 def ingest(
     sources: list[str] = typer.Argument(
-        ..., help="URL lists (.txt one per line, .csv with a url column), URLs, video files or folders."
+        ...,
+        help="URL lists (.txt one per line), URL tables (.csv, .tsv, .parquet with a url column), URLs, video files or folders.",
     ),
     out: Path = typer.Option(..., "--out", "-o", help="Dataset folder: shards/, manifest.csv, stats.json."),
     fps: float = typer.Option(10.0, help="Frames per second to sample, by timestamp."),
@@ -50,6 +51,9 @@ def ingest(
     keep_raw: bool = typer.Option(False, "--keep-raw/--delete-raw", help="Keep downloaded videos in OUT/raw/."),
     sleep: float = typer.Option(0.0, help="Polite pause (s) between requests to a site."),
     rate_limit: Optional[str] = typer.Option(None, help="Download rate limit, e.g. 2M (bytes/s)."),
+    url_col: str = typer.Option(
+        "url", help="The URL column of .csv / .tsv / .parquet tables; the other columns go into manifest.csv."
+    ),
     strict: bool = typer.Option(
         False, "--strict", help="Exit non-zero when any source failed (default: only when none ended ok)."
     ),
@@ -80,7 +84,7 @@ def ingest(
         ),
         keep_raw=keep_raw,
     ).validate()
-    srcs = expand_sources(sources)
+    srcs = expand_sources(sources, url_col)
     console = Console(stderr=True)
     state = {"frames": 0, "t0": time.time()}
     progress = Progress(

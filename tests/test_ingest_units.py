@@ -140,3 +140,31 @@ def test_motion_filter_keeps_moving_drops_static_and_cuts_scenes():
     mf2 = MotionFilter()
     d = [mf2.update(bgr(f), i * 0.1) for i, f in enumerate(moving[:3])]
     assert abs(d[1].motion - 6.0) < 1.0  # the median flow measures the translation in target-size pixels
+
+
+def test_url_tables_carry_their_columns_into_the_manifest(tmp_path):
+    """A .tsv with a chosen url column (--url-col): every other column lands in manifest.csv beside the source's status,
+    and survives a resume; the manifest reads back through pandas."""
+    import pandas as pd
+
+    from camless_wild.data.ingest import IngestOptions, ingest
+    from camless_wild.data.manifest import read_manifest
+    from helpers import encode_mp4, moving_texture
+
+    good = encode_mp4(tmp_path / "good.mp4", moving_texture(30, 640, 360, speed=5.0))
+    table = tmp_path / "clips.tsv"
+    pd.DataFrame(
+        {"licence": ["CC-BY", "CC0"], "video": [str(good), str(tmp_path / "gone.mp4")], "city": ["Oslo", "Lima"]}
+    ).to_csv(table, sep="\t", index=False)
+    with pytest.raises(CamlessError, match="no 'url' column"):
+        expand_sources([str(table)])
+    srcs = expand_sources([str(table)], url_col="VIDEO")
+    assert [dict(s.extra) for s in srcs] == [{"licence": "CC-BY", "city": "Oslo"}, {"licence": "CC0", "city": "Lima"}]
+    out = tmp_path / "out"
+    for _ in range(2):  # the second run resumes: rows kept, columns kept
+        ingest(srcs, out, IngestOptions(width=320, height=96))
+        m = pd.read_csv(out / "manifest.csv", keep_default_na=False)
+        assert list(m.columns[-2:]) == ["licence", "city"]
+        assert m.set_index("source").loc[str(good), "city"] == "Oslo" and set(m["status"]) == {"ok", "unavailable"}
+    rows = read_manifest(out / "manifest.csv")
+    assert {r.extra["licence"] for r in rows.values()} == {"CC-BY", "CC0"}

@@ -6,7 +6,7 @@ import csv
 import io
 import json
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from camless_wild import __version__
@@ -36,48 +36,55 @@ class ManifestRow:
     n_segments: int = 0
     shard: str = ""
     seconds: float = 0.0
+    extra: dict[str, str] = field(default_factory=dict)  # the source's other columns in its URL table
 
     def __post_init__(self):
         if self.status not in STATUSES:
             raise ValueError(f"unknown status {self.status}")
 
 
-COLUMNS = [f.name for f in fields(ManifestRow)]
+COLUMNS = [f.name for f in fields(ManifestRow) if f.name != "extra"]
+_INTS = ("attempts", "n_decoded", "n_kept", "n_segments")
 
 
 def read_manifest(path: Path) -> dict[str, ManifestRow]:
-    """uid -> row; empty when the file is absent."""
+    """uid -> row (read with pandas; columns beyond the manifest's own become the row's extra); {} when absent."""
+    import pandas as pd
+
     if not path.exists():
         return {}
+    try:
+        df = pd.read_csv(path, dtype=str, keep_default_na=False)
+    except (ValueError, OSError, pd.errors.ParserError):
+        return {}  # an unreadable manifest: every source counts as not done (shards are adopted by uid)
+    extra_cols = [c for c in df.columns if c not in COLUMNS]
     rows = {}
-    with open(path, newline="") as f:
-        for r in csv.DictReader(f):
-            try:
-                rows[r["uid"]] = ManifestRow(
-                    uid=r["uid"],
-                    source=r["source"],
-                    status=r["status"],
-                    error=r.get("error", "") or "",
-                    attempts=int(r.get("attempts") or 0),
-                    n_decoded=int(r.get("n_decoded") or 0),
-                    n_kept=int(r.get("n_kept") or 0),
-                    n_segments=int(r.get("n_segments") or 0),
-                    shard=r.get("shard", "") or "",
-                    seconds=float(r.get("seconds") or 0),
-                )
-            except (KeyError, ValueError):
-                continue  # a damaged row is treated as not done
+    for r in df.to_dict("records"):
+        try:
+            rows[r["uid"]] = ManifestRow(
+                uid=r["uid"],
+                source=r["source"],
+                status=r["status"],
+                error=r.get("error", "") or "",
+                **{k: int(r.get(k) or 0) for k in _INTS},
+                shard=r.get("shard", "") or "",
+                seconds=float(r.get("seconds") or 0),
+                extra={c: r[c] for c in extra_cols if r.get(c, "") != ""},
+            )
+        except (KeyError, ValueError):
+            continue  # a damaged row is treated as not done
     return rows
 
 
 def write_manifest(path: Path, rows: list[ManifestRow]) -> None:
+    extra_cols = list(dict.fromkeys(k for r in rows for k in r.extra if k not in COLUMNS))
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=COLUMNS + extra_cols, lineterminator="\n")
     w.writeheader()
     for r in rows:
-        d = asdict(r)
+        d = {k: v for k, v in asdict(r).items() if k != "extra"}
         d["seconds"] = f"{r.seconds:.3f}"
-        w.writerow(d)
+        w.writerow({**d, **{k: r.extra.get(k, "") for k in extra_cols}})
     write_text_atomic(path, buf.getvalue())
 
 

@@ -120,6 +120,7 @@ class Recorder:
     def __init__(self, out: Path, items: list[Item], resume: Resume):
         self.out = Path(out)
         self.order = [s.uid for s in items]
+        self.extra = {s.uid: dict(getattr(s, "extra", ())) for s in items}  # URL-table columns travel with the row
         self.rows = dict(resume.done)
         self.previous = read_manifest(self.out / "manifest.csv")
 
@@ -127,6 +128,8 @@ class Recorder:
         prev = self.previous.get(row.uid)
         if prev is not None:
             row = replace(row, attempts=prev.attempts + 1)
+        if self.extra.get(row.uid):
+            row = replace(row, extra=self.extra[row.uid])
         self.rows[row.uid] = row
         self.flush()
 

@@ -1,10 +1,10 @@
-"""Ingest sources: URL lists (.txt, .csv), URLs, video files and folders of videos, each with a stable uid."""
+"""Ingest sources: URL lists (.txt) and URL tables (.csv, .tsv, .parquet, read with pandas), URLs, video files and
+folders of videos, each with a stable uid. A table's other columns travel with each source into manifest.csv."""
 
 from __future__ import annotations
 
-import csv
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit, urlunsplit
 
@@ -20,6 +20,7 @@ class Source:
     source: str  # the URL or absolute path as given (normalised)
     kind: str  # url | file | refused
     reason: str = ""  # why a source is refused before any work
+    extra: tuple[tuple[str, str], ...] = ()  # the other columns of its row in a URL table, (name, value) in order
 
 
 def _looks_like_url(text: str) -> bool:
@@ -75,17 +76,43 @@ def make_source(text: str, base: Path | None = None) -> Source:
     return Source(uid_for("file://" + str(p)), str(p), "file")
 
 
+TABLES = (".csv", ".tsv", ".parquet")
+LISTS = (".txt", ".list")
+
+
+def read_table(path: Path, url_col: str = "url") -> list[tuple[str, tuple[tuple[str, str], ...]]]:
+    """A URL table -> (url, other columns) per row with a url; the url column is found case-insensitively."""
+    import pandas as pd
+
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".parquet":
+            df = pd.read_parquet(path)
+        else:
+            df = pd.read_csv(path, sep="\t" if suffix == ".tsv" else ",", dtype=str, keep_default_na=False)
+    except ImportError as e:
+        raise DataError(
+            f"reading {path.name} needs a parquet engine ({e}); pip install pyarrow, or save the table as csv"
+        ) from None
+    except (ValueError, OSError) as e:
+        raise DataError(f"{path} cannot be read as a {suffix[1:]} table ({e})") from None
+    cols = {str(c).lower().strip(): c for c in df.columns}
+    if url_col.lower() not in cols:
+        raise DataError(
+            f"{path} has no '{url_col}' column (columns: {', '.join(map(str, df.columns)) or 'none'}); "
+            f"add one or name it with --url-col"
+        )
+    col = cols[url_col.lower()]
+    others = [c for c in df.columns if c != col]
+    out = []
+    for _, r in df.iterrows():
+        url = str(r[col]).strip()
+        if url and url.lower() != "nan":
+            out.append((url, tuple((str(c), "" if r[c] is None else str(r[c])) for c in others)))
+    return out
+
+
 def _read_list(path: Path) -> list[str]:
-    if path.suffix.lower() == ".csv":
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            cols = {c.lower().strip(): c for c in (reader.fieldnames or [])}
-            if "url" not in cols:
-                raise DataError(
-                    f"{path} has no 'url' column (columns: {', '.join(reader.fieldnames or []) or 'none'}); "
-                    f"add a header line with a url column"
-                )
-            return [r[cols["url"]] for r in reader if (r.get(cols["url"]) or "").strip()]
     lines = []
     for line in path.read_text(errors="replace").splitlines():
         line = line.strip()
@@ -94,7 +121,7 @@ def _read_list(path: Path) -> list[str]:
     return lines
 
 
-def expand_sources(args: list[str]) -> list[Source]:
+def expand_sources(args: list[str], url_col: str = "url") -> list[Source]:
     """CLI SOURCES -> unique sources in order of first appearance. Raises DataError for an unusable argument."""
     out: list[Source] = []
     for a in args:
@@ -109,10 +136,13 @@ def expand_sources(args: list[str]) -> list[Source]:
                     f"folder {p} holds no video files ({', '.join(sorted(VIDEO_EXTENSIONS))}); point at the videos"
                 )
             out += [make_source(str(v)) for v in vids]
-        elif p.suffix.lower() in (".txt", ".csv", ".list"):
+        elif p.suffix.lower() in LISTS + TABLES:
             if not p.is_file():
                 raise DataError(f"source list {p} does not exist; check the path")
-            out += [make_source(line, base=p.parent) for line in _read_list(p)]
+            if p.suffix.lower() in TABLES:
+                out += [replace(make_source(u, base=p.parent), extra=extra) for u, extra in read_table(p, url_col)]
+            else:
+                out += [make_source(line, base=p.parent) for line in _read_list(p)]
         elif p.is_file():
             out.append(make_source(str(p)))
         else:
