@@ -146,10 +146,10 @@ def test_url_tables_carry_their_columns_into_the_manifest(tmp_path):
     """A .tsv with a chosen url column (--url-col): every other column lands in manifest.csv beside the source's status,
     and survives a resume; the manifest reads back through pandas."""
     import pandas as pd
+    from helpers import encode_mp4, moving_texture
 
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.manifest import read_manifest
-    from helpers import encode_mp4, moving_texture
 
     good = encode_mp4(tmp_path / "good.mp4", moving_texture(30, 640, 360, speed=5.0))
     table = tmp_path / "clips.tsv"
