@@ -14,7 +14,7 @@ app = typer.Typer(
     name="camless",
     help="Learn monocular depth, pose, uncertainty and camera intrinsics from videos in the wild (CamLessMonoDepth).",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # camless --install-completion (bash, zsh, fish, PowerShell)
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )

@@ -9,7 +9,13 @@ import typer
 
 from camless_cli.console import bar, emit, err
 
-group = typer.Typer(help="Evaluate a run or checkpoint with the published protocols.", no_args_is_help=True)
+group = typer.Typer(
+    help="Evaluate a run or checkpoint with the published protocols.",
+    epilog="Examples:\n\n  camless eval kitti-eigen runs/camless --kitti /data/kitti_raw --json eigen.json\n\n"
+    "  camless eval kitti-odom runs/camless --odom /data/kitti_odometry --seq 09,10\n\n"
+    "  camless eval shards runs/camless --data data/synthetic_val --json -",
+    no_args_is_help=True,
+)
 
 
 def _finish(result: dict, json_path: Optional[Path], tables: list) -> None:

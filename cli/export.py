@@ -7,6 +7,8 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
+from camless_cli.choices import ExportFormat, ExportWhat
+
 commands = typer.Typer()  # registered by camless_cli.app
 
 
@@ -17,17 +19,20 @@ commands = typer.Typer()  # registered by camless_cli.app
 )
 def export(
     run: Path = typer.Argument(..., help="Run folder or checkpoint file."),
-    format: str = typer.Option(
+    format: ExportFormat = typer.Option(
         ..., "--format", help="onnx, torchscript, or weights (for camless predict / eval / calibrate)."
     ),
     out: Path = typer.Option(..., "--out", "-o", help="Output file (with --what all: _depth and _pose are added)."),
-    what: str = typer.Option("depth", help="depth (disparity + uncertainty), pose (pose + camera) or all."),
+    what: ExportWhat = typer.Option(
+        ExportWhat.depth, help="depth (disparity + uncertainty), pose (pose + camera) or all."
+    ),
 ) -> None:
     """Export the depth net and/or the pose+camera net for deployment."""
     from camless_wild.export import check_options
     from camless_wild.export import export as run_export
     from camless_wild.inference import load_model
 
+    format, what = format.value, what.value
     check_options(format, what)  # before the model loads
     loaded = load_model(run, "cpu")
     for p in run_export(loaded, format, out, what):

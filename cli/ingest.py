@@ -12,6 +12,8 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from camless_cli.choices import Executor
+
 commands = typer.Typer()  # registered by camless_cli.app
 
 EXAMPLE = """
@@ -38,7 +40,7 @@ def ingest(
         1.0, help="Keep a frame when the median flow from the last kept one reaches this (px at --size)."
     ),
     workers: int = typer.Option(1, min=1, help="Parallel worker processes (or Dask workers of a local cluster)."),
-    executor: str = typer.Option("local", help="local (process pool) or dask."),
+    executor: Executor = typer.Option(Executor.local, help="local (process pool) or dask."),
     scheduler: Optional[str] = typer.Option(
         None, help="Dask scheduler address, e.g. tcp://HOST:8786; without it a local cluster."
     ),
@@ -127,7 +129,7 @@ def ingest(
             out,
             options,
             workers=workers,
-            executor=executor,
+            executor=executor.value,
             scheduler=scheduler,
             retry_failed=retry_failed,
             force=force,

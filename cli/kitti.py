@@ -7,11 +7,15 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
+from camless_cli.choices import GroundTruth, Resize
 from camless_cli.console import bar
 from camless_cli.console import out as stdout
 
 group = typer.Typer(
-    help="KITTI raw: shards without intrinsics for training, ground truth for evaluation.", no_args_is_help=True
+    epilog="Examples:\n\n  camless kitti prepare /data/kitti_raw --split eigen_zhou --out data/kitti\n\n"
+    "  camless kitti export-gt /data/kitti_raw --split eigen --out gt_eigen.npz",
+    help="KITTI raw: shards without intrinsics for training, ground truth for evaluation.",
+    no_args_is_help=True,
 )
 
 
@@ -22,8 +26,8 @@ def prepare(
         "eigen_zhou", help="Split name (eigen_zhou, eigen_zhou_val, eigen, ...) or a split file."
     ),
     out: Path = typer.Option(..., "--out", "-o", help="Dataset folder for the shards."),
-    resize: str = typer.Option(
-        "crop", help="crop: width 640 keeping aspect + centre crop (in-the-wild); direct: stretch (monodepth2)."
+    resize: Resize = typer.Option(
+        Resize.crop, help="crop: width 640 keeping aspect + centre crop (in-the-wild); direct: stretch (monodepth2)."
     ),
     size: str = typer.Option("640x192", help="Stored frame size WxH."),
     workers: int = typer.Option(1, min=1, help="Parallel processes (one drive each)."),
@@ -40,7 +44,7 @@ def prepare(
             root,
             split,
             out,
-            resize,
+            resize.value,
             (w, h),
             workers,
             force,
@@ -68,7 +72,9 @@ def export_gt(
     root: Path = typer.Argument(..., help="KITTI raw root (with data_depth_annotated/ for eigen_benchmark)."),
     split: str = typer.Option("eigen", help="eigen, eigen_benchmark or a split file."),
     out: Path = typer.Option(..., "--out", "-o", help="Output .npz."),
-    source: str = typer.Option("auto", help="velodyne (Eigen protocol), annotated (improved GT) or auto (by split)."),
+    source: GroundTruth = typer.Option(
+        GroundTruth.auto, help="velodyne (Eigen protocol), annotated (improved GT) or auto (by split)."
+    ),
     skip_missing: bool = typer.Option(
         False, "--skip-missing", help="Leave out frames without ground truth instead of failing."
     ),
@@ -82,7 +88,7 @@ def export_gt(
             root,
             split,
             out,
-            source,
+            source.value,
             skip_missing,
             progress=lambda k: progress.advance(task, k),
             on_total=lambda n: progress.update(task, total=n),

@@ -11,6 +11,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from camless_cli.choices import Camera, Encoder, PoseReading, PrincipalPoint, Source, Upsample
+
 commands = typer.Typer()  # registered by camless_cli.app
 
 EXAMPLE = """
@@ -26,6 +28,13 @@ Examples:
 """
 
 
+def _h(text: str, name: str) -> str:
+    """Help with the default the run will use when neither the flag nor --config / --resume sets it."""
+    from camless_wild.train.config import default_of
+
+    return f"{text} (default {default_of(name)}, unless --config or --resume sets it)"  # no [...]: rich markup
+
+
 @commands.command(epilog=EXAMPLE)
 def train(
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.json, checkpoints/, metrics.jsonl, tb/."),
@@ -34,44 +43,54 @@ def train(
     ),
     mix: Optional[str] = typer.Option(None, help="kitti,wild (by size) or kitti:0.7,wild:0.3 (probabilities)."),
     config: Optional[Path] = typer.Option(None, help="Start from this config.json; flags override it."),
-    epochs: Optional[int] = typer.Option(None, help="Epochs (paper: 25)."),
+    epochs: Optional[int] = typer.Option(None, help=_h("Epochs.", "epochs")),
     steps: Optional[int] = typer.Option(None, help="Stop after this many optimizer steps in total (smoke runs)."),
-    size: Optional[str] = typer.Option(None, help="Training size WxH (paper: 640x192)."),
-    batch_size: Optional[int] = typer.Option(None, help="Batch size per process (paper: 12)."),
-    encoder: Optional[str] = typer.Option(None, help="Depth encoder (resnext50_32x4d, resnet18, ...)."),
-    pose_encoder: Optional[str] = typer.Option(None, help="Pose encoder (resnet50, resnet18, ...)."),
-    pretrained: Optional[str] = typer.Option(None, help="none | imagenet | PATH to a torchvision state dict."),
-    upsample: Optional[str] = typer.Option(None, help="espcn (paper) or nearest (monodepth2 ablation)."),
+    size: Optional[str] = typer.Option(None, help=_h("Training size WxH.", "size")),
+    batch_size: Optional[int] = typer.Option(None, help=_h("Batch size per process.", "batch_size")),
+    encoder: Optional[Encoder] = typer.Option(None, help=_h("Depth encoder.", "encoder")),
+    pose_encoder: Optional[Encoder] = typer.Option(None, help=_h("Pose encoder.", "pose_encoder")),
+    pretrained: Optional[str] = typer.Option(
+        None, help=_h("none | imagenet | PATH to a torchvision state dict.", "pretrained")
+    ),
+    upsample: Optional[Upsample] = typer.Option(
+        None, help=_h("espcn (paper) or nearest (monodepth2 ablation).", "upsample")
+    ),
     uncertainty: Optional[bool] = typer.Option(
-        None, "--uncertainty/--no-uncertainty", help="Uncertainty head and loss (eq. 3)."
+        None, "--uncertainty/--no-uncertainty", help=_h("Uncertainty head and loss (eq. 3).", "uncertainty")
     ),
-    intrinsics: Optional[str] = typer.Option(None, help="learned (camless) or given (from shard metadata)."),
-    camera: Optional[str] = typer.Option(
-        None, help="Camera model: square (one focal length in pixels; default) or free (fx, fy separate, the paper)."
+    intrinsics: Optional[Source] = typer.Option(
+        None, help=_h("learned (camless) or given (from shard metadata).", "intrinsics")
     ),
-    principal_point: Optional[str] = typer.Option(
-        None, help="centre (fixed at the image centre; default) or learned (the paper)."
-    ),
-    pose_reading: Optional[str] = typer.Option(
+    camera: Optional[Camera] = typer.Option(
         None,
-        help="plain (the paper; default) or focal (pitch, yaw and lateral translation "
-        "in units of the learned focal length).",
+        help=_h("Camera model: square (one focal length in pixels) or free (fx, fy separate, the paper).", "camera"),
     ),
-    pose: Optional[str] = typer.Option(
-        None, help="learned, or given (true poses of synthetic shards; for debugging data)."
+    principal_point: Optional[PrincipalPoint] = typer.Option(
+        None, help=_h("centre (fixed at the image centre) or learned (the paper).", "principal_point")
     ),
-    depth: Optional[str] = typer.Option(
-        None, help="learned, or given (true depth of synthetic shards; for debugging K)."
+    pose_reading: Optional[PoseReading] = typer.Option(
+        None,
+        help=_h(
+            "plain (the paper) or focal (pitch, yaw and lateral translation in units of the learned focal length).",
+            "pose_reading",
+        ),
     ),
-    lr: Optional[float] = typer.Option(None, help="Learning rate (paper: 1e-4, x0.1 after 15 epochs)."),
+    pose: Optional[Source] = typer.Option(
+        None, help=_h("learned, or given (true poses of synthetic shards; for debugging data).", "pose")
+    ),
+    depth: Optional[Source] = typer.Option(
+        None, help=_h("learned, or given (true depth of synthetic shards; for debugging K).", "depth")
+    ),
+    lr: Optional[float] = typer.Option(None, help=_h("Learning rate (x0.1 after 15 epochs).", "lr")),
     camera_lr: Optional[float] = typer.Option(None, help="Learning rate of the camera heads' biases (default: --lr)."),
     camera_warmup: Optional[int] = typer.Option(
-        None, help="Steps during which K stays at its init before the camera net learns (default 0, the paper)."
+        None,
+        help=_h("Steps during which K stays at its init before the camera net learns (0: the paper).", "camera_warmup"),
     ),
-    seed: Optional[int] = typer.Option(None, help="Seed of initialisation, data order and augmentation."),
-    workers: Optional[int] = typer.Option(None, help="DataLoader worker processes."),
+    seed: Optional[int] = typer.Option(None, help=_h("Seed of initialisation, data order and augmentation.", "seed")),
+    workers: Optional[int] = typer.Option(None, help=_h("DataLoader worker processes.", "workers")),
     amp: Optional[bool] = typer.Option(
-        None, "--amp/--no-amp", help="Mixed precision (bf16, or fp16 with loss scaling)."
+        None, "--amp/--no-amp", help=_h("Mixed precision (bf16, or fp16 with loss scaling).", "amp")
     ),
     val_data: Optional[list[str]] = typer.Option(
         None,
@@ -79,13 +98,15 @@ def train(
         help="Validation data with ground truth (name=PATH or DIR), evaluated each epoch (or each --val-every steps).",
     ),
     val_every: Optional[int] = typer.Option(None, help="Validate every N steps instead of at each epoch end."),
-    save_every: Optional[int] = typer.Option(None, help="Checkpoint every N steps (and at every epoch end)."),
-    log_every: Optional[int] = typer.Option(None, help="Log every N steps."),
+    save_every: Optional[int] = typer.Option(
+        None, help=_h("Checkpoint every N steps (and at every epoch end).", "save_every")
+    ),
+    log_every: Optional[int] = typer.Option(None, help=_h("Log every N steps.", "log_every")),
     epoch_length: Optional[int] = typer.Option(None, help="Samples per epoch (default: the mixed datasets' size)."),
     deterministic: Optional[bool] = typer.Option(
         None, "--deterministic/--nondeterministic", help="Deterministic kernels."
     ),
-    device: Optional[str] = typer.Option(None, help="cpu or cuda (default: cuda when available)."),
+    device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:N or mps (default: cuda when available)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
 ) -> None:
     """Train depth, pose, uncertainty and camera intrinsics from shards (the paper's recipe by default)."""

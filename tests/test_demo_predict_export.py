@@ -217,7 +217,13 @@ def test_export_parity(demo, tmp_path, fmt):
 
 def test_export_wrong_format_is_a_clear_error(demo, tmp_path):
     r = camless("export", demo / "run", "--format", "tflite", "--out", tmp_path / "x")
-    assert r.returncode == 2 and "--format must be one of onnx, torchscript" in r.stderr
+    # the choices are an enum: the usage error lists them, and --help does too
+    assert r.returncode == 2 and "tflite" in r.stderr and "onnx" in r.stderr and "weights" in r.stderr, r.stderr
+    from camless_wild.errors import CamlessError
+    from camless_wild.export import check_options
+
+    with pytest.raises(CamlessError, match="--format must be one of onnx, torchscript, weights"):
+        check_options("tflite", "depth")
 
 
 def test_weights_export_round_trip_and_the_onnx_extra(demo, tmp_path):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -170,6 +171,7 @@ def set_option(cfg: TrainConfig, name: str, value: Any) -> None:
     """Set the option a flag names: a TrainConfig field, a model or loss field (by its own name), or `size` (WxH)."""
     from camless_wild.data.frames import parse_size
 
+    value = value.value if isinstance(value, Enum) else value  # a CLI choice
     if name == "size":
         cfg.width, cfg.height = parse_size(value)
         return
@@ -204,3 +206,14 @@ def configure(**options: Any) -> TrainConfig:
     for name, value in options.items():
         set_option(cfg, name, value)
     return cfg
+
+
+def default_of(name: str) -> Any:
+    """The default of an option named as its flag (a TrainConfig, model or loss field, or `size`)."""
+    cfg = TrainConfig()
+    if name == "size":
+        return f"{cfg.width}x{cfg.height}"
+    for target in (cfg, cfg.model, cfg.loss):
+        if name in {f.name for f in fields(target)}:
+            return getattr(target, name)
+    raise ConfigError(f"no configuration option is called '{name}'")

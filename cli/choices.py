@@ -1,0 +1,32 @@
+"""The closed sets of choices as Enums, so that --help lists them and shell completion offers them (from the library's
+own constants: one place per option)."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+from camless_wild.networks.camera_net import CAMERA_MODELS, PRINCIPAL_POINTS
+from camless_wild.networks.encoders import ENCODERS
+from camless_wild.networks.model import POSE_READINGS
+
+
+def _choices(name: str, values) -> type[Enum]:
+    return Enum(name, [(v, v) for v in values], type=str)
+
+
+Encoder = _choices("Encoder", ENCODERS)
+Upsample = _choices("Upsample", ("espcn", "nearest"))
+Source = _choices("Source", ("learned", "given"))  # --intrinsics, --pose, --depth
+Camera = _choices("Camera", CAMERA_MODELS)
+PrincipalPoint = _choices("PrincipalPoint", PRINCIPAL_POINTS)
+PoseReading = _choices("PoseReading", POSE_READINGS)
+ExportFormat = _choices("ExportFormat", ("onnx", "torchscript", "weights"))
+ExportWhat = _choices("ExportWhat", ("depth", "pose", "all"))
+Executor = _choices("Executor", ("local", "dask"))
+Resize = _choices("Resize", ("crop", "direct"))
+GroundTruth = _choices("GroundTruth", ("auto", "velodyne", "annotated"))
+
+
+def value(v):
+    """An Enum choice -> its string (None and plain values pass through)."""
+    return v.value if isinstance(v, Enum) else v
