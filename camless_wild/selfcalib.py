@@ -297,14 +297,16 @@ def self_calibrate(
     ]
     n = len(gray)
     spans = [(a, min(a + window, n)) for a in range(0, max(n - window // 2, 1), window)]
-    threads = torch.get_num_threads()
-    torch.set_num_threads(
-        1
-    )  # deterministic: with 2 threads, round-off led one window's LM to another minimum (measured)
+    # one thread for torch and OpenCV: with more, round-off in the LM and the order of equally strong corners (OpenCV's
+    # dynamically scheduled parallel loops) change with the machine's load, and the fit can land in another minimum
+    threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
     try:
         fits = _fit_windows(gray, spans, size, starts)
     finally:
         torch.set_num_threads(threads)
+        cv2.setNumThreads(cv_threads)
     if not fits:
         return {
             "f_norm": float("nan"),
