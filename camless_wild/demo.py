@@ -37,6 +37,7 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     from camless_wild.eval.protocols import shards as eval_shards
     from camless_wild.eval.report import write_json
     from camless_wild.inference import load_model
+    from camless_wild.model_card import record_evaluation
     from camless_wild.networks.camera_net import initial_intrinsics
     from camless_wild.predict import predict_image
 
@@ -69,6 +70,7 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
         workers=o.workers,
         log_every=max(1, min(10, o.steps // 10)),
         val_every=o.val_every,
+        keep_checkpoints=1,  # the demo needs the last one only (each is ~340 MB with the optimizer state)
     )
     recs, steps = experiment.train(cfg, run, on_event=on_event)
     timings["train"] = time.time() - t0 - timings["render + ingest"]
@@ -76,6 +78,7 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     loaded = load_model(run, "cpu")
     res = eval_shards(loaded, [f"{experiment.VAL}={world.val}"])
     write_json(out / "eval.json", res)
+    record_evaluation(run, "shards (held-out street)", res)
     say("4/4 pictures and report")
     metrics = json.loads((out / "eval.json").read_text())["datasets"][
         experiment.VAL

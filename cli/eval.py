@@ -18,8 +18,14 @@ group = typer.Typer(
 )
 
 
-def _finish(result: dict, json_path: Optional[Path], tables: list) -> None:
+def _finish(
+    result: dict, json_path: Optional[Path], tables: list, run: Optional[Path] = None, protocol: str = ""
+) -> None:
     emit(result, json_path, tables)
+    if run is not None and Path(run).is_dir() and protocol:  # a run folder: its MODEL_CARD.md gets the numbers
+        from camless_wild.model_card import record_evaluation
+
+        record_evaluation(Path(run), protocol, result)
 
 
 def _depth(
@@ -59,7 +65,8 @@ def _depth(
         )
     who = f"{loaded.path.name}, step {loaded.step}" if loaded else f"predictions {predictions}"
     title = f"KITTI {'Eigen improved GT' if benchmark else 'Eigen'} ({res['n_images']} images), {who}"
-    _finish(res, json_path, [depth_table(title, {"camless": res})])
+    protocol = "kitti-eigen-benchmark" if benchmark else "kitti-eigen"
+    _finish(res, json_path, [depth_table(title, {"camless": res})], None if predictions is not None else run, protocol)
     if res["n_skipped"]:
         err.print(f"[yellow]{res['n_skipped']} split frames skipped[/] (missing files)")
 
@@ -244,4 +251,4 @@ def shards(
     ints = {n: r["intrinsics"] for n, r in res["datasets"].items() if "intrinsics" in r}
     if ints:
         tables.append(intrinsics_table("learned intrinsics vs truth", ints))
-    _finish(shards_json(res), json_path, tables)
+    _finish(shards_json(res), json_path, tables, run, "shards")

@@ -41,6 +41,10 @@ def test_demo_writes_the_report_from_the_evaluator_json(demo):
     assert f"{ev['intrinsics']['fx']['mean']:.4f}" in report
     img = cv2.imread(str(demo / "pictures" / "loss.png"))
     assert img is not None and img.std() > 1
+    # the run is shareable: a model card with the evaluator's numbers, and one checkpoint, not three
+    card = (demo / "run" / "MODEL_CARD.md").read_text()
+    assert f"| {ev['abs_rel']:.3f} | {ev['sq_rel']:.3f} |" in card and "resnet18" in card and "CC BY-NC-SA" in card
+    assert len(list((demo / "run" / "checkpoints").glob("*.pt"))) == 1
 
 
 def test_predict_on_wild_frames_and_a_real_video(demo, tmp_path):

@@ -362,6 +362,10 @@ class Trainer:
                 signal.signal(s, h)
             self.log.close()
             distributed.barrier(self.info)
+        if self.info.main:
+            from camless_wild.model_card import write_model_card
+
+            write_model_card(self.run)
         result = {
             "step": self.step,
             "total_steps": self.total_steps,
