@@ -97,6 +97,15 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     )
     assert ckpt.latest(run).name == "step_00000003.pt"
     assert list((run / "tb").glob("events.out.tfevents.*"))
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ea = EventAccumulator(str(run / "tb"))
+    ea.Reload()
+    assert {"loss/total", "camera/fx_over_W", "camera/fy_over_H", "loss/automask_fraction_0"} <= set(
+        ea.Tags()["scalars"]
+    )
+    assert any(t.startswith("config") for t in ea.Tags()["tensors"])  # the config as text
+    assert (run / "MODEL_CARD.md").is_file()
     recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in recs] == [1, 2, 3]
     assert all(np.isfinite(x["loss"]) and 0 < x["fx"] for x in recs)

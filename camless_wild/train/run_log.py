@@ -10,6 +10,28 @@ from pathlib import Path
 
 import torch
 
+TAGS = {
+    "loss": "loss/total",
+    "lr": "train/lr",
+    "images_per_s": "train/images_per_s",
+    "nonfinite_skipped": "train/nonfinite_skipped",
+    "fx": "camera/fx_over_W",
+    "fy": "camera/fy_over_H",
+    "cx": "camera/cx_over_W",
+    "cy": "camera/cy_over_H",
+}
+
+
+def tag(key: str) -> str:
+    """metrics.jsonl keys -> grouped TensorBoard tags (loss/..., camera/..., depth/..., train/...)."""
+    if key in TAGS:
+        return TAGS[key]
+    if key.startswith("val/"):
+        return "depth/" + key[4:]
+    if key.startswith("automask_"):
+        return "loss/automask_fraction_" + key.split("_")[-1]
+    return key
+
 
 class RunLog:
     def __init__(self, run: Path, main: bool = True):
@@ -33,12 +55,29 @@ class RunLog:
 
         write_text_atomic(self.path, "".join(x + "\n" for x in keep))
 
-    def open(self, step: int) -> None:
-        """Start TensorBoard, purging events after `step` (the resumed run rewrites them)."""
+    def open(self, step: int, config: dict | None = None) -> None:
+        """Start TensorBoard, purging events after `step` (the resumed run rewrites them); the config as text."""
         if self.main:
             from torch.utils.tensorboard import SummaryWriter
 
             self.tb = SummaryWriter(str(self.tb_dir), purge_step=step or None)
+            if config is not None:
+                self.tb.add_text("config", "```json\n" + json.dumps(config, indent=2) + "\n```", step)
+
+    def hparams(self, config: dict, metrics: dict) -> None:
+        """The run's main options beside its final numbers (TensorBoard's HPARAMS tab)."""
+        if self.tb is None:
+            return
+        flat = {f"{k}": v for k, v in config.items() if isinstance(v, (int, float, str, bool))}
+        flat.update(
+            {f"model.{k}": v for k, v in config.get("model", {}).items() if isinstance(v, (int, float, str, bool))}
+        )
+        self.tb.add_hparams(
+            flat,
+            {f"hparam/{k}": v for k, v in metrics.items() if isinstance(v, (int, float))},
+            run_name="hparams",
+            global_step=metrics.get("step"),
+        )
 
     def close(self) -> None:
         if self.tb is not None:
@@ -54,7 +93,7 @@ class RunLog:
         if self.tb is not None:
             for k, v in record.items():
                 if isinstance(v, (int, float)) and k not in ("step", "epoch"):
-                    self.tb.add_scalar(k, v, record["step"])
+                    self.tb.add_scalar(tag(k), v, record["step"])
 
     def images(self, step: int, color: torch.Tensor, disp: torch.Tensor, uncertainty: torch.Tensor | None) -> None:
         """The first sample's input [3, H, W], disparity and uncertainty [1, h, w] as TensorBoard images."""

@@ -295,7 +295,7 @@ class Trainer:
 
     def fit(self) -> dict:
         cfg = self.cfg
-        self.log.open(self.step)
+        self.log.open(self.step, cfg.to_dict())
         old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
         for s in old:
             signal.signal(s, self._handle_signal)
@@ -357,6 +357,8 @@ class Trainer:
                 self._validate(self.step // self.per_epoch)
             if self.step % self.per_epoch != 0 or self.stop_requested:
                 self.save()
+            if last:
+                self.log.hparams(cfg.to_dict(), {k: last[k] for k in ("step", "loss", "fx", "fy", "cx", "cy")})
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
