@@ -93,22 +93,27 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
             pred = predict_image(loaded, rgb)
             gt_disp = np.where(gt > 0, 1.0 / np.maximum(gt, 1e-6), 0.0)
             vmax = float(np.percentile(pred.disparity, 95))
-            row = [
-                rgb,
-                viz.colorize(pred.disparity, 0, vmax),
-                viz.colorize(gt_disp, 0, float(np.percentile(gt_disp[gt > 0], 95))),
+            tmax = float(np.percentile(gt_disp[gt > 0], 95))
+            tiles = [
+                ("input", rgb, None),
+                ("predicted disparity (relative)", viz.colorize(pred.disparity, 0, vmax), (0.0, vmax)),
+                ("true disparity 1/m (sky black)", viz.colorize(gt_disp, 0, tmax), (0.0, tmax)),
             ]
-            names = ["input", "disparity", "true"]
             if pred.uncertainty is not None:
-                row.append(viz.gray(pred.uncertainty, 0, max(1e-3, float(pred.uncertainty.max()))))
-                names.append("uncertainty")
-            for img, name in zip(row, names):
-                viz.save_png(pics / f"frame{i:03d}_{name}.png", img)
-            panels.append((i, names))
+                umax = max(1e-3, float(pred.uncertainty.max()))
+                tiles.append(("uncertainty", viz.gray(pred.uncertainty, 0, umax), None))
+            viz.save_png(pics / f"frame{i:03d}.png", viz.labelled_panel(tiles, f"held-out frame {i}"))
+            panels.append(i)
     tr = [r for r in recs if "loss" in r]
     va = [r for r in recs if "val/abs_rel" in r]
-    viz.plot_curves(
-        pics / "loss.png", {"training loss": ([r["step"] for r in tr], [r["loss"] for r in tr])}, title="training loss"
+    steps_l = [r["step"] for r in tr]
+    viz.plot_grid(
+        pics / "loss.png",
+        {
+            "training loss": (steps_l, [r["loss"] for r in tr]),
+            "auto-mask fraction (scale 0)": (steps_l, [r.get("automask_0", float("nan")) for r in tr]),
+        },
+        title="training loss and the share of pixels the auto-mask keeps",
     )
     steps_k = [r["step"] for r in tr]
     viz.plot_grid(
@@ -177,11 +182,27 @@ def write_report(
             "| at init | " + " | ".join(f"{v:.4f}" for v in init) + " |",
             "",
         ]
-    lines += ["## Pictures", "", "Input, predicted disparity, true disparity (1/depth; sky black), uncertainty:", ""]
-    for i, names in panels:
-        lines.append(f"Frame {i}: " + " ".join(f"![{n}](pictures/frame{i:03d}_{n}.png)" for n in names))
-        lines.append("")
-    lines += ["## Training", "", "![loss](pictures/loss.png)", "", "![intrinsics](pictures/intrinsics.png)", ""]
+    lines += [
+        "## Pictures",
+        "",
+        "Per held-out frame: input, predicted disparity, true disparity (1/depth; sky black) and "
+        "uncertainty, with the colour scale of each disparity:",
+        "",
+    ]
+    for i in panels:
+        lines += [f"![frame {i}](pictures/frame{i:03d}.png)", ""]
+    lines += [
+        "## Training",
+        "",
+        "![loss](pictures/loss.png)",
+        "",
+        "The loss can rise while the depth gets better: it is the mean over all pixels of the auto-mask times the "
+        "photometric error, and the auto-mask keeps more pixels as the warp starts to beat the unwarped frame "
+        "(the right panel), so more, harder pixels enter the mean.",
+        "",
+        "![intrinsics](pictures/intrinsics.png)",
+        "",
+    ]
     if have_val:
         lines += ["![abs_rel](pictures/abs_rel.png)", ""]
     lines += [

@@ -115,3 +115,32 @@ def plot_grid(
     head = np.full((26, rows[0].shape[1], 3), 255, np.uint8)
     cv2.putText(head, title, (10, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return save_png(path, np.concatenate([head] + rows, 0))
+
+
+def colour_bar(height: int, vmin: float, vmax: float, width: int = 14, label_width: int = 46) -> np.ndarray:
+    """A vertical magma bar (bright = vmax at the top) with its two end values written beside it: [height, w, 3]."""
+    ramp = np.linspace(1.0, 0.0, height)[:, None].repeat(width, 1)
+    bar = LUT[(ramp * 255).astype(np.uint8)]
+    text = np.full((height, label_width, 3), 255, np.uint8)
+    for y, v in ((10, vmax), (height - 4, vmin)):
+        cv2.putText(text, f"{v:.3g}", (3, y), cv2.FONT_HERSHEY_SIMPLEX, 0.32, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([np.full((height, 3, 3), 255, np.uint8), bar, text], 1)
+
+
+def labelled_panel(tiles: list[tuple[str, np.ndarray, tuple[float, float] | None]], title: str = "") -> np.ndarray:
+    """Tiles of one height side by side, each with its label above and, where a (vmin, vmax) is given, a colour bar."""
+    h = tiles[0][1].shape[0]
+    cols = []
+    for label, img, rng in tiles:
+        if img.shape[0] != h:
+            img = cv2.resize(img, (int(round(img.shape[1] * h / img.shape[0])), h), interpolation=cv2.INTER_AREA)
+        body = img if rng is None else np.concatenate([img, colour_bar(h, *rng)], 1)
+        head = np.full((18, body.shape[1], 3), 255, np.uint8)
+        cv2.putText(head, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cols += [np.concatenate([head, body], 0), np.full((h + 18, 6, 3), 255, np.uint8)]
+    row = np.concatenate(cols[:-1], 1)
+    if not title:
+        return row
+    top = np.full((20, row.shape[1], 3), 255, np.uint8)
+    cv2.putText(top, title, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([top, row], 0)

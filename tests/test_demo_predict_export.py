@@ -35,7 +35,12 @@ def demo(tmp_path_factory) -> Path:
 def test_demo_writes_the_report_from_the_evaluator_json(demo):
     report = (demo / "report.md").read_text()
     pics = re.findall(r"\]\((pictures/[^)]+\.png)\)", report)
-    assert len(pics) >= 8 and all((demo / p).is_file() for p in pics)
+    assert len(pics) >= 5 and all((demo / p).is_file() for p in pics)
+    frames = [p for p in pics if re.fullmatch(r"pictures/frame\d{3}\.png", p)]
+    assert len(frames) == 3  # one labelled panel per frame: input, predicted, true, uncertainty, with colour bars
+    panel = cv2.imread(str(demo / frames[0]))
+    assert panel.shape[1] > 4 * 192 and panel.shape[0] > 64
+    assert "auto-mask" in report
     ev = json.loads((demo / "eval.json").read_text())["datasets"]["held_out"]
     assert f"| camless | {ev['abs_rel']:.3f} | {ev['sq_rel']:.3f} |" in report  # numbers come from the evaluator's JSON
     assert f"{ev['intrinsics']['fx']['mean']:.4f}" in report
