@@ -8,25 +8,14 @@ from pathlib import Path
 import torch
 
 from camless_wild.errors import ConfigError
-from camless_wild.inference import LoadedModel
+from camless_wild.inference import DepthOutputs, LoadedModel
 from camless_wild.io import atomic_output
 
 FORMATS = ("onnx", "torchscript", "weights")  # weights: the whole model for camless itself (predict, eval, calibrate)
 WHAT = ("depth", "pose", "all")
 
 
-class DepthExport(torch.nn.Module):
-    """image [B,3,H,W] in [0,1] -> (disparity [B,1,H,W] sigmoid output, uncertainty [B,1,H,W]; zeros without the head)."""
-
-    def __init__(self, net):
-        super().__init__()
-        self.net = net
-
-    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.net(image)
-        disp = out["disp"][0]
-        unc = out["uncertainty"][0] if out["uncertainty"] is not None else torch.zeros_like(disp)
-        return disp, unc
+DepthExport = DepthOutputs  # the depth net as exported (image -> disparity, uncertainty)
 
 
 class PoseExport(torch.nn.Module):

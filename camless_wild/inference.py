@@ -21,15 +21,107 @@ from camless_wild.train.config import TrainConfig
 INTRINSIC_KEYS = ("fx", "fy", "cx", "cy")  # normalised: fx/W, fy/H, cx/W, cy/H
 
 
+BACKENDS = (
+    "auto",
+    "torch",
+    "onnxruntime",
+)  # auto: onnxruntime on the CPU when installed (measured fastest), else torch
+
+
+class DepthOutputs(torch.nn.Module):
+    """image [B,3,H,W] in [0,1] -> (disparity [B,1,H,W] sigmoid output, uncertainty [B,1,H,W]; zeros without the head).
+    The depth net as ONNX sees it (export and the onnxruntime backend)."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.net(image)
+        disp = out["disp"][0]
+        unc = out["uncertainty"][0] if out["uncertainty"] is not None else torch.zeros_like(disp)
+        return disp, unc
+
+
 class LoadedModel:
-    """A trained model in eval mode with the config it was trained with, where it came from and its step."""
+    """A trained model in eval mode with the config it was trained with, where it came from and its step; `run_depth`
+    runs its depth net on the chosen backend."""
 
     def __init__(self, model: CamLessModel, config: TrainConfig, path: Path, step: int, device: torch.device):
         self.model, self.config, self.path, self.step, self.device = model, config, path, step, device
+        self.backend = "torch"
+        self._channels_last = False
+        self._session = None
+        self._tmp = None
 
     @property
     def size(self) -> tuple[int, int]:
         return self.config.width, self.config.height
+
+    def use_backend(self, name: str) -> str:
+        """torch (channels_last on the CPU), onnxruntime (CPU; needs the [export] extra) or auto; returns the one in use."""
+        from camless_wild.errors import ConfigError
+
+        if name not in BACKENDS:
+            raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)}, not '{name}'")
+        have_ort = _importable("onnxruntime") and _importable("onnx")
+        if name == "auto":
+            name = "onnxruntime" if have_ort and self.device.type == "cpu" else "torch"
+        if name == "onnxruntime":
+            if not have_ort:
+                raise ConfigError("--backend onnxruntime needs the export extra: pip install 'camless-wild[export]'")
+            if self.device.type != "cpu":
+                raise ConfigError("--backend onnxruntime runs on the CPU here; use --backend torch with --device cuda")
+        if name == "torch" and self.device.type == "cpu":
+            self.model.depth.to(memory_format=torch.channels_last)  # measured: 129 -> 105 ms at 640x192, same numbers
+            self._channels_last = True
+        self.backend = name
+        return name
+
+    @torch.no_grad()
+    def run_depth(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """[B,3,H,W] (H, W multiples of 32) -> (sigmoid disparity [B,1,H,W], uncertainty [B,1,H,W] or None), on the device."""
+        if self.backend == "onnxruntime":
+            if self._session is None:
+                self._session = self._onnx_session()
+            disp, unc = self._session.run(None, {"image": x.detach().cpu().float().numpy()})
+            return torch.from_numpy(disp), torch.from_numpy(unc) if self.model.options.uncertainty else None
+        if self._channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        out = self.model.depth(x.to(self.device))
+        return out["disp"][0], out["uncertainty"][0] if out["uncertainty"] is not None else None
+
+    def _onnx_session(self):
+        import tempfile
+        import warnings
+
+        import onnxruntime
+
+        self._tmp = tempfile.TemporaryDirectory(prefix="camless_ort_")
+        path = Path(self._tmp.name) / "depth.onnx"
+        w, h = self.size
+        dyn = {0: "batch", 2: "height", 3: "width"}
+        net = DepthOutputs(self.model.depth).eval()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                net,
+                (torch.rand(1, 3, h, w),),
+                str(path),
+                dynamo=False,
+                input_names=["image"],
+                output_names=["disparity", "uncertainty"],
+                opset_version=17,
+                dynamic_axes={"image": dyn, "disparity": dyn, "uncertainty": dyn},
+            )
+        self.model.eval()  # the exporter restores the training flag of the wrapper on every child
+        return onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+def _importable(name: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(name) is not None
 
 
 def load_model(run_or_checkpoint: Path, device: str | None = None) -> LoadedModel:
@@ -107,13 +199,9 @@ def predict_disparity(
         x = torch.stack(buf).to(loaded.device)
         if post_process:
             x = torch.cat([x, x.flip(-1)])
-        out = loaded.model.depth(x)
-        disp = scaled_disparity(out["disp"][0], opts.min_depth, opts.max_depth)[:, 0].float().cpu().numpy()
-        unc = (
-            out["uncertainty"][0][:, 0].float().cpu().numpy()
-            if (with_uncertainty and out["uncertainty"] is not None)
-            else None
-        )
+        d, u = loaded.run_depth(x)
+        disp = scaled_disparity(d, opts.min_depth, opts.max_depth)[:, 0].float().cpu().numpy()
+        unc = u[:, 0].float().cpu().numpy() if (with_uncertainty and u is not None) else None
         if post_process:
             disp = post_process_disparity(disp)
             if unc is not None:

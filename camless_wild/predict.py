@@ -56,14 +56,13 @@ def predict_image(loaded: LoadedModel, rgb: np.ndarray, scale: float = 1.0) -> P
     top = pad // 2
     if pad:
         resized = cv2.copyMakeBorder(resized, top, pad - top, 0, 0, cv2.BORDER_REFLECT_101)
-    out = loaded.model.depth(image_to_tensor(resized)[None].to(loaded.device))
+    disp_s, unc_s = loaded.run_depth(image_to_tensor(resized)[None])
     opts = loaded.model.options
-    disp = scaled_disparity(out["disp"][0], opts.min_depth, opts.max_depth)[0, 0, top : top + rh].float().cpu().numpy()
+    disp = scaled_disparity(disp_s, opts.min_depth, opts.max_depth)[0, 0, top : top + rh].float().cpu().numpy()
     d = cv2.resize(disp, (W0, H0), interpolation=cv2.INTER_LINEAR)
     u = None
-    if out["uncertainty"] is not None:
-        unc = out["uncertainty"][0][0, 0, top : top + rh].float().cpu().numpy()
-        u = cv2.resize(unc, (W0, H0), interpolation=cv2.INTER_LINEAR)
+    if unc_s is not None:
+        u = cv2.resize(unc_s[0, 0, top : top + rh].float().cpu().numpy(), (W0, H0), interpolation=cv2.INTER_LINEAR)
     return Prediction(d, u, (scale / d).astype(np.float32))
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from enum import Enum
 
+from camless_wild.inference import BACKENDS
 from camless_wild.networks.camera_net import CAMERA_MODELS, PRINCIPAL_POINTS
 from camless_wild.networks.encoders import ENCODERS
 from camless_wild.networks.model import POSE_READINGS
@@ -25,6 +26,7 @@ ExportWhat = _choices("ExportWhat", ("depth", "pose", "all"))
 Executor = _choices("Executor", ("local", "dask"))
 Resize = _choices("Resize", ("crop", "direct"))
 GroundTruth = _choices("GroundTruth", ("auto", "velodyne", "annotated"))
+Backend = _choices("Backend", BACKENDS)
 
 
 def value(v):

@@ -9,6 +9,8 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from camless_cli.choices import Backend
+
 commands = typer.Typer()  # registered by camless_cli.app
 
 
@@ -28,6 +30,9 @@ def predict(
         help="What to write per frame: disp (PNG), unc (uncertainty PNG), depth (float16 .npy; one [N,H,W] array per video).",
     ),
     device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:N or mps (default: cuda when available)."),
+    backend: Backend = typer.Option(
+        Backend.auto, help="auto (onnxruntime on the CPU when installed, else torch), torch, onnxruntime."
+    ),
 ) -> None:
     """Colour-mapped disparity and uncertainty PNGs and relative depth per image or frame, at the input resolution, and a
     side-by-side picture (images) or mp4 (videos) of input, disparity and uncertainty."""
@@ -38,7 +43,9 @@ def predict(
 
     keys = parse_save(save)
     loaded = load_model(run, device)
+    used = loaded.use_backend(backend.value)
     console = Console(stderr=True)
+    console.print(f"depth net on {used} ({loaded.device})", highlight=False)
     progress, task = bar("predict", None)
     progress.update(task, description="predict")
 

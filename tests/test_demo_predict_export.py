@@ -275,3 +275,20 @@ def test_disparity_colour_map_is_magma():
     luma = viz.LUT.astype(float) @ [0.299, 0.587, 0.114]
     assert np.all(np.diff(luma) > -1.0)  # dark to bright, as monodepth2's pictures
     assert viz.colorize(np.array([[0.0, 1.0]]), 0.0, 1.0).tolist() == [[[0, 0, 4], [252, 253, 191]]]
+
+
+def test_predict_backends_agree(demo, tmp_path):
+    """onnxruntime (the default on the CPU when installed) and torch (channels_last) give the same disparity."""
+    from camless_wild.errors import CamlessError
+    from camless_wild.inference import load_model
+    from camless_wild.predict import predict_image
+
+    img = (np.random.default_rng(1).random((120, 300, 3)) * 255).astype(np.uint8)  # another aspect: padded rows
+    t, o = load_model(demo / "run", "cpu"), load_model(demo / "run", "cpu")
+    assert t.use_backend("torch") == "torch" and o.use_backend("auto") == "onnxruntime"
+    a, b = predict_image(t, img), predict_image(o, img)
+    assert np.allclose(a.disparity, b.disparity, rtol=1e-5, atol=1e-6) and np.allclose(
+        a.uncertainty, b.uncertainty, atol=1e-5
+    )
+    with pytest.raises(CamlessError, match="--backend must be one of"):
+        t.use_backend("tensorrt")
