@@ -71,6 +71,7 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
         log_every=max(1, min(10, o.steps // 10)),
         val_every=o.val_every,
         keep_checkpoints=1,  # the demo needs the last one only (each is ~340 MB with the optimizer state)
+        image_every=max(1, o.steps // 10),  # disparity / uncertainty pictures in TensorBoard
     )
     recs, steps = experiment.train(cfg, run, on_event=on_event)
     timings["train"] = time.time() - t0 - timings["render + ingest"]

@@ -40,6 +40,24 @@ def save_png(path: Path, rgb: np.ndarray) -> Path:
     return path
 
 
+def have_matplotlib() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("matplotlib") is not None
+
+
+def _save_figure(fig, path: Path) -> Path:
+    from camless_wild.io import atomic_output
+
+    path = Path(path)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path
+
+
 def plot_curves(
     path: Path,
     series: dict[str, tuple[list[float], list[float]]],
@@ -47,8 +65,29 @@ def plot_curves(
     size: tuple[int, int] = (720, 300),
     hlines: dict[str, float] | None = None,
     ylabel: str = "",
+    engine: str = "auto",
 ) -> Path:
-    """A small line plot drawn with OpenCV (no plotting library needed): {label: (x, y)} on shared axes."""
+    """A line plot {label: (x, y)} on shared axes, dashed reference lines `hlines`; matplotlib when installed (the
+    [plots] extra; engine="auto"), else drawn with OpenCV (engine="opencv")."""
+    if engine == "matplotlib" or (engine == "auto" and have_matplotlib()):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(size[0] / 100, size[1] / 100))
+        for label, (x, y) in series.items():
+            ax.plot(x, y, label=label, lw=1.8)
+        for i, (label, v) in enumerate((hlines or {}).items()):
+            ax.axhline(v, ls="--", lw=1.2, color=f"C{len(series) + i}", label=label)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("step")
+        if ylabel:
+            ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+        fig.tight_layout()
+        return _save_figure(fig, path)
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)
     ml, mr, mt, mb = 60, 160, 28, 36
@@ -98,16 +137,43 @@ def plot_grid(
     truth: dict[str, float] | None = None,
     title: str = "",
     panel: tuple[int, int] = (420, 220),
+    engine: str = "auto",
 ) -> Path:
-    """One small plot per series, each on its own axes with its own dashed truth line, two panels a row."""
+    """One small plot per series, each on its own axes with its own dashed truth line, two panels a row (matplotlib when
+    installed, else OpenCV)."""
     import tempfile
+
+    if engine == "matplotlib" or (engine == "auto" and have_matplotlib()):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        names = list(series)
+        rows = (len(names) + 1) // 2
+        fig, axes = plt.subplots(rows, 2, figsize=(2 * panel[0] / 100, rows * panel[1] / 100 + 0.3), squeeze=False)
+        for i, name in enumerate(names):
+            ax = axes[i // 2][i % 2]
+            ax.plot(*series[name], color=f"C{i}", lw=1.8, label=name)
+            if truth and name in truth:
+                ax.axhline(truth[name], ls="--", color="k", lw=1, label=f"true {name}")
+            ax.set_title(name, fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
+        for j in range(len(names), rows * 2):
+            axes[j // 2][j % 2].axis("off")
+        fig.suptitle(title, fontsize=10)
+        fig.tight_layout()
+        return _save_figure(fig, path)
 
     names = list(series)
     panels = []
     with tempfile.TemporaryDirectory() as d:
         for i, name in enumerate(names):
             hl = {f"true {name}": truth[name]} if truth and name in truth else None
-            p = plot_curves(Path(d) / f"{i}.png", {name: series[name]}, title=name, size=panel, hlines=hl)
+            p = plot_curves(
+                Path(d) / f"{i}.png", {name: series[name]}, title=name, size=panel, hlines=hl, engine="opencv"
+            )
             panels.append(cv2.imread(str(p))[..., ::-1])
     if len(panels) % 2:
         panels.append(np.full_like(panels[0], 255))

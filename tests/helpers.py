@@ -97,3 +97,8 @@ def build_kitti_tree(root: Path, sample: Path, video: Path) -> Path:
             for i in idx:
                 cv2.imwrite(str(d / f"{i:010d}.png"), frames[i])
     return root
+
+
+# the smallest real training run the CLI tests use: 192x64, ResNet-18 encoders, no pretrained weights, no loader workers
+SMALL_TRAIN = ["--size", "192x64", "--batch-size", "2", "--encoder", "resnet18", "--pose-encoder", "resnet18",
+               "--pretrained", "none", "--workers", "0"]  # fmt: skip

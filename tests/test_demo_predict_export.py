@@ -292,3 +292,23 @@ def test_predict_backends_agree(demo, tmp_path):
     )
     with pytest.raises(CamlessError, match="--backend must be one of"):
         t.use_backend("tensorrt")
+
+
+@pytest.mark.parametrize("engine", ["matplotlib", "opencv"])
+def test_plots_with_and_without_matplotlib(tmp_path, engine):
+    from camless_wild import viz
+
+    x = list(range(1, 21))
+    p = viz.plot_curves(
+        tmp_path / "c.png", {"loss": (x, [1 / v for v in x])}, title="t", hlines={"ref": 0.5}, engine=engine
+    )
+    g = viz.plot_grid(
+        tmp_path / "g.png",
+        {"fx/W": (x, [0.5 + 0.01 * v for v in x]), "fy/H": (x, x)},
+        truth={"fx/W": 0.7},
+        engine=engine,
+    )
+    for f in (p, g):
+        img = cv2.imread(str(f))
+        assert img is not None and img.shape[0] > 100 and img.std() > 5
+    assert not list(tmp_path.glob("*.tmp*"))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import shared_data
+from helpers import SMALL_TRAIN
 
 from camless_wild.data.kitti import groundtruth, layout
 from camless_wild.eval import pose as P
@@ -160,20 +161,9 @@ def run(tmp_path_factory) -> Path:
         root / "data",
         "--mix",
         "synthetic",
-        "--size",
-        "192x64",
-        "--batch-size",
-        "2",
-        "--encoder",
-        "resnet18",
-        "--pose-encoder",
-        "resnet18",
-        "--pretrained",
-        "none",
+        *SMALL_TRAIN,
         "--steps",
         "2",
-        "--workers",
-        "0",
         "--out",
         root / "run",
     )

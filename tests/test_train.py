@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import shared_data
-from helpers import build_kitti_tree
+from helpers import SMALL_TRAIN, build_kitti_tree
 
 from camless_wild.data.datasets import TripletDataset, open_dataset
 from camless_wild.data.ingest import ingest
@@ -23,20 +23,7 @@ from camless_wild.networks import CamLessModel, ModelOptions
 from camless_wild.train import checkpoint as ckpt
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
-SMALL = [
-    "--size",
-    "192x64",
-    "--batch-size",
-    "2",
-    "--encoder",
-    "resnet18",
-    "--pose-encoder",
-    "resnet18",
-    "--pretrained",
-    "none",
-    "--workers",
-    "0",
-]
+SMALL = SMALL_TRAIN
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from helpers import SMALL_TRAIN
 
 from camless_wild.data import augment
 from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix
@@ -129,23 +130,7 @@ def test_config_round_trip_and_bad_config(tmp_path):
 
 
 def _train(*args) -> subprocess.CompletedProcess:
-    base = [
-        "train",
-        "--size",
-        "192x64",
-        "--batch-size",
-        "2",
-        "--encoder",
-        "resnet18",
-        "--pose-encoder",
-        "resnet18",
-        "--pretrained",
-        "none",
-        "--steps",
-        "2",
-        "--workers",
-        "0",
-    ]
+    base = ["train", *SMALL_TRAIN, "--steps", "2"]
     return subprocess.run([CAMLESS, *base, *map(str, args)], capture_output=True, text=True, timeout=300)
 
 
