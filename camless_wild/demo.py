@@ -28,6 +28,10 @@ class DemoOptions:
     seed: int = 0
     val_every: int = 100
     workers: int = 1
+    # the paper's camera: measured 2026-12-15 at these defaults, held-out abs_rel 0.210 (constant 0.561) in 500 steps;
+    # the square camera's K dived to fx/W 0.45 and took the depth with it (0.593): issue 11, NOTES.md
+    camera: str = "free"
+    principal_point: str = "learned"
 
 
 def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) -> dict:
@@ -71,6 +75,8 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
         log_every=max(1, min(10, o.steps // 10)),
         val_every=o.val_every,
         keep_checkpoints=1,  # the demo needs the last one only (each is ~340 MB with the optimizer state)
+        camera=o.camera,
+        principal_point=o.principal_point,
         image_every=max(1, o.steps // 10),  # disparity / uncertainty pictures in TensorBoard
     )
     recs, steps = experiment.train(cfg, run, on_event=on_event)

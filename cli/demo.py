@@ -9,6 +9,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from camless_cli.choices import Camera
+
 commands = typer.Typer()  # registered by camless_cli.app
 
 
@@ -23,6 +25,11 @@ def demo(
     size: str = typer.Option("192x64", help="Frame size WxH."),
     frames: int = typer.Option(200, min=10, help="Frames of the training street."),
     seed: int = typer.Option(0),
+    camera: Camera = typer.Option(
+        Camera.free,
+        help="free: the paper's camera (fx, fy, learned principal point; learns the demo's depth in 500 steps); "
+        "square: one focal length, centred principal point (the train default; its K dives in short runs, README).",
+    ),
 ) -> None:
     """The whole path on a built-in synthetic world: render, ingest, train, evaluate, predict; writes OUT/report.md."""
     from camless_wild.data.frames import parse_size
@@ -51,7 +58,16 @@ def demo(
             progress.stop()
 
     res = run_demo(
-        DemoOptions(out=out, steps=steps, width=w, height=h, frames=frames, seed=seed),
+        DemoOptions(
+            out=out,
+            steps=steps,
+            width=w,
+            height=h,
+            frames=frames,
+            seed=seed,
+            camera=camera.value,
+            principal_point="learned" if camera.value == "free" else "centre",
+        ),
         say=lambda s: console.print(s),
         on_event=on_event,
     )

@@ -27,7 +27,7 @@ def camless(*args, **kw):
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("demo") / "demo"
-    r = camless("demo", "--out", out, "--steps", "6", "--size", "192x64", "--frames", "24")
+    r = camless("demo", "--out", out, "--steps", "6", "--size", "192x64", "--frames", "24", "--camera", "square")
     assert r.returncode == 0, r.stderr[-3000:]
     return out
 
