@@ -180,7 +180,8 @@ def test_calibrate_any_aspect(demo, tmp_path, size, crop):
 
 def test_calibrate_fit(demo, tmp_path):
     """--fit on an unseen camera through the CLI: a window of tracks and a bundle adjustment, square pixels, centred principal
-    point. At 320x96 the fit is coarse (measured +22.5 % on this street; 640x192 accuracy is in BENCHMARKS.md)."""
+    point. At 320x96 the fit is coarse: +22 % on this street (f/W 0.856), and 0.60-0.84 across re-encodes of it at crf 8-20;
+    640x192 accuracy is in BENCHMARKS.md. The video is bit-reproducible (test_synth), so this is not a lottery."""
     from camless_wild.data.synth import SynthConfig, write_synthetic
 
     video, _ = write_synthetic(

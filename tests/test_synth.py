@@ -96,6 +96,16 @@ def test_mp4_round_trip_and_seeds(tmp_path):
     assert not np.array_equal(other.render(4)[0], r.render(4)[0])
 
 
+def test_the_same_world_encodes_to_the_same_bytes(tmp_path):
+    """write_synthetic is reproducible, whatever ran before in the process (x264's macroblock tree read uninitialised
+    memory: three encodes of one world decoded to three different videos, and calibrate --fit's test moved by 40 %)."""
+    cfg = SynthConfig(width=192, height=64, frames=30, seed=7)
+    first, _ = write_synthetic(tmp_path / "a", cfg)
+    write_synthetic(tmp_path / "b", SynthConfig(width=96, height=64, frames=30, seed=3))  # other heap contents
+    again, _ = write_synthetic(tmp_path / "c", cfg)
+    assert first.read_bytes() == again.read_bytes()
+
+
 def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
     r = subprocess.run(
         [

@@ -314,7 +314,8 @@ def write_synthetic(out_dir: Path, cfg: SynthConfig, name: str | None = None, pr
     with av.open(str(tmp_mp4), "w", options={"movflags": "+faststart"}) as c:
         s = c.add_stream("libx264", rate=int(round(cfg.fps)))
         s.width, s.height, s.pix_fmt = cfg.width, cfg.height, "yuv444p"  # 4:2:0 alone costs 10 dB on these textures
-        s.options = {"crf": "12", "preset": "medium"}
+        # x264's macroblock tree reads uninitialised memory: without it the same frames always encode to the same bytes
+        s.options = {"crf": "12", "preset": "medium", "x264-params": "no-mbtree=1"}
         for i in range(cfg.frames):
             img, depth, _ = r.render(i)
             depths[i] = depth
