@@ -14,7 +14,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)  # a long path in a message stays on one line (logs are grepped)
 
 __all__ = ["err", "out", "bar", "escape"]
 

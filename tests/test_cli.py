@@ -35,15 +35,21 @@ def test_camless_error_is_one_line_and_exit_2():
     code = (
         "from camless_cli.app import app, main\n"
         "from camless_wild.errors import DataError\n"
+        "from camless_cli.console import err\n"
         "@app.command()\n"
         "def boom():\n"
-        "    raise DataError('shard x.h5 is corrupt; delete it and rerun ingest')\n"
+        "    err.print('[yellow]skipped[/] /data/' + 'deep/' * 30 + 'y.jpg: not a readable image')\n"
+        "    raise DataError('shard /data/' + 'deep/' * 30 + 'x.h5 is corrupt; delete it and rerun ingest')\n"
         "main(['boom'])\n"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     lines = [line for line in r.stderr.splitlines() if line.strip()]
-    assert lines == ["error: shard x.h5 is corrupt; delete it and rerun ingest"], r.stderr
+    # one line however long (rich folds at 80 columns off a terminal: a path cut in two cannot be grepped or pasted)
+    assert lines == [
+        "skipped /data/" + "deep/" * 30 + "y.jpg: not a readable image",
+        "error: shard /data/" + "deep/" * 30 + "x.h5 is corrupt; delete it and rerun ingest",
+    ], r.stderr
     assert "Traceback" not in r.stderr
 
 
