@@ -13,7 +13,7 @@ import torch
 from camless_wild import geometry as g
 from camless_wild.data import sidecar
 from camless_wild.data.frames import decode_jpeg, plan_width_crop
-from camless_wild.data.synth import CAM_HEIGHT, GROUND, SKY, Renderer, SynthConfig, write_synthetic
+from camless_wild.data.synth import CAM_HEIGHT, GROUND, SKY, PixelGrid, Renderer, SynthConfig, write_synthetic
 from camless_wild.losses import photometric_error
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
@@ -94,6 +94,34 @@ def test_mp4_round_trip_and_seeds(tmp_path):
     other = Renderer(SynthConfig(width=128, height=64, frames=6, seed=6))
     assert np.array_equal(same.render(4)[0], r.render(4)[0]) and np.array_equal(same.poses, r.poses)
     assert not np.array_equal(other.render(4)[0], r.render(4)[0])
+
+
+def test_culled_rendering_equals_every_ray_against_every_object():
+    """The renderer tests each object only against the rays of its projected rectangle; the plain formula (every ray
+    against every object) must give the same image, depth and surfaces bit for bit, also with objects beside and behind
+    the camera (passing boxes, the facades at the turns) and with another lens."""
+    for cfg in (
+        SynthConfig(width=128, height=48, frames=120, seed=11),
+        SynthConfig(width=96, height=64, frames=60, seed=4, fx_norm=0.25),
+    ):
+        culled, plain = Renderer(cfg), Renderer(cfg, cull=False)
+        for i in range(0, cfg.frames, 7):
+            for a, b in zip(culled.render(i), plain.render(i)):
+                assert np.array_equal(a, b), (cfg, i)
+    # the culling by hand: a corner at or behind the camera plane -> every ray (conservative); off the image -> none;
+    # ahead -> its projected rectangle with one pixel of margin
+    grid = PixelGrid(cfg.K, np.eye(3), cfg.width, cfg.height)
+    across = np.array([[[-1.0, -1.0, -2.0], [1.0, 1.0, 5.0]]])
+    behind, aside = across - [0, 0, 10.0], np.array([[[50.0, 0.0, 5.0], [60.0, 1.0, 6.0]]])
+    assert [len(c) for c in grid.candidates(np.concatenate([across, behind, aside]), np.zeros(3))] == [
+        96 * 64,
+        96 * 64,
+        0,
+    ]
+    (ahead,) = grid.candidates(np.array([[[0.0, 0.0, 10.0], [0.5, 0.25, 10.0]]]), np.zeros(3))
+    u, v = cfg.K[0, 2] + cfg.K[0, 0] * np.array([0, 0.05]), cfg.K[1, 2] + cfg.K[1, 1] * np.array([0, 0.025])
+    assert set(ahead % 96) == set(range(int(u[0]) - 1, int(np.ceil(u[1])) + 2))
+    assert set(ahead // 96) == set(range(int(v[0]) - 1, int(np.ceil(v[1])) + 2))
 
 
 def test_the_same_world_encodes_to_the_same_bytes(tmp_path):

@@ -106,8 +106,14 @@ class World:
         self.box_col = np.array([b[2] for b in boxes])
 
     # --- intersections -------------------------------------------------------------------------
-    def intersect(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Rays o [3], d [N,3] -> (t [N] (inf: sky), kind [N], object index [N], face normal axis [N])."""
+    def intersect(
+        self, o: np.ndarray, d: np.ndarray, grid: PixelGrid | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rays o [3], d [N,3] -> (t [N] (inf: sky), kind [N], object index [N], face normal axis [N]).
+
+        With grid (d is the camera's full pixel grid, row-major, within 1/4 pixel of the pixel centres) each object is
+        tested only against the rays of its projected bounding rectangle: the same arithmetic per ray and object, in the
+        same order, so the same result bit for bit (tested) at a fraction of the cost."""
         n = len(d)
         d = np.where(np.abs(d) < 1e-12, 1e-12, d)  # no division by zero below
         inv = 1.0 / d
@@ -120,55 +126,121 @@ class World:
         t[hit], kind[hit], axis[hit] = tg[hit], GROUND, 1
         zc = o[2]
         for bi, (side, z0, z1, setback, top, _) in enumerate(self.blocks):
-            rays = np.nonzero(d[:, 0] * side > 1e-9)[0]  # only rays heading to this side can hit it
-            if not len(rays):
-                continue
-            dr, ir = d[rays], inv[rays]
-            m = len(rays)
+            heading = d[:, 0] * side > 1e-9  # only rays heading to this side can hit it
             idx = np.nonzero((z1 > zc - 40) & (z0 < zc + FAR))[0]
             xs = side * setback[idx]
-            tf = (xs[None, :] - o[0]) * ir[:, 0:1]  # [M, B]
-            zh = o[2] + tf * dr[:, 2:3]
-            yh = o[1] + tf * dr[:, 1:2]
-            ok = (tf > 1e-6) & (zh >= z0[idx][None]) & (zh < z1[idx][None]) & (yh >= top[idx][None])
-            tf = np.where(ok, tf, np.inf)
-            j = tf.argmin(1)
-            tb = tf[np.arange(m), j]
-            hit = tb < t[rays]
-            hr = rays[hit]
-            t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], FACADE, (bi << 20) + idx[j[hit]], 0
-            # side walls at the boundary between block k and k+1, owned by the nearer (smaller setback) block
             k = idx[:-1]
-            if not len(k):
-                continue
             near_k = np.where(setback[k] <= setback[k + 1], k, k + 1)
             xa, xb = side * setback[k], side * setback[k + 1]
             lo, hi = np.minimum(xa, xb), np.maximum(xa, xb)
-            tw = (z1[k][None, :] - o[2]) * ir[:, 2:3]
-            xh = o[0] + tw * dr[:, 0:1]
-            yh = o[1] + tw * dr[:, 1:2]
-            ok = (tw > 1e-6) & (xh >= lo[None]) & (xh <= hi[None]) & (yh >= top[near_k][None])
-            tw = np.where(ok, tw, np.inf)
-            j = tw.argmin(1)
-            tb = tw[np.arange(m), j]
-            hit = tb < t[rays]
-            hr = rays[hit]
-            t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], SIDEWALL, (bi << 20) + near_k[j[hit]], 2
+            if grid is None:
+                rays = np.nonzero(heading)[0]
+                if not len(rays):
+                    continue
+                self._facades(o, d, inv, rays, t, kind, obj, axis, bi, idx, xs, z0[idx], z1[idx], top[idx])
+                if len(k):
+                    self._walls(o, d, inv, rays, t, kind, obj, axis, bi, near_k, lo, hi, z1[k], top[near_k])
+                continue
+            # quads: the facade x = xs, z0 <= z < z1 and the wall z = z1[k] between two blocks, each from its top down to
+            # the road (a hit below the road is behind the road's own hit, so bounding at CAM_HEIGHT changes nothing)
+            m = len(idx)
+            fq = np.zeros((m, 4, 3))
+            fq[:, :, 0] = xs[:, None]
+            fq[:, :, 1] = np.stack([top[idx], top[idx], np.full(m, CAM_HEIGHT), np.full(m, CAM_HEIGHT)], 1)
+            fq[:, :, 2] = np.stack([z0[idx], z1[idx], z0[idx], z1[idx]], 1)
+            for j, rays in enumerate(grid.candidates(fq, o)):
+                rays = rays[heading[rays]]
+                if len(rays):
+                    sl = slice(j, j + 1)
+                    self._facades(
+                        o, d, inv, rays, t, kind, obj, axis, bi, idx[sl], xs[sl], z0[idx][sl], z1[idx][sl], top[idx][sl]
+                    )
+            if len(k):
+                w = len(k)
+                wq = np.zeros((w, 4, 3))
+                wq[:, :, 0] = np.stack([lo, hi, lo, hi], 1)
+                wq[:, :, 1] = np.stack([top[near_k], top[near_k], np.full(w, CAM_HEIGHT), np.full(w, CAM_HEIGHT)], 1)
+                wq[:, :, 2] = z1[k][:, None]
+                for j, rays in enumerate(grid.candidates(wq, o)):
+                    rays = rays[heading[rays]]
+                    if len(rays):
+                        sl = slice(j, j + 1)
+                        self._walls(
+                            o,
+                            d,
+                            inv,
+                            rays,
+                            t,
+                            kind,
+                            obj,
+                            axis,
+                            bi,
+                            near_k[sl],
+                            lo[sl],
+                            hi[sl],
+                            z1[k][sl],
+                            top[near_k][sl],
+                        )
         bidx = np.nonzero((self.box_hi[:, 2] > zc - 10) & (self.box_lo[:, 2] < zc + FAR))[0]
         if len(bidx):
-            lo, hi = self.box_lo[bidx], self.box_hi[bidx]
-            t1 = (lo[None] - o) * inv[:, None, :]  # [N, B, 3]
-            t2 = (hi[None] - o) * inv[:, None, :]
-            tmin = np.minimum(t1, t2)
-            tn = tmin.max(2)
-            tx = np.maximum(t1, t2).min(2)
-            tn = np.where((tn <= tx) & (tn > 1e-6), tn, np.inf)
-            j = tn.argmin(1)
-            tb = tn[np.arange(n), j]
-            hit = tb < t
-            face = tmin[np.arange(n), j].argmax(1)
-            t[hit], kind[hit], obj[hit], axis[hit] = tb[hit], BOX, bidx[j[hit]], face[hit]
+            if grid is None:
+                self._boxes(o, inv, np.arange(n), t, kind, obj, axis, bidx)
+            else:
+                lo, hi = self.box_lo[bidx], self.box_hi[bidx]
+                ends = np.stack([lo, hi], 1)  # [B, 2, 3]
+                corners = np.stack([ends[:, [a, b, c], [0, 1, 2]] for a in (0, 1) for b in (0, 1) for c in (0, 1)], 1)
+                for j, rays in enumerate(grid.candidates(corners, o)):
+                    if len(rays):
+                        self._boxes(o, inv, rays, t, kind, obj, axis, bidx[j : j + 1])
         return t, kind, obj, axis
+
+    @staticmethod
+    def _facades(o, d, inv, rays, t, kind, obj, axis, bi, idx, xs, z0, z1, top) -> None:
+        """The facades idx (x = xs, z0 <= z < z1, Y >= top) of side bi against rays; updates the nearest hit in place."""
+        dr, ir = d[rays], inv[rays]
+        tf = (xs[None, :] - o[0]) * ir[:, 0:1]  # [M, B]
+        zh = o[2] + tf * dr[:, 2:3]
+        yh = o[1] + tf * dr[:, 1:2]
+        ok = (tf > 1e-6) & (zh >= z0[None]) & (zh < z1[None]) & (yh >= top[None])
+        tf = np.where(ok, tf, np.inf)
+        j = tf.argmin(1)
+        tb = tf[np.arange(len(rays)), j]
+        hit = tb < t[rays]
+        hr = rays[hit]
+        t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], FACADE, (bi << 20) + idx[j[hit]], 0
+
+    @staticmethod
+    def _walls(o, d, inv, rays, t, kind, obj, axis, bi, near_k, lo, hi, z, top) -> None:
+        """The side walls at z between the setbacks lo..hi (owned by block near_k, Y >= top) against rays; in place."""
+        dr, ir = d[rays], inv[rays]
+        tw = (z[None, :] - o[2]) * ir[:, 2:3]
+        xh = o[0] + tw * dr[:, 0:1]
+        yh = o[1] + tw * dr[:, 1:2]
+        ok = (tw > 1e-6) & (xh >= lo[None]) & (xh <= hi[None]) & (yh >= top[None])
+        tw = np.where(ok, tw, np.inf)
+        j = tw.argmin(1)
+        tb = tw[np.arange(len(rays)), j]
+        hit = tb < t[rays]
+        hr = rays[hit]
+        t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], SIDEWALL, (bi << 20) + near_k[j[hit]], 2
+
+    def _boxes(self, o, inv, rays, t, kind, obj, axis, bidx) -> None:
+        """The boxes bidx (slab test) against rays; updates the nearest hit in place."""
+        lo, hi = self.box_lo[bidx], self.box_hi[bidx]
+        ir = inv[rays]
+        t1 = (lo[None] - o) * ir[:, None, :]  # [M, B, 3]
+        t2 = (hi[None] - o) * ir[:, None, :]
+        tmin = np.minimum(t1, t2)
+        tn = tmin.max(2)
+        tx = np.maximum(t1, t2).min(2)
+        tn = np.where((tn <= tx) & (tn > 1e-6), tn, np.inf)
+        m = len(rays)
+        j = tn.argmin(1)
+        tb = tn[np.arange(m), j]
+        hit = tb < t[rays]
+        face = tmin[np.arange(m), j].argmax(1)
+        hr = rays[hit]
+        t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], BOX, bidx[j[hit]], face[hit]
 
     # --- shading -------------------------------------------------------------------------------
     def shade(
@@ -273,9 +345,44 @@ def pixel_rays(cfg: SynthConfig, offsets: list[tuple[float, float]]) -> list[np.
     return out
 
 
+@dataclass
+class PixelGrid:
+    """The rays of one camera view: pixel (u, v) is ray v * width + u; culls objects to their projected rectangle."""
+
+    K: np.ndarray  # [3, 3]
+    R: np.ndarray  # [3, 3] camera-to-world rotation
+    width: int
+    height: int
+
+    def candidates(self, corners: np.ndarray, o: np.ndarray) -> list[np.ndarray]:
+        """Corners of convex objects [B, C, 3] (world) seen from o -> per object the indices of the rays that can hit it:
+        all rays when a corner is at or behind the camera plane, none when its rectangle is off the image."""
+        cam = (corners - o) @ self.R  # R^T (X - o), row-wise
+        z = cam[..., 2]
+        front = (z > 1e-3).all(1)
+        zs = np.where(z > 1e-3, z, 1.0)
+        u = self.K[0, 0] * cam[..., 0] / zs + self.K[0, 2]
+        v = self.K[1, 1] * cam[..., 1] / zs + self.K[1, 2]
+        every = np.arange(self.width * self.height)
+        out = []
+        for b in range(len(corners)):
+            if not front[b]:
+                out.append(every)
+                continue
+            # 1 pixel of margin: the rays are within 1/4 pixel of the centres (supersampling), plus round-off
+            u0, u1 = max(int(np.floor(u[b].min())) - 1, 0), min(int(np.ceil(u[b].max())) + 1, self.width - 1)
+            v0, v1 = max(int(np.floor(v[b].min())) - 1, 0), min(int(np.ceil(v[b].max())) + 1, self.height - 1)
+            if u0 > u1 or v0 > v1:
+                out.append(every[:0])
+                continue
+            out.append((np.arange(v0, v1 + 1)[:, None] * self.width + np.arange(u0, u1 + 1)[None, :]).ravel())
+        return out
+
+
 class Renderer:
-    def __init__(self, cfg: SynthConfig):
+    def __init__(self, cfg: SynthConfig, cull: bool = True):
         self.cfg = cfg
+        self.cull = cull  # False: every ray against every object (the plain formula the culling is tested against)
         self.poses = trajectory(cfg)
         self.world = World(cfg.seed, float(self.poses[-1, 2, 3]) + 10)
         s = cfg.supersample
@@ -287,13 +394,14 @@ class Renderer:
         """Frame i -> (RGB uint8 [H,W,3], depth float32 [H,W] (camera z, 0 = sky), surface kind int8 [H,W])."""
         cfg, pose = self.cfg, self.poses[i]
         R, o = pose[:3, :3], pose[:3, 3]
+        grid = PixelGrid(cfg.K, R, cfg.width, cfg.height) if self.cull else None
         acc = np.zeros((cfg.height * cfg.width, 3), np.float32)
         for rays in self.sub_rays:
             d = rays @ R.T
-            acc += self.world.shade(o, d, *self.world.intersect(o, d))
+            acc += self.world.shade(o, d, *self.world.intersect(o, d, grid))
         img = (acc / len(self.sub_rays) * 255 + 0.5).clip(0, 255).astype(np.uint8).reshape(cfg.height, cfg.width, 3)
         d = self.centre_rays @ R.T
-        t, kind, _, _ = self.world.intersect(o, d)
+        t, kind, _, _ = self.world.intersect(o, d, grid)
         depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(cfg.height, cfg.width)  # rays have z = 1
         return img, depth, kind.reshape(cfg.height, cfg.width)
 
