@@ -59,7 +59,7 @@ def test_true_pose_and_K_fed_beat_constant_depth_by_30_percent(world, tmp_path):
         gts = list(r.array("depth"))
     constant = best_constant_abs_rel(gts)
     assert constant <= world.constant_abs_rel
-    t = Trainer(_cfg(world, pose="given", intrinsics="given", steps=150, val_every=50), tmp_path / "run")
+    t = Trainer(_cfg(world, pose="given", intrinsics="given", steps=100, val_every=50), tmp_path / "run")
     t.fit()
     val = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if "val/abs_rel" in x]
     final = val[-1]["val/abs_rel"]
@@ -71,7 +71,7 @@ def test_everything_learned_short_run_loss_falls(world, tmp_path):
 
     from camless_wild.data.datasets import TripletDataset
 
-    t = Trainer(_cfg(world, steps=60, val_data=[]), tmp_path / "run")
+    t = Trainer(_cfg(world, steps=30, val_data=[]), tmp_path / "run")
     fixed = TripletDataset(t.datasets, 192, 64, augment_on=False)
     items = [fixed[i] for i in range(0, len(fixed), len(fixed) // 8)][:8]
     batch = {"color": {k: torch.stack([it["color"][k] for it in items]) for k in (-1, 0, 1)}}
@@ -94,7 +94,7 @@ def test_everything_learned_short_run_loss_falls(world, tmp_path):
 
 def test_rung1_true_depth_and_pose_fed_the_square_camera_reaches_the_truth(world, tmp_path):
     """The first rung of the K ladder: only the camera net learns (true depth and pose fed). fx/W must travel from 0.50 to
-    within 2 % of the street's camera (0.70) within 80 steps; fy follows fx in pixels. Not tested here, because it does
+    within 2 % of the street's camera (0.70) within 50 steps (measured: step 40); fy follows fx in pixels. Not tested here, because it does
     not hold yet: that it then *stays* within 2 % (issue 11 bar 6). At camera lr 1e-2 it overshoots to ~0.76 and wobbles
     +-5 % (BENCHMARKS.md, the ladder)."""
     truth = SynthConfig(width=192, height=64).K_norm
@@ -104,7 +104,7 @@ def test_rung1_true_depth_and_pose_fed_the_square_camera_reaches_the_truth(world
             depth="given",
             pose="given",
             camera_lr=1e-2,
-            steps=80,
+            steps=50,
             val_data=[],
             log_every=2,
             uncertainty=False,
