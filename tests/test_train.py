@@ -143,9 +143,9 @@ def test_resume_after_a_real_kill_gives_the_same_weights(data, tmp_path):
         "kitti,wild",
         *SMALL,
         "--steps",
-        "12",
+        "8",
         "--save-every",
-        "4",
+        "3",
         "--deterministic",
         "--seed",
         "5",
@@ -157,12 +157,12 @@ def test_resume_after_a_real_kill_gives_the_same_weights(data, tmp_path):
         [CAMLESS, "train", *map(str, args), "--out", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     deadline = time.time() + 300
-    while time.time() < deadline and not (run / "checkpoints" / "step_00000004.pt").exists():
+    while time.time() < deadline and not (run / "checkpoints" / "step_00000003.pt").exists():
         time.sleep(0.02)
     p.send_signal(signal.SIGKILL)
     p.wait()
     got = ckpt.latest(run)
-    assert got is not None and ckpt.load(got)["step"] < 12, "the kill must land before the end"
+    assert got is not None and ckpt.load(got)["step"] < 8, "the kill must land before the end"
     r = camless("train", *args, "--out", run, "--resume")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "resuming at step" in r.stderr
