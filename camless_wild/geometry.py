@@ -15,8 +15,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-MIN_DEPTH = 0.1
-MAX_DEPTH = 100.0
+from camless_wild.options import MAX_DEPTH, MIN_DEPTH
 
 
 def disp_to_depth(disp: torch.Tensor, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH) -> torch.Tensor:

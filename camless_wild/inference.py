@@ -15,17 +15,11 @@ from camless_wild.data.frames import image_to_tensor
 from camless_wild.errors import WeightsError
 from camless_wild.geometry import disp_to_depth
 from camless_wild.networks.model import CamLessModel, ModelOptions
+from camless_wild.options import BACKENDS
 from camless_wild.train import checkpoint as ckpt
 from camless_wild.train.config import TrainConfig
 
 INTRINSIC_KEYS = ("fx", "fy", "cx", "cy")  # normalised: fx/W, fy/H, cx/W, cy/H
-
-
-BACKENDS = (
-    "auto",
-    "torch",
-    "onnxruntime",
-)  # auto: onnxruntime on the CPU when installed (measured fastest), else torch
 
 
 class DepthOutputs(torch.nn.Module):

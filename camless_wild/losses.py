@@ -7,11 +7,12 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from camless_wild.options import SIGMA_MIN, LossOptions
+
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 ALPHA = 0.85
 AUTOMASK_NOISE = 1e-5
-SIGMA_MIN = 1e-2  # uncertainty clamp: the loss is minimal at sqrt(2L), so this only bites for L < 5e-5
 
 
 def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -89,16 +90,6 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, second_order: bool 
         w = torch.exp(-0.5 * igrad.abs().mean(1, keepdim=True))
         terms.append((dgrad.abs() * w).mean())
     return torch.stack(terms).sum()
-
-
-@dataclass
-class LossOptions:
-    """The loss's switches (uncertainty weighting follows the model: it applies where the depth net outputs uncertainty)."""
-
-    automask: bool = True
-    second_order: bool = True
-    smoothness_weight: float = 1e-3
-    sigma_min: float = SIGMA_MIN
 
 
 @dataclass

@@ -5,10 +5,7 @@ from __future__ import annotations
 
 from enum import Enum
 
-from camless_wild.inference import BACKENDS
-from camless_wild.networks.camera_net import CAMERA_MODELS, PRINCIPAL_POINTS
-from camless_wild.networks.encoders import ENCODERS
-from camless_wild.networks.model import POSE_READINGS
+from camless_wild.options import BACKENDS, CAMERA_MODELS, ENCODERS, POSE_READINGS, PRINCIPAL_POINTS
 
 
 def _choices(name: str, values) -> type[Enum]:

@@ -15,8 +15,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-CAMERA_MODELS = ("square", "free")
-PRINCIPAL_POINTS = ("centre", "learned")
+from camless_wild.options import CAMERA_MODELS, PRINCIPAL_POINTS
+
 INIT_INTRINSICS = (0.5, 0.5, 0.5, 0.5)  # the paper's init (Gordon et al.): fx = W/2, fy = H/2, cx = W/2, cy = H/2
 FOCAL_EPS = 1e-4  # softplus can underflow to 0; keep focal lengths strictly positive
 HEAD_SCALE = (

@@ -10,10 +10,12 @@ import torch
 import torch.nn as nn
 import torchvision.models as tvm
 
+from camless_wild import options
 from camless_wild.errors import WeightsError
+from camless_wild.options import check_encoder_name
 
-# name -> (constructor, ImageNet weights enum member name, feature channels)
-ENCODERS: dict[str, tuple] = {
+# name -> (constructor, ImageNet weights enum member name, feature channels), in the order of options.ENCODERS
+_SPECS: dict[str, tuple] = {
     "resnet18": (tvm.resnet18, "ResNet18_Weights", [64, 64, 128, 256, 512]),
     "resnet34": (tvm.resnet34, "ResNet34_Weights", [64, 64, 128, 256, 512]),
     "resnet50": (tvm.resnet50, "ResNet50_Weights", [64, 256, 512, 1024, 2048]),
@@ -22,14 +24,11 @@ ENCODERS: dict[str, tuple] = {
     "resnext101_32x8d": (tvm.resnext101_32x8d, "ResNeXt101_32X8D_Weights", [64, 256, 512, 1024, 2048]),
 }
 
+ENCODERS: dict[str, tuple] = {name: _SPECS[name] for name in options.ENCODERS}
+
 IMAGENET_MEAN = 0.45
 IMAGENET_STD = 0.225
 DOWNLOAD_TIMEOUT_S = 20.0
-
-
-def check_encoder_name(name: str) -> None:
-    if name not in ENCODERS:
-        raise WeightsError(f"unknown encoder '{name}'; choose one of: {', '.join(ENCODERS)}")
 
 
 def imagenet_state_dict(name: str) -> dict[str, torch.Tensor]:

@@ -2,65 +2,19 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from camless_wild import geometry
-from camless_wild.errors import ConfigError
 from camless_wild.losses import LossOptions, LossOutput, total_loss
-from camless_wild.networks.camera_net import CAMERA_MODELS, PRINCIPAL_POINTS, CameraNet, initial_intrinsics
+from camless_wild.networks.camera_net import CameraNet, initial_intrinsics
 from camless_wild.networks.depth_decoder import DepthDecoder
-from camless_wild.networks.encoders import ResnetEncoder, check_encoder_name
+from camless_wild.networks.encoders import ResnetEncoder
 from camless_wild.networks.pose_decoder import PoseDecoder
+from camless_wild.options import ModelOptions
 
 SOURCE_OFFSETS = (-1, 1)
-POSE_READINGS = ("plain", "focal")
-
-
-@dataclass
-class ModelOptions:
-    encoder: str = "resnext50_32x4d"
-    pose_encoder: str = "resnet50"
-    pretrained: str = "none"  # none | imagenet | path to a torchvision state dict (both encoders)
-    upsample: str = "espcn"  # espcn | nearest
-    uncertainty: bool = True
-    intrinsics: str = "learned"  # learned | given (batch["K_norm"])
-    camera: str = "square"  # square (one focal length in pixels) | free (the paper: fx, fy separate); METHOD.md 2b
-    principal_point: str = "centre"  # centre (fixed) | learned (the paper)
-    pose_reading: str = (
-        "plain"  # plain (the paper) | focal: pitch, yaw, t_x, t_y in units of the focal length vs its init
-    )
-    pose: str = "learned"  # learned | given (batch["T"]); given is for debugging data that has poses
-    depth: str = (
-        "learned"  # learned | given (batch["depth"], 0 = sky -> max_depth); a debugging switch for the K ladder
-    )
-    per_pair_intrinsics: bool = False  # keep one K per pair instead of averaging over the sample
-    min_depth: float = geometry.MIN_DEPTH
-    max_depth: float = geometry.MAX_DEPTH
-    align_corners: bool = True
-    init_depth: float | None = None  # start the depth net at this depth (m); None: sigmoid(0), i.e. ~0.2 m
-
-    def validate(self) -> None:
-        check_encoder_name(self.encoder)
-        check_encoder_name(self.pose_encoder)
-        for name, value, allowed in [
-            ("upsample", self.upsample, ("espcn", "nearest")),
-            ("intrinsics", self.intrinsics, ("learned", "given")),
-            ("camera", self.camera, CAMERA_MODELS),
-            ("principal_point", self.principal_point, PRINCIPAL_POINTS),
-            ("pose_reading", self.pose_reading, POSE_READINGS),
-            ("pose", self.pose, ("learned", "given")),
-            ("depth", self.depth, ("learned", "given")),
-        ]:
-            if value not in allowed:
-                raise ConfigError(f"{name} must be one of {', '.join(allowed)}, not '{value}'")
-        if self.init_depth is not None and not self.min_depth < self.init_depth < self.max_depth:
-            raise ConfigError(f"init_depth must lie inside the depth range ({self.min_depth}, {self.max_depth})")
-        if not 0 < self.min_depth < self.max_depth:
-            raise ConfigError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
 
 
 class DepthNet(nn.Module):

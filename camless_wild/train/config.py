@@ -14,8 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from camless_wild.errors import ConfigError
-from camless_wild.losses import LossOptions
-from camless_wild.networks.model import ModelOptions
+from camless_wild.options import LossOptions, ModelOptions
 
 
 def _paper_model() -> ModelOptions:

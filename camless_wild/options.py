@@ -1,0 +1,81 @@
+"""The options of the networks and the loss, and the closed sets of names they accept: importable without torch, so
+the CLI builds its --help, completions and argument errors without loading the networks (`camless --help` took 3.2 s
+with torch imported; tests/test_cli.py checks it stays out). The modules that implement them import them from here."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from camless_wild.errors import ConfigError, WeightsError
+
+ENCODERS = ("resnet18", "resnet34", "resnet50", "resnet101", "resnext50_32x4d", "resnext101_32x8d")
+CAMERA_MODELS = ("square", "free")
+PRINCIPAL_POINTS = ("centre", "learned")
+POSE_READINGS = ("plain", "focal")
+BACKENDS = (
+    "auto",
+    "torch",
+    "onnxruntime",
+)  # auto: onnxruntime on the CPU when installed (measured fastest), else torch
+
+MIN_DEPTH = 0.1  # metres: the disparity's range (monodepth2)
+MAX_DEPTH = 100.0
+SIGMA_MIN = 1e-2  # uncertainty clamp: the loss is minimal at sqrt(2L), so this only bites for L < 5e-5
+
+
+def check_encoder_name(name: str) -> None:
+    if name not in ENCODERS:
+        raise WeightsError(f"unknown encoder '{name}'; choose one of: {', '.join(ENCODERS)}")
+
+
+@dataclass
+class ModelOptions:
+    encoder: str = "resnext50_32x4d"
+    pose_encoder: str = "resnet50"
+    pretrained: str = "none"  # none | imagenet | path to a torchvision state dict (both encoders)
+    upsample: str = "espcn"  # espcn | nearest
+    uncertainty: bool = True
+    intrinsics: str = "learned"  # learned | given (batch["K_norm"])
+    camera: str = "square"  # square (one focal length in pixels) | free (the paper: fx, fy separate); METHOD.md 2b
+    principal_point: str = "centre"  # centre (fixed) | learned (the paper)
+    pose_reading: str = (
+        "plain"  # plain (the paper) | focal: pitch, yaw, t_x, t_y in units of the focal length vs its init
+    )
+    pose: str = "learned"  # learned | given (batch["T"]); given is for debugging data that has poses
+    depth: str = (
+        "learned"  # learned | given (batch["depth"], 0 = sky -> max_depth); a debugging switch for the K ladder
+    )
+    per_pair_intrinsics: bool = False  # keep one K per pair instead of averaging over the sample
+    min_depth: float = MIN_DEPTH
+    max_depth: float = MAX_DEPTH
+    align_corners: bool = True
+    init_depth: float | None = None  # start the depth net at this depth (m); None: sigmoid(0), i.e. ~0.2 m
+
+    def validate(self) -> None:
+        check_encoder_name(self.encoder)
+        check_encoder_name(self.pose_encoder)
+        for name, value, allowed in [
+            ("upsample", self.upsample, ("espcn", "nearest")),
+            ("intrinsics", self.intrinsics, ("learned", "given")),
+            ("camera", self.camera, CAMERA_MODELS),
+            ("principal_point", self.principal_point, PRINCIPAL_POINTS),
+            ("pose_reading", self.pose_reading, POSE_READINGS),
+            ("pose", self.pose, ("learned", "given")),
+            ("depth", self.depth, ("learned", "given")),
+        ]:
+            if value not in allowed:
+                raise ConfigError(f"{name} must be one of {', '.join(allowed)}, not '{value}'")
+        if self.init_depth is not None and not self.min_depth < self.init_depth < self.max_depth:
+            raise ConfigError(f"init_depth must lie inside the depth range ({self.min_depth}, {self.max_depth})")
+        if not 0 < self.min_depth < self.max_depth:
+            raise ConfigError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+
+
+@dataclass
+class LossOptions:
+    """The loss's switches (uncertainty weighting follows the model: it applies where the depth net outputs uncertainty)."""
+
+    automask: bool = True
+    second_order: bool = True
+    smoothness_weight: float = 1e-3
+    sigma_min: float = SIGMA_MIN
