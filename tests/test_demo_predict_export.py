@@ -24,6 +24,10 @@ def camless(*args, **kw):
     return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900, **kw)
 
 
+# one xdist worker builds the demo run (26 s) and runs everything that reads it
+pytestmark = pytest.mark.xdist_group("demo")
+
+
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("demo") / "demo"

@@ -171,6 +171,7 @@ def run(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.xdist_group("evalrun")  # one worker builds the run fixture
 def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     r = camless(
         "eval", "kitti-eigen", run / "run", "--kitti", sample, "--split-file", one_frame, "--json", tmp_path / "k.json"
@@ -201,6 +202,7 @@ def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     assert d["n_images"] >= 14 and 0 < d["ate_mean"] < 10 and d["intrinsics"]["fx"]["reference"] == pytest.approx(0.7)
 
 
+@pytest.mark.xdist_group("evalrun")  # one worker builds the run fixture
 def test_missing_files_are_counted(run, sample, tmp_path):
     split = tmp_path / "split.txt"
     split.write_text(
@@ -225,6 +227,7 @@ def test_missing_files_are_counted(run, sample, tmp_path):
     assert j["n_images"] == 1 and j["n_skipped"] == 3
 
 
+@pytest.mark.xdist_group("evalrun")  # one worker builds the run fixture
 def test_foreign_or_corrupt_checkpoints_are_clear_errors(run, sample, one_frame, tmp_path):
     from camless_wild.train import checkpoint as ckpt
 

@@ -59,7 +59,7 @@ def test_true_pose_and_K_fed_beat_constant_depth_by_30_percent(world, tmp_path):
         gts = list(r.array("depth"))
     constant = best_constant_abs_rel(gts)
     assert constant <= world.constant_abs_rel
-    t = Trainer(_cfg(world, pose="given", intrinsics="given", steps=100, val_every=50), tmp_path / "run")
+    t = Trainer(_cfg(world, pose="given", intrinsics="given", steps=100, val_every=100), tmp_path / "run")
     t.fit()
     val = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if "val/abs_rel" in x]
     final = val[-1]["val/abs_rel"]
