@@ -202,12 +202,7 @@ class World:
         zh = o[2] + tf * dr[:, 2:3]
         yh = o[1] + tf * dr[:, 1:2]
         ok = (tf > 1e-6) & (zh >= z0[None]) & (zh < z1[None]) & (yh >= top[None])
-        tf = np.where(ok, tf, np.inf)
-        j = tf.argmin(1)
-        tb = tf[np.arange(len(rays)), j]
-        hit = tb < t[rays]
-        hr = rays[hit]
-        t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], FACADE, (bi << 20) + idx[j[hit]], 0
+        _keep_nearest(np.where(ok, tf, np.inf), rays, t, kind, obj, axis, FACADE, (bi << 20) + idx, 0)
 
     @staticmethod
     def _walls(o, d, inv, rays, t, kind, obj, axis, bi, near_k, lo, hi, z, top) -> None:
@@ -217,12 +212,7 @@ class World:
         xh = o[0] + tw * dr[:, 0:1]
         yh = o[1] + tw * dr[:, 1:2]
         ok = (tw > 1e-6) & (xh >= lo[None]) & (xh <= hi[None]) & (yh >= top[None])
-        tw = np.where(ok, tw, np.inf)
-        j = tw.argmin(1)
-        tb = tw[np.arange(len(rays)), j]
-        hit = tb < t[rays]
-        hr = rays[hit]
-        t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], SIDEWALL, (bi << 20) + near_k[j[hit]], 2
+        _keep_nearest(np.where(ok, tw, np.inf), rays, t, kind, obj, axis, SIDEWALL, (bi << 20) + near_k, 2)
 
     def _boxes(self, o, inv, rays, t, kind, obj, axis, bidx) -> None:
         """The boxes bidx (slab test) against rays; updates the nearest hit in place."""
@@ -343,6 +333,16 @@ def pixel_rays(cfg: SynthConfig, offsets: list[tuple[float, float]]) -> list[np.
         pix = np.stack([u.ravel() + du, v.ravel() + dv, np.ones(u.size)], 1)
         out.append(pix @ Kinv.T)
     return out
+
+
+def _keep_nearest(tt, rays, t, kind, obj, axis, surface: int, ids: np.ndarray, face: int) -> None:
+    """Candidate hits tt [M, B] (inf: none) of objects ids [B] along rays [M]: where the nearest beats the hit so far t,
+    it becomes the hit (in place; ties keep the earlier object)."""
+    j = tt.argmin(1)
+    tb = tt[np.arange(len(rays)), j]
+    hit = tb < t[rays]
+    hr = rays[hit]
+    t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], surface, ids[j[hit]], face
 
 
 @dataclass
