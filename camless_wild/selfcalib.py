@@ -8,7 +8,9 @@ a path whose shape depends on f. This is what structure-from-motion self-calibra
 1. KLT tracks (OpenCV), checked forward-backward and by a per-pair fundamental-matrix RANSAC (moving objects drop out);
 2. a bundle adjustment over all frames of a window: per-frame pose, per-track inverse depth (anchored at its first
    view) and log f, minimising the Huber reprojection error in float64 with L-BFGS, started from a few focal lengths;
-   the start with the lowest final cost wins.
+   the start with the lowest final cost wins;
+3. the median over the windows whose starts ended within 2 % of each other (f is determined there); over all windows,
+   with a warning, when none did.
 
 Pixel coordinates are continuous (pixel edges at integers, as in geometry.adjust_intrinsics): OpenCV's pixel centres
 are at integers, so tracks get +0.5.
@@ -313,14 +315,36 @@ def self_calibrate(
             "windows": [],
             "reason": "fewer than 20 feature tracks in every window of frames",
         }
-    f = np.array([x["f_norm"] for x in fits])
-    return {
-        "f_norm": float(np.median(f)),
+    f_norm, used = combine_windows(fits)
+    f = np.array([x["f_norm"] for x in used])
+    out = {
+        "f_norm": f_norm,
         "f_norm_std": float(f.std()),
         "windows": fits,
+        "n_determined": sum(x["determined"] for x in fits),
         "window": window,
         "tracked_size": list(size),
     }
+    if not out["n_determined"]:
+        out["warning"] = (
+            "the focal length is not pinned down by this video (in every window the fits from different starting focal "
+            "lengths end apart): treat f/W as a rough guess; a longer clip with turns helps"
+        )
+    return out
+
+
+AGREE = 0.02  # starts ending within 2 % of each other: the window determines f (measured: 3-7 % from the truth)
+
+
+def combine_windows(fits: list[dict]) -> tuple[float, list[dict]]:
+    """The median f/W over the windows whose starts agree, and those windows; over all windows when none does.
+
+    Where f is weakly observable (little rotation, tracking noise) the cost is flat in f: each start stops near where it
+    began, and the lowest cost among them is arbitrary (measured on the unseen-camera benchmark: +32 % from one such
+    window against +6.8 % from the window beside it whose starts agreed)."""
+    determined = [x for x in fits if x["determined"]]
+    used = determined or fits
+    return float(np.median([x["f_norm"] for x in used])), used
 
 
 def _fit_windows(
@@ -335,10 +359,12 @@ def _fit_windows(
             continue
         runs = [bundle_adjust(tr, x * size[0]) for x in starts]
         best = min(runs, key=lambda x: x.cost)
+        ends = [x.f for x in runs]
         fits.append(
             {
                 "frames": [a, b],
                 "f_norm": best.f / size[0],
+                "determined": bool(max(ends) / min(ends) - 1 <= AGREE),
                 "rms_px": best.rms_px,
                 "n_tracks": tr.n_tracks,
                 "starts": {f"{x.start:.2f}": x.f / size[0] for x in runs},

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from camless_cli.console import emit
+from camless_cli.console import emit, err, escape
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -48,7 +48,8 @@ def calibrate(
     if "fit" in res and res["fit"]["windows"]:
         fr = res["fit"]
         t.add_row(
-            f"fit, pixels ({len(fr['windows'])} windows)", *[f"{fr['pixels'][k]:.1f}" for k in ("fx", "fy", "cx", "cy")]
+            f"fit, pixels ({fr['n_determined']} of {len(fr['windows'])} windows determined)",
+            *[f"{fr['pixels'][k]:.1f}" for k in ("fx", "fy", "cx", "cy")],
         )
         t.add_row(
             "fit, normalised",
@@ -58,3 +59,5 @@ def calibrate(
     elif "fit" in res:
         t.add_row("fit", res["fit"].get("reason", "no result"), "", "", "")
     emit(res, json_path, [t])
+    if res.get("fit", {}).get("warning"):
+        err.print(f"[yellow]warning:[/] {escape(res['fit']['warning'])}")

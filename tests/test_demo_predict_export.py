@@ -199,6 +199,9 @@ def test_calibrate_fit(demo, tmp_path):
     assert fit["pixels"]["fx"] == fit["pixels"]["fy"] == pytest.approx(fit["f_norm"] * 320)
     assert (fit["pixels"]["cx"], fit["pixels"]["cy"]) == (160, 48)
     assert abs(fit["f_norm"] / 0.7 - 1) < 0.3, fit["f_norm"]
+    # its one window's starts end apart (0.48, 0.71, 0.86): the user is told that f is not pinned down
+    assert fit["n_determined"] == 0 and not fit["windows"][0]["determined"]
+    assert "warning: the focal length is not pinned down" in r.stderr
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])

@@ -86,3 +86,19 @@ def test_bundle_adjustment_recovers_the_focal_length(noise):
     for start in (0.45, 1.1):
         fit = selfcalib.bundle_adjust(noisy, start * 640)
         assert fit.f / 448.0 == pytest.approx(1.0, abs=0.005 if noise == 0 else 0.02), (start, fit)
+
+
+def test_windows_whose_starts_agree_decide_the_focal_length():
+    """By hand: the median over the determined windows; over all of them when none is determined."""
+    from camless_wild.selfcalib import combine_windows
+
+    w = [
+        {"f_norm": 0.569, "determined": True},
+        {"f_norm": 1.067, "determined": False},
+        {"f_norm": 0.580, "determined": True},
+    ]
+    f, used = combine_windows(w)
+    assert f == pytest.approx(0.5745) and used == [w[0], w[2]]
+    loose = [dict(x, determined=False) for x in w]
+    f, used = combine_windows(loose)
+    assert f == pytest.approx(0.580) and used == loose
