@@ -12,8 +12,10 @@ a path whose shape depends on f. This is what structure-from-motion self-calibra
 3. the median over the windows whose starts ended within 2 % of each other (f is determined there); over all windows,
    with a warning, when none did.
 
-Pixel coordinates are continuous (pixel edges at integers, as in geometry.adjust_intrinsics): OpenCV's pixel centres
-are at integers, so tracks get +0.5.
+Inside the fit, pixel coordinates have their edges at integers (OpenCV's track positions + 0.5) and the principal
+point is the geometric centre, (W/2, H/2) there. In geometry.py's convention (centres at integers) that point is
+((W - 1)/2, (H - 1)/2): half a pixel from the normalised 0.5 that the networks and `calibrate`'s output call the centre.
+Only f leaves the fit, and half a pixel of principal point moves it by far less than the fit's accuracy.
 """
 
 from __future__ import annotations
