@@ -15,7 +15,7 @@ a path whose shape depends on f. This is what structure-from-motion self-calibra
 Inside the fit, pixel coordinates have their edges at integers (OpenCV's track positions + 0.5) and the principal
 point is the geometric centre, (W/2, H/2) there. In geometry.py's convention (centres at integers) that point is
 ((W - 1)/2, (H - 1)/2): half a pixel from the normalised 0.5 that the networks and `calibrate`'s output call the centre.
-Only f leaves the fit, and half a pixel of principal point moves it by far less than the fit's accuracy.
+Only f leaves the fit; how much that half pixel moves it has not been measured.
 """
 
 from __future__ import annotations
