@@ -143,44 +143,25 @@ class World:
                 continue
             # quads: the facade x = xs, z0 <= z < z1 and the wall z = z1[k] between two blocks, each from its top down to
             # the road (a hit below the road is behind the road's own hit, so bounding at CAM_HEIGHT changes nothing)
-            m = len(idx)
-            fq = np.zeros((m, 4, 3))
-            fq[:, :, 0] = xs[:, None]
-            fq[:, :, 1] = np.stack([top[idx], top[idx], np.full(m, CAM_HEIGHT), np.full(m, CAM_HEIGHT)], 1)
-            fq[:, :, 2] = np.stack([z0[idx], z1[idx], z0[idx], z1[idx]], 1)
+            fz0, fz1, ftop = z0[idx], z1[idx], top[idx]
+            road = np.full(len(idx), CAM_HEIGHT)
+            fq = np.stack([np.broadcast_to(xs[:, None], (len(idx), 4)), np.stack([ftop, ftop, road, road], 1)], 2)
+            fq = np.concatenate([fq, np.stack([fz0, fz1, fz0, fz1], 1)[:, :, None]], 2)  # [B, 4, 3]
             for j, rays in enumerate(grid.candidates(fq, o)):
                 rays = rays[heading[rays]]
                 if len(rays):
-                    sl = slice(j, j + 1)
-                    self._facades(
-                        o, d, inv, rays, t, kind, obj, axis, bi, idx[sl], xs[sl], z0[idx][sl], z1[idx][sl], top[idx][sl]
-                    )
+                    s = slice(j, j + 1)
+                    self._facades(o, d, inv, rays, t, kind, obj, axis, bi, idx[s], xs[s], fz0[s], fz1[s], ftop[s])
             if len(k):
-                w = len(k)
-                wq = np.zeros((w, 4, 3))
-                wq[:, :, 0] = np.stack([lo, hi, lo, hi], 1)
-                wq[:, :, 1] = np.stack([top[near_k], top[near_k], np.full(w, CAM_HEIGHT), np.full(w, CAM_HEIGHT)], 1)
-                wq[:, :, 2] = z1[k][:, None]
+                wz, wtop = z1[k], top[near_k]
+                road = np.full(len(k), CAM_HEIGHT)
+                wq = np.stack([np.stack([lo, hi, lo, hi], 1), np.stack([wtop, wtop, road, road], 1)], 2)
+                wq = np.concatenate([wq, np.broadcast_to(wz[:, None, None], (len(k), 4, 1))], 2)  # [B, 4, 3]
                 for j, rays in enumerate(grid.candidates(wq, o)):
                     rays = rays[heading[rays]]
                     if len(rays):
-                        sl = slice(j, j + 1)
-                        self._walls(
-                            o,
-                            d,
-                            inv,
-                            rays,
-                            t,
-                            kind,
-                            obj,
-                            axis,
-                            bi,
-                            near_k[sl],
-                            lo[sl],
-                            hi[sl],
-                            z1[k][sl],
-                            top[near_k][sl],
-                        )
+                        s = slice(j, j + 1)
+                        self._walls(o, d, inv, rays, t, kind, obj, axis, bi, near_k[s], lo[s], hi[s], wz[s], wtop[s])
         bidx = np.nonzero((self.box_hi[:, 2] > zc - 10) & (self.box_lo[:, 2] < zc + FAR))[0]
         if len(bidx):
             if grid is None:
@@ -224,13 +205,7 @@ class World:
         tn = tmin.max(2)
         tx = np.maximum(t1, t2).min(2)
         tn = np.where((tn <= tx) & (tn > 1e-6), tn, np.inf)
-        m = len(rays)
-        j = tn.argmin(1)
-        tb = tn[np.arange(m), j]
-        hit = tb < t[rays]
-        face = tmin[np.arange(m), j].argmax(1)
-        hr = rays[hit]
-        t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], BOX, bidx[j[hit]], face[hit]
+        _keep_nearest(tn, rays, t, kind, obj, axis, BOX, bidx, tmin.argmax(2))  # face: the slab entered last
 
     # --- shading -------------------------------------------------------------------------------
     def shade(
@@ -335,14 +310,16 @@ def pixel_rays(cfg: SynthConfig, offsets: list[tuple[float, float]]) -> list[np.
     return out
 
 
-def _keep_nearest(tt, rays, t, kind, obj, axis, surface: int, ids: np.ndarray, face: int) -> None:
-    """Candidate hits tt [M, B] (inf: none) of objects ids [B] along rays [M]: where the nearest beats the hit so far t,
-    it becomes the hit (in place; ties keep the earlier object)."""
+def _keep_nearest(tt, rays, t, kind, obj, axis, surface: int, ids: np.ndarray, face: int | np.ndarray) -> None:
+    """Candidate hits tt [M, B] (inf: none) of objects ids [B] along rays [M], face axis an int or per candidate [M, B]:
+    where the nearest beats the hit so far t, it becomes the hit (in place; ties keep the earlier object)."""
+    m = np.arange(len(rays))
     j = tt.argmin(1)
-    tb = tt[np.arange(len(rays)), j]
+    tb = tt[m, j]
     hit = tb < t[rays]
     hr = rays[hit]
-    t[hr], kind[hr], obj[hr], axis[hr] = tb[hit], surface, ids[j[hit]], face
+    t[hr], kind[hr], obj[hr] = tb[hit], surface, ids[j[hit]]
+    axis[hr] = face if np.isscalar(face) else face[m, j][hit]
 
 
 @dataclass
@@ -363,17 +340,16 @@ class PixelGrid:
         zs = np.where(z > 1e-3, z, 1.0)
         u = self.K[0, 0] * cam[..., 0] / zs + self.K[0, 2]
         v = self.K[1, 1] * cam[..., 1] / zs + self.K[1, 2]
-        every = np.arange(self.width * self.height)
         out = []
         for b in range(len(corners)):
             if not front[b]:
-                out.append(every)
+                out.append(np.arange(self.width * self.height))
                 continue
             # 1 pixel of margin: the rays are within 1/4 pixel of the centres (supersampling), plus round-off
             u0, u1 = max(int(np.floor(u[b].min())) - 1, 0), min(int(np.ceil(u[b].max())) + 1, self.width - 1)
             v0, v1 = max(int(np.floor(v[b].min())) - 1, 0), min(int(np.ceil(v[b].max())) + 1, self.height - 1)
             if u0 > u1 or v0 > v1:
-                out.append(every[:0])
+                out.append(np.zeros(0, np.int64))
                 continue
             out.append((np.arange(v0, v1 + 1)[:, None] * self.width + np.arange(u0, u1 + 1)[None, :]).ravel())
         return out
