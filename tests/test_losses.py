@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from camless_wild import losses as L
 
@@ -164,3 +165,61 @@ def test_total_loss_switches_change_the_value():
     min_pe, mask = L.min_reprojection(reproj, ident, generator=g())
     expected = (mask * L.uncertainty_loss(min_pe, uncs[0])).mean()
     assert torch.allclose(out.per_scale[0]["photometric"], expected, atol=1e-6)
+
+
+def ssim_plain(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The straightforward formula (monodepth2's): five avg_pool2d calls on reflection-padded images."""
+    x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + L.SSIM_C1) * (2 * sigma_xy + L.SSIM_C2)
+    den = (mu_x**2 + mu_y**2 + L.SSIM_C1) * (sigma_x + sigma_y + L.SSIM_C2)
+    return torch.clamp((1 - num / den) / 2, 0, 1)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 1e-6)])
+def test_box_mean3_equals_avg_pool_forward_and_backward(dtype, tol):
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(2, 3, 19, 33, generator=g, dtype=dtype, requires_grad=True)
+    up = torch.rand(2, 3, 17, 31, generator=g, dtype=dtype)
+    ours, ref = L.box_mean3(x), F.avg_pool2d(x, 3, 1)
+    assert (ours - ref).abs().max().item() <= tol * ref.abs().max().item()
+    (g_ours,) = torch.autograd.grad(ours, x, up)
+    (g_ref,) = torch.autograd.grad(ref, x, up)
+    assert (g_ours - g_ref).abs().max().item() <= tol * g_ref.abs().max().item()
+    # by hand: the corner pixel is in one window only, the centre of a 5x5 image in nine
+    one = torch.ones(1, 1, 5, 5, dtype=dtype, requires_grad=True)
+    (gh,) = torch.autograd.grad(L.box_mean3(one).sum(), one)
+    assert gh[0, 0, 0, 0].item() == pytest.approx(1 / 9) and gh[0, 0, 2, 2].item() == pytest.approx(1.0)
+
+
+def test_box_mean3_gradcheck():
+    x = torch.rand(1, 2, 6, 7, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(L.box_mean3, (x,))
+
+
+def test_ssim_with_shared_target_stats_equals_plain_formula():
+    """float64: equal to 1e-12 (values and gradients). float32: SSIM's variances (E[x^2] - mu^2) cancel, so any order of
+    the window sums moves a pixel by ~1e-6; ours must be no further from the float64 truth than the plain formula in
+    float32 (x2), and the mean within 1e-6 relative."""
+    g = torch.Generator().manual_seed(2)
+    y = torch.rand(2, 3, 24, 40, generator=g, dtype=torch.float64)
+    x = (y + 0.1 * torch.randn(y.shape, generator=g, dtype=torch.float64)).clamp(0, 1).requires_grad_()
+    ref = ssim_plain(x, y)
+    (g_ref,) = torch.autograd.grad(ref.sum(), x)
+    stats = L.window_stats(y)
+    for ours in (L.ssim_dissimilarity(x, y), L.ssim_dissimilarity(x, stats)):
+        assert (ours - ref).abs().max().item() <= 1e-12
+        (g_ours,) = torch.autograd.grad(ours.sum(), x)
+        assert (g_ours - g_ref).abs().max().item() <= 1e-12 * g_ref.abs().max().item()
+    pe_plain = 0.85 * ref.mean(1, keepdim=True) + 0.15 * (x - y).abs().mean(1, keepdim=True)
+    assert (L.photometric_error(x, y, target_stats=stats) - pe_plain).abs().max().item() <= 1e-12
+
+    x32, y32 = x.detach().float(), y.float()
+    plain_err = (ssim_plain(x32, y32).double() - ref).abs().max().item()
+    ours32 = L.ssim_dissimilarity(x32, L.window_stats(y32)).double()
+    assert 0 < plain_err < 1e-5
+    assert (ours32 - ref).abs().max().item() <= 2 * plain_err
+    assert abs(ours32.mean().item() - ref.mean().item()) <= 1e-6 * ref.mean().item()

@@ -257,3 +257,29 @@ def test_damaged_frames_are_detected_not_trained_on(synthetic, tmp_path):
     r = _train("--data", tmp_path / "d", "--mix", "wild", "--out", tmp_path / "run")
     assert r.returncode == 2 and "is damaged" in r.stderr and shard.name in r.stderr, r.stderr[-800:]
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_trainer_runs_nhwc_with_the_fused_adam_and_it_equals_the_loop(synthetic, tmp_path):
+    flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
+    flags.update(pose_encoder="resnet18", pretrained="none", steps=1, workers=0)
+    t = Trainer(resolve(tmp_path / "run", False, None, flags), tmp_path / "run")
+    assert t.model.depth.encoder.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    assert all(g["fused"] for g in t.optimizer.param_groups)
+    # the fused kernel against torch's per-parameter loop (the plain formula), three steps, two groups
+    g = torch.Generator().manual_seed(0)
+    start = [torch.randn(5, 7, generator=g), torch.randn(3, generator=g)]
+    grads = [[torch.randn(p.shape, generator=g) for p in start] for _ in range(3)]
+    finals = []
+    for fused in (False, True):
+        ps = [p.clone().requires_grad_() for p in start]
+        opt = torch.optim.Adam(
+            [{"params": ps[:1]}, {"params": ps[1:], "lr": 1e-2}], lr=1e-3, fused=fused, foreach=False
+        )
+        for gs in grads:
+            for p, gr in zip(ps, gs):
+                p.grad = gr.clone()
+            opt.step()
+        finals.append(torch.cat([p.detach().flatten() for p in ps]))
+    moved = (finals[0] - torch.cat([p.flatten() for p in start])).abs().min().item()
+    assert moved > 1e-4  # the steps did move every parameter
+    assert (finals[0] - finals[1]).abs().max().item() <= 1e-6 * finals[0].abs().max().item()
