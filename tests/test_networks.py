@@ -223,37 +223,44 @@ def test_pretrained_imagenet_without_network_fails_fast(tmp_path):
 
 
 def test_channels_last_model_equals_the_nchw_model():
-    """The Trainer runs the model in NHWC (faster oneDNN convolutions): outputs and gradients must be the NCHW ones to
-    float rounding. Gradients are compared through smooth objectives; the loss's min, clamp and |.| can flip on ties."""
+    """The Trainer runs the model in NHWC (faster oneDNN convolutions). float64: outputs and gradients equal the NCHW
+    ones to 1e-10. float32 (the oneDNN kernels): outputs to 1e-5 and the loss to 1e-6; float32 gradients are not
+    compared element by element, since a rounding difference can flip a ReLU at zero (one flip moves the gradient
+    norm by ~1e-3)."""
     import copy
 
     from camless_wild.networks.model import DepthNet, PoseCameraNet
     from camless_wild.options import LossOptions
 
-    torch.manual_seed(0)
-    g = torch.Generator().manual_seed(0)
-    for net, x in (
-        (DepthNet("resnet18", "none", "espcn", True), torch.rand(2, 3, 64, 128, generator=g)),
-        (PoseCameraNet("resnet18", "none", "free", "learned"), torch.rand(2, 6, 64, 128, generator=g)),
-    ):
-        nhwc = copy.deepcopy(net).to(memory_format=torch.channels_last)
-        assert nhwc.encoder.conv1.weight.is_contiguous(memory_format=torch.channels_last)
-        grads = []
-        for m in (net, nhwc):
-            out = m(x)
-            flat = out["disp"] + out["uncertainty"] if isinstance(out, dict) else list(out)
-            w = [torch.randn(t.shape, generator=torch.Generator().manual_seed(i)) for i, t in enumerate(flat)]
-            sum((t * wi).sum() for t, wi in zip(flat, w)).backward()
-            grads.append((torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]), flat))
-        (g0, f0), (g1, f1) = grads
-        assert g0.norm() > 0
-        assert ((g0 - g1).norm() / g0.norm()).item() < 1e-5
-        for a, b in zip(f0, f1):
-            assert (a - b).abs().max().item() <= 1e-5 * a.abs().max().item()
+    for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 1e-5)):
+        torch.manual_seed(0)
+        g = torch.Generator().manual_seed(0)
+        for net, x in (
+            (DepthNet("resnet18", "none", "espcn", True), torch.rand(2, 3, 64, 128, generator=g, dtype=dtype)),
+            (PoseCameraNet("resnet18", "none", "free", "learned"), torch.rand(2, 6, 64, 128, generator=g, dtype=dtype)),
+        ):
+            net = net.to(dtype)
+            nhwc = copy.deepcopy(net).to(memory_format=torch.channels_last)
+            assert nhwc.encoder.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+            runs = []
+            for m in (net, nhwc):
+                out = m(x)
+                flat = out["disp"] + out["uncertainty"] if isinstance(out, dict) else list(out)
+                w = [
+                    torch.randn(t.shape, generator=torch.Generator().manual_seed(i), dtype=dtype)
+                    for i, t in enumerate(flat)
+                ]
+                sum((t * wi).sum() for t, wi in zip(flat, w)).backward()
+                runs.append((torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]), flat))
+            (g0, f0), (g1, f1) = runs
+            for a, b in zip(f0, f1):
+                assert (a - b).abs().max().item() <= tol * a.abs().max().item()
+            if dtype == torch.float64:
+                assert g0.norm() > 0 and ((g0 - g1).norm() / g0.norm()).item() <= tol
 
-    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none"))
-    nhwc = copy.deepcopy(model).to(memory_format=torch.channels_last)
-    color = {k: torch.rand(2, 3, 64, 128, generator=g) for k in (-1, 0, 1)}
-    batch = {"color": color, "color_aug": color}
-    losses = [m.loss(batch, m(batch), LossOptions(automask=False)).total.item() for m in (model, nhwc)]
-    assert abs(losses[0] - losses[1]) <= 1e-6 * abs(losses[0])
+        model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none")).to(dtype)
+        nhwc = copy.deepcopy(model).to(memory_format=torch.channels_last)
+        color = {k: torch.rand(2, 3, 64, 128, generator=g, dtype=dtype) for k in (-1, 0, 1)}
+        batch = {"color": color, "color_aug": color}
+        losses = [m.loss(batch, m(batch), LossOptions(automask=False)).total.item() for m in (model, nhwc)]
+        assert abs(losses[0] - losses[1]) <= (1e-12 if dtype == torch.float64 else 1e-6) * abs(losses[0])
