@@ -1,6 +1,6 @@
 """Depth inference latency per backend, the way `camless predict` / `eval` run it, beside monodepth2's own depth net.
 
-    python benchmarks/inference.py [--monodepth2 DIR] [--size 640x192] [--batch 1] [--repeats 15]
+    python benchmarks/inference.py [--monodepth2 DIR] [--size 640x192] [--batch 1] [--repeats 15] [--device cuda]
 
 Ours goes through `LoadedModel.use_backend` + `run_depth` (the one inference path): "eager" is the plain NCHW module,
 "torch" the NHWC module (`--backend torch`), "onnxruntime" the exported graph on onnxruntime's CPU provider
@@ -8,7 +8,8 @@ Ours goes through `LoadedModel.use_backend` + `run_depth` (the one inference pat
 nearest upsampling, no uncertainty) and the paper's decoder on R18 (ESPCN, uncertainty). Random weights (the time does
 not depend on them). With --monodepth2 DIR (a checkout of nianticlabs/monodepth2, imported at run time), their
 ResnetEncoder(18) + DepthDecoder run as their test_simple.py runs them (eager, NCHW). Median of --repeats after 3
-warm-up calls, all in one process; the max difference is against the eager output of the same net.
+warm-up calls, all in one process; the max difference is against the eager output of the same net. With --device cuda:
+eager and --backend torch on the GPU (synchronised), no onnxruntime (its CPU provider is the one set up here).
 """
 
 from __future__ import annotations
@@ -25,13 +26,19 @@ NETS = {
 }
 
 
-def _time(f, repeats: int) -> float:
+def _time(f, repeats: int, cuda: bool = False) -> float:
+    import torch
+
     for _ in range(3):
         f()
     ts = []
     for _ in range(repeats):
+        if cuda:
+            torch.cuda.synchronize()
         t0 = time.perf_counter()
         f()
+        if cuda:
+            torch.cuda.synchronize()
         ts.append(time.perf_counter() - t0)
     return statistics.median(ts) * 1e3
 
@@ -64,6 +71,7 @@ def main() -> None:
     ap.add_argument("--size", default="640x192")
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--device", default="cpu")
     a = ap.parse_args()
     w, h = map(int, a.size.lower().split("x"))
     import warnings
@@ -78,9 +86,11 @@ def main() -> None:
 
     warnings.simplefilter("ignore")
     torch.manual_seed(0)
-    x = torch.rand(a.batch, 3, h, w)
+    dev = torch.device(a.device)
+    cuda = dev.type == "cuda"
+    x = torch.rand(a.batch, 3, h, w, device=dev)
     rows = []
-    if a.monodepth2 is not None:
+    if a.monodepth2 is not None and not cuda:
         rows.append(
             (
                 "monodepth2's own depth net (R18, their decoder)",
@@ -92,19 +102,19 @@ def main() -> None:
     for label, net in NETS.items():
         opts = ModelOptions(pose_encoder="resnet18", pretrained="none", **net)
         cfg = TrainConfig(width=w, height=h, model=opts)
-        model = CamLessModel(opts).eval()
+        model = CamLessModel(opts).eval().to(dev)
         with torch.no_grad():
             ref = model.depth(x)["disp"][0]
-            rows.append((label, "eager (NCHW)", _time(lambda m=model: m.depth(x), a.repeats), 0.0))
-        for backend in ("torch", "onnxruntime"):
-            loaded = LoadedModel(CamLessModel(opts).eval(), cfg, Path("-"), 0, torch.device("cpu"))
+            rows.append((label, "eager (NCHW)", _time(lambda m=model: m.depth(x), a.repeats, cuda), 0.0))
+        for backend in ("torch",) if cuda else ("torch", "onnxruntime"):
+            loaded = LoadedModel(CamLessModel(opts).eval().to(dev), cfg, Path("-"), 0, dev)
             loaded.model.load_state_dict(model.state_dict())
             loaded.use_backend(backend)
             diff = (loaded.run_depth(x)[0] - ref).abs().max().item()
-            rows.append((label, f"--backend {backend}", _time(lambda m=loaded: m.run_depth(x), a.repeats), diff))
-    base = rows[0][2] if a.monodepth2 is not None else None
+            rows.append((label, f"--backend {backend}", _time(lambda m=loaded: m.run_depth(x), a.repeats, cuda), diff))
+    base = rows[0][2] if a.monodepth2 is not None and not cuda else None
     t = Table(
-        title=f"depth inference, {a.size}, batch {a.batch}, CPU ({torch.get_num_threads()} threads), median of {a.repeats}"
+        title=f"depth inference, {a.size}, batch {a.batch}, {a.device} ({torch.get_num_threads()} CPU threads), median of {a.repeats}"
     )
     for col in ("depth net", "how", "ms", "x monodepth2", "max diff vs eager"):
         t.add_column(col)

@@ -1,6 +1,6 @@
 """Forward+backward time and peak memory of one training step of the model (no data loading).
 
-    python benchmarks/model_step.py [--size 640x192] [--batch 2] [--repeats 5] [--device cpu]
+    python benchmarks/model_step.py [--size 640x192] [--batch 2] [--repeats 5] [--device cpu] [--amp]
 
 (a) the monodepth2-shaped model: ResNet-18 depth + ResNet-18 pose, nearest upsampling, no uncertainty, given K;
 (b) the paper's configuration: ResNeXt-50 depth + ResNet-50 pose, ESPCN, uncertainty, learned K.
@@ -28,10 +28,14 @@ CONFIGS = {
 }
 
 
-def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device: str) -> dict:
+def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device: str, amp: bool = False) -> dict:
     import torch
 
+    from camless_wild.device import autocast_dtype
     from camless_wild.networks import CamLessModel, ModelOptions
+
+    dtype = autocast_dtype(torch.device(device)) if amp else torch.float32
+    scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)  # as the Trainer
 
     torch.manual_seed(0)
     model = CamLessModel(ModelOptions(**cfg)).to(device, memory_format=torch.channels_last)  # as the Trainer
@@ -43,11 +47,13 @@ def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device
         if device == "cuda":
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        out = model(b)
-        loss = model.loss(b, out).total
+        with torch.autocast(torch.device(device).type, dtype=dtype, enabled=amp):
+            out = model(b)
+            loss = model.loss(b, out).total
         opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        scaler.scale(loss).backward()
+        scaler.step(opt)
+        scaler.update()
         if device == "cuda":
             torch.cuda.synchronize()
         if i >= 2:
@@ -71,17 +77,19 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--amp", action="store_true", help="autocast as train --amp: bfloat16 (float16 on older GPUs)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args()
     w, h = map(int, a.size.lower().split("x"))
     if a.child:
-        print(json.dumps(measure(CONFIGS[a.child], w, h, a.batch, a.repeats, a.device)))
+        print(json.dumps(measure(CONFIGS[a.child], w, h, a.batch, a.repeats, a.device, a.amp)))
         return
     from rich.console import Console
     from rich.table import Table
 
     t = Table(
-        title=f"model step (forward+backward+Adam), {a.size}, batch {a.batch}, {a.device}, {platform.processor() or platform.machine()}"
+        title=f"model step (forward+backward+Adam), {a.size}, batch {a.batch}, {a.device}{' AMP' if a.amp else ''}, "
+        f"{platform.processor() or platform.machine()}"
     )
     for col in (
         "configuration",
@@ -108,6 +116,7 @@ def main() -> None:
                 str(a.repeats),
                 "--device",
                 a.device,
+                *(["--amp"] if a.amp else []),
             ],
             capture_output=True,
             text=True,

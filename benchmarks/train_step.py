@@ -2,7 +2,7 @@
 
     python benchmarks/train_step.py [--size 640x192] [--batch 2] [--steps 20] [--device cpu|cuda] [--amp]
 
-Ingests the real highway clip (../shared/data/videos) at the size, then times `Trainer.fit` for the
+Ingests the real highway clip (../shared/data/videos; a rendered street where it is absent) at the size, then times `Trainer.fit` for the
 monodepth2-shaped configuration (R18/R18, nearest, no uncertainty) and the paper's (RX50/R50, ESPCN, uncertainty,
 learned K). The first 2 steps are warm-up. "of which compute" is the median time inside the step itself (forward, loss,
 backward, optimizer), the rest of a step is waiting for the loader. Each configuration runs in its own process (peak RSS is its own).
@@ -20,8 +20,6 @@ import tempfile
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-VIDEO = HERE.parent.parent / "shared" / "data" / "videos" / "udacity_lanelines_solidWhiteRight.mp4"
 CONFIGS = {
     "monodepth2-shaped (R18/R18, nearest, no unc.)": dict(
         encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False
@@ -114,7 +112,10 @@ def main() -> int:
     from camless_wild.data.sources import expand_sources
 
     tmp = Path(tempfile.mkdtemp(prefix="camless-ts-data-"))
-    ingest(expand_sources([str(VIDEO)]), tmp / "wild", IngestOptions(width=w, height=h))
+    from loader import source_video  # the shared clip, or a rendered street where it is absent (a GPU machine)
+
+    video = source_video(None, tmp)
+    ingest(expand_sources([str(video)]), tmp / "wild", IngestOptions(width=w, height=h))
     t = Table(
         title=f"train step incl. data loading ({a.workers} workers), {a.size}, batch {a.batch}, {a.device}"
         f"{' AMP' if a.amp else ''}, {platform.machine()}"

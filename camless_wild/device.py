@@ -28,3 +28,11 @@ def resolve_device(name: str | None) -> torch.device:
     if text == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
         raise ConfigError(f"--device {name}: Apple's MPS backend is not available here; use --device cpu")
     return torch.device(text)
+
+
+def autocast_dtype(device: torch.device) -> torch.dtype:
+    """The mixed-precision type of --amp on a device: bfloat16 where it runs natively (CPU, recent CUDA GPUs), else
+    float16 (older CUDA GPUs; it needs a GradScaler)."""
+    if device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        return torch.float16
+    return torch.bfloat16

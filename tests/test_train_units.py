@@ -283,3 +283,34 @@ def test_trainer_runs_nhwc_with_the_fused_adam_and_it_equals_the_loop(synthetic,
     moved = (finals[0] - torch.cat([p.flatten() for p in start])).abs().min().item()
     assert moved > 1e-4  # the steps did move every parameter
     assert (finals[0] - finals[1]).abs().max().item() <= 1e-6 * finals[0].abs().max().item()
+
+
+def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
+    """--amp autocasts the networks only: with depth, pose and K given, the warp under bfloat16 autocast is the float32
+    warp exactly (a bfloat16 bmm would move a pixel coordinate of 192 by up to 0.5 px), and training steps stay finite."""
+    from camless_wild.networks import CamLessModel, ModelOptions
+
+    data = TripletDataset([open_dataset("synthetic", synthetic / "synthetic")], 192, 64, augment_on=False)
+    items = [data[(0, i, 0)] for i in range(2)]
+    batch = torch.utils.data.default_collate(items)
+    model = CamLessModel(
+        ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", depth="given", pose="given")
+    )
+    model.options.intrinsics = "given"
+    with torch.no_grad():
+        plain = model(batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            amp = model(batch)
+            loss = model.loss(batch, amp).total
+    assert (
+        amp["disp"][0].dtype == torch.float32 and amp["K_norm"].dtype == torch.float32 and loss.dtype == torch.float32
+    )
+    for s in range(4):
+        for k in (-1, 1):
+            assert torch.equal(amp["warped"][s][k], plain["warped"][s][k])
+    flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
+    flags.update(pose_encoder="resnet18", pretrained="none", steps=3, workers=0, amp=True, log_every=1)
+    t = Trainer(resolve(tmp_path / "run", False, None, flags), tmp_path / "run")
+    assert t.amp_dtype == torch.bfloat16 and not t.scaler.is_enabled()
+    result = t.fit()
+    assert result["step"] == 3 and result["nonfinite_skipped"] == 0 and np.isfinite(result["last"]["loss"])

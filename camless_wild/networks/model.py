@@ -60,8 +60,13 @@ class PoseCameraNet(nn.Module):
         self, pair: torch.Tensor, pixel_aspect: float | torch.Tensor = 1.0
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         feat = self.encoder(pair)[-1]
+        with torch.autocast(pair.device.type, enabled=False):  # the heads are tiny: pose and K in float32 under --amp
+            return self._heads(feat.float(), pixel_aspect * pair.shape[-1] / pair.shape[-2])
+
+    def _heads(
+        self, feat: torch.Tensor, ratio: float | torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         axisangle, translation = self.pose(feat)
-        ratio = pixel_aspect * pair.shape[-1] / pair.shape[-2]
         k = self.camera(feat, ratio)
         if self.freeze_camera:
             k = k.detach()
@@ -125,16 +130,27 @@ class CamLessModel(nn.Module):
             out["translation"][k] = tr
             # T_{t->s}: maps points in the target camera (frame 0) into the source camera k (monodepth2's convention). The
             # net reads a pair in temporal order, so its output is T_{earlier->later}: the -1 pair's is inverted.
-            out["T"][k] = geometry.transformation_from_parameters(aa, tr, invert=k < 0)
+            with torch.autocast(aa.device.type, enabled=False):
+                out["T"][k] = geometry.transformation_from_parameters(aa, tr, invert=k < 0)
             out["K_pairs"][k] = kn
         return out
 
     def forward(self, batch: dict) -> dict:
         color_aug, color = batch["color_aug"], batch["color"]
-        target = color[0]
-        b, _, h, w = target.shape
         out: dict = dict(self.depth(color_aug[0]))
         out.update(self.predict_pose(color_aug, batch.get("pixel_aspect", 1.0)))
+        # the networks may run under autocast (--amp); the geometry may not: bfloat16 holds a pixel coordinate of 640 to
+        # +-2 px, float16 to +-0.25 px. The depth net's outputs are cast up and the warp runs in float32.
+        with torch.autocast(color[0].device.type, enabled=False):
+            for key in ("disp", "uncertainty"):
+                if out[key] is not None:
+                    out[key] = [t.float() for t in out[key]]
+            return self._warp(batch, out)
+
+    def _warp(self, batch: dict, out: dict) -> dict:
+        color = batch["color"]
+        target = color[0]
+        b, _, h, w = target.shape
         sources = [k for k in SOURCE_OFFSETS if k in color]
         if self.options.pose == "given":
             out["T"] = {k: batch["T"][k] for k in sources}
@@ -185,6 +201,12 @@ class CamLessModel(nn.Module):
     ) -> LossOutput:
         """The multi-scale self-supervised loss on the un-augmented frames."""
         opts = options or LossOptions()
+        with torch.autocast(
+            batch["color"][0].device.type, enabled=False
+        ):  # float32, as the warp (SSIM's variances cancel)
+            return self._loss(batch, outputs, opts, generator)
+
+    def _loss(self, batch: dict, outputs: dict, opts: LossOptions, generator: torch.Generator | None) -> LossOutput:
         color = batch["color"]
         sources = {k: color[k] for k in SOURCE_OFFSETS if k in color}
         uncert = outputs["uncertainty"] if outputs["uncertainty"] is not None else [None] * len(outputs["disp"])

@@ -13,6 +13,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix, resolve_data
+from camless_wild.device import autocast_dtype
 from camless_wild.errors import CamlessError, ConfigError, DataError
 from camless_wild.geometry import disp_to_depth
 from camless_wild.losses import LossOutput
@@ -104,6 +105,22 @@ def depth_metrics_on(
         return None
 
 
+def train_loader(dataset: TripletDataset, sampler: MixSampler, cfg: TrainConfig, device: torch.device) -> DataLoader:
+    """The training DataLoader: spawned, persistent workers with 4 batches in flight each; pinned memory for a GPU."""
+    return DataLoader(
+        dataset,
+        batch_size=cfg.batch_size,
+        sampler=sampler,
+        num_workers=cfg.workers,
+        drop_last=True,
+        pin_memory=device.type == "cuda",
+        persistent_workers=cfg.workers > 0,
+        multiprocessing_context="spawn" if cfg.workers else None,
+        prefetch_factor=4 if cfg.workers else None,
+        generator=torch.Generator().manual_seed(cfg.seed),
+    )
+
+
 class Trainer:
     def __init__(
         self,
@@ -150,6 +167,8 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         if cfg.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
+        elif self.info.device.type == "cuda":
+            torch.backends.cudnn.benchmark = True  # the input size never changes: let cuDNN pick the fastest kernels
         # the network itself (self.forward is what runs a batch); NHWC convolutions: the same numbers, ~10 % faster on the CPU
         self.model = CamLessModel(m).to(self.info.device, memory_format=torch.channels_last)
         self.forward = self.model
@@ -181,12 +200,7 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.StepLR(
             self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma
         )
-        self.amp_dtype = None
-        if cfg.amp:
-            if self.info.device.type == "cuda":
-                self.amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-            else:
-                self.amp_dtype = torch.bfloat16
+        self.amp_dtype = autocast_dtype(self.info.device) if cfg.amp else None
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
         self.dataset = TripletDataset(self.datasets, cfg.width, cfg.height, augment_on=cfg.augment)
         self.sampler = MixSampler(
@@ -304,18 +318,7 @@ class Trainer:
         last: dict = {}
         t_log, n_log = time.time(), 0
         self.on_event("start", {"step": self.step, "total": self.total_steps, "per_epoch": self.per_epoch})
-        loader = DataLoader(
-            self.dataset,
-            batch_size=cfg.batch_size,
-            sampler=self.sampler,
-            num_workers=cfg.workers,
-            drop_last=True,
-            pin_memory=self.info.device.type == "cuda",
-            persistent_workers=cfg.workers > 0,
-            multiprocessing_context="spawn" if cfg.workers else None,
-            prefetch_factor=4 if cfg.workers else None,
-            generator=torch.Generator().manual_seed(cfg.seed),
-        )
+        loader = train_loader(self.dataset, self.sampler, cfg, self.info.device)
         try:
             while self.step < self.total_steps and not self.stop_requested:
                 epoch, b0 = divmod(self.step, self.per_epoch)

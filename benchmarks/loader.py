@@ -1,0 +1,85 @@
+"""The shard loader alone: triplets/s through the Trainer's own DataLoader, against the step it has to keep fed.
+
+    python benchmarks/loader.py [--size 640x192] [--batch 12] [--workers 0,1,2] [--batches 40] [--video PATH]
+
+Ingests the real highway clip (../shared/data/videos; a rendered synthetic street where it is absent, or --video) at
+the size, then iterates `train_loader` (spawned persistent workers, 4 batches in flight each, augmentation on) exactly
+as `camless train` builds it, with no training: triplets/s and batches/s over --batches batches after the workers have
+started (the first 4 batches per worker are not timed). A step of batch B is fed when batches/s >= 1 / step time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+VIDEO = HERE.parent.parent / "shared" / "data" / "videos" / "udacity_lanelines_solidWhiteRight.mp4"
+
+
+def source_video(path: Path | None, tmp: Path) -> Path:
+    """The clip to ingest: --video, the shared highway clip, or a rendered street (frames the loader decodes alike)."""
+    if path is not None:
+        return path
+    if VIDEO.is_file():
+        return VIDEO
+    from camless_wild.data.synth import SynthConfig, write_synthetic
+
+    return write_synthetic(tmp / "street", SynthConfig(width=640, height=192, frames=240, seed=0))[0]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", default="640x192")
+    ap.add_argument("--batch", type=int, default=12)
+    ap.add_argument("--workers", default="0,1,2")
+    ap.add_argument("--batches", type=int, default=40)
+    ap.add_argument("--video", type=Path, default=None)
+    a = ap.parse_args()
+    w, h = (int(v) for v in a.size.split("x"))
+    import os
+    import platform
+
+    import torch
+    from rich.console import Console
+    from rich.table import Table
+
+    from camless_wild.data.ingest import IngestOptions, ingest
+    from camless_wild.data.sources import expand_sources
+    from camless_wild.train.config import configure
+    from camless_wild.train.trainer import MixSampler, TripletDataset, load_datasets, train_loader
+
+    tmp = Path(tempfile.mkdtemp(prefix="camless-loader-"))
+    video = source_video(a.video, tmp)
+    ingest(expand_sources([str(video)]), tmp / "wild", IngestOptions(width=w, height=h))
+    t = Table(
+        title=f"shard loader, {a.size}, batch {a.batch}, augmentation on, {video.name}, "
+        f"{os.cpu_count()} CPUs, {platform.machine()}"
+    )
+    for c in ("workers", "batches timed", "s", "triplets/s", "batches/s", "feeds a step of at most (s)"):
+        t.add_column(c)
+    for workers in (int(v) for v in a.workers.split(",")):
+        cfg = configure(data=[f"wild={tmp / 'wild'}"], mix="wild", width=w, height=h, batch_size=a.batch)
+        cfg.workers = workers
+        cfg.epoch_length = a.batch * (a.batches + 4 * max(workers, 1))
+        datasets, weights = load_datasets(cfg.data, cfg.mix)
+        dataset = TripletDataset(datasets, w, h, augment_on=True)
+        sampler = MixSampler([len(d) for d in datasets], weights, 0, cfg.epoch_length)
+        it = iter(train_loader(dataset, sampler, cfg, torch.device("cpu")))
+        for _ in range(4 * max(workers, 1)):  # workers started, their queues filled once
+            next(it)
+        t0 = time.perf_counter()
+        n = 0
+        for _ in it:
+            n += 1
+        s = time.perf_counter() - t0
+        t.add_row(str(workers), str(n), f"{s:.2f}", f"{n * a.batch / s:.1f}", f"{n / s:.2f}", f"{s / n:.3f}")
+    Console(width=150).print(t)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
