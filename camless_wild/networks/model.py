@@ -17,6 +17,11 @@ from camless_wild.options import ModelOptions
 SOURCE_OFFSETS = (-1, 1)
 
 
+def _full_precision(t: torch.Tensor) -> torch.Tensor:
+    """An autocast output (float16, bfloat16) as float32; float32 and float64 as they are."""
+    return t.float() if t.dtype in (torch.float16, torch.bfloat16) else t
+
+
 class DepthNet(nn.Module):
     """image [B,3,H,W] in [0,1] -> {"disp": 4 x [B,1,H/2^s,W/2^s], "uncertainty": same or None}."""
 
@@ -61,7 +66,7 @@ class PoseCameraNet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         feat = self.encoder(pair)[-1]
         with torch.autocast(pair.device.type, enabled=False):  # the heads are tiny: pose and K in float32 under --amp
-            return self._heads(feat.float(), pixel_aspect * pair.shape[-1] / pair.shape[-2])
+            return self._heads(_full_precision(feat), pixel_aspect * pair.shape[-1] / pair.shape[-2])
 
     def _heads(
         self, feat: torch.Tensor, ratio: float | torch.Tensor
@@ -144,7 +149,7 @@ class CamLessModel(nn.Module):
         with torch.autocast(color[0].device.type, enabled=False):
             for key in ("disp", "uncertainty"):
                 if out[key] is not None:
-                    out[key] = [t.float() for t in out[key]]
+                    out[key] = [_full_precision(t) for t in out[key]]
             return self._warp(batch, out)
 
     def _warp(self, batch: dict, out: dict) -> dict:
