@@ -314,3 +314,18 @@ def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
     assert t.amp_dtype == torch.bfloat16 and not t.scaler.is_enabled()
     result = t.fit()
     assert result["step"] == 3 and result["nonfinite_skipped"] == 0 and np.isfinite(result["last"]["loss"])
+
+
+def test_our_hue_shift_is_torchvisions_bit_for_bit():
+    import torchvision.transforms.functional as TF
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(3, 24, 40, generator=g)
+    x[:, :4] = 0.5  # grey (max == min: no hue)
+    x[0, 4:8] = x[1, 4:8]  # ties between channels pick the same sector as torchvision
+    x[:, 8:10] = torch.tensor([0.0, 1.0, 1.0])[:, None, None]  # saturated cyan, a sector border
+    x[:, 10:12] = torch.tensor([1.0, 0.0, 0.0])[:, None, None]
+    for hue in (-0.5, -0.1, -0.0371, 0.0, 0.02, 0.1, 0.5):
+        ours = augment.adjust_hue(x, hue)
+        assert torch.equal(ours, TF.adjust_hue(x, hue)), hue
+    assert not torch.equal(augment.adjust_hue(x, 0.1), x)
