@@ -118,8 +118,9 @@ def _importable(name: str) -> bool:
     return importlib.util.find_spec(name) is not None
 
 
-def load_model(run_or_checkpoint: Path, device: str | None = None) -> LoadedModel:
-    """A run folder (its latest checkpoint) or a checkpoint file -> the model in eval mode; clear errors otherwise."""
+def load_model(run_or_checkpoint: Path, device: str | None = None, backend: str = "auto") -> LoadedModel:
+    """A run folder (its latest checkpoint) or a checkpoint file -> the model in eval mode, its depth net on `backend`
+    (auto: the fastest correct one here, see `LoadedModel.use_backend`); clear errors otherwise."""
     from camless_wild.device import resolve_device
 
     dev = resolve_device(device)  # before any work
@@ -152,7 +153,9 @@ def load_model(run_or_checkpoint: Path, device: str | None = None) -> LoadedMode
             f"{len(unexpected)} unexpected (e.g. {(missing or unexpected)[0]})"
         )
     model.to(dev).eval()
-    return LoadedModel(model, cfg, path, int(ck.get("step", 0)), dev)
+    loaded = LoadedModel(model, cfg, path, int(ck.get("step", 0)), dev)
+    loaded.use_backend(backend)
+    return loaded
 
 
 def scaled_disparity(disp: torch.Tensor, min_depth: float, max_depth: float) -> torch.Tensor:
@@ -266,4 +269,9 @@ def intrinsics_summary(k_pairs: np.ndarray, reference: tuple[float, float, float
 
 
 def describe(loaded: LoadedModel) -> dict:
-    return {"checkpoint": str(loaded.path), "step": loaded.step, "config": asdict(loaded.config)}
+    return {
+        "checkpoint": str(loaded.path),
+        "step": loaded.step,
+        "depth_backend": loaded.backend,
+        "config": asdict(loaded.config),
+    }
