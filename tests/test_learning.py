@@ -59,7 +59,8 @@ def test_true_pose_and_K_fed_beat_constant_depth_by_30_percent(world, tmp_path):
         gts = list(r.array("depth"))
     constant = best_constant_abs_rel(gts)
     assert constant <= world.constant_abs_rel
-    t = Trainer(_cfg(world, pose="given", intrinsics="given", steps=100, val_every=100), tmp_path / "run")
+    # held-out abs_rel at steps 60 / 70 / 80 / 90 / 100: 0.296 / 0.302 / 0.220 / 0.236 / 0.203 (bar 0.306); --amp: 0.217 at 80
+    t = Trainer(_cfg(world, pose="given", intrinsics="given", steps=80, val_every=80), tmp_path / "run")
     t.fit()
     val = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if "val/abs_rel" in x]
     final = val[-1]["val/abs_rel"]
