@@ -166,6 +166,29 @@ def test_given_intrinsics_and_pose_are_used():
     assert out["uncertainty"] is None
     for wp in out["warped"]:  # identity pose: the warped sources are the sources
         assert torch.allclose(wp[1], batch["color"][1], atol=1e-4)
+    # pose and K both given: the pose-camera net is not run (no outputs, no gradient); the depth net is
+    assert out["axisangle"] == {} and out["K_pairs"] == {}
+    model.loss(batch, out).total.backward()
+    assert all(p.grad is None for p in model.pose_camera.parameters())
+    assert all(p.grad is not None for p in model.depth.decoder.parameters())
+
+
+def test_given_depth_is_not_predicted():
+    """--depth given: the depth net is not run; "disp" is the true depth's disparity at the decoder's four sizes, and
+    the camera net still learns from the warp."""
+    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", depth="given"))
+    batch = _batch(2, 64, 96)
+    batch["depth"] = torch.full((2, 1, 64, 96), 10.0)
+    batch["depth"][:, :, :8] = 0  # a hole: the far limit
+    out = model(batch)
+    assert [tuple(d.shape[-2:]) for d in out["disp"]] == [(64, 96), (32, 48), (16, 24), (8, 12)]
+    want = (1 / 10.0 - 1 / 100) / (1 / 0.1 - 1 / 100)  # depth_to_disp(10) for the range [0.1, 100], by hand
+    assert out["disp"][0][0, 0, 20, 20].item() == pytest.approx(want, rel=1e-6)
+    assert out["disp"][0][0, 0, 0, 0].item() == pytest.approx(0.0, abs=1e-7) and out["uncertainty"] is None
+    assert torch.equal(out["depth"][0][:, :, 8:], batch["depth"][:, :, 8:])
+    model.loss(batch, out).total.backward()
+    assert all(p.grad is None for p in model.depth.parameters())
+    assert model.pose_camera.camera.inconv1.bias.grad.abs().sum() > 0
 
 
 def test_bad_options_are_clear_errors():

@@ -94,6 +94,8 @@ class CamLessModel(nn.Module):
     Returns "disp"/"uncertainty" (4 scales, decoder sizes, finest first), "depth" (4 scales at input size),
     "warped" (4 scales of {offset: [B,3,H,W]}), "axisangle"/"translation"/"T" per offset, "K_norm" [B,4],
     "K" [B,3,3] at input size and "K_pairs" {offset: [B,4]}.
+    With depth given the depth net is not run ("disp" is the true depth's, "uncertainty" None); with pose and K both
+    given the pose-camera net is not run ("axisangle", "translation", "K_pairs" empty).
     """
 
     def __init__(self, options: ModelOptions = ModelOptions()):
@@ -142,8 +144,15 @@ class CamLessModel(nn.Module):
 
     def forward(self, batch: dict) -> dict:
         color_aug, color = batch["color_aug"], batch["color"]
-        out: dict = dict(self.depth(color_aug[0]))
-        out.update(self.predict_pose(color_aug, batch.get("pixel_aspect", 1.0)))
+        # a net whose every output is given is not run: its parameters would get no gradient from the photometric loss
+        if self.options.depth == "given":
+            out: dict = {"disp": self._given_disparity(batch), "uncertainty": None}
+        else:
+            out = dict(self.depth(color_aug[0]))
+        if self.options.pose == "given" and self.options.intrinsics == "given":
+            out.update({"axisangle": {}, "translation": {}, "T": {}, "K_pairs": {}})
+        else:
+            out.update(self.predict_pose(color_aug, batch.get("pixel_aspect", 1.0)))
         # the networks may run under autocast (--amp); the geometry may not: bfloat16 holds a pixel coordinate of 640 to
         # +-2 px, float16 to +-0.25 px. The depth net's outputs are cast up and the warp runs in float32.
         with torch.autocast(color[0].device.type, enabled=False):
@@ -151,6 +160,23 @@ class CamLessModel(nn.Module):
                 if out[key] is not None:
                     out[key] = [_full_precision(t) for t in out[key]]
             return self._warp(batch, out)
+
+    @torch.no_grad()
+    def _given_disparity(self, batch: dict) -> list[torch.Tensor]:
+        """--depth given: the decoder's 4 disparity scales made from the true depth (what the smoothness term and the logged
+        images see; constant, so they train nothing)."""
+        depth = self._clamped_depth(batch["depth"])
+        h, w = depth.shape[-2:]
+        disp = geometry.depth_to_disp(depth, self.options.min_depth, self.options.max_depth)
+        return [disp if s == 0 else F.interpolate(disp, size=(h >> s, w >> s), mode="area") for s in range(4)]
+
+    def _clamped_depth(self, gt: torch.Tensor) -> torch.Tensor:
+        """Given depth with holes (0) at the far limit and the rest inside the model's depth range."""
+        return torch.where(
+            gt > 0,
+            gt.clamp(self.options.min_depth, self.options.max_depth),
+            torch.full_like(gt, self.options.max_depth),
+        )
 
     def _warp(self, batch: dict, out: dict) -> dict:
         color = batch["color"]
@@ -176,12 +202,7 @@ class CamLessModel(nn.Module):
         out["depth"], out["warped"] = [], []
         given_depth = None
         if self.options.depth == "given":
-            gt = batch["depth"]
-            given_depth = torch.where(
-                gt > 0,
-                gt.clamp(self.options.min_depth, self.options.max_depth),
-                torch.full_like(gt, self.options.max_depth),
-            )
+            given_depth = self._clamped_depth(batch["depth"])
         for disp in out["disp"]:
             if given_depth is not None:
                 depth = given_depth
