@@ -30,3 +30,26 @@ def shared_data(*parts: str) -> Path:
             pytest.fail(msg + " and CAMLESS_REQUIRE_REAL_DATA=1")
         pytest.skip(msg)
     return p
+
+
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """A folder `build(folder)` fills, built once per test session and shared by the xdist workers (the first one builds
+    it under a file lock, the others wait and reuse it; readers must not write into it). Without xdist: a fresh one."""
+    from filelock import FileLock
+
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        out = tmp_path_factory.mktemp(name) / name
+        build(out)
+        return out
+    root = tmp_path_factory.getbasetemp().parent  # the session's folder, above every worker's own
+    out, done = root / name / name, root / name / ".built"
+    with FileLock(str(root / f"{name}.lock")):
+        if not done.exists():
+            if out.exists():
+                import shutil
+
+                shutil.rmtree(out)  # a build that failed half-way
+            out.parent.mkdir(parents=True, exist_ok=True)
+            build(out)
+            done.touch()
+    return out

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import shared_data
+from conftest import built_once, shared_data
 
 from camless_wild.calibrate import crop_to_source
 from camless_wild.data.frames import plan_width_crop
@@ -24,16 +24,15 @@ def camless(*args, **kw):
     return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900, **kw)
 
 
-# one xdist worker builds the demo run (26 s) and runs everything that reads it
-pytestmark = pytest.mark.xdist_group("demo")
-
-
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("demo") / "demo"
-    r = camless("demo", "--out", out, "--steps", "6", "--size", "192x64", "--frames", "24", "--camera", "square")
-    assert r.returncode == 0, r.stderr[-3000:]
-    return out
+    """A small demo run (24 s), built once for all xdist workers; the tests only read it."""
+
+    def build(out: Path) -> None:
+        r = camless("demo", "--out", out, "--steps", "6", "--size", "192x64", "--frames", "24", "--camera", "square")
+        assert r.returncode == 0, r.stderr[-3000:]
+
+    return built_once(tmp_path_factory, "demo", build)
 
 
 def test_demo_writes_the_report_from_the_evaluator_json(demo):

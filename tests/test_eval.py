@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import shared_data
+from conftest import built_once, shared_data
 from helpers import SMALL_TRAIN
 
 from camless_wild.data.kitti import groundtruth, layout
@@ -149,29 +149,22 @@ def test_ate_on_real_odometry_poses():
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
-    """A real checkpoint: camless synth -> camless ingest -> camless train (a few steps)."""
-    root = tmp_path_factory.mktemp("evalrun")
-    assert (
-        camless("synth", "--out", root / "video", "--frames", "16", "--size", "192x64", "--seed", "9").returncode == 0
-    )
-    assert camless("ingest", root / "video", "--out", root / "data" / "synthetic", "--size", "192x64").returncode == 0
-    r = camless(
-        "train",
-        "--data",
-        root / "data",
-        "--mix",
-        "synthetic",
-        *SMALL_TRAIN,
-        "--steps",
-        "2",
-        "--out",
-        root / "run",
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
-    return root
+    """A real checkpoint: camless synth -> camless ingest -> camless train (a few steps); built once for all xdist
+    workers, the tests only read it."""
+
+    def build(root: Path) -> None:
+        r = camless("synth", "--out", root / "video", "--frames", "16", "--size", "192x64", "--seed", "9")
+        assert r.returncode == 0, r.stderr[-2000:]
+        r = camless("ingest", root / "video", "--out", root / "data" / "synthetic", "--size", "192x64")
+        assert r.returncode == 0, r.stderr[-2000:]
+        r = camless(
+            "train", "--data", root / "data", "--mix", "synthetic", *SMALL_TRAIN, "--steps", "2", "--out", root / "run"
+        )
+        assert r.returncode == 0, r.stderr[-2000:]
+
+    return built_once(tmp_path_factory, "evalrun", build)
 
 
-@pytest.mark.xdist_group("evalrun")  # one worker builds the run fixture
 def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     r = camless(
         "eval", "kitti-eigen", run / "run", "--kitti", sample, "--split-file", one_frame, "--json", tmp_path / "k.json"
@@ -202,7 +195,6 @@ def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     assert d["n_images"] >= 14 and 0 < d["ate_mean"] < 10 and d["intrinsics"]["fx"]["reference"] == pytest.approx(0.7)
 
 
-@pytest.mark.xdist_group("evalrun")  # one worker builds the run fixture
 def test_missing_files_are_counted(run, sample, tmp_path):
     split = tmp_path / "split.txt"
     split.write_text(
@@ -227,7 +219,6 @@ def test_missing_files_are_counted(run, sample, tmp_path):
     assert j["n_images"] == 1 and j["n_skipped"] == 3
 
 
-@pytest.mark.xdist_group("evalrun")  # one worker builds the run fixture
 def test_foreign_or_corrupt_checkpoints_are_clear_errors(run, sample, one_frame, tmp_path):
     from camless_wild.train import checkpoint as ckpt
 
