@@ -31,6 +31,17 @@ def source_video(path: Path | None, tmp: Path) -> Path:
     return write_synthetic(tmp / "street", SynthConfig(width=640, height=192, frames=240, seed=0))[0]
 
 
+def ingested_clip(video: Path | None, width: int, height: int, prefix: str) -> tuple[Path, Path]:
+    """(the wild dataset folder of the ingested clip, the clip) in a fresh temporary folder."""
+    from camless_wild.data.ingest import IngestOptions, ingest
+    from camless_wild.data.sources import expand_sources
+
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
+    clip = source_video(video, tmp)
+    ingest(expand_sources([str(clip)]), tmp / "wild", IngestOptions(width=width, height=height))
+    return tmp / "wild", clip
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", default="640x192")
@@ -47,22 +58,18 @@ def main() -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from camless_wild.data.ingest import IngestOptions, ingest
-    from camless_wild.data.sources import expand_sources
     from camless_wild.train.config import configure
     from camless_wild.train.trainer import MixSampler, TripletDataset, load_datasets, train_loader
 
-    tmp = Path(tempfile.mkdtemp(prefix="camless-loader-"))
-    video = source_video(a.video, tmp)
-    ingest(expand_sources([str(video)]), tmp / "wild", IngestOptions(width=w, height=h))
+    wild, video = ingested_clip(a.video, w, h, "camless-loader-")
     t = Table(
         title=f"shard loader, {a.size}, batch {a.batch}, augmentation on, {video.name}, "
         f"{os.cpu_count()} CPUs, {platform.machine()}"
     )
-    for c in ("workers", "batches timed", "s", "triplets/s", "batches/s", "feeds a step of at most (s)"):
+    for c in ("workers", "batches timed", "s", "triplets/s", "batches/s", "shortest step it feeds (s)"):
         t.add_column(c)
     for workers in (int(v) for v in a.workers.split(",")):
-        cfg = configure(data=[f"wild={tmp / 'wild'}"], mix="wild", width=w, height=h, batch_size=a.batch)
+        cfg = configure(data=[f"wild={wild}"], mix="wild", width=w, height=h, batch_size=a.batch)
         cfg.workers = workers
         cfg.epoch_length = a.batch * (a.batches + 4 * max(workers, 1))
         datasets, weights = load_datasets(cfg.data, cfg.mix)

@@ -105,17 +105,11 @@ def main() -> int:
     if a.child:
         print(json.dumps(child(a.child, a.data, w, h, a.batch, a.steps, a.device, a.amp, a.workers)))
         return 0
+    from loader import ingested_clip  # the shared clip, or a rendered street where it is absent (a GPU machine)
     from rich.console import Console
     from rich.table import Table
 
-    from camless_wild.data.ingest import IngestOptions, ingest
-    from camless_wild.data.sources import expand_sources
-
-    tmp = Path(tempfile.mkdtemp(prefix="camless-ts-data-"))
-    from loader import source_video  # the shared clip, or a rendered street where it is absent (a GPU machine)
-
-    video = source_video(None, tmp)
-    ingest(expand_sources([str(video)]), tmp / "wild", IngestOptions(width=w, height=h))
+    wild, _ = ingested_clip(None, w, h, "camless-ts-data-")
     t = Table(
         title=f"train step incl. data loading ({a.workers} workers), {a.size}, batch {a.batch}, {a.device}"
         f"{' AMP' if a.amp else ''}, {platform.machine()}"
@@ -132,7 +126,7 @@ def main() -> int:
                 "--child",
                 name,
                 "--data",
-                str(tmp / "wild"),
+                str(wild),
                 "--size",
                 a.size,
                 "--batch",
