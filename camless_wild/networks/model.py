@@ -227,9 +227,8 @@ class CamLessModel(nn.Module):
     ) -> LossOutput:
         """The multi-scale self-supervised loss on the un-augmented frames."""
         opts = options or LossOptions()
-        with torch.autocast(
-            batch["color"][0].device.type, enabled=False
-        ):  # float32, as the warp (SSIM's variances cancel)
+        # float32 under --amp too, as the warp: SSIM's variances (E[x^2] - mu^2) cancel
+        with torch.autocast(batch["color"][0].device.type, enabled=False):
             return self._loss(batch, outputs, opts, generator)
 
     def _loss(self, batch: dict, outputs: dict, opts: LossOptions, generator: torch.Generator | None) -> LossOutput:
