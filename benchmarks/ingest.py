@@ -5,6 +5,8 @@
 Loops a real 1280x720 H.264 clip (packets remuxed, no re-encode) to >= --min-frames frames, then prints source
 frames/s for: pure PyAV decode with rgb24 conversion (the floor), decode of reference frames only (skip_frame NONREF,
 a way to decode fewer frames), and `camless ingest` (download excluded: local files) with 1 and 2 workers.
+Each row is the fastest of --repeats runs, taken in rounds (every row once a round). The floor is the faster of the
+pure decodes with as many frame threads as cores and with one more.
 """
 
 from __future__ import annotations
@@ -65,12 +67,6 @@ def pure_decode(path: Path, threads: int, skip_nonref: bool = False) -> tuple[in
     return n, time.perf_counter() - t0
 
 
-def best(fn, repeats: int) -> tuple[int, float]:
-    """The fastest of `repeats` runs (the machine is shared; the minimum is the least disturbed)."""
-    runs = [fn() for _ in range(repeats)]
-    return min(runs, key=lambda r: r[1])
-
-
 def run_ingest(paths: list[Path], out: Path, workers: int, threads: int, prefetch: bool = True) -> tuple[int, float]:
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.sources import expand_sources
@@ -89,7 +85,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--video", type=Path, default=DEFAULT)
     ap.add_argument("--min-frames", type=int, default=1000)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     a = ap.parse_args()
     from rich.console import Console
     from rich.table import Table
@@ -104,23 +100,35 @@ def main() -> None:
             s = c.streams.video[0]
             desc = f"{s.codec_context.name} {s.width}x{s.height} {float(s.average_rate):g} fps, {n} frames"
         cores = os.cpu_count() or 1
-        rows = []
-        r = a.repeats
-        for threads in (cores, 1):
-            k, dt = best(lambda t=threads: pure_decode(clip, t), r)
-            rows.append((f"pure decode + rgb24 ({threads} thread{'s' * (threads > 1)})", 1, k, dt))
-        k, dt = best(lambda: pure_decode(clip, cores, skip_nonref=True), r)
-        rows.append((f"decode reference frames only (NONREF, {cores} threads)", 1, k, dt))
-        k, dt = best(lambda: run_ingest([clip], tmp / "o1", 1, 0), r)
-        rows.append((f"camless ingest, 1 worker (auto: {cores} decoder threads + prefetch thread)", 1, k, dt))
-        k, dt = best(lambda: run_ingest([clip], tmp / "o1s", 1, 1, prefetch=False), r)
-        rows.append(("camless ingest, 1 worker confined to 1 thread (1 decoder thread, no prefetch)", 1, k, dt))
-        k, dt = best(lambda: run_ingest([clip, clip2], tmp / "o2", 2, 0), r)
-        rows.append(
-            (f"camless ingest, 2 workers, 2 sources (auto: {max(1, cores // 2)} decoder thread each)", 2, k, dt)
-        )
-        floor = rows[0][2] / rows[0][3]
-        floor1 = rows[1][2] / rows[1][3]
+        jobs = [
+            (f"pure decode + rgb24 ({cores} thread{'s' * (cores > 1)})", 1, lambda: pure_decode(clip, cores)),
+            (f"pure decode + rgb24 ({cores + 1} threads)", 1, lambda: pure_decode(clip, cores + 1)),
+            ("pure decode + rgb24 (1 thread)", 1, lambda: pure_decode(clip, 1)),
+            (f"decode reference frames only (NONREF, {cores} threads)", 1, lambda: pure_decode(clip, cores, True)),
+            (
+                f"camless ingest, 1 worker (auto: {cores + 1} decoder threads + prefetch thread)",
+                1,
+                lambda: run_ingest([clip], tmp / "o1", 1, 0),
+            ),
+            (
+                "camless ingest, 1 worker confined to 1 thread (1 decoder thread, no prefetch)",
+                1,
+                lambda: run_ingest([clip], tmp / "o1s", 1, 1, prefetch=False),
+            ),
+            (
+                f"camless ingest, 2 workers, 2 sources (auto: {max(1, cores // 2)} decoder thread each)",
+                2,
+                lambda: run_ingest([clip, clip2], tmp / "o2", 2, 0),
+            ),
+        ]
+        # rounds, each row once a round, so that the floor and the ingest rows see the same spells of a shared machine
+        runs: list[list[tuple[int, float]]] = [[] for _ in jobs]
+        for _ in range(a.repeats):
+            for i, (_, _, fn) in enumerate(jobs):
+                runs[i].append(fn())
+        rows = [(name, w, *min(r, key=lambda x: x[1])) for (name, w, _), r in zip(jobs, runs)]
+        floor = max(rows[0][2] / rows[0][3], rows[1][2] / rows[1][3])  # the faster of cores and cores + 1 threads
+        floor1 = rows[2][2] / rows[2][3]
         t = Table(
             title=f"ingest throughput: {a.video.name} looped ({desc}), 10 fps sampling, 640x192, "
             f"{cores} cores {platform.machine()}"
@@ -131,7 +139,7 @@ def main() -> None:
             "frames decoded",
             "seconds",
             "source frames/s",
-            "x floor (auto threads)",
+            "x floor (best threads)",
             "x floor (1 thread)",
         ):
             t.add_column(col)

@@ -9,7 +9,7 @@ from helpers import moving_texture
 
 from camless_wild.data import download as dl
 from camless_wild.data.frames import apply_plan, parse_size, plan_width_crop
-from camless_wild.data.motion import MotionFilter, MotionOptions
+from camless_wild.data.motion import MotionFilter, MotionOptions, median
 from camless_wild.data.sources import expand_sources, make_source, normalise_url
 from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 from camless_wild.errors import CamlessError
@@ -140,6 +140,19 @@ def test_motion_filter_keeps_moving_drops_static_and_cuts_scenes():
     mf2 = MotionFilter()
     d = [mf2.update(bgr(f), i * 0.1) for i, f in enumerate(moving[:3])]
     assert abs(d[1].motion - 6.0) < 1.0  # the median flow measures the translation in target-size pixels
+
+
+def test_the_fast_median_is_np_median_bit_for_bit():
+    rng = np.random.default_rng(0)
+    arrays = [np.abs(rng.standard_normal((96, 320, 2)) * 2).astype(np.float32)[..., 0]]  # a flow field's shape
+    for n in (1, 2, 3, 4, 5, 30720, 30721):
+        arrays.append(rng.standard_normal(n).astype(np.float32))
+        arrays.append(rng.standard_normal(n))  # float64
+        arrays.append(rng.integers(0, 4, n).astype(np.float32))  # ties at the middle
+    arrays.append(np.array([1.0, np.float32(16777217.0), 3.0, 16777216.0], np.float32))  # a float32 sum that rounds
+    for a in arrays:
+        assert median(a) == float(np.median(a)), a.size
+    assert median(np.array([4.0, 1.0, 2.0, 3.0])) == 2.5  # by hand
 
 
 def test_url_tables_carry_their_columns_into_the_manifest(tmp_path):

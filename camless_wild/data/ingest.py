@@ -293,7 +293,10 @@ def ingest(
     if options.decode_threads == 0 and executor == "local":
         busy = max(1, min(workers, len(work.todo) or 1))
         cores = os.cpu_count() or 1
-        options = replace(options, decode_threads=max(1, cores // busy), prefetch=options.prefetch and busy < cores)
+        # one worker alone: a frame thread more than the cores (FFmpeg's own auto) keeps the decoder going while the
+        # filter runs; on 2 cores 2.88 -> 2.56 s for the benchmark clip (BENCHMARKS.md, "Ingest: decoder threads")
+        threads = cores + 1 if busy == 1 else max(1, cores // busy)
+        options = replace(options, decode_threads=threads, prefetch=options.prefetch and busy < cores)
     if work.todo:
         task = functools.partial(_task, out=str(out), options=options)
         executors.run(

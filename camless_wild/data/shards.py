@@ -76,9 +76,10 @@ class ShardWriter:
         a, b = self.n, self.n + n
         for d in self.d.values():
             d.resize((b,))
-        fr = self.d["frames"]
+        blobs = np.empty(n, dtype=object)  # one vlen write for the segment (per-element writes cost 2x)
         for i, j in enumerate(jpegs):
-            fr[a + i] = j
+            blobs[i] = j
+        self.d["frames"][a:b] = blobs
         self.d["timestamp"][a:b] = timestamps
         self.d["source_index"][a:b] = source_index
         self.d["segment"][a:b] = self.segments
