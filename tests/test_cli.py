@@ -32,6 +32,24 @@ def test_the_cli_starts_without_torch():
     assert tuple(ENCODERS) == options.ENCODERS
 
 
+def test_ingest_of_a_plain_video_never_imports_torch(tmp_path):
+    """Ingest decodes, filters and writes: importing torch (~1.6 s, in every pool worker too) is for synthetic sidecars."""
+    from helpers import encode_mp4, moving_texture
+
+    video = tmp_path / "street.mp4"
+    encode_mp4(video, moving_texture(12, 320, 96, speed=5.0))
+    code = (
+        "import sys; from camless_cli.app import main; sys.argv = ['camless', 'ingest', sys.argv[1], '--out', sys.argv[2]]\n"
+        "try:\n    main()\nexcept SystemExit:\n    pass\n"
+        "print(sorted(m for m in ('torch', 'torchvision') if m in sys.modules))"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(video), str(tmp_path / "out")], capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "[]", r.stdout + r.stderr
+    assert list((tmp_path / "out" / "shards").glob("*.h5")), r.stdout + r.stderr  # it did ingest
+
+
 def test_info_lists_engines():
     r = run("info")
     assert r.returncode == 0, r.stderr

@@ -13,7 +13,6 @@ import cv2
 import numpy as np
 
 from camless_wild.data.frames import CropPlan
-from camless_wild.geometry import adjust_intrinsics
 
 
 def find(video: Path) -> Path | None:
@@ -37,6 +36,8 @@ def attrs_for(video: Path, plan: CropPlan) -> dict:
         w, h = (int(v) for v in z["size"])
     if (w, h) != (plan.src_w, plan.src_h):
         return {}
+    from camless_wild.geometry import adjust_intrinsics  # imports torch (~1.6 s): only videos with a sidecar pay it
+
     return {
         "kind": "synthetic",
         "intrinsics_normalized": list(adjust_intrinsics(k, (w, h), plan.scale, plan.crop)),
