@@ -20,7 +20,7 @@ def demo(
         Path("demo"), "--out", "-o", help="Folder for the videos, shards, run, pictures and report.md."
     ),
     steps: int = typer.Option(
-        500, min=1, help="Training steps (500: about 8 minutes in all on 2 CPU cores at 192x64)."
+        500, min=1, help="Training steps (500: about 4 minutes in all on 2 CPU cores at 192x64)."
     ),
     size: str = typer.Option("192x64", help="Frame size WxH."),
     frames: int = typer.Option(200, min=10, help="Frames of the training street."),
