@@ -155,6 +155,25 @@ def test_the_fast_median_is_np_median_bit_for_bit():
     assert median(np.array([4.0, 1.0, 2.0, 3.0])) == 2.5  # by hand
 
 
+def test_shard_segments_round_trip_byte_for_byte(tmp_path):
+    """Each segment is one vlen write: blobs of different lengths, and of one length (h5py reads those as 2-D)."""
+    from camless_wild.data.shards import ShardReader, ShardWriter
+
+    rng = np.random.default_rng(0)
+    ragged = [rng.integers(0, 256, n, dtype=np.uint8) for n in (700, 1300, 900)]
+    same = [rng.integers(0, 256, 500, dtype=np.uint8) for _ in range(4)]
+    w = ShardWriter(tmp_path / "shards" / "x.h5", {"kind": "wild", "crop": [0, 0, 64, 32]})
+    w.add_segment(ragged, [0.0, 0.1, 0.2], [0, 1, 2], [0.0, 1.5, 2.5])
+    w.add_segment(same, [1.0, 1.1, 1.2, 1.3], [10, 11, 12, 13], [0.0, 1.0, 1.0, 1.0])
+    path = w.commit()
+    with ShardReader(path) as r:
+        assert r.n_frames == 7
+        for i, blob in enumerate(ragged + same):
+            assert np.array_equal(r.jpeg(i), blob), i
+        assert r.array("segment").tolist() == [0, 0, 0, 1, 1, 1, 1]
+        assert r.array("source_index").tolist() == [0, 1, 2, 10, 11, 12, 13]
+
+
 def test_url_tables_carry_their_columns_into_the_manifest(tmp_path):
     """A .tsv with a chosen url column (--url-col): every other column lands in manifest.csv beside the source's status,
     and survives a resume; the manifest reads back through pandas."""

@@ -79,7 +79,8 @@ class ShardWriter:
         blobs = np.empty(n, dtype=object)  # one vlen write for the segment (per-element writes cost 2x)
         for i, j in enumerate(jpegs):
             blobs[i] = j
-        self.d["frames"][a:b] = blobs
+        # write_direct: `d[a:b] = blobs` reads equal-length blobs as a 2-D array and refuses them
+        self.d["frames"].write_direct(blobs, dest_sel=np.s_[a:b])
         self.d["timestamp"][a:b] = timestamps
         self.d["source_index"][a:b] = source_index
         self.d["segment"][a:b] = self.segments
