@@ -12,7 +12,7 @@ def median(values: np.ndarray) -> float:
     """np.median of a float array, equal to it bit for bit, ~10x faster on a flow field (30,720 values: 33 us, not 350).
 
     np.median partitions around both middle ranks at once, which numpy's introselect does far more slowly than one rank;
-    the lower middle of an even count is the largest value below the upper one. Ties and NaN-free input as np.median.
+    the lower middle of an even count is the largest value below the upper one. For NaN-free input (the flow is checked).
     """
     a = np.asarray(values).reshape(-1)
     k = a.size // 2
