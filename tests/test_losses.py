@@ -223,3 +223,60 @@ def test_ssim_with_shared_target_stats_equals_plain_formula():
     assert 0 < plain_err < 1e-5
     assert (ours32 - ref).abs().max().item() <= 2 * plain_err
     assert abs(ours32.mean().item() - ref.mean().item()) <= 1e-6 * ref.mean().item()
+
+
+def _pe_cases(dtype):
+    g = torch.Generator().manual_seed(3)
+    y = torch.rand(2, 3, 21, 34, generator=g, dtype=dtype)
+    near = (y + 0.1 * torch.randn(y.shape, generator=g, dtype=dtype)).clamp(0, 1)
+    wild = 3 * torch.rand(y.shape, generator=g, dtype=dtype) - 1  # values outside [0, 1]: SSIM < 0 in places
+    up = torch.rand(2, 1, 21, 34, generator=g, dtype=dtype)
+    return y, (near, wild), up
+
+
+def test_fused_photometric_error_equals_the_plain_formula_float64():
+    """The hand-written backward against autograd through the plain formula: values and gradients to 1e-12."""
+    y, xs, up = _pe_cases(torch.float64)
+    stats = L.window_stats(y)
+    for x in xs:
+        x = x.clone().requires_grad_()
+        ref = L.photometric_error_plain(x, y)
+        (g_ref,) = torch.autograd.grad(ref, x, up)
+        for ours in (L.photometric_error(x, y), L.photometric_error(x, y, target_stats=stats)):
+            assert (ours - ref).abs().max().item() <= 1e-12
+            (g_ours,) = torch.autograd.grad(ours, x, up)
+            assert (g_ours - g_ref).abs().max().item() <= 1e-12 * g_ref.abs().max().item()
+    small = torch.rand(1, 2, 6, 7, dtype=torch.float64, requires_grad=True)
+    target = torch.rand(1, 2, 6, 7, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda t: L.photometric_error(t, target), (small,))
+
+
+def test_fused_photometric_error_float32_is_as_close_to_the_truth_as_the_plain_formula():
+    """float32 against the float64 truth. SSIM's variances (E[x^2] - mu^2) cancel, so both ways of computing it round
+    a pixel's value by up to ~1e-6 and its gradient by up to ~1e-5 of the largest gradient (seeds 0-7: the plain
+    formula's worst gradient pixel 1.6e-6 to 6.6e-6, ours 0.86x to 1.95x of it, RMS 0.96x to 1.13x). Ours: values no
+    further than 2x the plain formula's worst pixel, gradients as close in RMS (1.25x) and the worst pixel within 3x."""
+    y64, xs, up = _pe_cases(torch.float64)
+    for x64 in xs:
+        x64 = x64.clone().requires_grad_()
+        truth = L.photometric_error_plain(x64, y64)
+        (g_truth,) = torch.autograd.grad(truth, x64, up)
+        x32, y32, up32 = x64.detach().float().requires_grad_(), y64.float(), up.float()
+        plain = L.photometric_error_plain(x32, y32)
+        (g_plain,) = torch.autograd.grad(plain, x32, up32)
+        ours = L.photometric_error(x32, y32)
+        (g_ours,) = torch.autograd.grad(ours, x32, up32)
+        plain_err = (plain.double() - truth).abs().max().item()
+        assert 0 < plain_err < 1e-5
+        assert (ours.double() - truth).abs().max().item() <= 2 * plain_err
+        e_plain, e_ours = (g_plain.double() - g_truth).abs(), (g_ours.double() - g_truth).abs()
+        assert e_ours.pow(2).mean().sqrt().item() <= 1.25 * e_plain.pow(2).mean().sqrt().item()
+        assert e_ours.max().item() <= 3 * e_plain.max().item() <= 3e-5 * g_truth.abs().max().item()
+        assert abs(ours.double().mean().item() - truth.mean().item()) <= 1e-6 * truth.mean().item()
+
+
+def test_photometric_error_passes_a_gradient_to_a_target_that_needs_one():
+    x, y = torch.rand(1, 3, 6, 8, dtype=torch.float64), torch.rand(1, 3, 6, 8, dtype=torch.float64, requires_grad=True)
+    (g,) = torch.autograd.grad(L.photometric_error(x, y).sum(), y)
+    (g_ref,) = torch.autograd.grad(L.photometric_error_plain(x, y).sum(), y)
+    assert g.abs().sum().item() > 0 and torch.equal(g, g_ref)

@@ -287,3 +287,34 @@ def test_channels_last_model_equals_the_nchw_model():
         batch = {"color": color, "color_aug": color}
         losses = [m.loss(batch, m(batch), LossOptions(automask=False)).total.item() for m in (model, nhwc)]
         assert abs(losses[0] - losses[1]) <= (1e-12 if dtype == torch.float64 else 1e-6) * abs(losses[0])
+
+
+def test_dense_grad_keeps_the_decoder_gradients_bit_for_bit(monkeypatch):
+    """The decoder makes the gradient of each upsampled map dense before the concatenation's channel slice reaches the
+    upsampling backward (a slow path on a strided view). Same bits as without it, for both upsamplings."""
+    import copy
+
+    from camless_wild.networks import depth_decoder
+
+    x = torch.rand(2, 4, 6, 8).to(memory_format=torch.channels_last).requires_grad_()
+    up = torch.rand(2, 7, 6, 8).to(memory_format=torch.channels_last)[:, 2:6]  # a channel slice, as cat passes back
+    (g,) = torch.autograd.grad(depth_decoder._DenseGrad.apply(x), x, up)
+    assert torch.equal(g, up) and g.is_contiguous(memory_format=torch.channels_last)
+
+    enc = ResnetEncoder("resnet18", "none").to(memory_format=torch.channels_last)
+    image = torch.rand(2, 3, 64, 128).to(memory_format=torch.channels_last)
+    feats = [f.detach().requires_grad_() for f in enc(image)]
+    for upsample in ("nearest", "espcn"):
+        torch.manual_seed(0)
+        dec = DepthDecoder(enc.num_ch_enc, upsample=upsample).to(memory_format=torch.channels_last)
+        runs = []
+        for dense in (True, False):
+            if not dense:
+                monkeypatch.setattr(depth_decoder, "_dense_grad", lambda t: t)
+            m = copy.deepcopy(dec)
+            out = m(feats)
+            total = sum((t * (i + 1)).sum() for i, t in enumerate(out["disp"] + out["uncertainty"]))
+            grads = torch.autograd.grad(total, feats + list(m.parameters()))
+            runs.append(grads)
+        monkeypatch.undo()
+        assert all(torch.equal(a, b) for a, b in zip(*runs))

@@ -56,6 +56,29 @@ class NearestUpsample(nn.Module):
         return F.interpolate(x, scale_factor=2, mode="nearest")
 
 
+class _DenseGrad(torch.autograd.Function):
+    """Identity whose backward makes the gradient dense in the input's memory format.
+
+    The gradient torch.cat passes back to each input is a channel slice of the concatenation's gradient; the upsampling
+    backward on such a strided view takes a slow path (R18 decoder: 19 -> 7.5 ms a step with this), bit-identical.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        ctx.channels_last = x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last)
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        return grad.contiguous(memory_format=torch.channels_last if ctx.channels_last else torch.contiguous_format)
+
+
+def _dense_grad(x: torch.Tensor) -> torch.Tensor:
+    if x.requires_grad and torch.is_grad_enabled() and not torch.jit.is_tracing():  # a trace cannot hold a Python op
+        return _DenseGrad.apply(x)
+    return x
+
+
 class DepthDecoder(nn.Module):
     """features (5 levels) -> {"disp": [4 tensors], "uncertainty": [4 tensors] or None}, finest scale first.
 
@@ -98,7 +121,7 @@ class DepthDecoder(nn.Module):
             x = F.elu(self.dconv[str(i)](x))
             x = self.up[str(i)](x)
             if i > 1:
-                x = torch.cat([x, features[i - 2]], 1)
+                x = torch.cat([_dense_grad(x), features[i - 2]], 1)
             x = F.elu(self.iconv[str(i)](x))
             if i in OUTPUT_LEVELS:
                 out = torch.sigmoid(self.head[str(i)](x))
