@@ -97,6 +97,31 @@ def warp(
     return F.grid_sample(source, grid, mode="bilinear", padding_mode="border", align_corners=align_corners)
 
 
+class Reprojection:
+    """The depth-independent part of `warp` for one source, computed once and used at every scale.
+
+    K T D K^-1 p = D (K R K^-1 p) + K t: the rays H p with H = K R K^-1 [B,3,H*W] and K t [B,3,1] do not depend on
+    depth, so the four scales' warps of a source share them (`warp` recomputes K^-1 p, R and K at each call).
+    """
+
+    def __init__(self, K: torch.Tensor, T: torch.Tensor, inv_K: torch.Tensor, height: int, width: int):
+        pix = pixel_grid(height, width, device=K.device, dtype=K.dtype)
+        H = K[:, :3, :3] @ T[:, :3, :3] @ inv_K[:, :3, :3]
+        self.rays = H @ pix.unsqueeze(0)
+        self.kt = K[:, :3, :3] @ T[:, :3, 3:4]
+        self.height, self.width = height, width
+
+    def warp(
+        self, source: torch.Tensor, depth: torch.Tensor, align_corners: bool = True, eps: float = 1e-7
+    ) -> torch.Tensor:
+        """`warp(source, depth, T, K, inv_K, align_corners)` for depth [B,1,H,W] at this size."""
+        b = depth.shape[0]
+        pix = torch.addcmul(self.kt, self.rays, depth.reshape(b, 1, -1))
+        uv = pix[:, :2] / (pix[:, 2:3] + eps)
+        grid = pixels_to_grid(uv, self.height, self.width, align_corners)
+        return F.grid_sample(source, grid, mode="bilinear", padding_mode="border", align_corners=align_corners)
+
+
 def _skew(v: torch.Tensor) -> torch.Tensor:
     """[..., 3] -> [..., 3, 3] cross-product matrices."""
     x, y, z = v.unbind(-1)

@@ -212,3 +212,35 @@ def test_flipping_image_depth_pose_and_intrinsics_flips_the_warp():
     off = g.warp(src.flip(-1), depth.flip(-1), F_ @ T @ F_, g.intrinsics_matrix(edge, h, w))
     assert (off[inside] - ref[inside]).abs().max() > 1e-3  # vs the 1e-9 above
     assert g.flip_intrinsics((0.6, 1.8, 0.47, 0.52), 20) == pytest.approx((0.6, 1.8, 1 - 0.47 - 1 / 20, 0.52))
+
+
+@pytest.mark.parametrize("align_corners", [True, False])
+def test_reprojection_equals_warp_values_and_gradients(align_corners):
+    """D (K R K^-1 p) + K t against K (R D K^-1 p + t), the per-call `warp`: float64 values and the gradients to depth,
+    pose and intrinsics to 1e-12 (relative); float32 values to 1e-5 of the image range."""
+    gen = torch.Generator().manual_seed(4)
+    h, w = 24, 40
+    source = torch.rand(2, 3, h, w, generator=gen)
+    depth = (1 + 9 * torch.rand(2, 1, h, w, generator=gen)).requires_grad_()
+    aa = (0.02 * torch.randn(2, 3, generator=gen)).requires_grad_()
+    tr = (0.2 * torch.randn(2, 3, generator=gen)).requires_grad_()
+    norm = torch.tensor([[0.6, 1.9, 0.5, 0.45], [0.8, 2.1, 0.52, 0.5]]).requires_grad_()
+    up = torch.rand(2, 3, h, w, generator=gen)
+    runs = []
+    for folded in (False, True):
+        T = g.transformation_from_parameters(aa, tr)
+        K, inv_K = g.intrinsics_matrix(norm, h, w), g.inverse_intrinsics_matrix(norm, h, w)
+        if folded:
+            out = g.Reprojection(K, T, inv_K, h, w).warp(source, depth, align_corners)
+        else:
+            out = g.warp(source, depth, T, K, inv_K, align_corners)
+        runs.append((out, torch.autograd.grad(out, (depth, aa, tr, norm), up)))
+    (a, ga), (b, gb) = runs
+    assert (a - b).abs().max().item() <= 1e-12
+    for x, y in zip(ga, gb):
+        assert x.abs().max() > 0 and (x - y).abs().max().item() <= 1e-12 * x.abs().max().item()
+    with torch.no_grad():
+        T32 = g.transformation_from_parameters(aa.float(), tr.float())
+        K32, iK32 = g.intrinsics_matrix(norm.float(), h, w), g.inverse_intrinsics_matrix(norm.float(), h, w)
+        b32 = g.Reprojection(K32, T32, iK32, h, w).warp(source.float(), depth.float(), align_corners)
+    assert (b32.double() - a).abs().max().item() <= 1e-5

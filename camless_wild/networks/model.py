@@ -199,6 +199,7 @@ class CamLessModel(nn.Module):
         out["K"] = geometry.intrinsics_matrix(out["K_norm"], h, w)
         Ks = {k: geometry.intrinsics_matrix(k_per[k], h, w) for k in sources}
         inv_Ks = {k: geometry.inverse_intrinsics_matrix(k_per[k], h, w) for k in sources}
+        reproj = {k: geometry.Reprojection(Ks[k], out["T"][k], inv_Ks[k], h, w) for k in sources}
         out["depth"], out["warped"] = [], []
         given_depth = None
         if self.options.depth == "given":
@@ -214,12 +215,7 @@ class CamLessModel(nn.Module):
                 )
                 depth = geometry.disp_to_depth(d, self.options.min_depth, self.options.max_depth)
             out["depth"].append(depth)
-            out["warped"].append(
-                {
-                    k: geometry.warp(color[k], depth, out["T"][k], Ks[k], inv_Ks[k], self.options.align_corners)
-                    for k in sources
-                }
-            )
+            out["warped"].append({k: reproj[k].warp(color[k], depth, self.options.align_corners) for k in sources})
         return out
 
     def loss(
