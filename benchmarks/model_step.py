@@ -33,6 +33,7 @@ def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device
 
     from camless_wild.device import autocast_dtype
     from camless_wild.networks import CamLessModel, ModelOptions
+    from camless_wild.train.optimizer import Adam
 
     dtype = autocast_dtype(torch.device(device)) if amp else torch.float32
     scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)  # as the Trainer
@@ -41,7 +42,7 @@ def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device
     model = CamLessModel(ModelOptions(**cfg)).to(device, memory_format=torch.channels_last)  # as the Trainer
     color = {k: torch.rand(batch, 3, height, width, device=device) for k in (-1, 0, 1)}
     b = {"color": color, "color_aug": color, "K_norm": torch.tensor([[0.58, 1.92, 0.5, 0.5]] * batch, device=device)}
-    opt = torch.optim.Adam(model.parameters(), 1e-4, fused=device in ("cpu", "cuda"))  # as the Trainer
+    opt = Adam(model.parameters(), 1e-4, fused=device in ("cpu", "cuda"))  # as the Trainer
     times = []
     for i in range(repeats + 2):  # 2 warm-up steps
         if device == "cuda":

@@ -151,7 +151,7 @@ class _PhotometricError(torch.autograd.Function):
         xp, yp, my, mx, a1, a2, b1, b2, d, ssim, diff = ctx.saved_tensors
         c, alpha = mx.shape[1], ctx.alpha
         # 2 dL/d ssim: the channel mean, the clamp to [0, 1] (it passes where 0 <= (1 - ssim)/2 <= 1) and -1/2
-        gs2 = ((ssim >= -1) & (ssim <= 1)).to(g.dtype).mul_(g).mul_(-alpha / c)
+        gs2 = torch.where(ssim.abs() <= 1, g * (-alpha / c), 0.0)
         w = torch.sub(b2, b1).mul_(mx).mul_(ssim)  # mx ssim (B2 - B1)
         g_mx = torch.sub(a2, a1).mul_(my).sub_(w).div_(d).mul_(gs2)
         del w

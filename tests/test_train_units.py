@@ -285,6 +285,40 @@ def test_trainer_runs_nhwc_with_the_fused_adam_and_it_equals_the_loop(synthetic,
     assert (finals[0] - finals[1]).abs().max().item() <= 1e-6 * finals[0].abs().max().item()
 
 
+def test_our_adam_hands_channels_last_parameters_to_the_fused_kernel_as_views_bit_for_bit():
+    """train.optimizer.Adam (the Trainer's) against torch's fused Adam: the same values and moments bit for bit, for
+    channels_last weights, a flat bias and a channels_last weight whose gradient once comes in NCHW (that parameter
+    takes torch's own copy path that step)."""
+    from camless_wild.train.optimizer import Adam
+
+    cl = torch.channels_last
+    g = torch.Generator().manual_seed(0)
+    start = [torch.randn(4, 3, 3, 3, generator=g).to(memory_format=cl), torch.randn(5, generator=g)]
+    start.append(torch.randn(6, 2, 3, 3, generator=g).to(memory_format=cl))
+    grads = [
+        [
+            torch.randn(p.shape, generator=g).to(memory_format=cl if p.dim() == 4 else torch.contiguous_format)
+            for p in start
+        ]
+        for _ in range(3)
+    ]
+    grads[1][2] = grads[1][2].contiguous()
+    finals = []
+    for cls in (torch.optim.Adam, Adam):
+        ps = [p.clone().requires_grad_() for p in start]
+        opt = cls([{"params": ps[:2]}, {"params": ps[2:], "lr": 1e-2}], lr=1e-3, fused=True)
+        for gs in grads:
+            for p, gr in zip(ps, gs):
+                p.grad = gr.clone()
+            opt.step()
+        finals.append(
+            [p.detach().clone() for p in ps] + [opt.state[p][k] for p in ps for k in ("exp_avg", "exp_avg_sq")]
+        )
+    assert (finals[1][0] - start[0]).abs().min().item() > 0  # every element moved
+    assert all(torch.equal(a, b) for a, b in zip(*finals))
+    assert finals[1][0].is_contiguous(memory_format=cl)
+
+
 def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
     """--amp autocasts the networks only: with depth, pose and K given, the warp under bfloat16 autocast is the float32
     warp exactly (a bfloat16 bmm would move a pixel coordinate of 192 by up to 0.5 px), and training steps stay finite."""

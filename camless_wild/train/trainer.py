@@ -21,6 +21,7 @@ from camless_wild.networks.model import CamLessModel
 from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed
 from camless_wild.train.config import TrainConfig
+from camless_wild.train.optimizer import Adam
 from camless_wild.train.run_log import RunLog
 
 SEED_STRIDE = 7919  # a prime: the per-step generator seed (seed * SEED_STRIDE + step) never repeats across seeds < 7919 steps apart
@@ -190,7 +191,7 @@ class Trainer:
         cam = self.model.pose_camera.camera
         cam_bias = [cam.inconv1.bias, cam.inconv2.bias]
         rest = [p for p in self.model.parameters() if all(p is not b for b in cam_bias)]
-        self.optimizer = torch.optim.Adam(
+        self.optimizer = Adam(
             [
                 {"params": rest, "lr": cfg.lr},
                 {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr},
