@@ -3,7 +3,8 @@
     python benchmarks/model_step.py [--size 640x192] [--batch 2] [--repeats 5] [--device cpu] [--amp]
 
 (a) the monodepth2-shaped model: ResNet-18 depth + ResNet-18 pose, nearest upsampling, no uncertainty, given K;
-(b) the paper's configuration: ResNeXt-50 depth + ResNet-50 pose, ESPCN, uncertainty, learned K.
+(b) the same with K learned (the configuration of benchmarks/train_step.py's R18 row, which trains on shards without K);
+(c) the paper's configuration: ResNeXt-50 depth + ResNet-50 pose, ESPCN, uncertainty, learned K.
 Each configuration runs in its own process so that peak RSS is its own.
 """
 
@@ -21,6 +22,9 @@ import time
 CONFIGS = {
     "monodepth2-shaped (R18/R18, nearest, no unc., given K)": dict(
         encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, intrinsics="given"
+    ),
+    "monodepth2-shaped, learned K (train_step.py's R18 row)": dict(
+        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, intrinsics="learned"
     ),
     "paper (RX50/R50, ESPCN, uncertainty, learned K)": dict(
         encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True, intrinsics="learned"
