@@ -96,12 +96,19 @@ def photometric_error(
     """pe = alpha (1-SSIM)/2 + (1-alpha) |a-b|, both averaged over channels: [B,C,H,W] -> [B,1,H,W].
 
     target_stats: `window_stats(target)` when the caller compares many images with one target.
-    The gradient flows to pred only (the target is a frame); a target that requires grad takes the plain formula.
+    The fast path passes a gradient to pred only (the target is a frame) and needs pred and target of one shape and
+    dtype; anything else (a target or its stats that require grad, broadcasting, mixed dtypes) takes the plain formula.
     """
-    if target.requires_grad:
-        return photometric_error_plain(pred, target, alpha, target_stats)
     stats = window_stats(target) if target_stats is None else target_stats
-    return _PhotometricError.apply(pred, stats, alpha)
+    if (
+        target.requires_grad
+        or stats.padded.requires_grad
+        or stats.mu.requires_grad
+        or pred.shape != target.shape
+        or pred.dtype != target.dtype
+    ):
+        return photometric_error_plain(pred, target, alpha, target_stats)
+    return _PhotometricError.apply(pred, target, stats, alpha)
 
 
 class _PhotometricError(torch.autograd.Function):
@@ -117,7 +124,7 @@ class _PhotometricError(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, stats: WindowStats, alpha: float) -> torch.Tensor:
+    def forward(ctx, x: torch.Tensor, target: torch.Tensor, stats: WindowStats, alpha: float) -> torch.Tensor:
         xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
         yp, my = stats.padded, stats.mu
         mx = _box_sum3(xp).div_(9)
@@ -137,18 +144,20 @@ class _PhotometricError(torch.autograd.Function):
         d = b1 * b2
         ssim = torch.mul(a1, a2).div_(d)
         dis = torch.mul(ssim, -0.5).add_(0.5).clamp_(0, 1)
-        diff = x - stats.image
+        diff = x - target
         pe = dis.mean(1, keepdim=True).mul_(alpha)
         pe.add_(diff.abs().mean(1, keepdim=True), alpha=1 - alpha)
         if ctx.needs_input_grad[0]:
-            ctx.save_for_backward(xp, yp, my, mx, a1, a2, b1, b2, d, ssim, diff)
-            ctx.alpha = alpha
+            ctx.save_for_backward(x, target, xp, yp, my, mx, a1, a2, b1, b2, d, ssim, diff)
+            ctx.alpha, ctx.stats = alpha, stats
         return pe
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor, None, None]:
-        xp, yp, my, mx, a1, a2, b1, b2, d, ssim, diff = ctx.saved_tensors
+    def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:
+        x, target, xp, yp, my, mx, a1, a2, b1, b2, d, ssim, diff = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph=True: the plain formula's gradient, which has derivatives of its own
+            pe = photometric_error_plain(x, target, ctx.alpha, ctx.stats)
+            return torch.autograd.grad(pe, x, g, create_graph=True)[0], None, None, None
         c, alpha = mx.shape[1], ctx.alpha
         # 2 dL/d ssim: the channel mean, the clamp to [0, 1] (it passes where 0 <= (1 - ssim)/2 <= 1) and -1/2
         gs2 = torch.where(ssim.abs() <= 1, g * (-alpha / c), 0.0)
@@ -166,7 +175,7 @@ class _PhotometricError(torch.autograd.Function):
         del g_exy
         dx = torch.ops.aten.reflection_pad2d_backward(dxp, diff, [1, 1, 1, 1])
         dx.add_(torch.sign(diff).mul_(g), alpha=(1 - alpha) / c)
-        return dx, None, None
+        return dx, None, None, None
 
 
 def min_reprojection(

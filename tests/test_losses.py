@@ -280,3 +280,24 @@ def test_photometric_error_passes_a_gradient_to_a_target_that_needs_one():
     (g,) = torch.autograd.grad(L.photometric_error(x, y).sum(), y)
     (g_ref,) = torch.autograd.grad(L.photometric_error_plain(x, y).sum(), y)
     assert g.abs().sum().item() > 0 and torch.equal(g, g_ref)
+
+
+def test_photometric_error_outside_the_fast_path_is_the_plain_formula():
+    """Stats that require grad, broadcasting and mixed dtypes take the plain formula (gradients included); under
+    create_graph the fast path's gradient is the plain formula's, so second derivatives are the plain ones."""
+    g = torch.Generator().manual_seed(5)
+    y = torch.rand(2, 3, 6, 8, generator=g, dtype=torch.float64, requires_grad=True)
+    x = torch.rand(2, 3, 6, 8, generator=g, dtype=torch.float64)
+    (g_stats,) = torch.autograd.grad(L.photometric_error(x, y.detach(), target_stats=L.window_stats(y)).sum(), y)
+    (g_ref,) = torch.autograd.grad(L.photometric_error_plain(x, y.detach(), target_stats=L.window_stats(y)).sum(), y)
+    assert g_stats.abs().sum() > 0 and torch.equal(g_stats, g_ref)
+    one = x[:1].clone().requires_grad_()
+    assert torch.equal(L.photometric_error(one, y.detach()), L.photometric_error_plain(one, y.detach()))
+    x32 = x.float().requires_grad_()
+    assert torch.equal(L.photometric_error(x32, y.detach()), L.photometric_error_plain(x32, y.detach()))
+    second = []
+    for pe in (L.photometric_error, L.photometric_error_plain):
+        xg = x.clone().requires_grad_()
+        (gx,) = torch.autograd.grad(pe(xg, y.detach()).sum() + (xg**3).sum(), xg, create_graph=True)
+        second.append(torch.autograd.grad((gx**2).sum(), xg)[0])
+    assert (second[0] - second[1]).abs().max().item() <= 1e-12 * second[1].abs().max().item()
