@@ -87,21 +87,19 @@ def warp(
 ) -> torch.Tensor:
     """Synthesise the target view from `source` [B,C,H,W] given target depth [B,1,H,W], T target->source [B,4,4], K [B,3,3].
 
-    p_s ~ K T D_t(p_t) K^-1 p_t, bilinear sampling with border padding.
+    p_s ~ K T D_t(p_t) K^-1 p_t, bilinear sampling with border padding. Several depths of one source: `Reprojection`.
     """
     _, _, h, w = depth.shape
     if inv_K is None:
         inv_K = torch.linalg.inv(K[:, :3, :3])
-    uv, _ = project(backproject(depth, inv_K), K, T)
-    grid = pixels_to_grid(uv, h, w, align_corners)
-    return F.grid_sample(source, grid, mode="bilinear", padding_mode="border", align_corners=align_corners)
+    return Reprojection(K, T, inv_K, h, w).warp(source, depth, align_corners)
 
 
 class Reprojection:
-    """The depth-independent part of `warp` for one source, computed once and used at every scale.
+    """The depth-independent part of a warp for one source, computed once and used at every scale.
 
-    K T D K^-1 p = D (K R K^-1 p) + K t: the rays H p with H = K R K^-1 [B,3,H*W] and K t [B,3,1] do not depend on
-    depth, so the four scales' warps of a source share them (`warp` recomputes K^-1 p, R and K at each call).
+    K (R D K^-1 p + t) = D (K R K^-1 p) + K t (as `project(backproject(...))`): the rays H p with H = K R K^-1
+    [B,3,H*W] and K t [B,3,1] do not depend on depth, so the four scales' warps of a source share them.
     """
 
     def __init__(self, K: torch.Tensor, T: torch.Tensor, inv_K: torch.Tensor, height: int, width: int):
@@ -114,7 +112,7 @@ class Reprojection:
     def warp(
         self, source: torch.Tensor, depth: torch.Tensor, align_corners: bool = True, eps: float = 1e-7
     ) -> torch.Tensor:
-        """`warp(source, depth, T, K, inv_K, align_corners)` for depth [B,1,H,W] at this size."""
+        """source [B,C,H,W] sampled at the source pixels of the target depth [B,1,H,W] (bilinear, border padding)."""
         b = depth.shape[0]
         pix = torch.addcmul(self.kt, self.rays, depth.reshape(b, 1, -1))
         uv = pix[:, :2] / (pix[:, 2:3] + eps)

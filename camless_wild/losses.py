@@ -24,15 +24,20 @@ def _box_sum3(x: torch.Tensor) -> torch.Tensor:
     return v
 
 
+def _box_sum3_adjoint(g: torch.Tensor) -> torch.Tensor:
+    """[..., H, W] -> [..., H+2, W+2]: the transpose of `_box_sum3` (the box sum of g zero-padded by 2; the filter is
+    symmetric)."""
+    return _box_sum3(F.pad(g, (2, 2, 2, 2)))
+
+
 class _BoxMean3(torch.autograd.Function):
-    # the gradient of a valid 3x3 box mean is the box mean of the gradient zero-padded by 2 (the filter is symmetric)
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
         return _box_sum3(x).div_(9)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        return _box_sum3(F.pad(grad, (2, 2, 2, 2))).div_(9)
+        return _box_sum3_adjoint(grad).div_(9)
 
 
 def box_mean3(x: torch.Tensor) -> torch.Tensor:
@@ -46,10 +51,9 @@ def box_mean3(x: torch.Tensor) -> torch.Tensor:
 @dataclass
 class WindowStats:
     """What SSIM needs of one image, computed once and shared by every comparison against it (the target):
-    the image [B,C,H,W], reflection-padded [B,C,H+2,W+2], its 3x3 means and variances [B,C,H,W], and the two
-    denominator terms that depend on it alone, mu^2 + C1 and sigma + C2."""
+    the reflection-padded image [B,C,H+2,W+2], its 3x3 means and variances [B,C,H,W], and the two denominator
+    terms that depend on it alone, mu^2 + C1 and sigma + C2."""
 
-    image: torch.Tensor
     padded: torch.Tensor
     mu: torch.Tensor
     sigma: torch.Tensor
@@ -62,7 +66,7 @@ def window_stats(y: torch.Tensor) -> WindowStats:
     yp = F.pad(y, (1, 1, 1, 1), mode="reflect")
     mu = box_mean3(yp)
     sigma = box_mean3(yp * yp) - mu * mu
-    return WindowStats(y, yp, mu, sigma, mu * mu + SSIM_C1, sigma + SSIM_C2)
+    return WindowStats(yp, mu, sigma, mu * mu + SSIM_C1, sigma + SSIM_C2)
 
 
 def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor | WindowStats) -> torch.Tensor:
@@ -99,15 +103,10 @@ def photometric_error(
     The fast path passes a gradient to pred only (the target is a frame) and needs pred and target of one shape and
     dtype; anything else (a target or its stats that require grad, broadcasting, mixed dtypes) takes the plain formula.
     """
-    stats = window_stats(target) if target_stats is None else target_stats
-    if (
-        target.requires_grad
-        or stats.padded.requires_grad
-        or stats.mu.requires_grad
-        or pred.shape != target.shape
-        or pred.dtype != target.dtype
-    ):
+    stats_need_grad = target_stats is not None and (target_stats.padded.requires_grad or target_stats.mu.requires_grad)
+    if target.requires_grad or stats_need_grad or pred.shape != target.shape or pred.dtype != target.dtype:
         return photometric_error_plain(pred, target, alpha, target_stats)
+    stats = window_stats(target) if target_stats is None else target_stats
     return _PhotometricError.apply(pred, target, stats, alpha)
 
 
@@ -167,11 +166,11 @@ class _PhotometricError(torch.autograd.Function):
         g_exx = torch.div(ssim, b2).mul_(gs2).mul_(-0.5)
         g_exy = torch.div(a1, d).mul_(gs2)
         del gs2
-        dxp = _box_sum3(F.pad(g_mx, (2, 2, 2, 2)))
+        dxp = _box_sum3_adjoint(g_mx)
         del g_mx
-        dxp.addcmul_(xp, _box_sum3(F.pad(g_exx, (2, 2, 2, 2))), value=2)
+        dxp.addcmul_(xp, _box_sum3_adjoint(g_exx), value=2)
         del g_exx
-        dxp.addcmul_(yp, _box_sum3(F.pad(g_exy, (2, 2, 2, 2)))).div_(9)
+        dxp.addcmul_(yp, _box_sum3_adjoint(g_exy)).div_(9)
         del g_exy
         dx = torch.ops.aten.reflection_pad2d_backward(dxp, diff, [1, 1, 1, 1])
         dx.add_(torch.sign(diff).mul_(g), alpha=(1 - alpha) / c)

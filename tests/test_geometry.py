@@ -215,9 +215,9 @@ def test_flipping_image_depth_pose_and_intrinsics_flips_the_warp():
 
 
 @pytest.mark.parametrize("align_corners", [True, False])
-def test_reprojection_equals_warp_values_and_gradients(align_corners):
-    """D (K R K^-1 p) + K t against K (R D K^-1 p + t), the per-call `warp`: float64 values and the gradients to depth,
-    pose and intrinsics to 1e-12 (relative); float32 values to 1e-5 of the image range."""
+def test_reprojection_equals_backproject_then_project(align_corners):
+    """D (K R K^-1 p) + K t against K (R D K^-1 p + t), i.e. project(backproject(D, K^-1), K, T): float64 values and
+    the gradients to depth, pose and intrinsics to 1e-12 (relative); float32 values to 1e-5 of the image range."""
     gen = torch.Generator().manual_seed(4)
     h, w = 24, 40
     source = torch.rand(2, 3, h, w, generator=gen)
@@ -233,7 +233,9 @@ def test_reprojection_equals_warp_values_and_gradients(align_corners):
         if folded:
             out = g.Reprojection(K, T, inv_K, h, w).warp(source, depth, align_corners)
         else:
-            out = g.warp(source, depth, T, K, inv_K, align_corners)
+            uv, _ = g.project(g.backproject(depth, inv_K), K, T)
+            grid = g.pixels_to_grid(uv, h, w, align_corners)
+            out = F.grid_sample(source, grid, padding_mode="border", align_corners=align_corners)
         runs.append((out, torch.autograd.grad(out, (depth, aa, tr, norm), up)))
     (a, ga), (b, gb) = runs
     assert (a - b).abs().max().item() <= 1e-12
