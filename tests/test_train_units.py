@@ -350,16 +350,30 @@ def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
     assert result["step"] == 3 and result["nonfinite_skipped"] == 0 and np.isfinite(result["last"]["loss"])
 
 
-def test_our_hue_shift_is_torchvisions_bit_for_bit():
-    import torchvision.transforms.functional as TF
-
+def test_fast_jitter_is_torchvisions_colour_jitter_to_float_rounding():
+    """augment.jitter (NumPy + OpenCV on the HxWx3 memory) against torchvision's functions (jitter_plain): within 4e-6
+    (a thousandth of an 8-bit level) and no further from the float64 result than torchvision's own float32."""
     g = torch.Generator().manual_seed(0)
-    x = torch.rand(3, 24, 40, generator=g)
+    x = (torch.randint(0, 256, (24, 40, 3), generator=g).float() / 255).permute(2, 0, 1)  # a decoded frame's layout
     x[:, :4] = 0.5  # grey (max == min: no hue)
-    x[0, 4:8] = x[1, 4:8]  # ties between channels pick the same sector as torchvision
+    x[0, 4:8] = x[1, 4:8]  # ties between channels
     x[:, 8:10] = torch.tensor([0.0, 1.0, 1.0])[:, None, None]  # saturated cyan, a sector border
     x[:, 10:12] = torch.tensor([1.0, 0.0, 0.0])[:, None, None]
-    for hue in (-0.5, -0.1, -0.0371, 0.0, 0.02, 0.1, 0.5):
-        ours = augment.adjust_hue(x, hue)
-        assert torch.equal(ours, TF.adjust_hue(x, hue)), hue
-    assert not torch.equal(augment.adjust_hue(x, 0.1), x)
+    x[:, 12:14] = 0.0  # black (v == 0)
+    before = x.clone()
+    params = [augment.draw(torch.Generator().manual_seed(s)) for s in range(24)]
+    params += [augment.AugmentParams(False, (3, 2, 1, 0), 1.2, 0.8, 1.2, h) for h in (-0.5, -0.1, -0.0371, 0.02, 0.5)]
+    err_fast = err_plain = 0.0
+    for p in params:
+        fast, plain, truth = augment.jitter(x, p), augment.jitter_plain(x, p), augment.jitter_plain(x.double(), p)
+        assert fast.shape == x.shape and fast.dtype == torch.float32
+        assert (fast - plain).abs().max().item() <= 4e-6, p
+        err_fast = max(err_fast, (fast.double() - truth).abs().max().item())
+        err_plain = max(err_plain, (plain.double() - truth).abs().max().item())
+    assert err_fast <= 1.5 * err_plain + 1e-7, (err_fast, err_plain)
+    assert torch.equal(x, before)  # the loss frames are never written
+    identity = augment.jitter(x, augment.AugmentParams.identity())
+    assert torch.equal(identity, x) and identity.data_ptr() != x.data_ptr()
+    p = params[0]
+    assert torch.equal(augment.jitter(x[None], p), augment.jitter_plain(x[None], p))  # other shapes: torchvision
+    assert not torch.equal(augment.jitter(x, augment.AugmentParams(False, (3, 0, 1, 2), 1.0, 1.0, 1.0, 0.1)), x)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
+import numpy as np
 import torch
 import torchvision.transforms.functional as TF
 
@@ -51,45 +53,12 @@ def draw(
     )
 
 
-# hsv -> rgb: sector i = floor(6 h) picks each output channel from (v, q, p, t); rows r, g, b, columns i = 0..5
-_SECTOR_PICK = torch.tensor([[0, 1, 2, 2, 3, 0], [3, 0, 0, 1, 2, 2], [2, 2, 3, 0, 0, 1]])
+# ITU-R 601 luma, torchvision's rgb_to_grayscale weights (float images)
+_LUMA = (0.2989, 0.587, 0.114)
 
 
-def adjust_hue(img: torch.Tensor, hue: float) -> torch.Tensor:
-    """[...,3,H,W] float in [0,1] -> hue rotated by `hue` turns; torchvision's adjust_hue bit for bit (the same HSV
-    formulas), 3x faster: hsv -> rgb gathers each channel from (v, q, p, t) instead of an einsum over six one-hot masks."""
-    r, g, b = img.unbind(-3)
-    maxc = img.amax(-3)
-    minc = img.amin(-3)
-    eqc = maxc == minc
-    cr = maxc - minc
-    ones = torch.ones_like(maxc)
-    s = cr / torch.where(eqc, ones, maxc)
-    div = torch.where(eqc, ones, cr)
-    rc, gc, bc = (maxc - r) / div, (maxc - g) / div, (maxc - b) / div
-    hr = (maxc == r) * (bc - gc)
-    hg = ((maxc == g) & (maxc != r)) * (2.0 + rc - bc)
-    hb = ((maxc != g) & (maxc != r)) * (4.0 + gc - rc)
-    h = torch.fmod((hr + hg + hb) / 6.0 + 1.0, 1.0)
-    h = (h + hue) % 1.0
-    sector = torch.floor(h * 6.0)
-    f = h * 6.0 - sector
-    v = maxc
-    choices = torch.stack(
-        (
-            v,
-            torch.clamp(v * (1.0 - s * f), 0.0, 1.0),  # q
-            torch.clamp(v * (1.0 - s), 0.0, 1.0),  # p
-            torch.clamp(v * (1.0 - s * (1.0 - f)), 0.0, 1.0),  # t
-        ),
-        -3,
-    )
-    pick = _SECTOR_PICK.to(img.device)[:, sector.to(torch.int64) % 6]  # [3, ..., H, W]
-    return torch.gather(choices, -3, pick.movedim(0, -3))
-
-
-def jitter(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
-    """[...,3,H,W] in [0,1] -> the same colour transform as torchvision's ColorJitter with these parameters."""
+def jitter_plain(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
+    """[...,3,H,W] in [0,1] -> torchvision's ColorJitter with these parameters, composed from its functions."""
     for i in p.order:
         if i == 0:
             img = TF.adjust_brightness(img, p.brightness)
@@ -98,8 +67,55 @@ def jitter(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
         elif i == 2:
             img = TF.adjust_saturation(img, p.saturation)
         elif p.hue != 0:
-            img = adjust_hue(img, p.hue)
+            img = TF.adjust_hue(img, p.hue)
     return img
+
+
+def _blend(x: np.ndarray, other: np.ndarray | float, ratio: float, out: np.ndarray) -> np.ndarray:
+    """torchvision's _blend in float32: (ratio x + (1 - ratio) other) clamped to [0, 1], written into out."""
+    np.multiply(x, np.float32(ratio), out=out)
+    out += np.multiply(other, np.float32(1.0 - ratio))
+    return np.clip(out, 0.0, 1.0, out=out)
+
+
+def _luma(x: np.ndarray) -> np.ndarray:
+    """HxWx3 -> HxWx1 in torchvision's order of operations (r, g, b weighted, summed left to right)."""
+    r, g, b = (x[..., c] for c in range(3))
+    return (np.float32(_LUMA[0]) * r + np.float32(_LUMA[1]) * g + np.float32(_LUMA[2]) * b)[..., None]
+
+
+def _hue(x: np.ndarray, hue: float, out: np.ndarray) -> np.ndarray:
+    """Hue rotated by `hue` turns through OpenCV's float HSV (H in degrees: the same hexcone as torchvision's)."""
+    hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)
+    h = hsv[..., 0]
+    h += np.float32(hue * 360.0)
+    np.mod(h, np.float32(360.0), out=h)
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB, dst=out)
+
+
+def jitter(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
+    """[3,H,W] float32 in [0,1] -> `jitter_plain(img, p)` to float rounding (tests: within 4e-6, a thousandth of an
+    8-bit level), 4-5x faster: one HxWx3 pass per step in NumPy and OpenCV (a decoded frame's memory already is HxWx3).
+    Other shapes, dtypes and devices take jitter_plain."""
+    if img.dim() != 3 or img.dtype != torch.float32 or img.device.type != "cpu" or img.shape[0] != 3:
+        return jitter_plain(img, p)
+    x = np.ascontiguousarray(img.permute(1, 2, 0).numpy())
+    a, b = np.empty_like(x), np.empty_like(x)  # ping-pong buffers: the input is never written
+    for i in p.order:
+        if i == 0:
+            x = np.clip(np.multiply(x, np.float32(p.brightness), out=a), 0.0, 1.0, out=a)  # _blend with black
+        elif i == 1:
+            x = _blend(x, _luma(x).mean(dtype=np.float32), p.contrast, a)
+        elif i == 2:
+            x = _blend(x, _luma(x), p.saturation, a)
+        elif p.hue != 0:
+            x = _hue(x, p.hue, a)
+        else:
+            continue
+        a, b = b, a
+    if x is b:
+        return torch.from_numpy(x).permute(2, 0, 1)
+    return img.clone()  # nothing to do (identity parameters)
 
 
 FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
