@@ -1,10 +1,14 @@
 """Training step time including data loading, images/s and peak RSS, through the real Trainer on real shards.
 
     python benchmarks/train_step.py [--size 640x192] [--batch 2] [--steps 20] [--device cpu|cuda] [--amp]
+    python benchmarks/train_step.py --against-model-step 3 [--only monodepth2|paper] [--workers W]
 
 Ingests the real highway clip (../shared/data/videos; a rendered street where it is absent) at the size, then times `Trainer.fit` for the
 monodepth2-shaped configuration (R18/R18, nearest, no uncertainty) and the paper's (RX50/R50, ESPCN, uncertainty,
-learned K). The first 2 steps are warm-up. "of which compute" is the median time inside the step itself (forward, loss,
+learned K). The first 2 steps are warm-up.
+--against-model-step R runs R rounds, each of benchmarks/model_step.py's child for the same configuration (random frames,
+no loader, no Trainer) followed by this one, and prints each round's pair and the median ratio: on a machine whose speed
+drifts between minutes only pairs measured back to back compare. "of which compute" is the median time inside the step itself (forward, loss,
 backward, optimizer), the rest of a step is waiting for the loader. Each configuration runs in its own process (peak RSS is its own).
 """
 
@@ -89,6 +93,70 @@ def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: 
     }
 
 
+def run_child(a, name: str, wild) -> dict | None:
+    """One configuration in its own process; None (stderr printed) when it failed."""
+    r = subprocess.run(
+        [sys.executable, __file__, "--child", name, "--data", str(wild), "--size", a.size, "--batch", str(a.batch)]
+        + ["--steps", str(a.steps), "--device", a.device, "--workers", str(a.workers)]
+        + (["--amp"] if a.amp else []),
+        capture_output=True,
+        text=True,
+    )
+    if r.returncode:
+        print(r.stderr[-3000:], file=sys.stderr)
+        return None
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+MODEL_STEP_ROWS = {  # model_step.py's row of the same configuration (K learned, as on shards without K)
+    "monodepth2-shaped (R18/R18, nearest, no unc.)": "monodepth2-shaped, learned K (train_step.py's R18 row)",
+    "paper (RX50/R50, ESPCN, unc., learned K)": "paper (RX50/R50, ESPCN, uncertainty, learned K)",
+}
+
+
+def against_model_step(a, names: list[str], wild) -> int:
+    """Rounds of (model step, train step) back to back per configuration; the median of the rounds' ratios."""
+    import statistics
+
+    from rich.console import Console
+    from rich.table import Table
+
+    script = str(Path(__file__).with_name("model_step.py"))
+    t = Table(
+        title=f"train step ({a.workers} loader workers) against the model step, back to back, {a.size}, batch "
+        f"{a.batch}, {a.device}{' AMP' if a.amp else ''}, {platform.machine()}"
+    )
+    for c in ("configuration", "round", "model step s", "train step s", "of which compute", "ratio"):
+        t.add_column(c)
+    for name in names:
+        ratios = []
+        for k in range(a.against_model_step):
+            r = subprocess.run(
+                [sys.executable, script, "--child", MODEL_STEP_ROWS[name], "--size", a.size, "--batch", str(a.batch)]
+                + ["--repeats", str(max(5, a.steps - 2)), "--device", a.device]
+                + (["--amp"] if a.amp else []),
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            ms = json.loads(r.stdout.strip().splitlines()[-1])["median_s"]
+            m = run_child(a, name, wild)
+            if m is None:
+                return 1
+            ratios.append(m["median_s"] / ms)
+            t.add_row(
+                name,
+                str(k + 1),
+                f"{ms:.3f}",
+                f"{m['median_s']:.3f}",
+                f"{m['compute_median_s']:.3f}",
+                f"{ratios[-1]:.3f}",
+            )
+        t.add_row(name, "median", "", "", "", f"[bold]{statistics.median(ratios):.3f}[/bold]")
+    Console(width=160).print(t)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", default="640x192")
@@ -98,6 +166,7 @@ def main() -> int:
     ap.add_argument("--amp", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--only", choices=["monodepth2", "paper"], help="time one configuration only")
+    ap.add_argument("--against-model-step", type=int, default=0, metavar="R", help="R rounds against model_step.py")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--data", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -116,36 +185,13 @@ def main() -> int:
     )
     for c in ("configuration", "median s/step", "of which compute", "images/s", "peak RSS MiB", "GPU peak MiB"):
         t.add_column(c)
-    for name in CONFIGS:
-        if a.only and not name.startswith(a.only):
-            continue
-        r = subprocess.run(
-            [
-                sys.executable,
-                __file__,
-                "--child",
-                name,
-                "--data",
-                str(wild),
-                "--size",
-                a.size,
-                "--batch",
-                str(a.batch),
-                "--steps",
-                str(a.steps),
-                "--device",
-                a.device,
-                "--workers",
-                str(a.workers),
-            ]
-            + (["--amp"] if a.amp else []),
-            capture_output=True,
-            text=True,
-        )
-        if r.returncode:
-            print(r.stderr[-3000:], file=sys.stderr)
+    names = [n for n in CONFIGS if not a.only or n.startswith(a.only)]
+    if a.against_model_step:
+        return against_model_step(a, names, wild)
+    for name in names:
+        m = run_child(a, name, wild)
+        if m is None:
             return 1
-        m = json.loads(r.stdout.strip().splitlines()[-1])
         t.add_row(
             name,
             f"{m['median_s']:.2f}",

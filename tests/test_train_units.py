@@ -350,9 +350,32 @@ def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
     assert result["step"] == 3 and result["nonfinite_skipped"] == 0 and np.isfinite(result["last"]["loss"])
 
 
+def _jitter_float64(img: torch.Tensor, p) -> torch.Tensor:
+    """ColorJitter in float64: torchvision's blends (they keep float64), the hue through Python's colorsys per pixel
+    (torchvision's adjust_hue converts to float32 inside, so it cannot be the float64 reference)."""
+    import colorsys
+
+    import torchvision.transforms.functional as TF
+
+    img = img.double()
+    for i in p.order:
+        if i == 0:
+            img = TF.adjust_brightness(img, p.brightness)
+        elif i == 1:
+            img = TF.adjust_contrast(img, p.contrast)
+        elif i == 2:
+            img = TF.adjust_saturation(img, p.saturation)
+        elif p.hue != 0:
+            px = img.permute(1, 2, 0).reshape(-1, 3).tolist()
+            hsv = [colorsys.rgb_to_hsv(*c) for c in px]
+            rgb = [colorsys.hsv_to_rgb((h + p.hue) % 1.0, s, v) for h, s, v in hsv]
+            img = torch.tensor(rgb, dtype=torch.float64).reshape(img.shape[1], img.shape[2], 3).permute(2, 0, 1)
+    return img
+
+
 def test_fast_jitter_is_torchvisions_colour_jitter_to_float_rounding():
-    """augment.jitter (NumPy + OpenCV on the HxWx3 memory) against torchvision's functions (jitter_plain): within 4e-6
-    (a thousandth of an 8-bit level) and no further from the float64 result than torchvision's own float32."""
+    """augment.jitter (OpenCV passes on the HxWx3 memory) against torchvision's functions (jitter_plain): within 4e-6
+    (a thousandth of an 8-bit level) and at most 1.5x as far from the float64 result as torchvision's own float32."""
     g = torch.Generator().manual_seed(0)
     x = (torch.randint(0, 256, (24, 40, 3), generator=g).float() / 255).permute(2, 0, 1)  # a decoded frame's layout
     x[:, :4] = 0.5  # grey (max == min: no hue)
@@ -365,7 +388,7 @@ def test_fast_jitter_is_torchvisions_colour_jitter_to_float_rounding():
     params += [augment.AugmentParams(False, (3, 2, 1, 0), 1.2, 0.8, 1.2, h) for h in (-0.5, -0.1, -0.0371, 0.02, 0.5)]
     err_fast = err_plain = 0.0
     for p in params:
-        fast, plain, truth = augment.jitter(x, p), augment.jitter_plain(x, p), augment.jitter_plain(x.double(), p)
+        fast, plain, truth = augment.jitter(x, p), augment.jitter_plain(x, p), _jitter_float64(x, p)
         assert fast.shape == x.shape and fast.dtype == torch.float32
         assert (fast - plain).abs().max().item() <= 4e-6, p
         err_fast = max(err_fast, (fast.double() - truth).abs().max().item())

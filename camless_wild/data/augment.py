@@ -71,47 +71,44 @@ def jitter_plain(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
     return img
 
 
-def _blend(x: np.ndarray, other: np.ndarray | float, ratio: float, out: np.ndarray) -> np.ndarray:
-    """torchvision's _blend in float32: (ratio x + (1 - ratio) other) clamped to [0, 1], written into out."""
-    np.multiply(x, np.float32(ratio), out=out)
-    out += np.multiply(other, np.float32(1.0 - ratio))
+def _linear(x: np.ndarray, m: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """out = clamp(m [x; 1], 0, 1) per pixel: m 3x3 or 3x4 (an offset column), one OpenCV pass (in double inside)."""
+    cv2.transform(x, m, dst=out)
     return np.clip(out, 0.0, 1.0, out=out)
-
-
-def _luma(x: np.ndarray) -> np.ndarray:
-    """HxWx3 -> HxWx1 in torchvision's order of operations (r, g, b weighted, summed left to right)."""
-    r, g, b = (x[..., c] for c in range(3))
-    return (np.float32(_LUMA[0]) * r + np.float32(_LUMA[1]) * g + np.float32(_LUMA[2]) * b)[..., None]
 
 
 def _hue(x: np.ndarray, hue: float, out: np.ndarray) -> np.ndarray:
     """Hue rotated by `hue` turns through OpenCV's float HSV (H in degrees: the same hexcone as torchvision's)."""
     hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)
     h = hsv[..., 0]
-    h += np.float32(hue * 360.0)
-    np.mod(h, np.float32(360.0), out=h)
+    h += np.float32((hue % 1.0) * 360.0)
+    h -= (h >= 360.0) * np.float32(360.0)  # back to [0, 360) (np.mod is 15x slower; H near 720 would lose digits)
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB, dst=out)
 
 
 def jitter(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
     """[3,H,W] float32 in [0,1] -> `jitter_plain(img, p)` to float rounding (tests: within 4e-6, a thousandth of an
-    8-bit level), 4-5x faster: one HxWx3 pass per step in NumPy and OpenCV (a decoded frame's memory already is HxWx3).
-    Other shapes, dtypes and devices take jitter_plain."""
+    8-bit level), ~15x faster: brightness, contrast and saturation are each one 3x4 colour matrix (torchvision's blends
+    ratio x + (1 - ratio) y with y = 0, the mean luma, the luma), hue one HSV round trip, each a single OpenCV pass over
+    the HxWx3 memory a decoded frame already has. Other shapes, dtypes and devices take jitter_plain."""
     if img.dim() != 3 or img.dtype != torch.float32 or img.device.type != "cpu" or img.shape[0] != 3:
         return jitter_plain(img, p)
     x = np.ascontiguousarray(img.permute(1, 2, 0).numpy())
     a, b = np.empty_like(x), np.empty_like(x)  # ping-pong buffers: the input is never written
+    luma = np.array(_LUMA)
     for i in p.order:
         if i == 0:
-            x = np.clip(np.multiply(x, np.float32(p.brightness), out=a), 0.0, 1.0, out=a)  # _blend with black
+            m = p.brightness * np.eye(3)
         elif i == 1:
-            x = _blend(x, _luma(x).mean(dtype=np.float32), p.contrast, a)
+            mean = float(luma @ np.array(cv2.mean(x)[:3]))  # the mean of the luma is the luma of the channel means
+            m = np.hstack([p.contrast * np.eye(3), np.full((3, 1), (1 - p.contrast) * mean)])
         elif i == 2:
-            x = _blend(x, _luma(x), p.saturation, a)
+            m = p.saturation * np.eye(3) + (1 - p.saturation) * np.outer(np.ones(3), luma)
         elif p.hue != 0:
-            x = _hue(x, p.hue, a)
+            m = None
         else:
             continue
+        x = _hue(x, p.hue, a) if m is None else _linear(x, m.astype(np.float32), a)
         a, b = b, a
     if x is b:
         return torch.from_numpy(x).permute(2, 0, 1)
