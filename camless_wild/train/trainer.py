@@ -8,6 +8,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
@@ -106,6 +107,12 @@ def depth_metrics_on(
         return None
 
 
+def _loader_worker_init(worker_id: int) -> None:
+    """OpenCV on one thread in a loader worker, as torch is there: the workers' parallelism is across samples, and a
+    worker's extra threads would preempt the training step's on a machine with few cores."""
+    cv2.setNumThreads(1)
+
+
 def train_loader(dataset: TripletDataset, sampler: MixSampler, cfg: TrainConfig, device: torch.device) -> DataLoader:
     """The training DataLoader: spawned, persistent workers with 4 batches in flight each; pinned memory for a GPU."""
     return DataLoader(
@@ -118,6 +125,7 @@ def train_loader(dataset: TripletDataset, sampler: MixSampler, cfg: TrainConfig,
         persistent_workers=cfg.workers > 0,
         multiprocessing_context="spawn" if cfg.workers else None,
         prefetch_factor=4 if cfg.workers else None,
+        worker_init_fn=_loader_worker_init if cfg.workers else None,
         generator=torch.Generator().manual_seed(cfg.seed),
     )
 
