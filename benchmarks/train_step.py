@@ -7,7 +7,7 @@ Ingests the real highway clip (../shared/data/videos; a rendered street where it
 monodepth2-shaped configuration (R18/R18, nearest, no uncertainty) and the paper's (RX50/R50, ESPCN, uncertainty,
 learned K). The first 2 steps are warm-up.
 --against-model-step R runs R rounds, each of benchmarks/model_step.py's child for the same configuration (random frames,
-no loader, no Trainer) followed by this one, and prints each round's pair and the median ratio: on a machine whose speed
+no loader, no Trainer) and this one back to back (which goes first alternates), and prints each round's pair and the median ratio: on a machine whose speed
 drifts between minutes only pairs measured back to back compare. "of which compute" is the median time inside the step itself (forward, loss,
 backward, optimizer), the rest of a step is waiting for the loader. Each configuration runs in its own process (peak RSS is its own).
 """
@@ -114,6 +114,19 @@ MODEL_STEP_ROWS = {  # model_step.py's row of the same configuration (K learned,
 }
 
 
+def model_step_child(a, name: str) -> float:
+    """The median step of model_step.py's row for this configuration, in its own process."""
+    r = subprocess.run(
+        [sys.executable, str(Path(__file__).with_name("model_step.py")), "--child", MODEL_STEP_ROWS[name]]
+        + ["--size", a.size, "--batch", str(a.batch), "--repeats", str(max(5, a.steps - 2)), "--device", a.device]
+        + (["--amp"] if a.amp else []),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(r.stdout.strip().splitlines()[-1])["median_s"]
+
+
 def against_model_step(a, names: list[str], wild) -> int:
     """Rounds of (model step, train step) back to back per configuration; the median of the rounds' ratios."""
     import statistics
@@ -121,32 +134,26 @@ def against_model_step(a, names: list[str], wild) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    script = str(Path(__file__).with_name("model_step.py"))
     t = Table(
         title=f"train step ({a.workers} loader workers) against the model step, back to back, {a.size}, batch "
         f"{a.batch}, {a.device}{' AMP' if a.amp else ''}, {platform.machine()}"
     )
-    for c in ("configuration", "round", "model step s", "train step s", "of which compute", "ratio"):
+    for c in ("configuration", "round (first)", "model step s", "train step s", "of which compute", "ratio"):
         t.add_column(c)
     for name in names:
         ratios = []
         for k in range(a.against_model_step):
-            r = subprocess.run(
-                [sys.executable, script, "--child", MODEL_STEP_ROWS[name], "--size", a.size, "--batch", str(a.batch)]
-                + ["--repeats", str(max(5, a.steps - 2)), "--device", a.device]
-                + (["--amp"] if a.amp else []),
-                capture_output=True,
-                text=True,
-                check=True,
-            )
-            ms = json.loads(r.stdout.strip().splitlines()[-1])["median_s"]
-            m = run_child(a, name, wild)
+            if k % 2 == 0:  # the order alternates: a machine that slows under sustained load favours neither
+                ms, m = model_step_child(a, name), run_child(a, name, wild)
+            else:
+                m = run_child(a, name, wild)
+                ms = model_step_child(a, name) if m is not None else 0.0
             if m is None:
                 return 1
             ratios.append(m["median_s"] / ms)
             t.add_row(
                 name,
-                str(k + 1),
+                f"{k + 1} ({'model' if k % 2 == 0 else 'train'})",
                 f"{ms:.3f}",
                 f"{m['median_s']:.3f}",
                 f"{m['compute_median_s']:.3f}",
