@@ -72,7 +72,7 @@ def jitter_plain(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
 
 
 def _linear(x: np.ndarray, m: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """out = clamp(m [x; 1], 0, 1) per pixel: m 3x3 or 3x4 (an offset column), one OpenCV pass (in double inside)."""
+    """out = clamp(m [x; 1], 0, 1) per pixel: m 3x3 or 3x4 (an offset column), one OpenCV pass."""
     cv2.transform(x, m, dst=out)
     return np.clip(out, 0.0, 1.0, out=out)
 
