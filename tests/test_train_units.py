@@ -350,27 +350,13 @@ def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
     assert result["step"] == 3 and result["nonfinite_skipped"] == 0 and np.isfinite(result["last"]["loss"])
 
 
-def _jitter_float64(img: torch.Tensor, p) -> torch.Tensor:
-    """ColorJitter in float64: torchvision's blends (they keep float64), the hue through Python's colorsys per pixel
-    (torchvision's adjust_hue converts to float32 inside, so it cannot be the float64 reference)."""
+def _hue_float64(img: torch.Tensor, hue: float) -> torch.Tensor:
+    """[3,H,W] float64 -> hue rotated by `hue` turns through Python's colorsys, pixel by pixel."""
     import colorsys
 
-    import torchvision.transforms.functional as TF
-
-    img = img.double()
-    for i in p.order:
-        if i == 0:
-            img = TF.adjust_brightness(img, p.brightness)
-        elif i == 1:
-            img = TF.adjust_contrast(img, p.contrast)
-        elif i == 2:
-            img = TF.adjust_saturation(img, p.saturation)
-        elif p.hue != 0:
-            px = img.permute(1, 2, 0).reshape(-1, 3).tolist()
-            hsv = [colorsys.rgb_to_hsv(*c) for c in px]
-            rgb = [colorsys.hsv_to_rgb((h + p.hue) % 1.0, s, v) for h, s, v in hsv]
-            img = torch.tensor(rgb, dtype=torch.float64).reshape(img.shape[1], img.shape[2], 3).permute(2, 0, 1)
-    return img
+    px = img.double().permute(1, 2, 0).reshape(-1, 3).tolist()
+    rgb = [colorsys.hsv_to_rgb((h + hue) % 1.0, s, v) for h, s, v in (colorsys.rgb_to_hsv(*c) for c in px)]
+    return torch.tensor(rgb, dtype=torch.float64).reshape(img.shape[1], img.shape[2], 3).permute(2, 0, 1)
 
 
 def test_fast_jitter_is_torchvisions_colour_jitter_to_float_rounding():
@@ -388,11 +374,16 @@ def test_fast_jitter_is_torchvisions_colour_jitter_to_float_rounding():
     params += [augment.AugmentParams(False, (3, 2, 1, 0), 1.2, 0.8, 1.2, h) for h in (-0.5, -0.1, -0.0371, 0.02, 0.5)]
     err_fast = err_plain = 0.0
     for p in params:
-        fast, plain, truth = augment.jitter(x, p), augment.jitter_plain(x, p), _jitter_float64(x, p)
+        fast, plain, truth = (
+            augment.jitter(x, p),
+            augment.jitter_plain(x, p),
+            augment.jitter_plain(x.double(), p, _hue_float64),
+        )
         assert fast.shape == x.shape and fast.dtype == torch.float32
         assert (fast - plain).abs().max().item() <= 4e-6, p
         err_fast = max(err_fast, (fast.double() - truth).abs().max().item())
         err_plain = max(err_plain, (plain.double() - truth).abs().max().item())
+    assert err_plain <= 2e-6  # the float64 reference is torchvision's formula (measured 0.92e-6)
     assert err_fast <= 1.5 * err_plain + 1e-7, (err_fast, err_plain)
     assert torch.equal(x, before)  # the loss frames are never written
     identity = augment.jitter(x, augment.AugmentParams.identity())

@@ -8,6 +8,7 @@ principal point flips (cx -> W - 1 - cx in pixels, geometry.flip_intrinsics); gi
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -57,8 +58,9 @@ def draw(
 _LUMA = (0.2989, 0.587, 0.114)
 
 
-def jitter_plain(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
-    """[...,3,H,W] in [0,1] -> torchvision's ColorJitter with these parameters, composed from its functions."""
+def jitter_plain(img: torch.Tensor, p: AugmentParams, adjust_hue: Callable = TF.adjust_hue) -> torch.Tensor:
+    """[...,3,H,W] in [0,1] -> torchvision's ColorJitter with these parameters, composed from its functions (the hue
+    rotation replaceable: torchvision's computes in float32 whatever the input, so a float64 reference needs another)."""
     for i in p.order:
         if i == 0:
             img = TF.adjust_brightness(img, p.brightness)
@@ -67,7 +69,7 @@ def jitter_plain(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
         elif i == 2:
             img = TF.adjust_saturation(img, p.saturation)
         elif p.hue != 0:
-            img = TF.adjust_hue(img, p.hue)
+            img = adjust_hue(img, p.hue)
     return img
 
 
