@@ -114,16 +114,19 @@ MODEL_STEP_ROWS = {  # model_step.py's row of the same configuration (K learned,
 }
 
 
-def model_step_child(a, name: str) -> float:
-    """The median step of model_step.py's row for this configuration, in its own process."""
+def model_step_child(a, name: str) -> float | None:
+    """The median step of model_step.py's row for this configuration, in its own process; None (stderr printed) when
+    it failed."""
     r = subprocess.run(
         [sys.executable, str(Path(__file__).with_name("model_step.py")), "--child", MODEL_STEP_ROWS[name]]
         + ["--size", a.size, "--batch", str(a.batch), "--repeats", str(max(5, a.steps - 2)), "--device", a.device]
         + (["--amp"] if a.amp else []),
         capture_output=True,
         text=True,
-        check=True,
     )
+    if r.returncode:
+        print(r.stderr[-3000:], file=sys.stderr)
+        return None
     return json.loads(r.stdout.strip().splitlines()[-1])["median_s"]
 
 
@@ -144,11 +147,12 @@ def against_model_step(a, names: list[str], wild) -> int:
         ratios = []
         for k in range(a.against_model_step):
             if k % 2 == 0:  # the order alternates: a machine that slows under sustained load favours neither
-                ms, m = model_step_child(a, name), run_child(a, name, wild)
+                ms = model_step_child(a, name)
+                m = run_child(a, name, wild) if ms is not None else None
             else:
                 m = run_child(a, name, wild)
-                ms = model_step_child(a, name) if m is not None else 0.0
-            if m is None:
+                ms = model_step_child(a, name) if m is not None else None
+            if m is None or ms is None:
                 return 1
             ratios.append(m["median_s"] / ms)
             t.add_row(

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from helpers import SMALL_TRAIN
+from torch.utils.data import default_collate
 
 from camless_wild.data import augment
 from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix
@@ -369,23 +370,26 @@ def test_fast_jitter_is_torchvisions_colour_jitter_to_float_rounding():
     x[:, 8:10] = torch.tensor([0.0, 1.0, 1.0])[:, None, None]  # saturated cyan, a sector border
     x[:, 10:12] = torch.tensor([1.0, 0.0, 0.0])[:, None, None]
     x[:, 12:14] = 0.0  # black (v == 0)
-    before = x.clone()
     params = [augment.draw(torch.Generator().manual_seed(s)) for s in range(24)]
     params += [augment.AugmentParams(False, (3, 2, 1, 0), 1.2, 0.8, 1.2, h) for h in (-0.5, -0.1, -0.0371, 0.02, 0.5)]
     err_fast = err_plain = 0.0
-    for p in params:
-        fast, plain, truth = (
-            augment.jitter(x, p),
-            augment.jitter_plain(x, p),
-            augment.jitter_plain(x.double(), p, _hue_float64),
-        )
-        assert fast.shape == x.shape and fast.dtype == torch.float32
-        assert (fast - plain).abs().max().item() <= 4e-6, p
-        err_fast = max(err_fast, (fast.double() - truth).abs().max().item())
-        err_plain = max(err_plain, (plain.double() - truth).abs().max().item())
+    # the loader's frames: HxWx3 memory, flipped views of it (torch.flip keeps the strides), and CHW memory (a copy)
+    for img in (x, x.flip(-1), x.contiguous(), x.contiguous().flip(-1)):
+        before = img.clone()
+        for p in params:
+            fast, plain, truth = (
+                augment.jitter(img, p),
+                augment.jitter_plain(img, p),
+                augment.jitter_plain(img.double(), p, _hue_float64),
+            )
+            assert fast.shape == img.shape and fast.dtype == torch.float32
+            assert (fast - plain).abs().max().item() <= 4e-6, p
+            err_fast = max(err_fast, (fast.double() - truth).abs().max().item())
+            err_plain = max(err_plain, (plain.double() - truth).abs().max().item())
+        assert torch.equal(img, before)  # the loss frames are never written
+        assert torch.equal(default_collate([fast, fast])[1], fast)  # the DataLoader stacks what it returns
     assert err_plain <= 2e-6  # the float64 reference is torchvision's formula (measured 0.92e-6)
-    assert err_fast <= 1.5 * err_plain + 1e-7, (err_fast, err_plain)
-    assert torch.equal(x, before)  # the loss frames are never written
+    assert err_fast <= 1.25 * err_plain + 1e-7, (err_fast, err_plain)
     identity = augment.jitter(x, augment.AugmentParams.identity())
     assert torch.equal(identity, x) and identity.data_ptr() != x.data_ptr()
     p = params[0]

@@ -74,7 +74,7 @@ def jitter_plain(img: torch.Tensor, p: AugmentParams, adjust_hue: Callable = TF.
 
 
 def _linear(x: np.ndarray, m: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """out = clamp(m [x; 1], 0, 1) per pixel: m 3x3 or 3x4 (an offset column), one OpenCV pass."""
+    """out = clamp(m [x; 1], 0, 1) per pixel: m 3x3 or 3x4 (an offset column); one OpenCV pass and a clamp."""
     cv2.transform(x, m, dst=out)
     return np.clip(out, 0.0, 1.0, out=out)
 
@@ -83,21 +83,26 @@ def _hue(x: np.ndarray, hue: float, out: np.ndarray) -> np.ndarray:
     """Hue rotated by `hue` turns through OpenCV's float HSV (H in degrees: the same hexcone as torchvision's)."""
     hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)
     h = hsv[..., 0]
-    h += np.float32((hue % 1.0) * 360.0)
-    h -= (h >= 360.0) * np.float32(360.0)  # back to [0, 360) (np.mod is 15x slower; H near 720 would lose digits)
+    shift = np.float32((hue % 1.0) * 360.0)
+    # H + shift wrapped into [0, 360) by adding shift or shift - 360: one rounding at the result's own magnitude (a sum
+    # up to 720 wrapped afterwards doubles the error) and never below 0 (HSV2RGB wraps H >= 360, not H < 0); np.mod is
+    # 15x slower
+    h += np.where(h >= np.float32(360.0) - shift, shift - np.float32(360.0), shift)
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB, dst=out)
 
 
 def jitter(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
     """[3,H,W] float32 in [0,1] -> `jitter_plain(img, p)` to float rounding (tests: within 4e-6, a thousandth of an
-    8-bit level), ~15x faster: brightness, contrast and saturation are each one 3x4 colour matrix (torchvision's blends
-    ratio x + (1 - ratio) y with y = 0, the mean luma, the luma), hue one HSV round trip, each a single OpenCV pass over
-    the HxWx3 memory a decoded frame already has. Other shapes, dtypes and devices take jitter_plain."""
+    8-bit level), 14-18x faster than torchvision: brightness, contrast and saturation are each one colour matrix (3x3;
+    3x4 with the offset column for contrast: torchvision's blends ratio x + (1 - ratio) y with y = 0, the mean luma, the
+    luma) applied by cv2.transform and clamped, the hue one OpenCV HSV round trip, all on the HxWx3 memory a decoded
+    frame already has. Other shapes, dtypes and devices take jitter_plain. Hue in [-0.5, 0.5], as torchvision's."""
     if img.dim() != 3 or img.dtype != torch.float32 or img.device.type != "cpu" or img.shape[0] != 3:
         return jitter_plain(img, p)
     x = np.ascontiguousarray(img.permute(1, 2, 0).numpy())
     a, b = np.empty_like(x), np.empty_like(x)  # ping-pong buffers: the input is never written
     luma = np.array(_LUMA)
+    ran = False
     for i in p.order:
         if i == 0:
             m = p.brightness * np.eye(3)
@@ -112,9 +117,8 @@ def jitter(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
             continue
         x = _hue(x, p.hue, a) if m is None else _linear(x, m.astype(np.float32), a)
         a, b = b, a
-    if x is b:
-        return torch.from_numpy(x).permute(2, 0, 1)
-    return img.clone()  # nothing to do (identity parameters)
+        ran = True
+    return torch.from_numpy(x).permute(2, 0, 1) if ran else img.clone()  # identity parameters: a copy, as torchvision
 
 
 FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
