@@ -93,19 +93,22 @@ def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: 
     }
 
 
-def run_child(a, name: str, wild) -> dict | None:
-    """One configuration in its own process; None (stderr printed) when it failed."""
-    r = subprocess.run(
-        [sys.executable, __file__, "--child", name, "--data", str(wild), "--size", a.size, "--batch", str(a.batch)]
-        + ["--steps", str(a.steps), "--device", a.device, "--workers", str(a.workers)]
-        + (["--amp"] if a.amp else []),
-        capture_output=True,
-        text=True,
-    )
+def _child(argv: list[str]) -> dict | None:
+    """A child process's last stdout line as JSON; None (its stderr printed) when it failed."""
+    r = subprocess.run([sys.executable, *argv], capture_output=True, text=True)
     if r.returncode:
         print(r.stderr[-3000:], file=sys.stderr)
         return None
     return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def run_child(a, name: str, wild) -> dict | None:
+    """One configuration in its own process; None when it failed."""
+    return _child(
+        [__file__, "--child", name, "--data", str(wild), "--size", a.size, "--batch", str(a.batch)]
+        + ["--steps", str(a.steps), "--device", a.device, "--workers", str(a.workers)]
+        + (["--amp"] if a.amp else [])
+    )
 
 
 MODEL_STEP_ROWS = {  # model_step.py's row of the same configuration (K learned, as on shards without K)
@@ -115,19 +118,13 @@ MODEL_STEP_ROWS = {  # model_step.py's row of the same configuration (K learned,
 
 
 def model_step_child(a, name: str) -> float | None:
-    """The median step of model_step.py's row for this configuration, in its own process; None (stderr printed) when
-    it failed."""
-    r = subprocess.run(
-        [sys.executable, str(Path(__file__).with_name("model_step.py")), "--child", MODEL_STEP_ROWS[name]]
+    """The median step of model_step.py's row for this configuration, in its own process; None when it failed."""
+    m = _child(
+        [str(Path(__file__).with_name("model_step.py")), "--child", MODEL_STEP_ROWS[name]]
         + ["--size", a.size, "--batch", str(a.batch), "--repeats", str(max(5, a.steps - 2)), "--device", a.device]
-        + (["--amp"] if a.amp else []),
-        capture_output=True,
-        text=True,
+        + (["--amp"] if a.amp else [])
     )
-    if r.returncode:
-        print(r.stderr[-3000:], file=sys.stderr)
-        return None
-    return json.loads(r.stdout.strip().splitlines()[-1])["median_s"]
+    return None if m is None else m["median_s"]
 
 
 def against_model_step(a, names: list[str], wild) -> int:
