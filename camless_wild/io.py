@@ -1,11 +1,23 @@
-"""Atomic writes: every file camless writes appears whole or not at all (temp file in the same folder + rename)."""
+"""Atomic writes: every file camless writes appears whole or not at all (temp file in the same folder + rename).
+
+Output paths: a symlink is written through (the temp file goes beside its target and is renamed over the target, so
+the link stays a link); an existing FIFO is written directly (a rename would replace the pipe); a folder, and anything
+under /dev, /proc or /sys (but /dev/shm, a plain tmpfs), is refused with a ConfigError: renaming over /dev/stdout would
+replace the machine's link with a file. Standard output is written through `sys.stdout`, never through a path.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import stat
 from collections.abc import Iterator
 from pathlib import Path
+
+from camless_wild.errors import ConfigError
+
+_SYSTEM = (Path("/dev"), Path("/proc"), Path("/sys"))
+_ALLOWED = (Path("/dev/shm"),)
 
 
 def fsync_dir(path: Path) -> None:
@@ -34,10 +46,36 @@ def atomic_replace(tmp: Path, final: Path) -> None:
     fsync_dir(Path(final).parent)
 
 
+def _link_chain(path: Path) -> list[Path]:
+    """path and every path its symlinks lead through, absolute (the last is the file a write lands in)."""
+    chain = [Path(os.path.abspath(path))]
+    while chain[-1].is_symlink() and len(chain) < 40:
+        link = chain[-1]
+        # resolve the folders above the link, never the link itself: /dev/stdout -> /proc/self/fd/1 -> a file
+        nxt = Path(os.readlink(link))
+        chain.append(Path(os.path.abspath(Path(os.path.realpath(link.parent)) / nxt)))
+    return chain
+
+
+def output_target(path: Path) -> Path:
+    """The file a write to `path` replaces: symlinks followed; ConfigError for a folder or a system path on the way."""
+    chain = _link_chain(Path(path))
+    for p in chain + [Path(os.path.realpath(q.parent)) / q.name for q in chain]:  # folders that are links, too
+        if any(p.is_relative_to(s) for s in _SYSTEM) and not any(p.is_relative_to(a) for a in _ALLOWED):
+            raise ConfigError(
+                f"will not write {path}: it is a system path ({p}), not a file; give a file's path, or --json - "
+                "for standard output"
+            )
+    if chain[-1].is_dir():
+        raise ConfigError(f"will not write {path}: it is a folder; give a file's path")
+    return chain[-1]
+
+
 @contextlib.contextmanager
 def atomic_output(path: Path) -> Iterator[Path]:
-    """`with atomic_output(p) as tmp: write(tmp)`: renamed over p on success, removed on any error."""
-    path = Path(path)
+    """`with atomic_output(p) as tmp: write(tmp)`: renamed over p (or over a symlink's target) on success, removed on
+    any error."""
+    path = output_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
     tmp.unlink(missing_ok=True)
@@ -50,10 +88,11 @@ def atomic_output(path: Path) -> Iterator[Path]:
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> Path:
-    """Write data to path atomically; a path that exists and is not a regular file (/dev/stdout, a FIFO) is written directly."""
+    """Write data to path atomically; an existing FIFO is written directly (see the module's docstring)."""
     path = Path(path)
-    if path.exists() and not path.is_file():
-        with open(path, "wb") as f:
+    target = output_target(path)
+    if target.exists() and stat.S_ISFIFO(target.stat().st_mode):
+        with open(target, "wb") as f:
             f.write(data)
         return path
     with atomic_output(path) as tmp:

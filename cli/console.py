@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import (
@@ -16,7 +18,7 @@ from rich.progress import (
 
 err = Console(stderr=True, soft_wrap=True)  # a long path in a message stays on one line (logs are grepped)
 
-__all__ = ["err", "out", "bar", "escape"]
+__all__ = ["err", "out", "bar", "escape", "emit", "write_result", "json_to_stdout"]
 
 
 def out() -> Console:
@@ -40,18 +42,31 @@ def bar(label: str, total: int | None, *columns: ProgressColumn) -> tuple[Progre
     return p, p.add_task(label, total=total)
 
 
+def json_to_stdout(json_path) -> bool:
+    """Whether --json names standard output (`-`)."""
+    return json_path is not None and str(json_path) == "-"
+
+
+def write_result(result: dict, json_path) -> None:
+    """With --json -, the JSON document on the process's own stdout (a file, a pipe or /dev/null alike); with --json FILE,
+    written atomically there."""
+    from pathlib import Path
+
+    from camless_wild.eval.report import json_text, write_json
+
+    if json_to_stdout(json_path):
+        sys.stdout.write(json_text(result))
+        sys.stdout.flush()
+    elif json_path is not None:
+        write_json(Path(json_path), result)
+
+
 def emit(result: dict, json_path, tables: list) -> None:
     """Tables to stdout and, with --json FILE, the result as JSON there; with --json -, the JSON alone on stdout (the
     tables go to stderr), so `camless ... --json - | jq` works."""
-    from pathlib import Path
-
-    from camless_wild.eval.report import write_json
-
-    to_stdout = json_path is not None and str(json_path) == "-"
+    to_stdout = json_to_stdout(json_path)
     for t in tables:
         (err if to_stdout else out()).print(t)
-    if to_stdout:
-        write_json(Path("/dev/stdout"), result)
-    elif json_path is not None:
-        write_json(Path(json_path), result)
+    write_result(result, json_path)
+    if json_path is not None and not to_stdout:
         out().print(f"results -> {json_path}")

@@ -13,6 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from camless_cli.choices import Executor
+from camless_cli.console import json_to_stdout, write_result
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -139,8 +140,6 @@ def ingest(
         )
     failed = [r for r in rows if r.status != "ok"]
     if json_path is not None:
-        from camless_wild.eval.report import write_json
-
         summary = {
             "out": str(out),
             "sources": len(rows),
@@ -150,7 +149,7 @@ def ingest(
             "n_frames": stats["n_frames"],
             "manifest": str(out / "manifest.csv"),
         }
-        write_json(Path("/dev/stdout") if str(json_path) == "-" else json_path, summary)
+        write_result(summary, json_path)
     t = Table(title=f"ingest summary: {out}")
     for c in ("status", "sources", "frames kept", "segments"):
         t.add_column(c, justify="right" if c != "status" else "left")
@@ -158,7 +157,7 @@ def ingest(
         if n:
             mine = [r for r in rows if r.status == status]
             t.add_row(status, str(n), str(sum(r.n_kept for r in mine)), str(sum(r.n_segments for r in mine)))
-    report = console if json_path is not None and str(json_path) == "-" else Console()  # stdout carries the JSON
+    report = console if json_to_stdout(json_path) else Console()  # stdout carries the JSON
     report.print(t)
     report.print(f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; manifest: {out / 'manifest.csv'}")
     if rows and (len(failed) == len(rows) or (strict and failed)):

@@ -102,3 +102,33 @@ def build_kitti_tree(root: Path, sample: Path, video: Path) -> Path:
 # the smallest real training run the CLI tests use: 192x64, ResNet-18 encoders, no pretrained weights, no loader workers
 SMALL_TRAIN = ["--size", "192x64", "--batch-size", "2", "--encoder", "resnet18", "--pose-encoder", "resnet18",
                "--pretrained", "none", "--workers", "0"]  # fmt: skip
+
+
+def dev_stdout_state() -> tuple[bool, str]:
+    """Whether /dev/stdout is a symlink, and what it points to (or its mode when it is not one)."""
+    import os
+
+    p = "/dev/stdout"
+    return (True, os.readlink(p)) if os.path.islink(p) else (False, oct(os.lstat(p).st_mode))
+
+
+def json_on_every_stdout(cmd: list[str], tmp_path: Path, timeout: int = 600) -> dict:
+    """Run a `--json -` command with its stdout a regular file, a pipe and /dev/null: rc 0 each time, the file and the
+    pipe hold exactly one JSON document (json.loads takes nothing else), and /dev/stdout is what it was. The document."""
+    import json
+    import subprocess
+
+    before = dev_stdout_state()
+    out_file = tmp_path / "stdout.json"
+    with open(out_file, "w") as f:
+        r = subprocess.run(cmd, stdout=f, stderr=subprocess.PIPE, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-2000:]
+    in_file = json.loads(out_file.read_text())
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-2000:]
+    in_pipe = json.loads(r.stdout)
+    r = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert dev_stdout_state() == before, f"/dev/stdout changed: {before} -> {dev_stdout_state()}"
+    assert set(in_file) == set(in_pipe)
+    return in_file

@@ -50,6 +50,17 @@ def test_ingest_of_a_plain_video_never_imports_torch(tmp_path):
     assert list((tmp_path / "out" / "shards").glob("*.h5")), r.stdout + r.stderr  # it did ingest
 
 
+def test_ingest_json_to_every_stdout(tmp_path):
+    """`ingest --json -` with stdout a file, a pipe and /dev/null (the first run ingests, the others resume)."""
+    from helpers import encode_mp4, json_on_every_stdout, moving_texture
+
+    video = tmp_path / "street.mp4"
+    encode_mp4(video, moving_texture(12, 320, 96, speed=5.0))
+    cmd = [CAMLESS, "ingest", str(video), "--out", str(tmp_path / "out"), "--size", "320x96", "--json", "-"]
+    summary = json_on_every_stdout(cmd, tmp_path)
+    assert summary["ok"] == 1 and summary["sources"] == 1 and summary["manifest"].endswith("manifest.csv")
+
+
 def test_info_lists_engines():
     r = run("info")
     assert r.returncode == 0, r.stderr
@@ -117,15 +128,20 @@ def test_device_is_checked_for_every_command(tmp_path):
 
 
 def test_json_to_stdout_and_the_atomic_writer_keeps_special_files(tmp_path):
-    import json
     import os
     import stat
     import threading
 
+    import pytest
+    from helpers import dev_stdout_state, json_on_every_stdout
+
+    from camless_wild.errors import ConfigError
     from camless_wild.io import write_text_atomic
 
+    facts = json_on_every_stdout([CAMLESS, "info", "--json", "-"], tmp_path)
+    assert facts["camless"] == __version__
     r = run("info", "--json", "-")
-    assert r.returncode == 0 and json.loads(r.stdout)["camless"] == __version__ and "camless installation" in r.stderr
+    assert "camless installation" in r.stderr and "camless installation" not in r.stdout  # the table goes to stderr
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)
     got = []
@@ -136,3 +152,28 @@ def test_json_to_stdout_and_the_atomic_writer_keeps_special_files(tmp_path):
     assert got == ['{"a": 1}\n'] and stat.S_ISFIFO(os.stat(fifo).st_mode)
     write_text_atomic(tmp_path / "f.json", "x")
     assert (tmp_path / "f.json").read_text() == "x" and not list(tmp_path.glob("*.tmp*"))
+    # a symlink is written through: its target gets the bytes, the link stays a link
+    (tmp_path / "real").mkdir()
+    link = tmp_path / "link.json"
+    link.symlink_to(tmp_path / "real" / "target.json")
+    write_text_atomic(link, "through")
+    assert link.is_symlink() and (tmp_path / "real" / "target.json").read_text() == "through"
+    assert not list(tmp_path.glob("*.tmp*")) and not list((tmp_path / "real").glob("*.tmp*"))
+    # system paths and folders are refused, and nothing under /dev changes
+    before = dev_stdout_state()
+    for bad in ("/dev/stdout", "/proc/self/fd/1", "/dev/null"):
+        with pytest.raises(ConfigError, match="system path"):
+            write_text_atomic(bad, "no")
+    sneaky = tmp_path / "to_stdout"
+    sneaky.symlink_to("/dev/stdout")
+    with pytest.raises(ConfigError, match="system path"):
+        write_text_atomic(sneaky, "no")
+    (tmp_path / "devlink").symlink_to("/dev")
+    with pytest.raises(ConfigError, match="system path"):
+        write_text_atomic(tmp_path / "devlink" / "stdout", "no")
+    with pytest.raises(ConfigError, match="is a folder"):
+        write_text_atomic(tmp_path / "real", "no")
+    assert dev_stdout_state() == before
+    r = run("info", "--json", "/dev/stdout")
+    assert r.returncode == 2 and r.stderr.count("error:") == 1 and "--json - for standard output" in r.stderr, r.stderr
+    assert dev_stdout_state() == before

@@ -158,6 +158,14 @@ def test_calibrate_round_trip_and_output(demo, tmp_path):
     assert c["pixels"]["cy"]["std"] == pytest.approx(c["normalized"]["cy"]["std"] * 64)
 
 
+def test_calibrate_json_to_every_stdout(demo, tmp_path):
+    from helpers import json_on_every_stdout
+
+    video = next((demo / "videos" / "val").glob("*.mp4"))
+    c = json_on_every_stdout([CAMLESS, "calibrate", str(demo / "run"), str(video), "--json", "-"], tmp_path)
+    assert c["source_size"] == [192, 64] and c["n_pairs"] >= 30
+
+
 @pytest.mark.parametrize(
     "size,crop", [((320, 64), [64, 0, 192, 64]), ((192, 128), [0, 32, 192, 64]), ((640, 192), [10, 0, 192, 64])]
 )

@@ -195,6 +195,14 @@ def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     assert d["n_images"] >= 14 and 0 < d["ate_mean"] < 10 and d["intrinsics"]["fx"]["reference"] == pytest.approx(0.7)
 
 
+def test_eval_json_to_every_stdout(run, tmp_path):
+    from helpers import json_on_every_stdout
+
+    cmd = [CAMLESS, "eval", "shards", str(run / "run"), "--data", str(run / "data" / "synthetic"), "--json", "-"]
+    s = json_on_every_stdout(cmd, tmp_path)
+    assert s["datasets"]["synthetic"]["n_images"] >= 14 and all(k in s for k in KEYS)
+
+
 def test_missing_files_are_counted(run, sample, tmp_path):
     split = tmp_path / "split.txt"
     split.write_text(

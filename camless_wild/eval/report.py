@@ -75,10 +75,11 @@ def shards_json(result: dict) -> dict:
     return flat
 
 
+def json_text(result: dict) -> str:
+    """The JSON document camless writes for a result (indented, one trailing newline)."""
+    return json.dumps(result, indent=2, default=str) + "\n"
+
+
 def write_json(path: Path, result: dict) -> Path:
-    """Atomically; a path that is not a regular file (/dev/stdout) is written directly."""
-    path = Path(path)
-    if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, json.dumps(result, indent=2, default=str) + "\n")
-    return path
+    """Atomically (camless_wild.io's rules for symlinks, FIFOs and system paths)."""
+    return write_text_atomic(Path(path), json_text(result))
