@@ -74,7 +74,11 @@ def run_ingest(paths: list[Path], out: Path, workers: int, threads: int, prefetc
     srcs = expand_sources([str(p) for p in paths])
     t0 = time.perf_counter()
     rows, _ = ingest(
-        srcs, out, IngestOptions(decode_threads=threads, prefetch=prefetch), workers=workers, force=True
+        srcs,
+        out,
+        IngestOptions(decode_threads=threads, prefetch=prefetch, calibrate=False),
+        workers=workers,
+        force=True,
     )  # 0 = auto
     dt = time.perf_counter() - t0
     assert all(r.status == "ok" for r in rows), [(r.status, r.error) for r in rows]

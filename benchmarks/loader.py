@@ -38,7 +38,7 @@ def ingested_clip(video: Path | None, width: int, height: int, prefix: str) -> t
 
     tmp = Path(tempfile.mkdtemp(prefix=prefix))
     clip = source_video(video, tmp)
-    ingest(expand_sources([str(clip)]), tmp / "wild", IngestOptions(width=width, height=height))
+    ingest(expand_sources([str(clip)]), tmp / "wild", IngestOptions(width=width, height=height, calibrate=False))
     return tmp / "wild", clip
 
 

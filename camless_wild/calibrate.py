@@ -1,16 +1,19 @@
-"""The camera of a video nobody calibrated: the camera net's K over frame pairs, mapped back to the original frames, and
-optionally (`fit`) a test-time self-calibration by bundle adjustment of feature tracks (selfcalib.py)."""
+"""The camera of a video nobody calibrated: its self-calibration (selfcalib.py, on the frames ingest would store), or a
+run's camera net's K over frame pairs; both mapped back to the pixels of the original video."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from camless_wild.data.frames import plan_cover_crop
 from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 from camless_wild.errors import DataError
-from camless_wild.inference import LoadedModel, describe, intrinsics_summary, predict_pairs
+
+if TYPE_CHECKING:
+    from camless_wild.inference import LoadedModel
 
 
 def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
@@ -46,10 +49,10 @@ def calibrate_video(
     fps: float | None = None,
     max_pairs: int = 2000,
     reference: tuple[float, float, float, float] | None = None,
-    fit: bool = False,
 ) -> dict:
     """Frames resized to cover the train size and centre-cropped (any aspect), K per consecutive pair, back to the original."""
     from camless_wild.errors import SourceError
+    from camless_wild.inference import describe, intrinsics_summary, predict_pairs
 
     video = Path(video)
     if not video.is_file():
@@ -89,21 +92,50 @@ def calibrate_video(
         "crop_normalized": intrinsics_summary(k_crop, None),
         **describe(loaded),
     }
-    if fit:  # the test-time fit tracks features on the whole frame, at up to 640 pixels wide
-        from camless_wild.data.frames import CropPlan
-        from camless_wild.selfcalib import self_calibrate
+    return out
 
-        bw = min(640, info.width)
-        bh = int(round(info.height * bw / info.width))
-        whole = CropPlan(info.width, info.height, bw, bh, 0, 0, bw, bh)
-        full = [
-            bgr[..., ::-1].copy() for _, _, bgr in iter_subsampled(video, rate, whole, DecodeStats(), info.rotation)
-        ][: max_pairs + 1]
-        sc = self_calibrate(full)
-        f = sc["f_norm"]
-        sc["normalized"] = {"fx": f, "fy": f * info.width / info.height, "cx": 0.5, "cy": 0.5}
-        sc["pixels"] = {"fx": f * info.width, "fy": f * info.width, "cx": info.width / 2, "cy": info.height / 2}
-        if reference is not None:
-            sc["fx_rel_error"] = f / reference[0] - 1
-        out["fit"] = sc
+
+def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: float = 10.0, threads: int = 0) -> dict:
+    """The self-calibration of a video file, exactly as `camless ingest` makes it: decoded at fps, resized and cropped to
+    size, static frames dropped, into a temporary shard whose frames selfcalib reads. The camera's fields (status,
+    reason, f_norm of the stored frames, f_norm_spread, windows, seconds) and fx, fy, cx, cy in pixels of the original
+    video (None when undetermined); a video ingest refuses is `undetermined` with the reason."""
+    import os
+    import tempfile
+    import time
+
+    from camless_wild.data.camera_stage import calibrate_shard
+    from camless_wild.data.ingest import IngestOptions, make_shard
+    from camless_wild.data.shards import read_attrs
+    from camless_wild.data.sources import expand_sources
+    from camless_wild.selfcalib import undetermined
+    from camless_wild.sfm import load_pycolmap
+
+    video = Path(video)
+    if not video.is_file():
+        raise DataError(f"video {video} does not exist")
+    load_pycolmap()
+    t0 = time.time()
+    (src,) = expand_sources([str(video)])
+    with tempfile.TemporaryDirectory(prefix="camless-calibrate-") as tmp:
+        row = make_shard(src, tmp, IngestOptions(fps=fps, width=size[0], height=size[1]))
+        if row.status != "ok":
+            too_few = row.status in ("too_short", "too_static")
+            cam = undetermined(f"{'too few frames' if too_few else 'unusable video'}: {row.error}", size).as_dict()
+            attrs = None
+        else:
+            path = Path(tmp) / row.shard
+            cam = calibrate_shard(path, threads or os.cpu_count() or 1)
+            attrs = read_attrs(path)
+    out = {"video": str(video), **cam, "seconds": time.time() - t0, "calibration_seconds": cam["seconds"]}
+    out["fx"] = out["fy"] = out["cx"] = out["cy"] = None
+    if attrs is not None:
+        w0, h0 = attrs["source_size"]
+        x0, y0, w, h = attrs["crop"]
+        out.update(source_size=[w0, h0], crop=[x0, y0, w, h], frames=int(attrs["n_frames"]))
+        if cam["f_norm"] is not None:
+            k = np.array([[cam["f_norm"], cam["f_norm"] * w / h, (w - 1) / 2 / w, (h - 1) / 2 / h]])
+            scale = (attrs["resized_size"][0] / w0, attrs["resized_size"][1] / h0)
+            src = crop_to_source(k, (w0, h0), scale, (x0, y0, w, h))[0]
+            out.update(fx=float(src[0] * w0), fy=float(src[1] * h0), cx=float(src[2] * w0), cy=float(src[3] * h0))
     return out

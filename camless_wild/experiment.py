@@ -31,8 +31,11 @@ def best_constant(gts: list[np.ndarray]) -> float:
     return evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]
 
 
-def make_world(out: Path, train: SynthConfig, val: SynthConfig, size: tuple[int, int] | None = None) -> World:
-    """Render both streets and ingest them through `camless ingest` at `size` (default: the render size); cached in out."""
+def make_world(
+    out: Path, train: SynthConfig, val: SynthConfig, size: tuple[int, int] | None = None, calibrate: bool = False
+) -> World:
+    """Render both streets and ingest them through `camless ingest` at `size` (default: the render size), with or
+    without the self-calibration of their cameras; cached in out."""
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.sources import expand_sources
     from camless_wild.data.synth import write_synthetic
@@ -45,7 +48,9 @@ def make_world(out: Path, train: SynthConfig, val: SynthConfig, size: tuple[int,
         if (data / "stats.json").exists():
             continue
         write_synthetic(out / "videos" / name, cfg, "street")
-        rows, _ = ingest(expand_sources([str(out / "videos" / name)]), data, IngestOptions(width=w, height=h))
+        rows, _ = ingest(
+            expand_sources([str(out / "videos" / name)]), data, IngestOptions(width=w, height=h, calibrate=calibrate)
+        )
         bad = [r for r in rows if r.status != "ok"]
         if bad:
             raise DataError(f"ingest of the synthetic {name} street failed: {bad[0].status}: {bad[0].error}")

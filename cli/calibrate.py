@@ -12,30 +12,117 @@ from camless_cli.console import emit, err, escape
 
 commands = typer.Typer()  # registered by camless_cli.app
 
+EXAMPLE = """
+Examples:
 
-@commands.command(epilog="Example:\n\n  camless calibrate runs/camless dashcam.mp4")
+  camless calibrate dashcam.mp4                    # self-calibration of the video (structure from motion)
+
+  camless calibrate data/wild                      # the shards of a dataset folder that have no camera yet
+
+  camless calibrate runs/camless dashcam.mp4       # a run's camera net on the video
+"""
+
+
+def _is_run(p: Path) -> bool:
+    return p.suffix == ".pt" or (p / "config.json").is_file() or (p / "checkpoints").is_dir()
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+@commands.command(epilog=EXAMPLE)
 def calibrate(
-    run: Path = typer.Argument(..., help="Run folder or checkpoint file."),
-    video: Path = typer.Argument(..., help="The video whose camera to estimate."),
-    fps: float = typer.Option(10.0, help="Sampling rate of frame pairs."),
-    fit: bool = typer.Option(
-        False,
-        "--fit",
-        help="Also fit the focal length to this video: feature tracks and a bundle "
-        "adjustment over windows of 40 frames (square pixels, centred principal point).",
-    ),
+    target: Path = typer.Argument(..., help="A video file, a dataset folder (ingest, kitti prepare) or a run folder."),
+    video: Optional[Path] = typer.Argument(None, help="With a run: the video whose camera its camera net estimates."),
+    fps: float = typer.Option(10.0, help="Sampling rate of the frames."),
+    size: str = typer.Option("640x192", help="Self-calibration: the frame size ingest stores (resize, centre crop)."),
+    force: bool = typer.Option(False, "--force", help="Dataset folder: calibrate every shard again."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result as JSON (- for stdout)."),
-    device: Optional[str] = typer.Option(None),
+    device: Optional[str] = typer.Option(None, help="With a run: the device of its networks."),
 ) -> None:
-    """The camera's fx, fy, cx, cy in pixels of the original video and normalised: the camera net's, mean ± std over frame
-    pairs, and with --fit a test-time fit to the video itself."""
+    """The camera of a video: its self-calibration from its own frames (structure from motion on the windows that turn,
+    status determined or undetermined), or with a run, the run's camera net (mean ± std over frame pairs); fx, fy, cx, cy
+    in pixels of the original video."""
+    from camless_wild.errors import ConfigError, DataError
+
+    if not target.exists():
+        raise DataError(f"{target} does not exist; give a video file, a dataset folder or a run folder")
+    if video is not None or _is_run(target):
+        if video is None:
+            raise ConfigError(f"{target} is a run: give the video too (camless calibrate {target} VIDEO)")
+        _camera_net(target, video, fps, json_path, device)
+    elif target.is_dir():
+        _dataset(target, force, json_path)
+    else:
+        _video(target, size, fps, json_path)
+
+
+def _video(video: Path, size: str, fps: float, json_path: Optional[Path]) -> None:
+    from camless_wild.calibrate import self_calibrate_video
+    from camless_wild.data.frames import parse_size
+
+    w, h = parse_size(size)
+    with err.status(f"self-calibrating {escape(video.name)} (structure from motion on the windows that turn)"):
+        res = self_calibrate_video(video, (w, h), fps)
+    t = Table(title=f"camera of {video.name}: {res['status']}" + (f" ({res['reason']})" if res["reason"] else ""))
+    for c in ("", "f/W", "± spread", "fx", "fy", "cx", "cy", "windows agreeing", "s"):
+        t.add_column(c, justify="right" if c else "left")
+    t.add_row(
+        f"self-calibration ({w}x{h} frames)",
+        _fmt(res["f_norm"], ".4f"),
+        _fmt(res["f_norm_spread"], ".4f"),
+        *[_fmt(res[k], ".1f") for k in ("fx", "fy", "cx", "cy")],
+        f"{res['n_agreeing']} of {res['n_windows']}",
+        f"{res['seconds']:.1f}",
+    )
+    for x in res["windows"]:
+        t.add_row(
+            f"  window frames {x['frames'][0]}-{x['frames'][1]}",
+            _fmt(x["f_norm"], ".4f"),
+            f"turns {x['rotation_deg']:.1f}°",
+            f"{x['registered_fraction']:.0%} registered",
+            "",
+            "",
+            "",
+            "agrees" if x["agrees"] else ("counts" if x["counts"] else "-"),
+            f"{x['seconds']:.1f}",
+        )
+    emit(res, json_path, [t])
+
+
+def _dataset(folder: Path, force: bool, json_path: Optional[Path]) -> None:
+    import os
+
+    from camless_wild.data.camera_stage import calibrate_dataset
+
+    def on_done(row) -> None:
+        err.print(f"{escape(row.source)}: {row.calib_status} f/W {_fmt(row.f_norm, '.4f')} ({row.calib_seconds:.0f} s)")
+
+    rows = calibrate_dataset(folder, force, os.cpu_count() or 1, on_done)
+    t = Table(title=f"cameras calibrated in {folder}: {len(rows)}")
+    for c in ("source", "status", "f/W", "spread", "windows", "s"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(
+            r.source,
+            r.calib_status,
+            _fmt(r.f_norm, ".4f"),
+            _fmt(r.f_norm_spread, ".4f"),
+            r.calib_windows,
+            f"{r.calib_seconds:.1f}",
+        )
+    emit({"folder": str(folder), "calibrated": [r.__dict__ for r in rows]}, json_path, [t])
+
+
+def _camera_net(run: Path, video: Path, fps: float, json_path: Optional[Path], device: Optional[str]) -> None:
     from camless_wild.calibrate import calibrate_video
     from camless_wild.inference import load_model
 
     loaded = load_model(run, device)
-    res = calibrate_video(loaded, video, fps, fit=fit)
+    res = calibrate_video(loaded, video, fps)
     w0, h0 = res["source_size"]
-    t = Table(title=f"camera of {video.name} ({w0}x{h0}), {res['n_pairs']} frame pairs")
+    t = Table(title=f"camera of {video.name} ({w0}x{h0}) by the camera net of {run}, {res['n_pairs']} frame pairs")
     for c in ("", "fx", "fy", "cx", "cy"):
         t.add_column(c, justify="right" if c else "left")
     t.add_row(
@@ -45,19 +132,4 @@ def calibrate(
         "normalised",
         *[f"{res['normalized'][k]['mean']:.4f} ± {res['normalized'][k]['std']:.4f}" for k in ("fx", "fy", "cx", "cy")],
     )
-    if "fit" in res and res["fit"]["windows"]:
-        fr = res["fit"]
-        t.add_row(
-            f"fit, pixels ({fr['n_determined']} of {len(fr['windows'])} windows determined)",
-            *[f"{fr['pixels'][k]:.1f}" for k in ("fx", "fy", "cx", "cy")],
-        )
-        t.add_row(
-            "fit, normalised",
-            f"{fr['f_norm']:.4f} ± {fr['f_norm_std']:.4f}",
-            *[f"{fr['normalized'][k]:.4f}" for k in ("fy", "cx", "cy")],
-        )
-    elif "fit" in res:
-        t.add_row("fit", res["fit"].get("reason", "no result"), "", "", "")
     emit(res, json_path, [t])
-    if res.get("fit", {}).get("warning"):
-        err.print(f"[yellow]warning:[/] {escape(res['fit']['warning'])}")

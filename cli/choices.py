@@ -24,6 +24,7 @@ Executor = _choices("Executor", ("local", "dask"))
 Resize = _choices("Resize", ("crop", "direct"))
 GroundTruth = _choices("GroundTruth", ("auto", "velodyne", "annotated"))
 Backend = _choices("Backend", BACKENDS)
+OnOff = _choices("OnOff", ("on", "off"))
 
 
 def value(v):

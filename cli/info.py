@@ -28,7 +28,7 @@ def info(
     import torchvision
     import yt_dlp
 
-    from camless_wild import __version__
+    from camless_wild import __version__, sfm
     from camless_wild.networks.encoders import ENCODERS
 
     facts = {
@@ -40,6 +40,7 @@ def info(
         "opencv": cv2.__version__,
         "h5py": h5py.__version__,
         "yt_dlp": yt_dlp.version.__version__,
+        "pycolmap": sfm.version(),  # None when missing or broken (self-calibration then refuses, naming it)
         "cuda_devices": [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
         if torch.cuda.is_available()
         else [],
@@ -51,6 +52,7 @@ def info(
     t.add_row("torch / torchvision", f"{facts['torch']} / {facts['torchvision']}")
     t.add_row("PyAV / FFmpeg", f"{facts['pyav']} / {facts['libavcodec']} (libavcodec)")
     t.add_row("OpenCV / h5py / yt-dlp", f"{facts['opencv']} / {facts['h5py']} / {facts['yt_dlp']}")
+    t.add_row("pycolmap (self-calibration)", facts["pycolmap"] or "missing or broken: pip install pycolmap")
     cuda = facts["cuda_devices"]
     t.add_row("CUDA devices", f"{len(cuda)} x {cuda[0]}" if cuda else "none")
     t.add_row("CPU threads", str(facts["cpu_threads"]))

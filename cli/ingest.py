@@ -12,7 +12,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from camless_cli.choices import Executor
+from camless_cli.choices import Executor, OnOff
 from camless_cli.console import json_to_stdout, write_result
 
 commands = typer.Typer()  # registered by camless_cli.app
@@ -60,6 +60,11 @@ def ingest(
     strict: bool = typer.Option(
         False, "--strict", help="Exit non-zero when any source failed (default: only when none ended ok)."
     ),
+    calibrate: OnOff = typer.Option(
+        OnOff.on,
+        help="Self-calibrate each video's camera from its stored frames (structure from motion on the windows that "
+        "turn; ~10-30 s a video); off skips it (a rerun with on calibrates the shards without decoding again).",
+    ),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the summary as JSON (- for stdout)."),
 ) -> None:
     """Download and ingest videos: decode, subsample, resize+crop, drop static frames, write one HDF5 shard per source.
@@ -86,6 +91,7 @@ def ingest(
             max_height=max_height, cookies=str(cookies) if cookies else None, sleep_s=sleep, rate_limit=rate_limit
         ),
         keep_raw=keep_raw,
+        calibrate=calibrate is OnOff.on,
     ).validate()
     srcs = expand_sources(sources, url_col)
     console = Console(stderr=True)
@@ -147,6 +153,7 @@ def ingest(
             "failed": len(failed),
             "by_status": stats["by_status"],
             "n_frames": stats["n_frames"],
+            "cameras": {s: sum(r.calib_status == s for r in rows) for s in ("determined", "undetermined")},
             "manifest": str(out / "manifest.csv"),
         }
         write_result(summary, json_path)
@@ -160,6 +167,14 @@ def ingest(
     report = console if json_to_stdout(json_path) else Console()  # stdout carries the JSON
     report.print(t)
     report.print(f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; manifest: {out / 'manifest.csv'}")
+    calibrated = [r for r in rows if r.calib_status]
+    if calibrated:
+        det = [r for r in calibrated if r.calib_status == "determined"]
+        report.print(
+            f"cameras: {len(det)} of {len(calibrated)} videos determined"
+            + (f" (f/W {', '.join(f'{r.f_norm:.3f}' for r in det[:8])}{' ...' if len(det) > 8 else ''})" if det else "")
+            + "; the others train with the run's pooled focal length (manifest.csv: calib_status, f_norm)"
+        )
     if rows and (len(failed) == len(rows) or (strict and failed)):
         console.print(
             f"[bold red]error:[/] {len(failed)} of {len(rows)} sources failed"

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from camless_cli.choices import GroundTruth, Resize
+from camless_cli.choices import GroundTruth, OnOff, Resize
 from camless_cli.console import bar
 from camless_cli.console import out as stdout
 
@@ -32,8 +32,12 @@ def prepare(
     size: str = typer.Option("640x192", help="Stored frame size WxH."),
     workers: int = typer.Option(1, min=1, help="Parallel processes (one drive each)."),
     force: bool = typer.Option(False, "--force", help="Rewrite shards that already exist."),
+    calibrate: OnOff = typer.Option(
+        OnOff.on, help="Self-calibrate each drive's camera from its stored frames, as for any video (off skips it)."
+    ),
 ) -> None:
-    """Shards per drive and camera from a split: each target with its -1/+1 neighbours; intrinsics only as metadata."""
+    """Shards per drive and camera from a split: each target with its -1/+1 neighbours; KITTI's intrinsics only as
+    metadata (evaluation, --camera given); each drive's own camera self-calibrated from its frames."""
     from camless_wild.data.frames import parse_size
     from camless_wild.data.kitti.prepare import prepare as run
 
@@ -50,12 +54,14 @@ def prepare(
             force,
             on_jobs=lambda n: progress.update(task, total=n),
             on_done=lambda r: progress.advance(task),
+            calibrate=calibrate is OnOff.on,
         )
     t = Table(title=f"kitti prepare: {split} -> {out}")
-    for c in ("drive", "targets", "skipped (no neighbours)", "frames stored", "shard"):
+    for c in ("drive", "targets", "skipped (no neighbours)", "frames stored", "camera (f/W)", "shard"):
         t.add_column(c)
     for r in rows:
-        t.add_row(r.source, str(r.n_targets), str(r.n_skipped), str(r.n_frames), r.shard or "-")
+        cam = r.calib_status + (f" {r.f_norm:.4f}" if r.f_norm is not None else "") if r.calib_status else "-"
+        t.add_row(r.source, str(r.n_targets), str(r.n_skipped), str(r.n_frames), cam, r.shard or "-")
     stdout().print(t)
     stdout().print(
         f"{stats['n_frames']} frames in {stats['by_status']['ok']} shards; {stats['n_skipped_targets']} of "

@@ -56,7 +56,19 @@ def test_ingest_json_to_every_stdout(tmp_path):
 
     video = tmp_path / "street.mp4"
     encode_mp4(video, moving_texture(12, 320, 96, speed=5.0))
-    cmd = [CAMLESS, "ingest", str(video), "--out", str(tmp_path / "out"), "--size", "320x96", "--json", "-"]
+    cmd = [
+        CAMLESS,
+        "ingest",
+        str(video),
+        "--out",
+        str(tmp_path / "out"),
+        "--size",
+        "320x96",
+        "--calibrate",
+        "off",
+        "--json",
+        "-",
+    ]
     summary = json_on_every_stdout(cmd, tmp_path)
     assert summary["ok"] == 1 and summary["sources"] == 1 and summary["manifest"].endswith("manifest.csv")
 

@@ -155,7 +155,9 @@ def run(tmp_path_factory) -> Path:
     def build(root: Path) -> None:
         r = camless("synth", "--out", root / "video", "--frames", "16", "--size", "192x64", "--seed", "9")
         assert r.returncode == 0, r.stderr[-2000:]
-        r = camless("ingest", root / "video", "--out", root / "data" / "synthetic", "--size", "192x64")
+        r = camless(
+            "ingest", root / "video", "--out", root / "data" / "synthetic", "--size", "192x64", "--calibrate", "off"
+        )
         assert r.returncode == 0, r.stderr[-2000:]
         r = camless(
             "train", "--data", root / "data", "--mix", "synthetic", *SMALL_TRAIN, "--steps", "2", "--out", root / "run"

@@ -18,6 +18,7 @@ from camless_wild.data.download import DownloadOptions
 from camless_wild.data.frames import decode_jpeg
 from camless_wild.data.ingest import IngestOptions, ingest
 from camless_wild.data.motion import MotionOptions
+from camless_wild.data.shards import read_attrs
 from camless_wild.data.sources import expand_sources
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
@@ -80,7 +81,7 @@ def test_end_to_end_through_ytdlp_from_http(tmp_path):
     with HttpServer(www) as srv:
         lst = tmp_path / "urls.txt"
         lst.write_text(f"{srv.url}/a.mp4\n{srv.url}/b.mp4\n")
-        r = camless("ingest", lst, "--out", tmp_path / "out")
+        r = camless("ingest", lst, "--out", tmp_path / "out", "--calibrate", "off")
     assert r.returncode == 0, r.stderr
     m = manifest(tmp_path / "out")
     assert list(m.status) == ["ok", "ok"]
@@ -96,7 +97,7 @@ def test_end_to_end_through_ytdlp_from_http(tmp_path):
 
 def test_static_talk_is_rejected_and_highway_is_kept(tmp_path):
     srcs = expand_sources([str(shared_data("videos", SLIDES)), str(shared_data("videos", HIGHWAY))])
-    rows, _ = ingest(srcs, tmp_path / "out", IngestOptions(), workers=2)
+    rows, _ = ingest(srcs, tmp_path / "out", IngestOptions(calibrate=False), workers=2)
     slides, highway = rows
     if slides.status == "ok":
         with h5py.File(tmp_path / "out" / slides.shard, "r") as f:
@@ -120,10 +121,10 @@ def _copies(tmp_path: Path, n: int) -> Path:
 def test_kill_minus_9_then_resume_equals_uninterrupted_run(tmp_path):
     clips = _copies(tmp_path, 6)
     ref = tmp_path / "ref"
-    assert camless("ingest", clips, "--out", ref, "--workers", "2").returncode == 0
+    assert camless("ingest", clips, "--out", ref, "--workers", "2", "--calibrate", "off").returncode == 0
     out = tmp_path / "out"
     p = subprocess.Popen(
-        [CAMLESS, "ingest", str(clips), "--out", str(out), "--workers", "2"],
+        [CAMLESS, "ingest", str(clips), "--out", str(out), "--workers", "2", "--calibrate", "off"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -135,7 +136,7 @@ def test_kill_minus_9_then_resume_equals_uninterrupted_run(tmp_path):
     done_before = {q.name: q.stat().st_mtime_ns for q in (out / "shards").glob("*.h5")}
     assert 2 <= len(done_before) < 6, "the kill must land mid-run"
     time.sleep(1.0)  # orphaned workers, if any survived, would write now
-    r = camless("ingest", clips, "--out", out, "--workers", "2")
+    r = camless("ingest", clips, "--out", out, "--workers", "2", "--calibrate", "off")
     assert r.returncode == 0, r.stderr
     assert "resuming" in r.stderr
     after = {q.name: q.stat().st_mtime_ns for q in (out / "shards").glob("*.h5")}
@@ -145,26 +146,34 @@ def test_kill_minus_9_then_resume_equals_uninterrupted_run(tmp_path):
     assert list(m.uid) == list(mr.uid) and list(m.n_kept) == list(mr.n_kept) and set(m.status) == {"ok"}
     assert list(m.attempts) == [1] * 6, "a source was processed twice"
     assert not list(out.rglob("*.tmp")) and not list(out.rglob("*.part"))
-    r2 = camless("ingest", clips, "--out", out)
+    r2 = camless("ingest", clips, "--out", out, "--calibrate", "off")
     assert r2.returncode == 0 and "6 sources already done" in r2.stderr
     assert list(manifest(out).attempts) == [1] * 6
 
 
 def test_workers_and_dask_give_the_same_shards(tmp_path):
+    """The whole task of a source (shard, then camera stage) in this process, on the pool and on Dask: the same frames
+    and the same camera (clips too short to self-calibrate: the stage runs and says so, in seconds)."""
     www = tmp_path / "www"
     www.mkdir()
     shutil.copy(shared_data("videos", VEHICLE), www / "a.mp4")
-    shutil.copy(shared_data("videos", HIGHWAY), www / "b.mp4")
     encode_mp4(www / "c.mp4", moving_texture(40, 640, 360, speed=5.0))
     srcs = expand_sources([str(www)])
     r1, _ = ingest(srcs, tmp_path / "w1", workers=1)
     r2, _ = ingest(srcs, tmp_path / "w2", workers=2)
     r3, _ = ingest(srcs, tmp_path / "dask", workers=2, executor="dask")
-    assert [r.status for r in r1] == ["ok"] * 3
+    assert [r.status for r in r1] == ["ok"] * 2
     ref = shard_content(tmp_path / "w1")
     assert shard_content(tmp_path / "w2") == ref
     assert shard_content(tmp_path / "dask") == ref
     assert [r.n_kept for r in r3] == [r.n_kept for r in r1]
+    for rows in (r1, r2, r3):
+        assert [(r.calib_status, r.f_norm, r.calib_windows) for r in rows] == [("undetermined", None, "0/0")] * 2
+    cams = [
+        [{k: v for k, v in read_attrs(d / r.shard)["video_camera"].items() if k != "seconds"} for r in rows]
+        for d, rows in ((tmp_path / "w1", r1), (tmp_path / "w2", r2), (tmp_path / "dask", r3))
+    ]
+    assert cams[0] == cams[1] == cams[2] and cams[0][0]["reason"].startswith("too few frames")
 
 
 def test_bad_inputs_each_get_their_status_while_good_ones_succeed(tmp_path):
@@ -212,7 +221,7 @@ def test_bad_inputs_each_get_their_status_while_good_ones_succeed(tmp_path):
             )
             + "\n"
         )
-        r = camless("ingest", lst, "--out", tmp_path / "out", "--workers", "2")
+        r = camless("ingest", lst, "--out", tmp_path / "out", "--workers", "2", "--calibrate", "off")
     assert r.returncode == 0, r.stderr
     rows = by_name(manifest(tmp_path / "out"))
     assert len(rows) == 13
@@ -278,15 +287,15 @@ def test_retry_failed_and_force(tmp_path):
     with HttpServer(www) as srv:
         lst = tmp_path / "l.txt"
         lst.write_text(f"{srv.url}/later.mp4\n")
-        camless("ingest", lst, "--out", tmp_path / "out")
+        camless("ingest", lst, "--out", tmp_path / "out", "--calibrate", "off")
         assert manifest(tmp_path / "out").status[0] == "unavailable"
         shutil.copy(shared_data("videos", VEHICLE), www / "later.mp4")  # the video appears
-        camless("ingest", lst, "--out", tmp_path / "out")
+        camless("ingest", lst, "--out", tmp_path / "out", "--calibrate", "off")
         assert manifest(tmp_path / "out").status[0] == "unavailable"  # failed ones are not retried by default
-        camless("ingest", lst, "--out", tmp_path / "out", "--retry-failed")
+        camless("ingest", lst, "--out", tmp_path / "out", "--retry-failed", "--calibrate", "off")
         m = manifest(tmp_path / "out")
         assert m.status[0] == "ok" and m.attempts[0] == 2
-        camless("ingest", lst, "--out", tmp_path / "out", "--force")
+        camless("ingest", lst, "--out", tmp_path / "out", "--force", "--calibrate", "off")
         assert manifest(tmp_path / "out").attempts[0] == 3
 
 
@@ -303,11 +312,11 @@ def test_exit_status_strict_and_json_summary_on_stdout(tmp_path):
     good = encode_mp4(tmp_path / "good.mp4", moving_texture(30, 640, 360, speed=5.0))
     mixed = tmp_path / "mixed.txt"
     mixed.write_text(f"{good}\n{missing}\n")
-    r = camless("ingest", mixed, "--out", tmp_path / "b", "--size", "320x96", "--json", "-")
+    r = camless("ingest", mixed, "--out", tmp_path / "b", "--size", "320x96", "--json", "-", "--calibrate", "off")
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert (summary["sources"], summary["ok"], summary["failed"]) == (2, 1, 1) and summary["by_status"][
         "unavailable"
     ] == 1
-    r = camless("ingest", mixed, "--out", tmp_path / "b", "--size", "320x96", "--strict")
+    r = camless("ingest", mixed, "--out", tmp_path / "b", "--size", "320x96", "--strict", "--calibrate", "off")
     assert r.returncode == 1 and "1 of 2 sources failed" in r.stderr

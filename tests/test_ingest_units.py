@@ -194,7 +194,7 @@ def test_url_tables_carry_their_columns_into_the_manifest(tmp_path):
     assert [dict(s.extra) for s in srcs] == [{"licence": "CC-BY", "city": "Oslo"}, {"licence": "CC0", "city": "Lima"}]
     out = tmp_path / "out"
     for _ in range(2):  # the second run resumes: rows kept, columns kept
-        ingest(srcs, out, IngestOptions(width=320, height=96))
+        ingest(srcs, out, IngestOptions(width=320, height=96, calibrate=False))
         m = pd.read_csv(out / "manifest.csv", keep_default_na=False)
         assert list(m.columns[-2:]) == ["licence", "city"]
         assert m.set_index("source").loc[str(good), "city"] == "Oslo" and set(m["status"]) == {"ok", "unavailable"}

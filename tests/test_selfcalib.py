@@ -1,104 +1,256 @@
-"""Test-time self-calibration: the bundle adjustment's residual by hand, and the focal length recovered from exact and
-noisy tracks of a known scene and trajectory (independent of the tracker)."""
+"""Self-calibration: the determinacy rule, the windows and the two-view rotation against hand computations and the
+renderer's own poses; real pycolmap on small rendered streets (a turning one within 5 %, a straight one undetermined)."""
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from conftest import built_once
 
-from camless_wild import selfcalib
-from camless_wild.data.synth import rotation
+from camless_wild import selfcalib, sfm
+from camless_wild.data.synth import SynthConfig, rotation
+
+CAMLESS = str(Path(sys.executable).with_name("camless"))
 
 
-def _scene(f=448.0, size=(640, 192), n=30, seed=0):
-    """Random points along a street and a forward drive with a yaw weave -> exact tracks (continuous pixels)."""
-    rng = np.random.default_rng(seed)
-    w, h = size
-    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
-    pts = np.stack(
-        [rng.choice([-1, 1], 600) * rng.uniform(3, 12, 600), rng.uniform(-6, 1.5, 600), rng.uniform(2, 80, 600)], 1
+def camless(*args, **kw):
+    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900, **kw)
+
+
+def window(f, rot=12.0, reg=1.0, rep=0.5):
+    return {"f_norm": f, "rotation_deg": rot, "registered_fraction": reg, "reprojection_px": rep}
+
+
+def test_largest_angle_by_hand():
+    rz = lambda deg: rotation(0, 0, np.radians(deg)).T  # noqa: E731 (world -> camera about the optical axis)
+    assert sfm.largest_angle_deg([rz(0), rz(10), rz(-5)]) == pytest.approx(15.0)
+    assert sfm.largest_angle_deg([rz(3)]) == 0.0
+    yaw = rotation(np.radians(7), 0, 0)
+    assert selfcalib.rotation_angle_deg(yaw) == pytest.approx(7.0)
+
+
+def test_agreeing_is_the_largest_set_within_the_tolerance():
+    assert selfcalib.agreeing([0.70, 0.71, 0.95], 0.03) == [0, 1]
+    assert selfcalib.agreeing([0.70, 0.80, 0.90], 0.03) == [0]  # no two within 3 %: a set of one
+    # 0.63 / 0.60 = 1.05: two pairs of two, and 0.63 / 0.615 - 1 = 2.44 % is the smaller range than 0.615 / 0.60 - 1 = 2.5 %
+    assert selfcalib.agreeing([0.60, 0.615, 0.63, 0.70], 0.03) == [1, 2]
+    assert selfcalib.agreeing([]) == []
+
+
+def test_the_rule_by_hand():
+    size = (640, 192)
+    c = selfcalib.decide([window(0.70), window(0.705), window(0.69)], size, 1.0)
+    assert c.status == "determined" and c.f_norm == pytest.approx(0.70) and c.f_px == pytest.approx(448)
+    assert c.n_agreeing == 3 and c.f_norm_spread == pytest.approx(0.015) and c.reason == ""
+    # two of three agree (within AGREE = 5 %): determined on the two; the third is marked as not agreeing
+    c = selfcalib.decide([window(0.70), window(0.95), window(0.73)], size, 1.0)
+    assert c.determined and c.f_norm == pytest.approx(0.715) and [w["agrees"] for w in c.windows] == [True, False, True]
+    # agreeing windows that do not turn: the focal length is not observable however well they agree
+    c = selfcalib.decide([window(0.30, rot=1.0), window(0.30, rot=0.5), window(0.31, rot=2.0)], size, 1.0)
+    assert c.status == "undetermined" and c.reason.startswith("no turn") and c.f_norm is None
+    # one turning window is never enough
+    c = selfcalib.decide([window(0.70), window(0.30, rot=1.0)], size, 1.0)
+    assert not c.determined and c.reason.startswith("no turn")
+    c = selfcalib.decide([window(0.70), window(0.80), window(0.90)], size, 1.0)
+    assert not c.determined and c.reason.startswith("windows disagree") and c.f_norm is None
+    # a window that fits 1.4 times worse than the best one does not count (its reconstruction turned the wrong way)
+    c = selfcalib.decide([window(0.70), window(0.72, rep=0.48), window(0.60, rep=0.76)], size, 1.0)
+    assert c.determined and c.f_norm == pytest.approx(0.71) and [w["counts"] for w in c.windows] == [True, True, False]
+    c = selfcalib.decide([window(0.70), window(0.60, rep=0.76), window(0.62, rep=0.77)], size, 1.0)
+    assert not c.determined and c.reason.startswith("windows disagree") and "fit" in c.reason
+    # two agree, two others agree elsewhere: no majority
+    c = selfcalib.decide([window(0.70), window(0.705), window(0.90), window(0.905)], size, 1.0)
+    assert not c.determined and c.reason.startswith("windows disagree")
+    c = selfcalib.decide([window(0.70, reg=0.1), window(None, reg=0.0), window(0.7)], size, 1.0)
+    assert not c.determined and c.reason.startswith("reconstruction failed")
+    assert selfcalib.VideoCamera.from_dict(json.loads(json.dumps(c.as_dict()))) == c
+
+
+def test_candidate_windows_stay_in_segments_and_are_bounded():
+    seg = np.repeat([0, 1, 2], [200, 10, 45])  # a long segment, one too short for a window, one for stride 1
+    cands = selfcalib.candidate_windows(seg)
+    for w in cands:
+        assert len(set(seg[list(w.frames)])) == 1 and len(w.frames) <= selfcalib.WINDOW_IMAGES
+    long = [w for w in cands if w.frames[0] < 200]
+    assert all(np.all(np.diff(w.frames) == selfcalib.STRIDE) for w in long) and len(long[0].frames) == 30
+    short = [w for w in cands if w.frames[0] >= 210]
+    assert short and all(np.all(np.diff(w.frames) == 1) for w in short)
+    assert not [w for w in cands if 200 <= w.frames[0] < 210]
+    many = selfcalib.candidate_windows(np.zeros(100_000, int))
+    assert len(many) == selfcalib.MAX_CANDIDATES and many[-1].frames[-1] > 99_000  # spread over the whole video
+    chosen = selfcalib.choose_windows(cands, list(range(len(cands))))
+    assert len(chosen) == selfcalib.MAX_WINDOWS
+    assert all(not a.overlaps(b) for i, a in enumerate(chosen) for b in chosen[i + 1 :])
+    assert chosen[0] == cands[-1]  # the best score first
+
+
+def test_two_view_rotation_against_the_renderers_poses():
+    """ORB + essential matrix at the true focal length recovers the rendered camera's rotation between two frames."""
+    from camless_wild.data.synth import Renderer
+
+    cfg = replace(SynthConfig(), width=640, height=192, frames=9, seed=3, yaw_amplitude=0.2, supersample=1)
+    r = Renderer(cfg)
+    a, b = (r.render(i)[0] for i in (0, 8))
+    gray = [np.ascontiguousarray(x.mean(2).astype(np.uint8)) for x in (a, b)]
+    feats = [selfcalib.orb_features(g) for g in gray]
+    R = selfcalib.two_view_rotation(feats[0], feats[1], (cfg.width, cfg.height), cfg.fx_norm * cfg.width)
+    true = r.poses[8][:3, :3].T @ r.poses[0][:3, :3]  # camera 0 -> camera 8 (poses are camera -> world)
+    assert R is not None
+    truth_deg = selfcalib.rotation_angle_deg(true)
+    assert truth_deg > 2 and selfcalib.rotation_angle_deg(R @ true.T) < 0.2 * truth_deg
+
+
+# -- real pycolmap on rendered streets (640x192, one sample a pixel: rendered in seconds) ------------------------------
+
+TURNING = dict(seed=11, fx_norm=0.62, cx_norm=0.51, cy_norm=0.49)
+STRAIGHT = dict(
+    seed=12, fx_norm=0.62, cx_norm=0.5, cy_norm=0.5, yaw_amplitude=0.0, pitch_amplitude=0.0, roll_amplitude=0.0
+)
+
+
+@pytest.fixture(scope="module")
+def streets(tmp_path_factory) -> Path:
+    from camless_wild.data.synth import write_synthetic
+
+    def build(out: Path) -> None:
+        for name, kw in (("turning", TURNING), ("straight", STRAIGHT)):
+            cfg = replace(SynthConfig(), width=640, height=192, frames=64, supersample=1, **kw)
+            write_synthetic(out, cfg, name)
+
+    return built_once(tmp_path_factory, "streets640", build)
+
+
+def test_calibrate_video_turning_and_straight(streets, tmp_path):
+    from helpers import json_on_every_stdout
+
+    c = json_on_every_stdout([CAMLESS, "calibrate", str(streets / "turning.mp4"), "--json", "-"], tmp_path)
+    assert c["status"] == "determined", c["reason"]
+    assert abs(c["f_norm"] / TURNING["fx_norm"] - 1) < 0.05, c["f_norm"]
+    for k in ("reason", "f_norm_spread", "windows", "seconds", "fx", "fy", "cx", "cy"):
+        assert k in c
+    assert c["fx"] == pytest.approx(c["f_norm"] * 640) and c["fy"] == pytest.approx(c["fx"])  # square, same size
+    assert c["cx"] == pytest.approx(319.5) and c["cy"] == pytest.approx(95.5)  # the centre (pixel centres at integers)
+    assert c["n_agreeing"] >= 2 and sum(w["agrees"] for w in c["windows"]) == c["n_agreeing"]
+    s = json.loads(camless("calibrate", streets / "straight.mp4", "--json", "-").stdout)
+    assert s["status"] == "undetermined" and s["f_norm"] is None and s["fx"] is None, s
+    assert s["reason"].split(":")[0] in selfcalib.REASONS
+    r = camless("calibrate", streets / "straight.mp4")
+    assert r.returncode == 0 and "undetermined" in r.stdout
+
+
+def test_ingest_stores_the_camera_and_a_kill_during_calibration_costs_only_the_calibration(streets, tmp_path):
+    import os
+    import signal
+    import time
+
+    import h5py
+    import pandas as pd
+
+    from camless_wild.data.shards import ShardReader, list_shards
+
+    out = tmp_path / "data"
+    p = subprocess.Popen(
+        [CAMLESS, "ingest", str(streets / "turning.mp4"), "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
-    world_to_cam = []
-    x = z = 0.0
-    for i in range(n):
-        yaw = 0.12 * np.sin(2 * np.pi * i / 45)
-        R = rotation(yaw, 0.02 * np.sin(2 * np.pi * i / 20), 0.015 * np.sin(2 * np.pi * i / 27))  # camera -> world
-        c = np.array([x, 0.0, z])
-        world_to_cam.append((R.T, -R.T @ c))
-        x += 1.2 * np.sin(yaw)
-        z += 1.2 * np.cos(yaw)
-    frame, track, uv = [], [], []
-    for j, p in enumerate(pts):
-        seen = []
-        for i, (R, t) in enumerate(world_to_cam):
-            q = R @ p + t
-            if q[2] < 1.0:
-                continue
-            u = K @ q
-            u = u[:2] / u[2]
-            if 0 <= u[0] < w and 0 <= u[1] < h:
-                seen.append((i, u))
-        runs = [s for s in seen]
-        if len(runs) >= 4 and all(b[0] - a[0] == 1 for a, b in zip(runs, runs[1:])):
-            for i, u in runs:
-                frame.append(i)
-                track.append(j)
-                uv.append(u)
-    track = np.unique(track, return_inverse=True)[1]
-    return selfcalib.Tracks(np.array(frame), track, np.array(uv), n, int(track.max()) + 1, size), world_to_cam
+    deadline = time.time() + 300
+    while time.time() < deadline and not list_shards(out):  # the shard is committed, calibration starts
+        time.sleep(0.1)
+    time.sleep(1.0)
+    assert p.poll() is None, "the kill must land during calibration"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    (shard,) = list_shards(out)
+    with ShardReader(shard) as r:
+        assert r.valid() and r.video_camera is None
+        decoded = (r.attrs["seconds"], r.n_frames)
+    r = camless("ingest", streets / "turning.mp4", "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert list_shards(out) == [shard] and not list(out.rglob("*.tmp*"))
+    with ShardReader(shard) as rd:
+        cam = rd.video_camera
+        assert (rd.attrs["seconds"], rd.n_frames) == decoded  # the frames were not decoded again
+        assert rd.attrs["schema_version"] == 2 and rd.attrs["video_camera_status"] == cam["status"]
+    assert cam["status"] == "determined" and abs(cam["f_norm"] / TURNING["fx_norm"] - 1) < 0.05, cam
+    m = pd.read_csv(out / "manifest.csv")
+    assert len(m) == 1 and m.status[0] == "ok"
+    assert m.calib_status[0] == "determined" and m.f_norm[0] == pytest.approx(cam["f_norm"], abs=1e-6)
+    assert m.f_norm_spread[0] == pytest.approx(cam["f_norm_spread"], abs=1e-6) and m.calib_seconds[0] > 0
+    assert m.calib_windows[0] == f"{cam['n_agreeing']}/{cam['n_windows']}"
+    assert "cameras: 1 of 1 videos determined" in r.stdout
+    # the same frames give the same answer: `calibrate VIDEO` decodes the video again and finds the same camera
+    c = json.loads(camless("calibrate", streets / "turning.mp4", "--json", "-").stdout)
+    assert c["f_norm"] == cam["f_norm"] and c["status"] == cam["status"]
+    with h5py.File(shard, "r") as f:
+        assert json.loads(f.attrs["video_camera"])["f_norm"] == cam["f_norm"]
 
 
-def test_residual_is_zero_at_the_truth_by_hand():
-    """An anchor pixel at inverse depth q seen from a camera moved by (R, t) projects where the pinhole formula says."""
-    f, centre = 300.0, torch.tensor([320.0, 96.0], dtype=torch.float64)
-    uv_a = torch.tensor([400.0, 120.0], dtype=torch.float64)
-    z = 12.0
-    X = np.array([(400 - 320) / f * z, (120 - 96) / f * z, z])  # the point in the anchor camera (frame 0, identity)
-    rv = np.array([0.01, -0.03, 0.005])
-    Rm = rotation(0, 0, 0)  # identity
-    theta = np.linalg.norm(rv)
-    k = rv / theta
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    Rm = np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * Kx @ Kx
-    t = np.array([0.2, -0.05, -1.1])
-    q = Rm @ X + t
-    uv_o = torch.tensor([f * q[0] / q[2] + 320, f * q[1] / q[2] + 96], dtype=torch.float64)
-    pose_i = torch.tensor([*rv, *t], dtype=torch.float64)
-    r = selfcalib._residual(
-        torch.tensor(np.log(f), dtype=torch.float64),
-        pose_i,
-        torch.zeros(6, dtype=torch.float64),
-        torch.tensor(np.log(1 / z), dtype=torch.float64),
-        uv_a,
-        uv_o,
-        centre,
-    )
-    assert r.abs().max().item() < 1e-9
+def test_calibrate_a_dataset_folder_without_decoding_again(streets, tmp_path):
+    """Shards made with --calibrate off (or before schema 2) are calibrated from their stored frames."""
+    from camless_wild.data.shards import ShardReader, list_shards
+
+    out = tmp_path / "data"
+    r = camless("ingest", streets / "straight.mp4", "--out", out, "--calibrate", "off")
+    assert r.returncode == 0, r.stderr[-2000:]
+    (shard,) = list_shards(out)
+    with ShardReader(shard) as rd:
+        assert rd.video_camera is None
+    r = camless("calibrate", out, "--json", "-")
+    assert r.returncode == 0, r.stderr[-2000:]
+    (row,) = json.loads(r.stdout)["calibrated"]
+    assert row["calib_status"] == "undetermined" and row["f_norm"] is None
+    with ShardReader(shard) as rd:
+        assert rd.video_camera["status"] == "undetermined"
+    r = camless("calibrate", out, "--json", "-")  # nothing left to do
+    assert r.returncode == 0 and json.loads(r.stdout)["calibrated"] == []
 
 
-@pytest.mark.parametrize("noise", [0.0, 0.3])
-def test_bundle_adjustment_recovers_the_focal_length(noise):
-    tr, _ = _scene()
-    assert tr.n_tracks > 150
-    rng = np.random.default_rng(1)
-    noisy = selfcalib.Tracks(
-        tr.frame, tr.track, tr.uv + rng.normal(0, noise, tr.uv.shape), tr.n_frames, tr.n_tracks, tr.size
-    )
-    for start in (0.45, 1.1):
-        fit = selfcalib.bundle_adjust(noisy, start * 640)
-        assert fit.f / 448.0 == pytest.approx(1.0, abs=0.005 if noise == 0 else 0.02), (start, fit)
+def test_bad_videos_get_a_clear_status(tmp_path):
+    """A 2-frame video, a static one, a portrait one and one with a damaged frame in the middle: a status and a reason,
+    never a crash, never a focal length without `determined`."""
+    from helpers import encode_mp4, moving_texture
+
+    from camless_wild.calibrate import self_calibrate_video
+
+    two = encode_mp4(tmp_path / "two.mp4", moving_texture(2, 640, 360))
+    static = encode_mp4(tmp_path / "static.mp4", moving_texture(40, 640, 360, speed=0.0))
+    portrait = encode_mp4(tmp_path / "portrait.mp4", moving_texture(30, 360, 640))
+    good = encode_mp4(tmp_path / "texture.mp4", moving_texture(60, 640, 360, speed=5.0)).read_bytes()
+    bad = bytearray(good)
+    bad[len(bad) // 2 : len(bad) // 2 + 4000] = np.random.default_rng(0).integers(0, 256, 4000, np.uint8).tobytes()
+    damaged = tmp_path / "damaged.mp4"
+    damaged.write_bytes(bytes(bad))
+    for video, reason in ((two, "too few frames"), (static, "too few frames"), (portrait, "unusable video")):
+        c = self_calibrate_video(video)
+        assert c["status"] == "undetermined" and c["reason"].startswith(reason), (video.name, c["reason"])
+        assert c["f_norm"] is None and c["fx"] is None
+    assert "portrait" in self_calibrate_video(portrait)["reason"]
+    c = self_calibrate_video(damaged)
+    assert c["status"] in selfcalib.STATUSES and c["reason"].split(":")[0] in ("",) + selfcalib.REASONS
+    assert (c["f_norm"] is None) == (c["status"] == "undetermined")
 
 
-def test_windows_whose_starts_agree_decide_the_focal_length():
-    """By hand: the median over the determined windows; over all of them when none is determined."""
-    from camless_wild.selfcalib import combine_windows
+def test_pycolmap_missing_is_one_error_line_and_keeps_the_shards(streets, tmp_path):
+    import os
 
-    w = [
-        {"f_norm": 0.569, "determined": True},
-        {"f_norm": 1.067, "determined": False},
-        {"f_norm": 0.580, "determined": True},
-    ]
-    f, used = combine_windows(w)
-    assert f == pytest.approx(0.5745) and used == [w[0], w[2]]
-    loose = [dict(x, determined=False) for x in w]
-    f, used = combine_windows(loose)
-    assert f == pytest.approx(0.580) and used == loose
+    from camless_wild.data.shards import list_shards
+
+    fake = tmp_path / "fake"
+    (fake / "pycolmap").mkdir(parents=True)
+    (fake / "pycolmap" / "__init__.py").write_text("raise ImportError('this pycolmap is broken')\n")
+    env = {**os.environ, "PYTHONPATH": str(fake)}
+    out = tmp_path / "data"
+    assert camless("ingest", streets / "straight.mp4", "--out", out, "--calibrate", "off").returncode == 0
+    before = {p: p.stat().st_mtime_ns for p in list_shards(out)}
+    for args in (("ingest", streets / "straight.mp4", "--out", out), ("calibrate", streets / "turning.mp4")):
+        r = camless(*args, env=env)
+        assert r.returncode == 2 and r.stderr.count("error:") == 1 and "pycolmap" in r.stderr, r.stderr
+        assert "--calibrate off" in r.stderr or args[0] == "calibrate"
+    assert {p: p.stat().st_mtime_ns for p in list_shards(out)} == before  # the work done is kept
+    r = camless("info", "--json", "-", env=env)
+    assert r.returncode == 0 and json.loads(r.stdout)["pycolmap"] is None

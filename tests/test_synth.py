@@ -158,7 +158,17 @@ def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     r = subprocess.run(
-        [CAMLESS, "ingest", str(tmp_path / "video"), "--out", str(tmp_path / "data"), "--size", "192x64"],
+        [
+            CAMLESS,
+            "ingest",
+            str(tmp_path / "video"),
+            "--out",
+            str(tmp_path / "data"),
+            "--size",
+            "192x64",
+            "--calibrate",
+            "off",
+        ],
         capture_output=True,
         text=True,
         timeout=300,

@@ -36,7 +36,7 @@ def data(tmp_path_factory) -> Path:
     ]
     from camless_wild.data.ingest import IngestOptions
 
-    ingest(expand_sources(vids), root / "wild", IngestOptions(width=320, height=96))
+    ingest(expand_sources(vids), root / "wild", IngestOptions(width=320, height=96, calibrate=False))
     tree = build_kitti_tree(root / "kitti_raw", shared_data("kitti_raw_sample"), Path(vids[1]))
     split = root / "split.txt"
     split.write_text("".join(f"2011_09_26/2011_09_26_drive_0001_sync {i} l\n" for i in range(1, 9)))

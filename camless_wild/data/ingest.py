@@ -38,6 +38,8 @@ class IngestOptions:
     keep_raw: bool = False
     decode_threads: int = 0  # per source; 0: cores / workers for the local pool, FFmpeg's choice on Dask
     prefetch: bool = True  # decode in a thread ahead of the per-frame work (pays off when a core is spare)
+    calibrate: bool = True  # self-calibrate each ok source's camera from its stored frames (data/camera_stage.py)
+    calib_threads: int = 0  # per source; 0: cores / workers
 
     def validate(self) -> IngestOptions:
         """ConfigError for options no source could satisfy; returns self."""
@@ -138,6 +140,29 @@ def sidecar_datasets(video: Path, plan, source_index) -> dict:
 
 
 def process_source(
+    src: Source,
+    out: str | Path,
+    options: IngestOptions,
+    on_frames: Callable[[int], None] | None = None,
+    reuse_shard: bool = True,
+) -> ManifestRow:
+    """The task of one source, by stage: the shard (make_shard, skipped when an interrupted run already committed it and
+    reuse_shard), then its camera (camera_stage, with options.calibrate). Never raises for bad input; sfm.SfmUnavailable
+    when calibration is asked for and pycolmap cannot be loaded (the shard stays, a rerun calibrates it)."""
+    t0 = time.time()
+    row = resume.row_from_shard(src, out) if reuse_shard else None
+    if row is None:
+        row = make_shard(src, out, options, on_frames)
+    if row.status == "ok" and options.calibrate:
+        from camless_wild.data.camera_stage import calibrate_shard
+
+        threads = options.calib_threads or os.cpu_count() or 1
+        row.set_camera(calibrate_shard(Path(out) / row.shard, threads))
+        row.seconds = time.time() - t0
+    return row
+
+
+def make_shard(
     src: Source, out: str | Path, options: IngestOptions, on_frames: Callable[[int], None] | None = None
 ) -> ManifestRow:
     """Download (URLs), decode, subsample, resize+crop, drop static frames, write the shard. Never raises for bad input."""
@@ -251,8 +276,10 @@ def process_source(
     return row
 
 
-def _task(src: Source, on_frames: Callable[[int], None] | None, out: str, options: IngestOptions) -> ManifestRow:
-    return process_source(src, out, options, on_frames)
+def _task(
+    src: Source, on_frames: Callable[[int], None] | None, out: str, options: IngestOptions, reuse_shard: bool
+) -> ManifestRow:
+    return process_source(src, out, options, on_frames, reuse_shard)
 
 
 def ingest(
@@ -276,7 +303,14 @@ def ingest(
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     resume.clean_temporaries(out, (f"{RAW_DIR}/*.part", f"{RAW_DIR}/*.ytdl"))
-    work = resume.scan(sources, out, retry_failed, force)
+    matches = None
+    if options.calibrate:
+        from camless_wild import sfm
+        from camless_wild.data.camera_stage import has_camera
+
+        sfm.load_pycolmap()  # SfmUnavailable before any work, naming the package
+        matches = has_camera  # a shard without its camera is not done: its task calibrates it
+    work = resume.scan(sources, out, retry_failed, force, matches)
     if on_resume:
         on_resume(work)
     rec = resume.Recorder(out, sources, work)
@@ -297,8 +331,10 @@ def ingest(
         # filter runs; on 2 cores 2.88 -> 2.56 s for the benchmark clip (BENCHMARKS.md, "ingest at the decode limit")
         threads = cores + 1 if busy == 1 else max(1, cores // busy)
         options = replace(options, decode_threads=threads, prefetch=options.prefetch and busy < cores)
+        if options.calib_threads == 0:
+            options = replace(options, calib_threads=max(1, cores // busy))
     if work.todo:
-        task = functools.partial(_task, out=str(out), options=options)
+        task = functools.partial(_task, out=str(out), options=options, reuse_shard=not force)
         executors.run(
             executor, task, work.todo, workers, done, failed, on_frames, scheduler, key=lambda s: f"ingest-{s.uid}"
         )

@@ -36,15 +36,33 @@ class ManifestRow:
     n_segments: int = 0
     shard: str = ""
     seconds: float = 0.0
+    # the video's self-calibrated camera (selfcalib.py); calib_status "" when not calibrated (--calibrate off)
+    calib_status: str = ""  # determined | undetermined
+    f_norm: float | None = None  # f / W of the stored frames, determined videos only
+    f_norm_spread: float | None = None
+    calib_windows: str = ""  # "agreeing/reconstructed" windows
+    calib_seconds: float = 0.0
     extra: dict[str, str] = field(default_factory=dict)  # the source's other columns in its URL table
 
     def __post_init__(self):
         if self.status not in STATUSES:
             raise ValueError(f"unknown status {self.status}")
 
+    def set_camera(self, camera: dict | None) -> None:
+        """The calibration columns from a camera dict (VideoCamera.as_dict); cleared by None."""
+        camera = camera or {}
+        self.calib_status = str(camera.get("status", ""))
+        self.f_norm, self.f_norm_spread = camera.get("f_norm"), camera.get("f_norm_spread")
+        self.calib_windows = f"{camera.get('n_agreeing', 0)}/{camera.get('n_windows', 0)}" if camera else ""
+        self.calib_seconds = float(camera.get("seconds", 0.0))
+
 
 COLUMNS = [f.name for f in fields(ManifestRow) if f.name != "extra"]
 _INTS = ("attempts", "n_decoded", "n_kept", "n_segments")
+
+
+def _float_or_none(v: str) -> float | None:
+    return float(v) if v not in ("", None) else None
 
 
 def read_manifest(path: Path) -> dict[str, ManifestRow]:
@@ -69,6 +87,11 @@ def read_manifest(path: Path) -> dict[str, ManifestRow]:
                 **{k: int(r.get(k) or 0) for k in _INTS},
                 shard=r.get("shard", "") or "",
                 seconds=float(r.get("seconds") or 0),
+                calib_status=r.get("calib_status", "") or "",
+                f_norm=_float_or_none(r.get("f_norm", "")),
+                f_norm_spread=_float_or_none(r.get("f_norm_spread", "")),
+                calib_windows=r.get("calib_windows", "") or "",
+                calib_seconds=float(r.get("calib_seconds") or 0),
                 extra={c: r[c] for c in extra_cols if r.get(c, "") != ""},
             )
         except (KeyError, ValueError):
@@ -84,6 +107,9 @@ def write_manifest(path: Path, rows: list[ManifestRow]) -> None:
     for r in rows:
         d = {k: v for k, v in asdict(r).items() if k != "extra"}
         d["seconds"] = f"{r.seconds:.3f}"
+        d["calib_seconds"] = f"{r.calib_seconds:.3f}" if r.calib_status else ""
+        for k in ("f_norm", "f_norm_spread"):
+            d[k] = "" if d[k] is None else f"{d[k]:.6f}"
         w.writerow({**d, **{k: r.extra.get(k, "") for k in extra_cols}})
     write_text_atomic(path, buf.getvalue())
 

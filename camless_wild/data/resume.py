@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Protocol
 
 from camless_wild.data.manifest import ManifestRow, read_manifest, write_manifest
-from camless_wild.data.shards import SHARD_DIR, ShardReader
+from camless_wild.data.shards import SHARD_DIR, VIDEO_CAMERA, ShardReader
 
 
 class Item(Protocol):
@@ -40,7 +40,7 @@ def row_from_shard(item: Item, out: Path, matches: Callable[[dict], bool] | None
         a = r.attrs
     if a.get("uid") != item.uid or (matches is not None and not matches(a)):
         return None
-    return ManifestRow(
+    row = ManifestRow(
         uid=item.uid,
         source=item.source,
         status="ok",
@@ -52,6 +52,9 @@ def row_from_shard(item: Item, out: Path, matches: Callable[[dict], bool] | None
         shard=str(Path(SHARD_DIR) / p.name),
         seconds=float(a.get("seconds", 0.0)),
     )
+    camera = a.get(VIDEO_CAMERA)
+    row.set_camera(camera if isinstance(camera, dict) else None)
+    return row
 
 
 @dataclass

@@ -3,6 +3,13 @@
 Written to `<name>.h5.tmp`, fsynced, renamed. Per-frame datasets: frames (vlen uint8 JPEG), timestamp f8, source_index
 i8, segment i4, motion f4 (CORE); optional depth f4 [N, H, W], pose f8 [N, 4, 4] (camera to world), is_target u1
 (OPTIONAL). Attributes describe the source, the geometry and the filter; `kind` is one of KINDS.
+
+Schema 2 adds the video's self-calibrated camera (selfcalib.py), written after the frames by `write_camera`: the
+attribute `video_camera` (JSON: status determined | undetermined, reason, size [W, H] of the stored frames, f_px,
+f_norm = f / W, f_norm_spread, n_windows, n_agreeing, seconds, windows, engine; square pixels and the principal
+point at the centre of the stored frames) and `video_camera_status`. A shard without it (schema 1, or ingest
+--calibrate off) reads as `video_camera` None. `intrinsics_normalized` stays the calibration a dataset ships with
+(KITTI, synthetic), which only evaluation and given-camera training read.
 """
 
 from __future__ import annotations
@@ -18,7 +25,8 @@ from camless_wild import __version__
 from camless_wild.errors import DataError
 from camless_wild.io import atomic_replace
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+VIDEO_CAMERA = "video_camera"  # the attribute holding the self-calibrated camera (schema 2; KITTI's `camera` is 2 or 3)
 KINDS = ("wild", "kitti", "synthetic")
 CORE = {"frames": None, "timestamp": "f8", "source_index": "i8", "segment": "i4", "motion": "f4"}  # None: vlen uint8
 SHARD_DIR = "shards"  # DATASET/shards/<name>.h5 beside manifest.csv and stats.json
@@ -208,6 +216,12 @@ class ShardReader:
         k = self.attrs.get("intrinsics_normalized")
         return None if k is None else tuple(float(v) for v in k)
 
+    @property
+    def video_camera(self) -> dict | None:
+        """The self-calibrated camera of the video (see the module docstring), None when the shard has none."""
+        c = self.attrs.get(VIDEO_CAMERA)
+        return c if isinstance(c, dict) else None
+
     def has(self, name: str) -> bool:
         return name in self._file()
 
@@ -265,6 +279,26 @@ def read_attrs(path: Path) -> dict:
             raise DataError(
                 f"shard {path} cannot be read ({e}); delete it and rerun the command that made it"
             ) from None
+
+
+def write_camera(path: Path, camera: dict) -> None:
+    """Store a video's camera in its committed shard: a copy gets the attributes and is renamed over the shard, so a kill
+    at any moment leaves the shard as it was or with the camera, never half-written."""
+    import shutil
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        shutil.copyfile(path, tmp)
+        with h5py.File(tmp, "r+") as f:
+            f.attrs[VIDEO_CAMERA] = json.dumps(camera)
+            f.attrs[VIDEO_CAMERA + "_status"] = str(camera.get("status", ""))
+            f.attrs["schema_version"] = SCHEMA_VERSION
+        atomic_replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def validate_shard(path: Path, expected_frames: int | None = None) -> bool:

@@ -382,8 +382,49 @@ class Renderer:
         return img, depth, kind.reshape(cfg.height, cfg.width)
 
 
-def write_synthetic(out_dir: Path, cfg: SynthConfig, name: str | None = None, progress=None) -> tuple[Path, Path]:
-    """Render cfg.frames frames; write an H.264 mp4 (PyAV) and the ground-truth sidecar npz of the same stem."""
+_RENDERER: Renderer | None = None  # one per render process
+
+
+def _render_init(cfg: SynthConfig) -> None:
+    global _RENDERER
+    _RENDERER = Renderer(cfg)
+
+
+def _render_one(i: int) -> tuple[np.ndarray, np.ndarray]:
+    img, depth, _ = _RENDERER.render(i)
+    return img, depth
+
+
+def render_workers(cfg: SynthConfig) -> int:
+    """Processes for rendering cfg: one per core for renders that take more than a few seconds (~0.6 us a ray on one
+    core), one otherwise (starting a process costs ~0.5 s)."""
+    import os
+
+    rays = cfg.width * cfg.height * cfg.frames * (cfg.supersample**2 + 1)
+    return 1 if rays < 2e7 else max(1, min(os.cpu_count() or 1, cfg.frames // 4))
+
+
+def render_frames(cfg: SynthConfig, workers: int | None = None):
+    """Frames 0.. of cfg in order, as (RGB uint8 [H,W,3], depth float32 [H,W]); rendered in `workers` processes (default
+    render_workers(cfg)); every frame is the same bit for bit whatever the number of processes."""
+    workers = render_workers(cfg) if workers is None else workers
+    if workers <= 1:
+        r = Renderer(cfg)
+        for i in range(cfg.frames):
+            img, depth, _ = r.render(i)
+            yield img, depth
+        return
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(workers, initializer=_render_init, initargs=(cfg,)) as pool:
+        yield from pool.imap(_render_one, range(cfg.frames), chunksize=2)
+
+
+def write_synthetic(
+    out_dir: Path, cfg: SynthConfig, name: str | None = None, progress=None, workers: int | None = None
+) -> tuple[Path, Path]:
+    """Render cfg.frames frames (in `workers` processes, see render_frames); write an H.264 mp4 (PyAV) and the
+    ground-truth sidecar npz of the same stem."""
     import av
 
     from camless_wild.io import atomic_replace
@@ -392,7 +433,7 @@ def write_synthetic(out_dir: Path, cfg: SynthConfig, name: str | None = None, pr
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = name or f"synth_s{cfg.seed}_{cfg.width}x{cfg.height}_{cfg.frames}"
     mp4, npz = out_dir / f"{stem}.mp4", out_dir / f"{stem}.npz"
-    r = Renderer(cfg)
+    poses = trajectory(cfg)
     depths = np.zeros((cfg.frames, cfg.height, cfg.width), np.float32)
     tmp_mp4 = out_dir / f"{stem}.tmp.mp4"
     with av.open(str(tmp_mp4), "w", options={"movflags": "+faststart"}) as c:
@@ -400,8 +441,7 @@ def write_synthetic(out_dir: Path, cfg: SynthConfig, name: str | None = None, pr
         s.width, s.height, s.pix_fmt = cfg.width, cfg.height, "yuv444p"  # 4:2:0 alone costs 10 dB on these textures
         # x264's macroblock tree reads uninitialised memory: without it the same frames always encode to the same bytes
         s.options = {"crf": "12", "preset": "medium", "x264-params": "no-mbtree=1"}
-        for i in range(cfg.frames):
-            img, depth, _ = r.render(i)
+        for i, (img, depth) in enumerate(render_frames(cfg, workers)):
             depths[i] = depth
             for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
                 c.mux(p)
@@ -414,7 +454,7 @@ def write_synthetic(out_dir: Path, cfg: SynthConfig, name: str | None = None, pr
         tmp_npz,
         camless_synthetic=np.array(1),
         depth=depths,
-        poses=r.poses,
+        poses=poses,
         K=cfg.K,
         K_normalized=np.array(cfg.K_norm),
         fps=np.array(cfg.fps),

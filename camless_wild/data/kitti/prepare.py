@@ -86,6 +86,49 @@ def drive_jobs(kitti: KittiRaw, lines: list[SplitLine]) -> list[DriveJob]:
 
 
 def prepare_drive(
+    job: DriveJob,
+    on_frames,
+    kitti_root: str,
+    out: str,
+    resize: str,
+    width: int,
+    height: int,
+    split_name: str,
+    calibrate: bool = True,
+    reuse_shard: bool = True,
+    calib_threads: int = 1,
+) -> ManifestRow:
+    """The task of one drive and camera, by stage: its shard (drive_shard; kept when an interrupted run committed it with
+    the same options and reuse_shard), then with `calibrate` the drive's self-calibrated camera from the stored frames,
+    as for any video (data/camera_stage.py; KITTI's calibration files stay metadata for evaluation)."""
+    t0 = time.time()
+    row = None
+    if reuse_shard:
+        row = resume.row_from_shard(job, Path(out), same_options(split_name, resize, width, height))
+    if row is None:
+        row = drive_shard(job, on_frames, kitti_root, out, resize, width, height, split_name)
+    if row.status == "ok" and calibrate:
+        from camless_wild.data.camera_stage import calibrate_shard
+
+        row.set_camera(calibrate_shard(Path(out) / row.shard, calib_threads))
+        row.seconds = time.time() - t0
+    return row
+
+
+def same_options(split_name: str, resize: str, width: int, height: int):
+    """Whether a shard's attributes say it was prepared with these options (the resume test of kitti prepare)."""
+
+    def check(a: dict) -> bool:
+        return (
+            a.get("split") == split_name
+            and a.get("resize") == resize
+            and list(a.get("crop", []))[2:] == [width, height]
+        )
+
+    return check
+
+
+def drive_shard(
     job: DriveJob, on_frames, kitti_root: str, out: str, resize: str, width: int, height: int, split_name: str
 ) -> ManifestRow:
     """One shard for one drive and camera: targets with both neighbours, stored as segments of consecutive frames.
@@ -178,6 +221,8 @@ class DriveSummary:
     n_skipped: int
     n_frames: int
     shard: str
+    calib_status: str = ""
+    f_norm: float | None = None
 
 
 def prepare(
@@ -190,11 +235,16 @@ def prepare(
     force: bool = False,
     on_jobs=None,
     on_done=None,
+    calibrate: bool = True,
 ) -> tuple[list[DriveSummary], dict]:
-    """`camless kitti prepare`: one shard per drive and camera under out/shards, plus manifest.csv and stats.json.
+    """`camless kitti prepare`: one shard per drive and camera under out/shards, plus manifest.csv and stats.json; with
+    calibrate, each drive's camera self-calibrated from its stored frames.
 
-    Resumable: a shard of the same split, resize and size is kept. on_jobs(n) is told the number of drives first.
+    Resumable: a shard of the same split, resize and size is kept (and calibrated if it has no camera yet). on_jobs(n)
+    is told the number of drives first.
     """
+    import os
+
     kitti = KittiRaw(root)
     lines = read_split(split)
     if any(ln.folder.isdigit() for ln in lines):
@@ -209,10 +259,18 @@ def prepare(
     w, h = size
     split_name = split if split in SPLITS else Path(split).name
 
-    def same_options(a: dict) -> bool:
-        return a.get("split") == split_name and a.get("resize") == resize and list(a.get("crop", []))[2:] == [w, h]
+    same = same_options(split_name, resize, w, h)
+    matches = same
+    if calibrate:
+        from camless_wild import sfm
+        from camless_wild.data.camera_stage import has_camera
 
-    work = resume.scan(jobs, out, retry_failed=True, force=force, matches=same_options)
+        sfm.load_pycolmap()  # SfmUnavailable before any work, naming the package
+
+        def matches(a: dict) -> bool:
+            return same(a) and has_camera(a)
+
+    work = resume.scan(jobs, out, retry_failed=True, force=force, matches=matches)
     rec = resume.Recorder(out, jobs, work)
     rec.flush()
     for job in jobs:
@@ -227,8 +285,18 @@ def prepare(
     def failed(job: DriveJob, message: str) -> None:
         raise DataError(f"kitti prepare of {job.source} failed: {message}")
 
+    busy = max(1, min(workers, len(work.todo) or 1))
     task = functools.partial(
-        prepare_drive, kitti_root=str(kitti.root), out=str(out), resize=resize, width=w, height=h, split_name=split_name
+        prepare_drive,
+        kitti_root=str(kitti.root),
+        out=str(out),
+        resize=resize,
+        width=w,
+        height=h,
+        split_name=split_name,
+        calibrate=calibrate,
+        reuse_shard=not force,
+        calib_threads=max(1, (os.cpu_count() or 1) // busy),
     )
     executors.run("local", task, work.todo, workers if len(work.todo) > 1 else 1, done, failed)
     mine = {j.uid for j in jobs}
@@ -238,7 +306,15 @@ def prepare(
         if r.shard:
             a = read_attrs(out / r.shard)
             summaries.append(
-                DriveSummary(job.source, int(a["n_targets"]), int(a["n_skipped_targets"]), int(a["n_frames"]), r.shard)
+                DriveSummary(
+                    job.source,
+                    int(a["n_targets"]),
+                    int(a["n_skipped_targets"]),
+                    int(a["n_frames"]),
+                    r.shard,
+                    r.calib_status,
+                    r.f_norm,
+                )
             )
         else:
             summaries.append(DriveSummary(job.source, len(job.targets), len(job.targets), 0, ""))

@@ -1,0 +1,65 @@
+"""The camera stage of ingest and kitti prepare: a committed shard's stored frames -> its video's self-calibrated camera
+(selfcalib.py), written into the shard (shards.write_camera) and onto its manifest row.
+
+It runs after the shard is committed, so a kill during calibration costs only the calibration: the rerun finds the
+shard without a camera and calibrates it without decoding the video again.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from camless_wild.data.shards import ShardReader, write_camera
+
+
+def has_camera(attrs: dict) -> bool:
+    """Whether a shard's attributes hold a self-calibrated camera."""
+    from camless_wild.data.shards import VIDEO_CAMERA
+
+    return isinstance(attrs.get(VIDEO_CAMERA), dict)
+
+
+def calibrate_shard(path: Path, threads: int = 2) -> dict:
+    """Self-calibrate the video of a committed shard from its stored frames and store the camera in the shard; the
+    camera as a dict (VideoCamera.as_dict). sfm.SfmUnavailable when pycolmap cannot be loaded."""
+    from camless_wild.selfcalib import self_calibrate
+
+    with ShardReader(path) as r:
+        camera = self_calibrate(r.jpeg, r.array("segment"), r.size, threads=threads).as_dict()
+    write_camera(path, camera)
+    return camera
+
+
+def calibrate_dataset(folder: Path, force: bool = False, threads: int = 2, on_done=None) -> list:
+    """Calibrate the shards of a dataset folder (ingest's or kitti prepare's) that have no camera yet (every one with
+    force), from their stored frames, and bring manifest.csv up to date after each; resumable like ingest. The
+    manifest rows of the calibrated shards; on_done(row) after each."""
+    from camless_wild.data.manifest import read_manifest, write_manifest
+    from camless_wild.data.shards import SHARD_DIR
+    from camless_wild.errors import DataError
+
+    folder = Path(folder)
+    manifest = folder / "manifest.csv"
+    rows = read_manifest(manifest)
+    if not (folder / SHARD_DIR).is_dir() or not rows:
+        raise DataError(
+            f"{folder} is not a dataset folder (no {SHARD_DIR}/ and manifest.csv); give a folder made by "
+            "camless ingest or camless kitti prepare, or a video file"
+        )
+    done = []
+    for row in rows.values():
+        if row.status != "ok" or not row.shard:
+            continue
+        path = folder / row.shard
+        with ShardReader(path) as r:
+            existing = r.video_camera
+        if existing is not None and not force:
+            row.set_camera(existing)
+            continue
+        row.set_camera(calibrate_shard(path, threads))
+        write_manifest(manifest, list(rows.values()))
+        done.append(row)
+        if on_done:
+            on_done(row)
+    write_manifest(manifest, list(rows.values()))
+    return done

@@ -1,0 +1,325 @@
+"""Structure from motion of one window of video frames with the focal length free: COLMAP through pycolmap.
+
+The only module that imports pycolmap. One camera for all frames (SIMPLE_PINHOLE: one focal length, square pixels),
+SIFT features, sequential matching, incremental mapping, then one global bundle adjustment that also refines the
+principal point (measured: holding it at the centre when the truth is 4 % off biased f by +6 to +12 %). Where COLMAP's
+defaults fail on driving video, measured on the windows of `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration"):
+- the mapper starts from f = STARTS[0] * W with that focal length as a prior, and from the next start only when the
+  first model registers too few frames or its principal point does not converge: COLMAP's own start (1.2 max(W, H), no prior) ended 20-40 % off on half of the
+  windows, in reconstructions that turn 2-3 times more than the camera did; of several models the one with the lowest
+  mean reprojection error wins (it was the one nearest the truth on every window measured);
+- the initial pair may have less triangulation angle and more forward motion (INIT_*): with COLMAP's values a third of
+  the windows registered 2-4 of 30 frames;
+- bounded bundle adjustments and MAX_MAPPING_SECONDS: a real clip without rotation took 29 s for 30 frames.
+
+Seeds are fixed and every stage runs on one thread, so the same frames give the same answer (COLMAP's RANSAC and mapper
+draw random numbers; with several extraction threads it stores features in arrival order and the answer moved).
+Parallelism is across windows instead: pycolmap releases the GIL, so they run in threads.
+
+COLMAP's pixel convention puts the image's top-left corner at (0, 0) (pixel centres at +0.5): its principal point
+(cx, cy) is (cx - 0.5, cy - 0.5) in geometry.py's convention (centres at integers). A focal length in pixels is the same
+in both.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from camless_wild.errors import CamlessError
+
+SEED = 0
+MAX_FEATURES = 2048  # SIFT features per frame (640x192 frames rarely have more that survive matching)
+OVERLAP = 10  # each frame is matched with the next 10 (and COLMAP's quadratic overlap beyond)
+STARTS = (0.5, 0.9)  # f / W the mapper starts from, the next only when the previous registers too few frames
+MIN_REGISTERED = 0.8  # a start counts when its model holds this share of the frames
+INIT_MIN_TRI_ANGLE = 8.0  # degrees (COLMAP: 16)
+INIT_MAX_FORWARD_MOTION = 0.99  # (COLMAP: 0.95)
+MAX_REPROJECTION_PX = 2.0  # COLMAP drops observations beyond 4 px; a mean beyond 2 px is a broken model
+PP_MAX_SHIFT = 0.15  # of the image size: a principal point refined further from the centre is not believed
+MAX_MAPPING_SECONDS = 10  # per start: a window the mapper cannot settle in this time is not worth more
+
+
+class SfmUnavailable(CamlessError):
+    """pycolmap is missing or cannot be loaded."""
+
+
+def load_pycolmap():
+    """The pycolmap module, quiet (only its errors reach its log); SfmUnavailable naming the package otherwise."""
+    try:
+        import pycolmap
+    except Exception as e:  # ImportError, or a broken binary (OSError, undefined symbols)
+        raise SfmUnavailable(
+            f"pycolmap cannot be imported ({type(e).__name__}: {str(e)[:160]}); self-calibration needs it: "
+            "pip install 'pycolmap>=4.2' (or ingest with --calibrate off)"
+        ) from None
+    pycolmap.logging.minloglevel = 2  # glog: errors only
+    return pycolmap
+
+
+def version() -> str | None:
+    try:
+        return load_pycolmap().__version__
+    except SfmUnavailable:
+        return None
+
+
+_quiet_lock = threading.Lock()
+_quiet_depth = 0
+_saved_fd: int | None = None
+
+
+@contextlib.contextmanager
+def quiet_native_stderr() -> Iterator[None]:
+    """COLMAP and Ceres write progress and warnings to the C-level stderr (glog's level does not reach all of them):
+    send fd 2 to /dev/null while any thread is inside this block (re-entrant, thread-safe)."""
+    global _quiet_depth, _saved_fd
+    with _quiet_lock:
+        if _quiet_depth == 0:
+            try:
+                _saved_fd = os.dup(2)
+                null = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(null, 2)
+                os.close(null)
+            except OSError:
+                _saved_fd = None
+        _quiet_depth += 1
+    try:
+        yield
+    finally:
+        with _quiet_lock:
+            _quiet_depth -= 1
+            if _quiet_depth == 0 and _saved_fd is not None:
+                os.dup2(_saved_fd, 2)
+                os.close(_saved_fd)
+                _saved_fd = None
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """The largest model COLMAP made of one window from one start."""
+
+    n_images: int  # frames given
+    n_registered: int  # frames in the largest model
+    n_models: int
+    f_px: float | None  # focal length in pixels of the given frames; None when nothing was reconstructed
+    principal_point: tuple[float, float] | None  # (cx, cy) in pixels, geometry.py's convention (centres at integers)
+    rotation_deg: float  # the largest angle between the orientations of two registered frames
+    step_deg: float  # the largest angle between two consecutive registered frames
+    n_points: int
+    reprojection_px: float
+    seconds: float
+    start: float | None = None  # the f / W the mapper started from
+    pp_refined: bool = False  # the final adjustment with the principal point free converged (else: held at the centre)
+    alternatives: tuple = ()  # the other starts' Reconstructions
+    rotations: tuple = field(default=(), repr=False)  # world-to-camera rotation [3, 3] of each registered frame
+
+    @property
+    def registered_fraction(self) -> float:
+        return self.n_registered / max(self.n_images, 1)
+
+    @property
+    def valid(self) -> bool:
+        """A model with a focal length whose mean reprojection error is finite and under MAX_REPROJECTION_PX (the final
+        bundle adjustment of an ill-conditioned window can diverge: 1e151 px measured on a real clip)."""
+        return self.f_px is not None and np.isfinite(self.f_px) and 0 <= self.reprojection_px <= MAX_REPROJECTION_PX
+
+    def as_dict(self) -> dict:
+        return {
+            "f_norm_start": self.start,
+            "f_px": self.f_px,
+            "principal_point": None if self.principal_point is None else list(self.principal_point),
+            "rotation_deg": self.rotation_deg,
+            "step_deg": self.step_deg,
+            "registered": self.n_registered,
+            "images": self.n_images,
+            "models": self.n_models,
+            "points": self.n_points,
+            "reprojection_px": self.reprojection_px if np.isfinite(self.reprojection_px) else None,
+            "valid": self.valid,
+            "pp_refined": self.pp_refined,
+        }
+
+
+def largest_angle_deg(rotations: list[np.ndarray]) -> float:
+    """The largest rotation angle between any two of the given rotation matrices, in degrees."""
+    if len(rotations) < 2:
+        return 0.0
+    r = np.stack(rotations)  # [N, 3, 3]
+    cos = (np.einsum("aij,bij->ab", r, r) - 1) / 2  # trace(Ra Rb^T) = sum_ij Ra_ij Rb_ij
+    return float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max())
+
+
+def choose(recs: list[Reconstruction]) -> Reconstruction:
+    """Of the starts whose model registers MIN_REGISTERED of the frames, the lowest mean reprojection error (ties: the
+    earlier start); when none does, the one that registers the most."""
+    full = [r for r in recs if r.valid and r.registered_fraction >= MIN_REGISTERED]
+    if full:
+        return min(full, key=lambda r: r.reprojection_px)
+    return max(recs, key=lambda r: r.n_registered)
+
+
+def _options(pycolmap, plain: bool = False, threads: int = 1):
+    """The options of each stage: one thread each, fixed seeds; plain: COLMAP's own mapper settings otherwise."""
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = 1
+    extraction.sift.max_num_features = MAX_FEATURES
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = 1
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = OVERLAP
+    pairing.num_threads = 1
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = SEED
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.num_threads = 1
+    mapping.mapper.num_threads = 1
+    mapping.random_seed = SEED
+    mapping.mapper.random_seed = SEED
+    mapping.triangulation.random_seed = SEED
+    mapping.extract_colors = False
+    if plain:  # the anchor: COLMAP's settings, on every thread given
+        for o in (extraction, matching, pairing, mapping, mapping.mapper):
+            o.num_threads = threads
+        return extraction, matching, pairing, verification, mapping
+    # driving video moves forward: COLMAP's defaults (an initial pair with 16 degrees of triangulation and at most 95 %
+    # forward motion) left 2-4 of 30 frames registered on a third of our benchmark's windows
+    mapping.mapper.init_min_tri_angle = INIT_MIN_TRI_ANGLE
+    mapping.mapper.init_max_forward_motion = INIT_MAX_FORWARD_MOTION
+    # bounded bundle adjustments: on a real clip without rotation (ill-conditioned) the defaults took 29 s for 30 frames
+    mapping.ba_global_max_num_iterations = 20
+    mapping.ba_local_max_num_iterations = 10
+    mapping.ba_global_max_refinements = 2
+    mapping.ba_local_max_refinements = 1
+    mapping.max_runtime_seconds = MAX_MAPPING_SECONDS
+    return extraction, matching, pairing, verification, mapping
+
+
+def _summary(model, n_images: int, seconds: float, start: float | None, n_models: int) -> Reconstruction:
+    if model is None or model.num_reg_images() == 0:
+        return Reconstruction(n_images, 0, n_models, None, None, 0.0, 0.0, 0, float("nan"), seconds, start)
+    cam = next(iter(model.cameras.values()))
+    reg = sorted(model.images.values(), key=lambda im: im.name)
+    rotations = [np.asarray(im.cam_from_world().rotation.matrix()) for im in reg]
+    return Reconstruction(
+        n_images=n_images,
+        n_registered=model.num_reg_images(),
+        n_models=n_models,
+        f_px=float(cam.params[0]),
+        principal_point=(float(cam.params[1]) - 0.5, float(cam.params[2]) - 0.5),
+        rotation_deg=largest_angle_deg(rotations),
+        step_deg=max((largest_angle_deg([a, b]) for a, b in zip(rotations, rotations[1:])), default=0.0),
+        n_points=model.num_points3D(),
+        reprojection_px=float(model.compute_mean_reprojection_error()),
+        seconds=seconds,
+        start=start,
+        rotations=tuple(rotations),
+    )
+
+
+def _refine_principal_point(pycolmap, model, w: int, h: int):
+    """One global bundle adjustment with the principal point free too -> (model, True); (the model as it was, False)
+    when that diverges (seen on windows without rotation, and on windows the mapper got wrong: the mean reprojection
+    error went to 1e151 px) or moves the principal point more than PP_MAX_SHIFT of the image size from the centre."""
+    before = pycolmap.Reconstruction(model)  # (pp_refined: False)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_principal_point = True
+    ba.print_summary = False
+    pycolmap.bundle_adjustment(model, ba)
+    cam = next(iter(model.cameras.values()))
+    rep = float(model.compute_mean_reprojection_error())
+    cx, cy = float(cam.params[1]), float(cam.params[2])
+    shifted = abs(cx / w - 0.5) > PP_MAX_SHIFT or abs(cy / h - 0.5) > PP_MAX_SHIFT
+    if not (np.isfinite(rep) and rep <= MAX_REPROJECTION_PX and np.isfinite(cam.params).all()) or shifted:
+        return before, False
+    return model, True
+
+
+def reconstruct(
+    jpegs: list[bytes],
+    size: tuple[int, int],
+    threads: int = 1,
+    starts: tuple[float | None, ...] = STARTS,
+    plain: bool = False,
+) -> Reconstruction:
+    """JPEG-coded frames of one camera, in time order, all of `size` (W, H) -> the chosen reconstruction (`choose`) of
+    the mapper started from the focal lengths start * W: the first, and the others (in `threads` threads) only when
+    the first registers fewer than MIN_REGISTERED of the frames; those tried and not chosen in `alternatives`.
+    plain: COLMAP as it comes (its mapper settings and start, no principal point refinement; the benchmark's anchor).
+
+    Features and matches are computed once; the mapper re-estimates the initial pair with each start's camera."""
+    pycolmap = load_pycolmap()
+    t0 = time.time()
+    w, h = size
+    extraction, matching, pairing, verification, mapping = _options(pycolmap, plain, threads)
+    if plain:
+        starts = (None,)
+    work = Path(tempfile.mkdtemp(prefix="camless-sfm-"))
+    try:
+        images = work / "images"
+        images.mkdir()
+        names = [f"{i:06d}.jpg" for i in range(len(jpegs))]
+        for name, data in zip(names, jpegs):
+            (images / name).write_bytes(bytes(data))
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "SIMPLE_PINHOLE"
+        features = work / "features.db"
+        with quiet_native_stderr():
+            pycolmap.extract_features(
+                features,
+                images,
+                image_names=names,
+                camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader,
+                extraction_options=extraction,
+                device=pycolmap.Device.cpu,
+            )
+            pycolmap.match_sequential(
+                features,
+                matching_options=matching,
+                pairing_options=pairing,
+                verification_options=verification,
+                device=pycolmap.Device.cpu,
+            )
+        shared = time.time() - t0
+
+        def run(k: int) -> Reconstruction:
+            t1 = time.time()
+            db = work / f"start{k}.db"
+            shutil.copyfile(features, db)
+            if starts[k] is not None:
+                database = pycolmap.Database.open(db)
+                for cam in database.read_all_cameras():
+                    cam.params = [starts[k] * w, w / 2, h / 2]
+                    cam.has_prior_focal_length = True
+                    database.update_camera(cam)
+                database.close()
+            with quiet_native_stderr():
+                models = pycolmap.incremental_mapping(db, images, work / f"sparse{k}", options=mapping)
+                best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+                refined = False
+                if best is not None and best.num_reg_images() >= 2 and not plain:
+                    best, refined = _refine_principal_point(pycolmap, best, w, h)
+            rec = _summary(best, len(jpegs), shared + time.time() - t1, starts[k], len(models))
+            return replace(rec, pp_refined=refined)
+
+        recs = [run(0)]
+        first = recs[0]
+        if len(starts) > 1 and (not first.valid or first.registered_fraction < MIN_REGISTERED or not first.pp_refined):
+            with ThreadPoolExecutor(max(1, min(threads, len(starts) - 1))) as pool:
+                recs += pool.map(run, range(1, len(starts)))
+        best = choose(recs)
+        others = tuple(r for r in recs if r is not best)
+        return replace(best, seconds=time.time() - t0, alternatives=others)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
