@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from camless_cli.console import emit, err, escape
+from camless_cli.console import emit, err, escape, json_option
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -38,7 +38,7 @@ def calibrate(
     fps: float = typer.Option(10.0, help="Sampling rate of the frames."),
     size: str = typer.Option("640x192", help="Self-calibration: the frame size ingest stores (resize, centre crop)."),
     force: bool = typer.Option(False, "--force", help="Dataset folder: calibrate every shard again."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result as JSON (- for stdout)."),
+    json_path: Optional[Path] = json_option("the result"),
     device: Optional[str] = typer.Option(None, help="With a run: the device of its networks."),
 ) -> None:
     """The camera of a video: its self-calibration from its own frames (structure from motion on the windows that turn,

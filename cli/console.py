@@ -18,7 +18,7 @@ from rich.progress import (
 
 err = Console(stderr=True, soft_wrap=True)  # a long path in a message stays on one line (logs are grepped)
 
-__all__ = ["err", "out", "bar", "escape", "emit", "write_result", "json_to_stdout"]
+__all__ = ["err", "out", "bar", "escape", "emit", "write_result", "json_to_stdout", "json_option"]
 
 
 def out() -> Console:
@@ -40,6 +40,24 @@ def bar(label: str, total: int | None, *columns: ProgressColumn) -> tuple[Progre
         console=err,
     )
     return p, p.add_task(label, total=total)
+
+
+def _check_json_path(value):
+    """--json is checked before any work: `-` (stdout) or a path the atomic writer accepts (camless_wild.io)."""
+    if value is not None and str(value) != "-":
+        from camless_wild.io import output_target
+
+        output_target(value)
+    return value
+
+
+def json_option(what: str = "the result"):
+    """The --json option of every command that has one."""
+    import typer
+
+    return typer.Option(
+        None, "--json", help=f"Write {what} as JSON to this file (- for stdout).", callback=_check_json_path
+    )
 
 
 def json_to_stdout(json_path) -> bool:

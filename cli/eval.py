@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from camless_cli.console import bar, emit, err
+from camless_cli.console import bar, emit, err, json_option
 
 group = typer.Typer(
     help="Evaluate a run or checkpoint with the published protocols.",
@@ -84,7 +84,7 @@ def kitti_eigen(
     split_file: Optional[Path] = typer.Option(None, help="Split file (default: the 697 Eigen test frames)."),
     post_process: bool = typer.Option(False, "--post-process", help="monodepth2's flip post-processing."),
     save_predictions: Optional[Path] = typer.Option(None, help="Write the disparities (.npy) here."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+    json_path: Optional[Path] = json_option("the results"),
     skip_missing: bool = typer.Option(
         False, "--skip-missing", help="Evaluate the frames present, report the rest as skipped."
     ),
@@ -124,7 +124,7 @@ def kitti_eigen_benchmark(
     split_file: Optional[Path] = typer.Option(None, help="Split file (default: the 652 eigen_benchmark frames)."),
     post_process: bool = typer.Option(False, "--post-process"),
     save_predictions: Optional[Path] = typer.Option(None),
-    json_path: Optional[Path] = typer.Option(None, "--json"),
+    json_path: Optional[Path] = json_option("the results"),
     skip_missing: bool = typer.Option(False, "--skip-missing"),
     device: Optional[str] = typer.Option(None),
 ) -> None:
@@ -154,7 +154,7 @@ def kitti_odom(
     run: Path = typer.Argument(...),
     odom: Path = typer.Option(..., help="KITTI odometry root (sequences/, poses/)."),
     seq: str = typer.Option("09,10", help="Comma-separated sequences."),
-    json_path: Optional[Path] = typer.Option(None, "--json"),
+    json_path: Optional[Path] = json_option("the results"),
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """Absolute trajectory error over 5-frame windows (mean ± std), as published."""
@@ -187,7 +187,7 @@ def intrinsics(
         None, help="Any video: estimate its camera (normalised to the original frames)."
     ),
     reference: Optional[str] = typer.Option(None, help="fx/W,fy/H,cx/W,cy/H to compare with (for --video)."),
-    json_path: Optional[Path] = typer.Option(None, "--json"),
+    json_path: Optional[Path] = json_option("the results"),
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """Mean and std of the learned fx/W, fy/H, cx/W, cy/H over all pairs, against the calibration or a reference."""
@@ -232,7 +232,7 @@ def shards(
     data: list[str] = typer.Option(
         ..., help="Dataset folder(s) (or name=PATH) whose shards carry ground truth (synthetic)."
     ),
-    json_path: Optional[Path] = typer.Option(None, "--json"),
+    json_path: Optional[Path] = json_option("the results"),
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """Depth metrics, ATE and intrinsics error against the ground truth stored in shards (the synthetic world)."""

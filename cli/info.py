@@ -8,14 +8,14 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from camless_cli.console import emit
+from camless_cli.console import emit, json_option
 
 commands = typer.Typer()  # registered by camless_cli.app
 
 
 @commands.command()
 def info(
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the same facts as JSON (- for stdout)."),
+    json_path: Optional[Path] = json_option("the same facts"),
 ) -> None:
     """Show versions of camless and its engines, the compute devices and the available encoders.
 

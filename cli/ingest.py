@@ -13,7 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from camless_cli.choices import Executor, OnOff
-from camless_cli.console import json_to_stdout, write_result
+from camless_cli.console import json_option, json_to_stdout, write_result
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -65,7 +65,7 @@ def ingest(
         help="Self-calibrate each video's camera from its stored frames (structure from motion on the windows that "
         "turn; ~10-30 s a video); off skips it (a rerun with on calibrates the shards without decoding again).",
     ),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the summary as JSON (- for stdout)."),
+    json_path: Optional[Path] = json_option("the summary"),
 ) -> None:
     """Download and ingest videos: decode, subsample, resize+crop, drop static frames, write one HDF5 shard per source.
 

@@ -112,23 +112,25 @@ def dev_stdout_state() -> tuple[bool, str]:
     return (True, os.readlink(p)) if os.path.islink(p) else (False, oct(os.lstat(p).st_mode))
 
 
-def json_on_every_stdout(cmd: list[str], tmp_path: Path, timeout: int = 600) -> dict:
-    """Run a `--json -` command with its stdout a regular file, a pipe and /dev/null: rc 0 each time, the file and the
-    pipe hold exactly one JSON document (json.loads takes nothing else), and /dev/stdout is what it was. The document."""
+def json_on_every_stdout(
+    cmd: list[str], tmp_path: Path, timeout: int = 600, modes: tuple[str, ...] = ("file", "pipe", "devnull")
+) -> dict:
+    """Run a `--json -` command with its stdout a regular file, a pipe and /dev/null (those of `modes`): rc 0 each time,
+    the file and the pipe hold exactly one JSON document (json.loads takes nothing else), the tables are not on stdout,
+    and /dev/stdout is what it was. The first document."""
     import json
     import subprocess
 
     before = dev_stdout_state()
-    out_file = tmp_path / "stdout.json"
-    with open(out_file, "w") as f:
-        r = subprocess.run(cmd, stdout=f, stderr=subprocess.PIPE, text=True, timeout=timeout)
-    assert r.returncode == 0, r.stderr[-2000:]
-    in_file = json.loads(out_file.read_text())
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
-    assert r.returncode == 0, r.stderr[-2000:]
-    in_pipe = json.loads(r.stdout)
-    r = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=timeout)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert dev_stdout_state() == before, f"/dev/stdout changed: {before} -> {dev_stdout_state()}"
-    assert set(in_file) == set(in_pipe)
-    return in_file
+    docs = []
+    for mode in modes:
+        out_file = tmp_path / "stdout.json"
+        with open(out_file, "w") as f:
+            stdout = {"file": f, "pipe": subprocess.PIPE, "devnull": subprocess.DEVNULL}[mode]
+            r = subprocess.run(cmd, stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=timeout)
+        assert r.returncode == 0, (mode, r.stderr[-2000:])
+        if mode != "devnull":
+            docs.append(json.loads(out_file.read_text() if mode == "file" else r.stdout))
+        assert dev_stdout_state() == before, f"/dev/stdout changed: {before} -> {dev_stdout_state()}"
+    assert all(set(d) == set(docs[0]) for d in docs)
+    return docs[0]

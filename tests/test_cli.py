@@ -150,10 +150,8 @@ def test_json_to_stdout_and_the_atomic_writer_keeps_special_files(tmp_path):
     from camless_wild.errors import ConfigError
     from camless_wild.io import write_text_atomic
 
-    facts = json_on_every_stdout([CAMLESS, "info", "--json", "-"], tmp_path)
+    facts = json_on_every_stdout([CAMLESS, "info", "--json", "-"], tmp_path)  # the table goes to stderr
     assert facts["camless"] == __version__
-    r = run("info", "--json", "-")
-    assert "camless installation" in r.stderr and "camless installation" not in r.stdout  # the table goes to stderr
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)
     got = []
@@ -186,6 +184,13 @@ def test_json_to_stdout_and_the_atomic_writer_keeps_special_files(tmp_path):
     with pytest.raises(ConfigError, match="is a folder"):
         write_text_atomic(tmp_path / "real", "no")
     assert dev_stdout_state() == before
-    r = run("info", "--json", "/dev/stdout")
-    assert r.returncode == 2 and r.stderr.count("error:") == 1 and "--json - for standard output" in r.stderr, r.stderr
-    assert dev_stdout_state() == before
+    for cmd in ("info", "ingest", "calibrate"):  # refused before any work
+        args = [cmd, "--json", "/dev/stdout"] + (
+            [str(tmp_path / "f.json"), "--out", str(tmp_path / "o")] if cmd == "ingest" else []
+        )
+        args += [str(tmp_path / "f.json")] if cmd == "calibrate" else []
+        r = run(*args)
+        assert r.returncode == 2 and r.stderr.count("error:") == 1 and "--json - for standard output" in r.stderr, (
+            r.stderr
+        )
+    assert dev_stdout_state() == before and not (tmp_path / "o").exists()

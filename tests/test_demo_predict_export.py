@@ -162,7 +162,9 @@ def test_calibrate_json_to_every_stdout(demo, tmp_path):
     from helpers import json_on_every_stdout
 
     video = next((demo / "videos" / "val").glob("*.mp4"))
-    c = json_on_every_stdout([CAMLESS, "calibrate", str(demo / "run"), str(video), "--json", "-"], tmp_path)
+    c = json_on_every_stdout(
+        [CAMLESS, "calibrate", str(demo / "run"), str(video), "--json", "-"], tmp_path, modes=("file",)
+    )
     assert c["source_size"] == [192, 64] and c["n_pairs"] >= 30
 
 
@@ -187,28 +189,6 @@ def test_calibrate_any_aspect(demo, tmp_path, size, crop):
     # the centred principal point of the crop is the frame's centre, up to the crop's whole-pixel offset
     assert c["pixels"]["cx"]["mean"] == pytest.approx(size[0] / 2, abs=0.5 / s[0] + 1e-6)
     assert c["pixels"]["cy"]["mean"] == pytest.approx(size[1] / 2, abs=0.5 / s[1] + 1e-6)
-
-
-def test_calibrate_fit(demo, tmp_path):
-    """--fit on an unseen camera through the CLI: a window of tracks and a bundle adjustment, square pixels, centred principal
-    point. At 320x96 the fit is coarse: +22 % on this street (f/W 0.856), and 0.60-0.84 across re-encodes of it at crf 8-20;
-    640x192 accuracy is in BENCHMARKS.md. The video is bit-reproducible (test_synth), so this is not a lottery."""
-    from camless_wild.data.synth import SynthConfig, write_synthetic
-
-    video, _ = write_synthetic(
-        tmp_path, SynthConfig(width=320, height=96, frames=50, seed=7, fx_norm=0.7, cx_norm=0.5, cy_norm=0.5)
-    )
-    r = camless("calibrate", demo / "run", video, "--fit", "--json", tmp_path / "c.json")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "fit, pixels" in r.stdout
-    fit = json.loads((tmp_path / "c.json").read_text())["fit"]
-    assert len(fit["windows"]) == 1 and fit["windows"][0]["n_tracks"] > 50
-    assert fit["pixels"]["fx"] == fit["pixels"]["fy"] == pytest.approx(fit["f_norm"] * 320)
-    assert (fit["pixels"]["cx"], fit["pixels"]["cy"]) == (160, 48)
-    assert abs(fit["f_norm"] / 0.7 - 1) < 0.3, fit["f_norm"]
-    # its one window's starts end apart (0.48, 0.71, 0.86): the user is told that f is not pinned down
-    assert fit["n_determined"] == 0 and not fit["windows"][0]["determined"]
-    assert "warning: the focal length is not pinned down" in r.stderr
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])

@@ -189,9 +189,9 @@ def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((tmp_path / "b.json").read_text())["ground_truth"] == "annotated"
-    r = camless("eval", "shards", run / "run", "--data", run / "data" / "synthetic", "--json", tmp_path / "s.json")
+    r = camless("eval", "shards", run / "run", "--data", run / "data" / "synthetic", "--json", "-")  # a pipe
     assert r.returncode == 0, r.stderr[-2000:]
-    s = json.loads((tmp_path / "s.json").read_text())
+    s = json.loads(r.stdout)
     assert all(k in s for k in KEYS + ["n_images", "split", "checkpoint", "config"])
     d = s["datasets"]["synthetic"]
     assert d["n_images"] >= 14 and 0 < d["ate_mean"] < 10 and d["intrinsics"]["fx"]["reference"] == pytest.approx(0.7)
@@ -201,7 +201,7 @@ def test_eval_json_to_every_stdout(run, tmp_path):
     from helpers import json_on_every_stdout
 
     cmd = [CAMLESS, "eval", "shards", str(run / "run"), "--data", str(run / "data" / "synthetic"), "--json", "-"]
-    s = json_on_every_stdout(cmd, tmp_path)
+    s = json_on_every_stdout(cmd, tmp_path, modes=("file", "devnull"))  # (a pipe: test_end_to_end_kitti_and_shards)
     assert s["datasets"]["synthetic"]["n_images"] >= 14 and all(k in s for k in KEYS)
 
 

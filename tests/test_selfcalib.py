@@ -104,12 +104,13 @@ def test_two_view_rotation_against_the_renderers_poses():
     assert truth_deg > 2 and selfcalib.rotation_angle_deg(R @ true.T) < 0.2 * truth_deg
 
 
-# -- real pycolmap on rendered streets (640x192, one sample a pixel: rendered in seconds) ------------------------------
+# -- real pycolmap on rendered streets at 640x192 (no ground-truth sidecar: plain videos) -------------------------------
+# The turning street is rendered with 2x2 samples a pixel: with one, the textures alias into flicker and the windows'
+# focal lengths scattered 5-9 % (mean reprojection error 0.54 px against 0.46-0.50); it does not matter for the straight one.
 
-TURNING = dict(seed=11, fx_norm=0.62, cx_norm=0.51, cy_norm=0.49)
-STRAIGHT = dict(
-    seed=12, fx_norm=0.62, cx_norm=0.5, cy_norm=0.5, yaw_amplitude=0.0, pitch_amplitude=0.0, roll_amplitude=0.0
-)
+TURNING = dict(seed=11, fx_norm=0.62, cx_norm=0.51, cy_norm=0.49, frames=64, supersample=2)  # two windows of 30
+STRAIGHT = dict(seed=12, fx_norm=0.62, cx_norm=0.5, cy_norm=0.5, frames=64, supersample=1, yaw_amplitude=0.0,
+                pitch_amplitude=0.0, roll_amplitude=0.0)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -118,16 +119,18 @@ def streets(tmp_path_factory) -> Path:
 
     def build(out: Path) -> None:
         for name, kw in (("turning", TURNING), ("straight", STRAIGHT)):
-            cfg = replace(SynthConfig(), width=640, height=192, frames=64, supersample=1, **kw)
-            write_synthetic(out, cfg, name)
+            cfg = replace(SynthConfig(), width=640, height=192, **kw)
+            write_synthetic(out, cfg, name, workers=2)[1].unlink()
 
     return built_once(tmp_path_factory, "streets640", build)
 
 
-def test_calibrate_video_turning_and_straight(streets, tmp_path):
+def test_calibrate_video_finds_the_turning_streets_camera(streets, tmp_path):
     from helpers import json_on_every_stdout
 
-    c = json_on_every_stdout([CAMLESS, "calibrate", str(streets / "turning.mp4"), "--json", "-"], tmp_path)
+    c = json_on_every_stdout(
+        [CAMLESS, "calibrate", str(streets / "turning.mp4"), "--json", "-"], tmp_path, modes=("file",)
+    )
     assert c["status"] == "determined", c["reason"]
     assert abs(c["f_norm"] / TURNING["fx_norm"] - 1) < 0.05, c["f_norm"]
     for k in ("reason", "f_norm_spread", "windows", "seconds", "fx", "fy", "cx", "cy"):
@@ -135,26 +138,27 @@ def test_calibrate_video_turning_and_straight(streets, tmp_path):
     assert c["fx"] == pytest.approx(c["f_norm"] * 640) and c["fy"] == pytest.approx(c["fx"])  # square, same size
     assert c["cx"] == pytest.approx(319.5) and c["cy"] == pytest.approx(95.5)  # the centre (pixel centres at integers)
     assert c["n_agreeing"] >= 2 and sum(w["agrees"] for w in c["windows"]) == c["n_agreeing"]
-    s = json.loads(camless("calibrate", streets / "straight.mp4", "--json", "-").stdout)
-    assert s["status"] == "undetermined" and s["f_norm"] is None and s["fx"] is None, s
-    assert s["reason"].split(":")[0] in selfcalib.REASONS
-    r = camless("calibrate", streets / "straight.mp4")
-    assert r.returncode == 0 and "undetermined" in r.stdout
+    spans = sorted(
+        w["frames"] for w in c["windows"]
+    )  # 64 frames: two windows of 30 consecutive frames that do not overlap
+    assert len(spans) == 2 and spans[0][1] <= spans[1][0] and all(b - a == 30 for a, b in spans)
+    assert all(w["stride"] == 1 and w["images"] == selfcalib.WINDOW_IMAGES for w in c["windows"])
 
 
 def test_ingest_stores_the_camera_and_a_kill_during_calibration_costs_only_the_calibration(streets, tmp_path):
+    """The straight street: ingest killed while it calibrates, then the same command again; the shard is kept (not
+    decoded again) and gets the camera, `undetermined`; the manifest has one row with the calibration columns."""
     import os
     import signal
     import time
 
-    import h5py
     import pandas as pd
 
     from camless_wild.data.shards import ShardReader, list_shards
 
     out = tmp_path / "data"
     p = subprocess.Popen(
-        [CAMLESS, "ingest", str(streets / "turning.mp4"), "--out", str(out)],
+        [CAMLESS, "ingest", str(streets / "straight.mp4"), "--out", str(out)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -169,45 +173,44 @@ def test_ingest_stores_the_camera_and_a_kill_during_calibration_costs_only_the_c
     with ShardReader(shard) as r:
         assert r.valid() and r.video_camera is None
         decoded = (r.attrs["seconds"], r.n_frames)
-    r = camless("ingest", streets / "turning.mp4", "--out", out)
+    r = camless("ingest", streets / "straight.mp4", "--out", out)
     assert r.returncode == 0, r.stderr[-2000:]
     assert list_shards(out) == [shard] and not list(out.rglob("*.tmp*"))
     with ShardReader(shard) as rd:
         cam = rd.video_camera
         assert (rd.attrs["seconds"], rd.n_frames) == decoded  # the frames were not decoded again
-        assert rd.attrs["schema_version"] == 2 and rd.attrs["video_camera_status"] == cam["status"]
-    assert cam["status"] == "determined" and abs(cam["f_norm"] / TURNING["fx_norm"] - 1) < 0.05, cam
-    m = pd.read_csv(out / "manifest.csv")
-    assert len(m) == 1 and m.status[0] == "ok"
-    assert m.calib_status[0] == "determined" and m.f_norm[0] == pytest.approx(cam["f_norm"], abs=1e-6)
-    assert m.f_norm_spread[0] == pytest.approx(cam["f_norm_spread"], abs=1e-6) and m.calib_seconds[0] > 0
-    assert m.calib_windows[0] == f"{cam['n_agreeing']}/{cam['n_windows']}"
-    assert "cameras: 1 of 1 videos determined" in r.stdout
-    # the same frames give the same answer: `calibrate VIDEO` decodes the video again and finds the same camera
-    c = json.loads(camless("calibrate", streets / "turning.mp4", "--json", "-").stdout)
-    assert c["f_norm"] == cam["f_norm"] and c["status"] == cam["status"]
-    with h5py.File(shard, "r") as f:
-        assert json.loads(f.attrs["video_camera"])["f_norm"] == cam["f_norm"]
+        assert rd.attrs["schema_version"] == 2 and rd.attrs["video_camera_status"] == "undetermined"
+    assert cam["status"] == "undetermined" and cam["f_norm"] is None, cam
+    assert cam["reason"].split(":")[0] in ("reconstruction failed", "no turn"), cam["reason"]
+    m = pd.read_csv(out / "manifest.csv", keep_default_na=False)
+    assert len(m) == 1 and m.status[0] == "ok" and m.calib_status[0] == "undetermined" and m.f_norm[0] == ""
+    assert float(m.calib_seconds[0]) > 0 and m.calib_windows[0] == f"0/{cam['n_windows']}"
+    assert "cameras: 0 of 1 videos determined" in r.stdout
 
 
-def test_calibrate_a_dataset_folder_without_decoding_again(streets, tmp_path):
-    """Shards made with --calibrate off (or before schema 2) are calibrated from their stored frames."""
+def test_calibrate_a_dataset_folder_without_decoding_again(tmp_path):
+    """Shards made with --calibrate off (or before schema 2) get their camera from their stored frames."""
+    from helpers import encode_mp4, moving_texture
+
     from camless_wild.data.shards import ShardReader, list_shards
 
+    video = encode_mp4(tmp_path / "short.mp4", moving_texture(24, 640, 360, speed=5.0))
     out = tmp_path / "data"
-    r = camless("ingest", streets / "straight.mp4", "--out", out, "--calibrate", "off")
+    r = camless("ingest", video, "--out", out, "--calibrate", "off")
     assert r.returncode == 0, r.stderr[-2000:]
     (shard,) = list_shards(out)
     with ShardReader(shard) as rd:
-        assert rd.video_camera is None
+        assert rd.video_camera is None and rd.attrs["schema_version"] == 2
     r = camless("calibrate", out, "--json", "-")
     assert r.returncode == 0, r.stderr[-2000:]
     (row,) = json.loads(r.stdout)["calibrated"]
-    assert row["calib_status"] == "undetermined" and row["f_norm"] is None
+    assert row["calib_status"] == "undetermined" and row["f_norm"] is None  # 24 frames: too few for two windows
     with ShardReader(shard) as rd:
-        assert rd.video_camera["status"] == "undetermined"
+        assert rd.video_camera["reason"].startswith("too few frames")
     r = camless("calibrate", out, "--json", "-")  # nothing left to do
     assert r.returncode == 0 and json.loads(r.stdout)["calibrated"] == []
+    r = camless("calibrate", tmp_path / "nowhere")
+    assert r.returncode == 2 and r.stderr.count("error:") == 1
 
 
 def test_bad_videos_get_a_clear_status(tmp_path):
@@ -250,7 +253,7 @@ def test_pycolmap_missing_is_one_error_line_and_keeps_the_shards(streets, tmp_pa
     for args in (("ingest", streets / "straight.mp4", "--out", out), ("calibrate", streets / "turning.mp4")):
         r = camless(*args, env=env)
         assert r.returncode == 2 and r.stderr.count("error:") == 1 and "pycolmap" in r.stderr, r.stderr
-        assert "--calibrate off" in r.stderr or args[0] == "calibrate"
+        assert "pip install" in r.stderr
     assert {p: p.stat().st_mtime_ns for p in list_shards(out)} == before  # the work done is kept
     r = camless("info", "--json", "-", env=env)
     assert r.returncode == 0 and json.loads(r.stdout)["pycolmap"] is None

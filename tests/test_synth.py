@@ -108,16 +108,18 @@ def test_culled_rendering_equals_every_ray_against_every_object():
         for i in range(0, cfg.frames, 7):
             for a, b in zip(culled.render(i), plain.render(i)):
                 assert np.array_equal(a, b), (cfg, i)
-    # the culling by hand: a corner at or behind the camera plane -> every ray (conservative); off the image -> none;
-    # ahead -> its projected rectangle with one pixel of margin
+    # the culling by hand: wholly behind the camera -> none; across the camera plane -> the rectangle of its part in
+    # front: the cut at z = 0+ projects to infinity towards (-3/7, -3/7) (the segment's point at z = 0), so from the
+    # image's corner (0, 0) to the projection of the corner ahead (1, 1, 5), one pixel of margin; off the image -> none
     grid = PixelGrid(cfg.K, np.eye(3), cfg.width, cfg.height)
     across = np.array([[[-1.0, -1.0, -2.0], [1.0, 1.0, 5.0]]])
     behind, aside = across - [0, 0, 10.0], np.array([[[50.0, 0.0, 5.0], [60.0, 1.0, 6.0]]])
-    assert [len(c) for c in grid.candidates(np.concatenate([across, behind, aside]), np.zeros(3))] == [
-        96 * 64,
-        96 * 64,
-        0,
-    ]
+    u1, v1 = cfg.K[0, 2] + cfg.K[0, 0] * 0.2, cfg.K[1, 2] + cfg.K[1, 1] * 0.2
+    cut = grid.candidates(np.concatenate([across, behind, aside]), np.zeros(3))
+    assert [len(c) for c in cut] == [(int(np.ceil(u1)) + 2) * (int(np.ceil(v1)) + 2), 0, 0]
+    assert cut[0].max() == (int(np.ceil(v1)) + 1) * 96 + int(np.ceil(u1)) + 1  # the far corner of the rectangle
+    sets = PixelGrid(cfg.K, np.eye(3), cfg.width, cfg.height, sets=3).candidates(across, np.zeros(3))[0]
+    assert np.array_equal(sets, np.concatenate([cut[0] + k * 96 * 64 for k in range(3)]))  # each sub-pixel set alike
     (ahead,) = grid.candidates(np.array([[[0.0, 0.0, 10.0], [0.5, 0.25, 10.0]]]), np.zeros(3))
     u, v = cfg.K[0, 2] + cfg.K[0, 0] * np.array([0, 0.05]), cfg.K[1, 2] + cfg.K[1, 1] * np.array([0, 0.025])
     assert set(ahead % 96) == set(range(int(u[0]) - 1, int(np.ceil(u[1])) + 2))

@@ -37,6 +37,7 @@ class SynthConfig:
     pitch_amplitude: float = 0.02
     roll_amplitude: float = 0.015
     supersample: int = 2
+    blur: float = 0.0  # sigma (pixels) of a Gaussian lens blur of the colour image; 0: none
 
     @property
     def K_norm(self) -> tuple[float, float, float, float]:
@@ -324,16 +325,21 @@ def _keep_nearest(tt, rays, t, kind, obj, axis, surface: int, ids: np.ndarray, f
 
 @dataclass
 class PixelGrid:
-    """The rays of one camera view: pixel (u, v) is ray v * width + u; culls objects to their projected rectangle."""
+    """The rays of one camera view: pixel (u, v) of set k is ray k * width * height + v * width + u; culls objects to
+    their projected rectangle (in every set: the sets are sub-pixel offsets of the same pixels)."""
 
     K: np.ndarray  # [3, 3]
     R: np.ndarray  # [3, 3] camera-to-world rotation
     width: int
     height: int
+    sets: int = 1  # ray sets stacked one after the other (the sub-pixel samples), each the full grid
 
     def candidates(self, corners: np.ndarray, o: np.ndarray) -> list[np.ndarray]:
         """Corners of convex objects [B, C, 3] (world) seen from o -> per object the indices of the rays that can hit it:
-        all rays when a corner is at or behind the camera plane, none when its rectangle is off the image."""
+        those of its projected rectangle; of an object that reaches behind the camera, the rectangle of its part in
+        front (clipped at camera z = NEAR: a ray of camera z 1 hits only where t = z > 1e-6); none when off the
+        image or wholly behind."""
+        near = 1e-6
         cam = (corners - o) @ self.R  # R^T (X - o), row-wise
         z = cam[..., 2]
         front = (z > 1e-3).all(1)
@@ -341,17 +347,30 @@ class PixelGrid:
         u = self.K[0, 0] * cam[..., 0] / zs + self.K[0, 2]
         v = self.K[1, 1] * cam[..., 1] / zs + self.K[1, 2]
         out = []
+        n = self.width * self.height
         for b in range(len(corners)):
+            ub, vb = u[b], v[b]
             if not front[b]:
-                out.append(np.arange(self.width * self.height))
-                continue
+                ahead, behind = cam[b][z[b] > near], cam[b][z[b] <= near]
+                if not len(ahead):
+                    out.append(np.zeros(0, np.int64))
+                    continue
+                # the part in front is the hull of the corners ahead and of the points where the segments from them
+                # to the corners behind cross z = near
+                s = (near - behind[None, :, 2]) / (ahead[:, None, 2] - behind[None, :, 2])
+                cut = behind[None] + s[..., None] * (ahead[:, None] - behind[None])
+                pts = np.concatenate([ahead, cut.reshape(-1, 3)])
+                pz = np.maximum(pts[:, 2], near)
+                ub = np.clip(self.K[0, 0] * pts[:, 0] / pz + self.K[0, 2], -1e7, 1e7)
+                vb = np.clip(self.K[1, 1] * pts[:, 1] / pz + self.K[1, 2], -1e7, 1e7)
             # 1 pixel of margin: the rays are within 1/4 pixel of the centres (supersampling), plus round-off
-            u0, u1 = max(int(np.floor(u[b].min())) - 1, 0), min(int(np.ceil(u[b].max())) + 1, self.width - 1)
-            v0, v1 = max(int(np.floor(v[b].min())) - 1, 0), min(int(np.ceil(v[b].max())) + 1, self.height - 1)
+            u0, u1 = max(int(np.floor(ub.min())) - 1, 0), min(int(np.ceil(ub.max())) + 1, self.width - 1)
+            v0, v1 = max(int(np.floor(vb.min())) - 1, 0), min(int(np.ceil(vb.max())) + 1, self.height - 1)
             if u0 > u1 or v0 > v1:
                 out.append(np.zeros(0, np.int64))
                 continue
-            out.append((np.arange(v0, v1 + 1)[:, None] * self.width + np.arange(u0, u1 + 1)[None, :]).ravel())
+            one = (np.arange(v0, v1 + 1)[:, None] * self.width + np.arange(u0, u1 + 1)[None, :]).ravel()
+            out.append(one if self.sets == 1 else (np.arange(self.sets)[:, None] * n + one[None, :]).ravel())
         return out
 
 
@@ -370,14 +389,25 @@ class Renderer:
         """Frame i -> (RGB uint8 [H,W,3], depth float32 [H,W] (camera z, 0 = sky), surface kind int8 [H,W])."""
         cfg, pose = self.cfg, self.poses[i]
         R, o = pose[:3, :3], pose[:3, 3]
-        grid = PixelGrid(cfg.K, R, cfg.width, cfg.height) if self.cull else None
-        acc = np.zeros((cfg.height * cfg.width, 3), np.float32)
-        for rays in self.sub_rays:
-            d = rays @ R.T
-            acc += self.world.shade(o, d, *self.world.intersect(o, d, grid))
-        img = (acc / len(self.sub_rays) * 255 + 0.5).clip(0, 255).astype(np.uint8).reshape(cfg.height, cfg.width, 3)
-        d = self.centre_rays @ R.T
-        t, kind, _, _ = self.world.intersect(o, d, grid)
+        # every sub-pixel set and the centre set in one intersection (the same arithmetic per ray, once per object);
+        # with one sample a pixel the sample is the centre ray
+        sets = self.sub_rays + ([self.centre_rays] if cfg.supersample > 1 else [])
+        n = cfg.height * cfg.width
+        grid = PixelGrid(cfg.K, R, cfg.width, cfg.height, len(sets)) if self.cull else None
+        d = np.concatenate(sets) @ R.T
+        hit = self.world.intersect(o, d, grid)
+        m = n * len(self.sub_rays)
+        colour = self.world.shade(o, d[:m], *(x[:m] for x in hit))
+        acc = np.zeros((n, 3), np.float32)
+        for k in range(len(self.sub_rays)):
+            acc += colour[k * n : (k + 1) * n]
+        col = acc / len(self.sub_rays)
+        if cfg.blur > 0:  # the lens: without it one sample a pixel aliases the textures into flicker
+            import cv2
+
+            col = cv2.GaussianBlur(col.reshape(cfg.height, cfg.width, 3), (0, 0), cfg.blur).reshape(n, 3)
+        img = (col * 255 + 0.5).clip(0, 255).astype(np.uint8).reshape(cfg.height, cfg.width, 3)
+        t, kind = hit[0][-n:], hit[1][-n:]
         depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(cfg.height, cfg.width)  # rays have z = 1
         return img, depth, kind.reshape(cfg.height, cfg.width)
 
@@ -400,7 +430,7 @@ def render_workers(cfg: SynthConfig) -> int:
     core), one otherwise (starting a process costs ~0.5 s)."""
     import os
 
-    rays = cfg.width * cfg.height * cfg.frames * (cfg.supersample**2 + 1)
+    rays = cfg.width * cfg.height * cfg.frames * (cfg.supersample**2 + (cfg.supersample > 1))
     return 1 if rays < 2e7 else max(1, min(os.cpu_count() or 1, cfg.frames // 4))
 
 
