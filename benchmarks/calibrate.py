@@ -175,6 +175,7 @@ def main() -> int:
             "-" if c["f_norm_spread"] is None else f"{c['f_norm_spread']:.4f}",
             c["status"] + ("" if not c["reason"] else f" ({c['reason'].split(':')[0]})"),
             f"{c['n_agreeing']}/{c['n_windows']}",
+            f"{c['calibration_seconds']:.1f}",
             f"{c['seconds']:.1f}",
             {True: "same", False: "DIFFERENT"}.get(r.get("same_twice"), "-"),
             "-" if not p or p["f_norm"] is None else f"{p['f_norm']:.4f}",

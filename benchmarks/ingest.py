@@ -67,7 +67,9 @@ def pure_decode(path: Path, threads: int, skip_nonref: bool = False) -> tuple[in
     return n, time.perf_counter() - t0
 
 
-def run_ingest(paths: list[Path], out: Path, workers: int, threads: int, prefetch: bool = True) -> tuple[int, float]:
+def run_ingest(
+    paths: list[Path], out: Path, workers: int, threads: int, prefetch: bool = True, calibrate: bool = False
+) -> tuple[int, float]:
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.sources import expand_sources
 
@@ -76,12 +78,14 @@ def run_ingest(paths: list[Path], out: Path, workers: int, threads: int, prefetc
     rows, _ = ingest(
         srcs,
         out,
-        IngestOptions(decode_threads=threads, prefetch=prefetch, calibrate=False),
+        IngestOptions(decode_threads=threads, prefetch=prefetch, calibrate=calibrate),
         workers=workers,
         force=True,
     )  # 0 = auto
     dt = time.perf_counter() - t0
     assert all(r.status == "ok" for r in rows), [(r.status, r.error) for r in rows]
+    if calibrate:
+        return sum(r.n_decoded for r in rows), dt, rows
     return sum(r.n_decoded for r in rows), dt
 
 
@@ -151,6 +155,18 @@ def main() -> None:
             fps = k / dt
             t.add_row(name, str(w), str(k), f"{dt:.2f}", f"{fps:.0f}", f"{fps / floor:.2f}", f"{fps / floor1:.2f}")
         Console(width=200).print(t)
+        # the default ingest also self-calibrates each video from its stored frames (once, after the shard is written)
+        k, dt, done = run_ingest([clip], tmp / "oc", 1, 0, calibrate=True)
+        calib = sum(r.calib_seconds for r in done)
+        c = Table(title="the same ingest with self-calibration (the default), 1 worker, once")
+        for col in ("frames decoded", "seconds in all", "decode and filter", "calibration", "camera", "reason"):
+            c.add_column(col)
+        from camless_wild.data.shards import read_attrs
+
+        r0 = done[0]
+        reason = read_attrs(tmp / "oc" / r0.shard)["video_camera"]["reason"][:70]
+        c.add_row(str(k), f"{dt:.2f}", f"{dt - calib:.2f}", f"{calib:.2f}", r0.calib_status, reason)
+        Console(width=200).print(c)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -200,3 +200,32 @@ def test_url_tables_carry_their_columns_into_the_manifest(tmp_path):
         assert m.set_index("source").loc[str(good), "city"] == "Oslo" and set(m["status"]) == {"ok", "unavailable"}
     rows = read_manifest(out / "manifest.csv")
     assert {r.extra["licence"] for r in rows.values()} == {"CC-BY", "CC0"}
+
+
+def test_manifest_calibration_columns_round_trip(tmp_path):
+    """The camera columns are written and read back; an undetermined video has an empty f_norm, an uncalibrated one an
+    empty calib_status; a manifest of an older camless (no such columns) reads as uncalibrated."""
+    from camless_wild.data.manifest import COLUMNS, ManifestRow, read_manifest, write_manifest
+
+    a = ManifestRow(uid="a", source="a.mp4", status="ok", n_kept=10)
+    a.set_camera({"status": "determined", "f_norm": 0.6123456789, "f_norm_spread": 0.01, "n_agreeing": 2,
+                  "n_windows": 3, "seconds": 12.5})  # fmt: skip
+    b = ManifestRow(uid="b", source="b.mp4", status="ok")
+    b.set_camera({"status": "undetermined", "f_norm": None, "f_norm_spread": None, "n_agreeing": 0, "n_windows": 2,
+                  "seconds": 3.0})  # fmt: skip
+    c = ManifestRow(uid="c", source="c.mp4", status="too_short")
+    write_manifest(tmp_path / "m.csv", [a, b, c])
+    header = (tmp_path / "m.csv").read_text().splitlines()[0].split(",")
+    assert header == COLUMNS and {"calib_status", "f_norm", "f_norm_spread", "calib_windows", "calib_seconds"} <= set(
+        header
+    )
+    rows = read_manifest(tmp_path / "m.csv")
+    assert rows["a"].f_norm == pytest.approx(0.612346, abs=1e-6) and rows["a"].calib_windows == "2/3"
+    assert rows["a"].calib_seconds == pytest.approx(12.5) and rows["a"].calib_status == "determined"
+    assert rows["b"].f_norm is None and rows["b"].calib_status == "undetermined" and rows["b"].calib_windows == "0/2"
+    assert rows["c"].calib_status == "" and rows["c"].f_norm is None and rows["c"].calib_seconds == 0.0
+    old = tmp_path / "old.csv"
+    old.write_text(
+        "uid,source,status,error,attempts,n_decoded,n_kept,n_segments,shard,seconds\na,a.mp4,ok,,1,5,5,1,x,1\n"
+    )
+    assert read_manifest(old)["a"].calib_status == "" and read_manifest(old)["a"].f_norm is None
