@@ -35,8 +35,8 @@ def main() -> int:
     ap.add_argument("--val-every", type=int, default=100)
     ap.add_argument("--encoder", default="resnext50_32x4d")
     ap.add_argument("--pose-encoder", default="resnet50")
-    ap.add_argument("--intrinsics", default="learned")
-    ap.add_argument("--camera", default="square", help="square (default) | free (the paper)")
+    ap.add_argument("--intrinsics", default="learned", help="learned (the camera net: --camera net) | given")
+    ap.add_argument("--camera", default="square", help="the camera net's model: square (default) | free (the paper)")
     ap.add_argument("--principal-point", default="centre", help="centre (default) | learned (the paper)")
     ap.add_argument("--pose-reading", default="plain", help="plain (default, the paper) | focal")
     ap.add_argument("--pose", default="learned")
@@ -81,8 +81,8 @@ def main() -> int:
         batch_size=a.batch,
         encoder=a.encoder,
         pose_encoder=a.pose_encoder,
-        intrinsics=a.intrinsics,
-        camera=a.camera,
+        camera="net" if a.intrinsics == "learned" else "given",
+        camera_model=a.camera,
         principal_point=a.principal_point,
         pose_reading=a.pose_reading,
         pose=a.pose,

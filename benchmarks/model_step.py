@@ -21,13 +21,13 @@ import time
 
 CONFIGS = {
     "monodepth2-shaped (R18/R18, nearest, no unc., given K)": dict(
-        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, intrinsics="given"
+        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, camera="given"
     ),
     "monodepth2-shaped, learned K (train_step.py's R18 row)": dict(
-        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, intrinsics="learned"
+        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, camera="net"
     ),
     "paper (RX50/R50, ESPCN, uncertainty, learned K)": dict(
-        encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True, intrinsics="learned"
+        encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True, camera="net"
     ),
 }
 

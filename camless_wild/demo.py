@@ -28,19 +28,28 @@ class DemoOptions:
     seed: int = 0
     val_every: int = 100
     workers: int = 1
-    # the paper's camera: measured 2026-12-15 at these defaults, held-out abs_rel 0.210 (constant 0.561) in 500 steps;
-    # the square camera's K dived to fx/W 0.45 and took the depth with it (0.593): issue 11, NOTES.md
-    camera: str = "free"
+    # video: the training street is rendered at the shard size (self-calibration needs its pixels: METHOD.md 2c),
+    # calibrated at ingest and trained at width x height with that camera; net: the paper's camera net learns K (free
+    # model, learned principal point) from streets rendered at the training size
+    camera: str = "video"
+    camera_model: str = "free"
     principal_point: str = "learned"
+    shard_width: int = 640
+    shard_height: int = 192
+    render_workers: int = 2
+
+    @property
+    def render_size(self) -> tuple[int, int]:
+        return (self.shard_width, self.shard_height) if self.camera == "video" else (self.width, self.height)
 
 
 def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) -> dict:
-    from camless_wild import experiment
+    from camless_wild import experiment, video_cameras
     from camless_wild.data.shards import ShardReader, list_shards
     from camless_wild.data.synth import SynthConfig
     from camless_wild.eval.protocols import shards as eval_shards
     from camless_wild.eval.report import write_json
-    from camless_wild.inference import load_model
+    from camless_wild.inference import intrinsics_summary, load_model
     from camless_wild.model_card import record_evaluation
     from camless_wild.networks.camera_net import initial_intrinsics
     from camless_wild.predict import predict_image
@@ -48,17 +57,25 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     out = Path(o.out)
     t0 = time.time()
     timings = {}
+    rw, rh = o.render_size
+    calibrate = o.camera == "video"
     say(
-        f"1/4 rendering the synthetic world: {o.frames} + {o.val_frames} frames at {o.width}x{o.height}, "
-        f"then ingesting it through camless ingest (decode, static filter, shards)"
+        f"1/4 rendering the synthetic world: {o.frames} + {o.val_frames} frames at {rw}x{rh}, then ingesting it "
+        f"through camless ingest (decode, static filter, shards{', self-calibration of the camera' if calibrate else ''})"
     )
-    base = SynthConfig(width=o.width, height=o.height)
+    base = SynthConfig(width=rw, height=rh)
     world = experiment.make_world(
-        out, replace(base, frames=o.frames, seed=o.seed), replace(base, frames=o.val_frames, seed=o.seed + 100)
+        out,
+        replace(base, frames=o.frames, seed=o.seed),
+        replace(base, frames=o.val_frames, seed=o.seed + 100),
+        calibrate=calibrate,
+        workers=o.render_workers,
     )
     timings["render + ingest"] = time.time() - t0
+    how = {"video": "the camera self-calibrated at ingest", "net": "K learned by the camera net", "given": "K given"}
     say(
-        f"2/4 training the camless model ({o.encoder}/{o.pose_encoder}, ESPCN, uncertainty, learned K) for {o.steps} steps"
+        f"2/4 training the camless model ({o.encoder}/{o.pose_encoder}, ESPCN, uncertainty; {how[o.camera]}) at "
+        f"{o.width}x{o.height} for {o.steps} steps"
     )
     run = out / "run"
     cfg = experiment.train_config(
@@ -76,6 +93,7 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
         val_every=o.val_every,
         keep_checkpoints=1,  # the demo needs the last one only (each is ~340 MB with the optimizer state)
         camera=o.camera,
+        camera_model=o.camera_model,
         principal_point=o.principal_point,
         image_every=max(1, o.steps // 10),  # disparity / uncertainty pictures in TensorBoard
     )
@@ -84,6 +102,10 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     say("3/4 evaluating on the held-out street (depth, ATE, intrinsics)")
     loaded = load_model(run, "cpu")
     res = eval_shards(loaded, [f"{experiment.VAL}={world.val}"])
+    cams = video_cameras.load(run)
+    if cams is not None:  # the camera the run trained with, against the truth (the camera net's K means nothing here)
+        k = cams.K_of(experiment.TRAIN, cams.videos[0].video)
+        res = {"intrinsics": intrinsics_summary(np.array([k]), world.truth), "cameras": cams.to_dict(), **res}
     write_json(out / "eval.json", res)
     record_evaluation(run, "shards (held-out street)", res)
     say("4/4 pictures and report")
@@ -123,15 +145,17 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
         title="training loss and the share of pixels the auto-mask keeps",
     )
     steps_k = [r["step"] for r in tr]
-    viz.plot_grid(
-        pics / "intrinsics.png",
-        {
-            name: (steps_k, [r[key] for r in tr])
-            for name, key in (("fx/W", "fx"), ("fy/H", "fy"), ("cx/W", "cx"), ("cy/H", "cy"))
-        },
-        truth=dict(zip(("fx/W", "fy/H", "cx/W", "cy/H"), world.truth)),
-        title=f"learned intrinsics during training ({cfg.model.camera} camera, principal point {cfg.model.principal_point}; dashed: truth)",
-    )
+    if cams is None:  # K over the steps: only a camera that is learned moves
+        viz.plot_grid(
+            pics / "intrinsics.png",
+            {
+                name: (steps_k, [r[key] for r in tr])
+                for name, key in (("fx/W", "fx"), ("fy/H", "fy"), ("cx/W", "cx"), ("cy/H", "cy"))
+            },
+            truth=dict(zip(("fx/W", "fy/H", "cx/W", "cy/H"), world.truth)),
+            title=f"learned intrinsics during training ({cfg.model.camera_model} camera, principal point "
+            f"{cfg.model.principal_point}; dashed: truth)",
+        )
     if va:
         viz.plot_curves(
             pics / "abs_rel.png",
@@ -139,10 +163,11 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
             title="held-out depth abs_rel (median scaled)",
         )
     timings["total"] = time.time() - t0
-    init = initial_intrinsics(cfg.model.camera, o.width / o.height)
-    write_report(out, o, metrics, world.constant_abs_rel, world.truth, init, panels, bool(va), timings, steps)
+    init = initial_intrinsics(cfg.model.camera_model, o.width / o.height)
+    write_report(out, o, metrics, world.constant_abs_rel, world.truth, init, panels, bool(va), timings, steps, cams)
     return {
         "metrics": metrics,
+        "intrinsics": res.get("intrinsics") if cams is not None else metrics.get("intrinsics"),
         "constant_abs_rel": world.constant_abs_rel,
         "timings": timings,
         "report": str(out / "report.md"),
@@ -150,7 +175,17 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
 
 
 def write_report(
-    out: Path, o: DemoOptions, m: dict, constant: float, truth, init, panels, have_val: bool, timings: dict, steps: int
+    out: Path,
+    o: DemoOptions,
+    m: dict,
+    constant: float,
+    truth,
+    init,
+    panels,
+    have_val: bool,
+    timings: dict,
+    steps: int,
+    cams=None,
 ) -> None:
     from camless_wild.eval.depth import METRIC_KEYS
     from camless_wild.io import write_text_atomic
@@ -159,10 +194,10 @@ def write_report(
     lines = [
         "# camless demo",
         "",
-        f"A synthetic street (known camera, depth and poses) rendered at {o.width}x{o.height}, ingested with `camless ingest`, "
-        f"trained from scratch for {steps} steps ({o.encoder} depth / {o.pose_encoder} pose encoder, ESPCN + ICNR decoder, "
-        f"uncertainty, **intrinsics learned**), evaluated on a held-out street. Numbers below are read from `eval.json`, "
-        f"written by the evaluator (`camless eval shards`).",
+        f"A synthetic street (known camera, depth and poses) rendered at {o.render_size[0]}x{o.render_size[1]}, ingested "
+        f"with `camless ingest`{CAMERA_HOW[o.camera]}, trained from scratch at {o.width}x{o.height} for {steps} steps "
+        f"({o.encoder} depth / {o.pose_encoder} pose encoder, ESPCN + ICNR decoder, uncertainty), evaluated on a "
+        f"held-out street. Numbers below are read from `eval.json`, written by the evaluator (`camless eval shards`).",
         "",
         "## Depth on held-out frames (median scaled, 0 < depth < 80 m)",
         "",
@@ -176,9 +211,11 @@ def write_report(
     ]
     if "ate_mean" in m:
         lines += [f"Trajectory: ATE over 5-frame windows {m['ate_mean']:.4f} ± {m['ate_std']:.4f} m.", ""]
-    if k:
+    if cams is not None:
+        lines += ["## The camera of each video (`run/cameras.json`)", ""] + camera_rows(cams, truth)
+    elif k:
         lines += [
-            "## Camera intrinsics (learned, mean ± std over frame pairs)",
+            "## Camera intrinsics (learned by the camera net, mean ± std over frame pairs)",
             "",
             "| | fx/W | fy/H | cx/W | cy/H |",
             "|---|---|---|---|---|",
@@ -207,9 +244,9 @@ def write_report(
         "photometric error, and the auto-mask keeps more pixels as the warp starts to beat the unwarped frame "
         "(the right panel), so more, harder pixels enter the mean.",
         "",
-        "![intrinsics](pictures/intrinsics.png)",
-        "",
     ]
+    if cams is None:
+        lines += ["![intrinsics](pictures/intrinsics.png)", ""]
     if have_val:
         lines += ["![abs_rel](pictures/abs_rel.png)", ""]
     lines += [
@@ -222,3 +259,37 @@ def write_report(
         "",
     ]
     write_text_atomic(out / "report.md", "\n".join(lines))
+
+
+CAMERA_HOW = {
+    "video": " (which self-calibrates its camera by structure from motion: `camless calibrate`)",
+    "net": " (its camera learned by the paper's camera net, `--camera net`)",
+    "given": " (the camera given: `--camera given`)",
+}
+
+
+def camera_rows(cams, truth) -> list[str]:
+    """The report's table: each video's K (normalised to its stored frames) against the truth, and how it was found."""
+    rows = [
+        "| video | fx/W | fy/H | cx/W | cy/H | fx/W error | found by | status | windows agreeing |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for v in cams.videos:
+        err = 100.0 * (v.K_norm[0] / truth[0] - 1.0)
+        rows.append(
+            f"| {v.video} | " + " | ".join(f"{x:.4f}" for x in v.K_norm) + f" | {err:+.2f} % | {v.source} | "
+            f"{v.status}{' (' + v.reason + ')' if v.reason else ''} | {v.windows} |"
+        )
+    rows += [
+        "| truth | " + " | ".join(f"{x:.4f}" for x in truth) + " | | | | |",
+        "",
+        "Square pixels and the principal point at the image centre (self-calibration finds f only); the network trains "
+        "at its own size with this K scaled by the resize's stretch.",
+        "",
+    ]
+    if cams.pooled_from and any(v.source == "pooled" for v in cams.videos):
+        rows += [
+            f"Undetermined videos train on the pooled f/W {cams.pooled_f_norm:.4f} (median of the determined).",
+            "",
+        ]
+    return rows

@@ -32,10 +32,15 @@ def best_constant(gts: list[np.ndarray]) -> float:
 
 
 def make_world(
-    out: Path, train: SynthConfig, val: SynthConfig, size: tuple[int, int] | None = None, calibrate: bool = False
+    out: Path,
+    train: SynthConfig,
+    val: SynthConfig,
+    size: tuple[int, int] | None = None,
+    calibrate: bool = False,
+    workers: int | None = None,
 ) -> World:
-    """Render both streets and ingest them through `camless ingest` at `size` (default: the render size), with or
-    without the self-calibration of their cameras; cached in out."""
+    """Render both streets (`workers` processes) and ingest them through `camless ingest` at `size` (default: the render
+    size), with or without the self-calibration of the training street's camera; cached in out."""
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.sources import expand_sources
     from camless_wild.data.synth import write_synthetic
@@ -47,10 +52,10 @@ def make_world(
         data = out / "data" / name
         if (data / "stats.json").exists():
             continue
-        write_synthetic(out / "videos" / name, cfg, "street")
-        rows, _ = ingest(
-            expand_sources([str(out / "videos" / name)]), data, IngestOptions(width=w, height=h, calibrate=calibrate)
-        )
+        write_synthetic(out / "videos" / name, cfg, "street", workers=workers)
+        # the held-out street is only evaluated: its camera is never needed
+        opts = IngestOptions(width=w, height=h, calibrate=calibrate and name == "train")
+        rows, _ = ingest(expand_sources([str(out / "videos" / name)]), data, opts)
         bad = [r for r in rows if r.status != "ok"]
         if bad:
             raise DataError(f"ingest of the synthetic {name} street failed: {bad[0].status}: {bad[0].error}")
@@ -62,7 +67,7 @@ def make_world(
 
 def train_config(world: World, **options) -> TrainConfig:
     """A TrainConfig on the world's streets (held-out validation every 100 steps); options set any option by its name
-    (a TrainConfig field, or a model / loss field: encoder=..., camera=..., automask=...)."""
+    (a TrainConfig field, or a model / loss field: encoder=..., camera="net", automask=...)."""
     base = dict(
         data=[f"{TRAIN}={world.train}"],
         mix=TRAIN,

@@ -49,6 +49,28 @@ def _datasets(specs: list[str]) -> list[str]:
     return lines
 
 
+def _camera_lines(run: Path, m: dict) -> list[str]:
+    from camless_wild.video_cameras import load
+
+    mode = m.get("camera", "net") if "intrinsics" not in m else {"given": "given"}.get(m["intrinsics"], "net")
+    if mode == "net":
+        model = m.get("camera_model", m.get("camera"))
+        return [
+            f"- camera: the paper's camera net (`--camera net`), `{model}` model, principal point "
+            f"`{m.get('principal_point')}`, pose reading `{m.get('pose_reading')}`"
+        ]
+    cams = load(run)
+    if cams is None:
+        return [f"- camera: `--camera {mode}`"]
+    lines = [f"- camera: `--camera {mode}`, the K of each video (`cameras.json`):"]
+    for v in cams.videos:
+        how = v.source + (f", {v.status} ({v.reason or 'windows ' + v.windows})" if v.status else "")
+        lines.append(f"  - `{v.dataset}/{v.video}`: f/W {v.f_norm:.4f} ({how})")
+    if cams.pooled_from and any(v.source == "pooled" for v in cams.videos):
+        lines.append(f"  - pooled f/W {cams.pooled_f_norm:.4f}: the median of {', '.join(cams.pooled_from)}")
+    return lines
+
+
 def write_model_card(run: Path) -> Path:
     """Render RUN/MODEL_CARD.md from config.json, metrics.jsonl and evaluations.json."""
     run = Path(run)
@@ -64,15 +86,14 @@ def write_model_card(run: Path) -> Path:
     lines = [
         f"# Model card: {run.name}",
         "",
-        "A CamLessMonoDepth model trained with camless: monocular depth (relative scale), ego-motion, pixel-wise uncertainty "
-        "and the camera intrinsics, learned from video without calibration.",
+        "A CamLessMonoDepth model trained with camless: monocular depth (relative scale), ego-motion and pixel-wise uncertainty, "
+        "trained from video without a calibrated camera.",
         "",
         "## Model",
         "",
         f"- depth encoder `{m.get('encoder')}`, pose encoder `{m.get('pose_encoder')}`, decoder upsampling `{m.get('upsample')}`, "
         f"uncertainty head: {m.get('uncertainty')}",
-        f"- camera: `{m.get('camera')}` model, principal point `{m.get('principal_point')}`, pose reading `{m.get('pose_reading')}`, "
-        f"intrinsics {m.get('intrinsics')}",
+        *_camera_lines(run, m),
         f"- input {cfg.get('width')}x{cfg.get('height')}; initial weights `{m.get('pretrained')}`",
         "",
         "## Training data",
@@ -86,7 +107,7 @@ def write_model_card(run: Path) -> Path:
     ]
     if last:
         lines += [
-            f"Trained for {last['step']} steps; last training loss {last['loss']:.4f}; learned K (normalised) "
+            f"Trained for {last['step']} steps; last training loss {last['loss']:.4f}; K of the last batch (normalised) "
             f"fx/W {last['fx']:.4f}, fy/H {last['fy']:.4f}, cx/W {last['cx']:.4f}, cy/H {last['cy']:.4f}.",
             "",
         ]
@@ -118,8 +139,8 @@ def write_model_card(run: Path) -> Path:
         "- Depth is relative: multiply by a known scale (`camless predict --scale`) for metres.",
         "- Trained on the data above; other cameras, weather and scenes may need fine-tuning. Moving objects that keep pace "
         "with the camera get wrong (too far) depth, as in every self-supervised monocular method.",
-        "- The learned intrinsics are only as good as the rotation in the training video (README: Measured; "
-        "`camless calibrate --fit` estimates a video's focal length by bundle adjustment instead).",
+        "- A camera is found only from a video that turns (self-calibration by structure from motion, README: "
+        "Measured); a video that drives straight trains on the pooled focal length of the others, or on --focal.",
         "",
         "## Licence of the data",
         "",

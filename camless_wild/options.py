@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from camless_wild.errors import ConfigError, WeightsError
 
 ENCODERS = ("resnet18", "resnet34", "resnet50", "resnet101", "resnext50_32x4d", "resnext101_32x8d")
+CAMERA_MODES = ("video", "net", "given")  # where K comes from: METHOD.md 2c
 CAMERA_MODELS = ("square", "free")
 PRINCIPAL_POINTS = ("centre", "learned")
 POSE_READINGS = ("plain", "focal")
@@ -35,8 +36,12 @@ class ModelOptions:
     pretrained: str = "none"  # none | imagenet | path to a torchvision state dict (both encoders)
     upsample: str = "espcn"  # espcn | nearest
     uncertainty: bool = True
-    intrinsics: str = "learned"  # learned | given (batch["K_norm"])
-    camera: str = "square"  # square (one focal length in pixels) | free (the paper: fx, fy separate); METHOD.md 2b
+    # video: each sample's K is its video's self-calibrated camera (batch["K_norm"], train/cameras.py); net: the paper's
+    # camera net on the pose features; given: the K of the data's metadata (KITTI's calibration, the synthetic truth)
+    camera: str = "video"
+    camera_model: str = (
+        "square"  # --camera net: square (one focal length in pixels) | free (the paper: fx, fy); METHOD.md 2b
+    )
     principal_point: str = "centre"  # centre (fixed) | learned (the paper)
     pose_reading: str = (
         "plain"  # plain (the paper) | focal: pitch, yaw, t_x, t_y in units of the focal length vs its init
@@ -51,13 +56,18 @@ class ModelOptions:
     align_corners: bool = True
     init_depth: float | None = None  # start the depth net at this depth (m); None: sigmoid(0), i.e. ~0.2 m
 
+    @property
+    def k_from_data(self) -> bool:
+        """Whether K comes with the batch (video or given) rather than from the camera net."""
+        return self.camera != "net"
+
     def validate(self) -> None:
         check_encoder_name(self.encoder)
         check_encoder_name(self.pose_encoder)
         for name, value, allowed in [
             ("upsample", self.upsample, ("espcn", "nearest")),
-            ("intrinsics", self.intrinsics, ("learned", "given")),
-            ("camera", self.camera, CAMERA_MODELS),
+            ("camera", self.camera, CAMERA_MODES),
+            ("camera_model", self.camera_model, CAMERA_MODELS),
             ("principal_point", self.principal_point, PRINCIPAL_POINTS),
             ("pose_reading", self.pose_reading, POSE_READINGS),
             ("pose", self.pose, ("learned", "given")),

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from enum import Enum
 
-from camless_wild.options import BACKENDS, CAMERA_MODELS, ENCODERS, POSE_READINGS, PRINCIPAL_POINTS
+from camless_wild.options import BACKENDS, CAMERA_MODELS, CAMERA_MODES, ENCODERS, POSE_READINGS, PRINCIPAL_POINTS
 
 
 def _choices(name: str, values) -> type[Enum]:
@@ -14,8 +14,9 @@ def _choices(name: str, values) -> type[Enum]:
 
 Encoder = _choices("Encoder", ENCODERS)
 Upsample = _choices("Upsample", ("espcn", "nearest"))
-Source = _choices("Source", ("learned", "given"))  # --intrinsics, --pose, --depth
-Camera = _choices("Camera", CAMERA_MODELS)
+Source = _choices("Source", ("learned", "given"))  # --pose, --depth
+CameraMode = _choices("CameraMode", CAMERA_MODES)
+CameraModel = _choices("CameraModel", CAMERA_MODELS)
 PrincipalPoint = _choices("PrincipalPoint", PRINCIPAL_POINTS)
 PoseReading = _choices("PoseReading", POSE_READINGS)
 ExportFormat = _choices("ExportFormat", ("onnx", "torchscript", "weights"))

@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from camless_cli.choices import Camera
+from camless_cli.choices import CameraMode, CameraModel
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -20,15 +20,19 @@ def demo(
         Path("demo"), "--out", "-o", help="Folder for the videos, shards, run, pictures and report.md."
     ),
     steps: int = typer.Option(
-        500, min=1, help="Training steps (500: about 4 minutes in all on 2 CPU cores at 192x64)."
+        500, min=1, help="Training steps (500: about 5 minutes in all on 2 CPU cores at 192x64)."
     ),
-    size: str = typer.Option("192x64", help="Frame size WxH."),
+    size: str = typer.Option("192x64", help="Training size WxH."),
     frames: int = typer.Option(200, min=10, help="Frames of the training street."),
     seed: int = typer.Option(0),
-    camera: Camera = typer.Option(
-        Camera.free,
-        help="free: the paper's camera (fx, fy, learned principal point; learns the demo's depth in 500 steps); "
-        "square: one focal length, centred principal point (the train default; its K dives in short runs, README).",
+    camera: CameraMode = typer.Option(
+        CameraMode.video,
+        help="video: the street is rendered at 640x192, its camera self-calibrated at ingest and used in training; "
+        "net: the paper's camera net learns K; given: the true K.",
+    ),
+    camera_model: CameraModel = typer.Option(
+        CameraModel.free,
+        help="--camera net: free (the paper: fx, fy, learned principal point) or square (one focal length, centred).",
     ),
 ) -> None:
     """The whole path on a built-in synthetic world: render, ingest, train, evaluate, predict; writes OUT/report.md."""
@@ -66,7 +70,8 @@ def demo(
             frames=frames,
             seed=seed,
             camera=camera.value,
-            principal_point="learned" if camera.value == "free" else "centre",
+            camera_model=camera_model.value,
+            principal_point="learned" if camera_model.value == "free" else "centre",
         ),
         say=lambda s: console.print(s),
         on_event=on_event,
@@ -79,10 +84,11 @@ def demo(
     t.add_row("delta < 1.25", f"{m['delta1']:.3f}")
     if "ate_mean" in m:
         t.add_row("ATE 5-frame", f"{m['ate_mean']:.4f} ± {m['ate_std']:.4f}")
-    if "intrinsics" in m:
-        k = m["intrinsics"]
+    k = res.get("intrinsics")
+    if k:
         t.add_row(
-            "learned fx/W fy/H (truth)",
+            ("self-calibrated" if camera.value == "video" else "learned" if camera.value == "net" else "given")
+            + " fx/W fy/H (truth)",
             f"{k['fx']['mean']:.3f} {k['fy']['mean']:.3f} ({k['fx']['reference']:.3f} {k['fy']['reference']:.3f})",
         )
     t.add_row("time", f"{res['timings']['total']:.0f} s")

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from camless_cli.choices import Camera, Encoder, PoseReading, PrincipalPoint, Source, Upsample
+from camless_cli.choices import CameraMode, CameraModel, Encoder, PoseReading, PrincipalPoint, Source, Upsample
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -33,6 +33,20 @@ def _h(text: str, name: str) -> str:
     from camless_wild.train.config import default_of
 
     return f"{text} (default {default_of(name)}, unless --config or --resume sets it)"  # no [...]: rich markup
+
+
+def _focal(value: Optional[str]) -> Optional[float]:
+    from camless_wild.errors import ConfigError
+
+    if value is None:
+        return None
+    try:
+        f = float(value)
+    except ValueError:
+        f = float("nan")
+    if not 0 < f < 100:
+        raise ConfigError(f"--focal is f/W, the focal length over the image width (e.g. 0.9), not '{value}'")
+    return f
 
 
 @commands.command(epilog=EXAMPLE)
@@ -58,12 +72,24 @@ def train(
     uncertainty: Optional[bool] = typer.Option(
         None, "--uncertainty/--no-uncertainty", help=_h("Uncertainty head and loss (eq. 3).", "uncertainty")
     ),
-    intrinsics: Optional[Source] = typer.Option(
-        None, help=_h("learned (camless) or given (from shard metadata).", "intrinsics")
-    ),
-    camera: Optional[Camera] = typer.Option(
+    camera: Optional[CameraMode] = typer.Option(
         None,
-        help=_h("Camera model: square (one focal length in pixels) or free (fx, fy separate, the paper).", "camera"),
+        help=_h(
+            "Where K comes from: video (each video's self-calibration from ingest; undetermined videos get the "
+            "median f/W of the determined ones), net (the paper's camera net), given (the data's calibration).",
+            "camera",
+        ),
+    ),
+    focal: Optional[str] = typer.Option(
+        None,
+        callback=_focal,
+        help="With --camera video: this f/W (focal length over image width, e.g. 0.9) for every video.",
+    ),
+    camera_model: Optional[CameraModel] = typer.Option(
+        None,
+        help=_h(
+            "--camera net: square (one focal length in pixels) or free (fx, fy separate, the paper).", "camera_model"
+        ),
     ),
     principal_point: Optional[PrincipalPoint] = typer.Option(
         None, help=_h("centre (fixed at the image centre) or learned (the paper).", "principal_point")
@@ -82,10 +108,12 @@ def train(
         None, help=_h("learned, or given (true depth of synthetic shards; for debugging K).", "depth")
     ),
     lr: Optional[float] = typer.Option(None, help=_h("Learning rate (x0.1 after 15 epochs).", "lr")),
-    camera_lr: Optional[float] = typer.Option(None, help="Learning rate of the camera heads' biases (default: --lr)."),
+    camera_lr: Optional[float] = typer.Option(
+        None, help="--camera net: learning rate of the camera heads' biases (default: --lr)."
+    ),
     camera_warmup: Optional[int] = typer.Option(
         None,
-        help=_h("Steps during which K stays at its init before the camera net learns (0: the paper).", "camera_warmup"),
+        help=_h("--camera net: steps during which K stays at its init (0: the paper).", "camera_warmup"),
     ),
     seed: Optional[int] = typer.Option(None, help=_h("Seed of initialisation, data order and augmentation.", "seed")),
     workers: Optional[int] = typer.Option(None, help=_h("DataLoader worker processes.", "workers")),
@@ -109,7 +137,8 @@ def train(
     device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:N or mps (default: cuda when available)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
 ) -> None:
-    """Train depth, pose, uncertainty and camera intrinsics from shards (the paper's recipe by default)."""
+    """Train depth, pose and uncertainty from shards, each video with its own self-calibrated camera (the paper's recipe
+    otherwise; --camera net is the paper's camera net)."""
     flags = dict(locals())  # every option by its name: a new option is one parameter here and one field in TrainConfig
     from camless_wild.train import distributed
     from camless_wild.train.config import resolve
@@ -147,6 +176,8 @@ def train(
                 ips=ips,
                 loss="-" if d["loss"] is None else f"{d['loss']:.4f}",
             )
+        elif kind == "cameras":
+            console.print(camera_line(d))
         elif kind == "val":
             console.print(
                 f"validation at step {d['step']}: abs_rel {d.get('val/abs_rel', float('nan')):.4f}  "
@@ -169,9 +200,10 @@ def train(
     t.add_column("value", justify="right")
     t.add_row("steps", f"{result['step']} / {result['total_steps']}")
     if last:
+        what = "learned" if cfg.model.camera == "net" else "last batch's"
         t.add_row("loss", f"{last['loss']:.4f}")
-        t.add_row("learned fx/W  fy/H", f"{last['fx']:.4f}  {last['fy']:.4f}")
-        t.add_row("learned cx/W  cy/H", f"{last['cx']:.4f}  {last['cy']:.4f}")
+        t.add_row(f"{what} fx/W  fy/H", f"{last['fx']:.4f}  {last['fy']:.4f}")
+        t.add_row(f"{what} cx/W  cy/H", f"{last['cx']:.4f}  {last['cy']:.4f}")
     t.add_row("non-finite steps skipped", str(result["nonfinite_skipped"]))
     Console().print(t)
     if result["interrupted"]:
@@ -179,3 +211,18 @@ def train(
             f"[yellow]interrupted[/]: checkpoint saved at step {result['step']}; rerun with --resume to continue"
         )
         raise typer.Exit(130)
+
+
+def camera_line(d: dict) -> str:
+    """One line on the run's cameras (video_cameras.RunCameras.summary)."""
+    if d["mode"] == "given":
+        return f"cameras: the data's calibration for {d['videos']} video(s)"
+    if d.get("focal") is not None:
+        return f"cameras: f/W {d['focal']:.4f} (--focal) for {d['videos']} video(s)"
+    line = f"cameras: {d['self_calibrated']} of {d['videos']} video(s) self-calibrated"
+    if d["on_pooled_focal"]:
+        line += (
+            f"; {len(d['on_pooled_focal'])} undetermined on the pooled f/W {d['pooled_f_norm']:.4f} "
+            f"(median of {len(d['pooled_from'])}): {', '.join(d['on_pooled_focal'])}"
+        )
+    return line

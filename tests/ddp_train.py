@@ -20,6 +20,7 @@ def main() -> None:
         encoder="resnet18",
         pose_encoder="resnet18",
         pretrained="none",
+        camera="net",
         steps=3,
         workers=0,
         log_every=1,

@@ -101,7 +101,7 @@ def build_kitti_tree(root: Path, sample: Path, video: Path) -> Path:
 
 # the smallest real training run the CLI tests use: 192x64, ResNet-18 encoders, no pretrained weights, no loader workers
 SMALL_TRAIN = ["--size", "192x64", "--batch-size", "2", "--encoder", "resnet18", "--pose-encoder", "resnet18",
-               "--pretrained", "none", "--workers", "0"]  # fmt: skip
+               "--pretrained", "none", "--workers", "0", "--camera", "net"]  # fmt: skip
 
 
 def dev_stdout_state() -> tuple[bool, str]:

@@ -46,6 +46,7 @@ def _cfg(world: experiment.World, **kw) -> TrainConfig:
                 encoder="resnet18",
                 pose_encoder="resnet18",
                 workers=0,
+                camera="net",
                 log_every=5,
                 val_every=25,
             ),
@@ -60,7 +61,7 @@ def test_true_pose_and_K_fed_beat_constant_depth_by_30_percent(world, tmp_path):
     constant = best_constant_abs_rel(gts)
     assert constant <= world.constant_abs_rel
     # held-out abs_rel at steps 60 / 70 / 80 / 90 / 100: 0.296 / 0.302 / 0.220 / 0.236 / 0.203 (bar 0.306); --amp: 0.217 at 80
-    t = Trainer(_cfg(world, pose="given", intrinsics="given", steps=80, val_every=80), tmp_path / "run")
+    t = Trainer(_cfg(world, pose="given", camera="given", steps=80, val_every=80), tmp_path / "run")
     t.fit()
     val = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if "val/abs_rel" in x]
     final = val[-1]["val/abs_rel"]

@@ -119,7 +119,7 @@ def _batch(b, h, w, seed=0):
 def test_full_paper_model_forward_backward_640x192():
     torch.manual_seed(0)
     # RX50 depth, R50 pose, ESPCN, uncertainty, learned K with the paper's camera (fx, fy, cx, cy all learned)
-    model = CamLessModel(ModelOptions(camera="free", principal_point="learned"))
+    model = CamLessModel(ModelOptions(camera="net", camera_model="free", principal_point="learned"))
     assert model.depth.encoder.name == "resnext50_32x4d" and model.pose_camera.encoder.name == "resnet50"
     batch = _batch(2, 192, 640)
     out = model(batch)
@@ -152,7 +152,7 @@ def test_given_intrinsics_and_pose_are_used():
         ModelOptions(
             encoder="resnet18",
             pose_encoder="resnet18",
-            intrinsics="given",
+            camera="given",
             pose="given",
             upsample="nearest",
             uncertainty=False,

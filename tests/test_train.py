@@ -67,7 +67,7 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
         "1e-3",
         "--camera-warmup",
         "2",
-        "--camera",
+        "--camera-model",
         "free",
         "--principal-point",
         "learned",
@@ -75,10 +75,10 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     cfg = json.loads((run / "config.json").read_text())
     m = cfg["model"]  # config.json nests the model's options (and the loss's) under their owners
-    assert (m["camera"], m["principal_point"], m["pose_reading"]) == ("free", "learned", "plain")
+    assert (m["camera_model"], m["principal_point"], m["pose_reading"]) == ("free", "learned", "plain")
     assert (
         cfg["mix"] == "kitti,wild"
-        and m["intrinsics"] == "learned"
+        and m["camera"] == "net"
         and cfg["width"] == 192
         and "automask" in cfg["loss"]
     )
@@ -97,14 +97,14 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     assert [x["step"] for x in recs] == [1, 2, 3]
     assert all(np.isfinite(x["loss"]) and 0 < x["fx"] for x in recs)
     ck = ckpt.load(ckpt.latest(run))
-    assert ck["step"] == 3 and ck["model_options"]["intrinsics"] == "learned"
-    assert (ck["model_options"]["camera"], ck["model_options"]["principal_point"]) == ("free", "learned")
+    assert ck["step"] == 3 and ck["model_options"]["camera"] == "net"
+    assert (ck["model_options"]["camera_model"], ck["model_options"]["principal_point"]) == ("free", "learned")
     assert cfg["camera_lr"] == 1e-3 and [g["lr"] for g in ck["optimizer"]["param_groups"]] == [1e-4, 1e-3]
     # --camera-warmup 2: steps 1-2 leave the camera net untouched, step 3 is its first Adam step (|delta| = lr per element)
     assert cfg["camera_warmup"] == 2 and all(abs(x["fx"] - 0.5) < 1e-6 and abs(x["fy"] - 0.5) < 1e-6 for x in recs)
     init = CamLessModel(
         ModelOptions(
-            encoder="resnet18", pose_encoder="resnet18", pretrained="none", camera="free", principal_point="learned"
+            encoder="resnet18", pose_encoder="resnet18", pretrained="none", camera="net", camera_model="free", principal_point="learned"
         )
     ).state_dict()
     for key in ("pose_camera.camera.inconv1.bias", "pose_camera.camera.inconv2.bias"):

@@ -119,7 +119,8 @@ def test_config_round_trip_and_bad_config(tmp_path):
         m.pose_encoder,
         m.upsample,
         m.uncertainty,
-        m.intrinsics,
+        m.camera,
+        m.camera_model,
         m.pretrained,
         d.batch_size,
         d.epochs,
@@ -127,7 +128,7 @@ def test_config_round_trip_and_bad_config(tmp_path):
         d.lr_step_epochs,
         d.width,
         d.height,
-    ) == ("resnext50_32x4d", "resnet50", "espcn", True, "learned", "imagenet", 12, 25, 1e-4, 15, 640, 192)
+    ) == ("resnext50_32x4d", "resnet50", "espcn", True, "video", "square", "imagenet", 12, 25, 1e-4, 15, 640, 192)
 
 
 def _train(*args) -> subprocess.CompletedProcess:
@@ -150,7 +151,7 @@ def test_errors_stop_before_training(synthetic, tmp_path):
                     dst.attrs[k] = v
             dst.attrs["kind"] = "wild"
     cases = [
-        ((["--data", tmp_path / "d", "--mix", "wild", "--intrinsics", "given"]), "carry no intrinsics"),
+        ((["--data", tmp_path / "d", "--mix", "wild", "--camera", "given"]), "carry no calibration"),
         ((["--data", tmp_path / "nowhere", "--mix", "wild"]), "does not exist"),
         ((["--data", tmp_path / "d", "--mix", "kitti,wild"]), "'kitti', which is not among the datasets found: wild"),
         ((["--data", tmp_path / "d", "--mix", "wild", "--config", tmp_path / "missing.json"]), "config file"),
@@ -191,12 +192,12 @@ def test_errors_stop_before_training(synthetic, tmp_path):
 def test_resolve_flags_over_config_and_type_checked_values(tmp_path):
     from camless_wild.train.trainer import model_changes
 
-    base = configure(encoder="resnet18", camera="free", steps=7, size="192x64")
+    base = configure(encoder="resnet18", camera="net", camera_model="free", steps=7, size="192x64")
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.json").write_text(base.to_json())
     # resuming reads the run's own config; flags that are given win, None / empty flags are not given
     cfg = resolve(tmp_path / "run", True, None, {"steps": 9, "data": [], "lr": None, "automask": False, "out": "x"})
-    assert (cfg.model.encoder, cfg.model.camera, cfg.steps, cfg.loss.automask, cfg.lr) == (
+    assert (cfg.model.encoder, cfg.model.camera_model, cfg.steps, cfg.loss.automask, cfg.lr) == (
         "resnet18",
         "free",
         9,
@@ -207,11 +208,16 @@ def test_resolve_flags_over_config_and_type_checked_values(tmp_path):
         resolve(tmp_path / "run", True, None, {"steeps": 3})
     # what a resume may not change: the model (pretrained aside) and the size
     assert (
-        model_changes(base, configure(encoder="resnet18", camera="free", steps=1, size="192x64", pretrained="none"))
+        model_changes(
+            base,
+            configure(
+                encoder="resnet18", camera="net", camera_model="free", steps=1, size="192x64", pretrained="none"
+            ),
+        )
         == []
     )
-    assert model_changes(base, configure(encoder="resnet18", camera="square", size="256x64")) == [
-        "model.camera 'free' -> 'square'",
+    assert model_changes(base, configure(encoder="resnet18", camera="video", camera_model="free", size="256x64")) == [
+        "model.camera 'net' -> 'video'",
         "width 192 -> 256",
     ]
     # config.json values are type-checked, naming the key; the flat form of older runs still loads
@@ -331,7 +337,7 @@ def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
     model = CamLessModel(
         ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", depth="given", pose="given")
     )
-    model.options.intrinsics = "given"
+    model.options.camera = "given"
     with torch.no_grad():
         plain = model(batch)
         with torch.autocast("cpu", dtype=torch.bfloat16):

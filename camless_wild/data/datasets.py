@@ -36,6 +36,9 @@ class ShardTriplets:
         self.size = r.size
         self.kind = r.kind
         k = r.intrinsics
+        self.metadata_K = None if k is None else tuple(float(x) for x in k)  # KITTI's calibration, the synthetic truth
+        self.video_camera = r.video_camera  # the self-calibration (None: made before it, or --calibrate off)
+        # the K a sample carries (normalised to the stored frames): the metadata's until the trainer assigns the run's
         self.K_norm = None if k is None else np.asarray(k, dtype=np.float32)
         r.close()  # reopened in the process that loads
         n = len(seg)
@@ -93,6 +96,17 @@ class NamedDataset:
     def locate(self, i: int) -> tuple[ShardTriplets, int]:
         j = int(np.searchsorted(self.offsets, i, side="right") - 1)
         return self.shards[j], i - int(self.offsets[j])
+
+    def camera_inputs(self) -> list:
+        """What each shard says about its video's camera (video_cameras.assign's input)."""
+        from camless_wild.video_cameras import VideoInput
+
+        return [VideoInput(self.name, s.path.stem, s.size, s.video_camera, s.metadata_K) for s in self.shards]
+
+    def use_cameras(self, cameras) -> None:
+        """Each sample carries the K the run assigned to its video (video_cameras.RunCameras)."""
+        for s in self.shards:
+            s.K_norm = np.asarray(cameras.K_of(self.name, s.path.stem), dtype=np.float32)
 
     @property
     def has_intrinsics(self) -> bool:

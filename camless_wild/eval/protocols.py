@@ -16,6 +16,7 @@ from camless_wild.errors import DataError
 from camless_wild.eval.depth import METRIC_KEYS, disp_to_gt_size, evaluate_depth
 from camless_wild.eval.pose import ate_windows, local_from_global
 from camless_wild.inference import LoadedModel, describe, intrinsics_summary, predict_disparity, predict_pairs
+from camless_wild.video_cameras import centred_K
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -202,8 +203,12 @@ def shards(
             raise DataError(
                 f"dataset '{name}' has no ground-truth depth in its shards (only synthetic shards do); use eval kitti-*"
             )
-        gts, preds, ates, ks, refs = [], [], [], [], []
+        gts, preds, ates, ks, refs, calibrated = [], [], [], [], [], []
+        net = loaded.config.model.camera == "net"
         for shard in ds.shards:
+            cam = shard.video_camera
+            if cam and cam.get("status") == "determined":
+                calibrated.append(centred_K(cam["f_norm"], shard.size))
             with ShardReader(shard.path) as r:
                 frames = r.frames()
                 depth = r.array("depth")
@@ -234,8 +239,10 @@ def shards(
         if ates:
             a = np.concatenate(ates)
             res["ate_mean"], res["ate_std"] = float(a.mean()), float(a.std())
-        if ks:
-            ref = refs[0] if refs and all(r == refs[0] for r in refs) else None
+        ref = refs[0] if refs and all(r == refs[0] for r in refs) else None
+        if ks and net:  # the camera net's K over pairs
             res["intrinsics"] = intrinsics_summary(np.concatenate(ks), ref)
+        elif calibrated:  # a run that does not learn K: the shards' self-calibration against their calibration
+            res["intrinsics"] = {**intrinsics_summary(np.array(calibrated), ref), "source": "self-calibration"}
         out["datasets"][name] = res
     return out

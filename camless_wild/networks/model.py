@@ -89,7 +89,7 @@ class CamLessModel(nn.Module):
     """The one call the trainer makes.
 
     batch: "color_aug" {-1,0,1: [B,3,H,W]} (network input), "color" {same, un-augmented, used for warping};
-    optional "K_norm" [B,4] (intrinsics given), "T" {-1,1: [B,4,4]} target->source (pose given), "depth" [B,1,H,W]
+    optional "K_norm" [B,4] (K from the data: --camera video or given), "T" {-1,1: [B,4,4]} target->source (pose given), "depth" [B,1,H,W]
     (depth given) and "pixel_aspect" [B] (the resize's stretch of square pixels; 1 if absent).
     Returns "disp"/"uncertainty" (4 scales, decoder sizes, finest first), "depth" (4 scales at input size),
     "warped" (4 scales of {offset: [B,3,H,W]}), "axisangle"/"translation"/"T" per offset, "K_norm" [B,4],
@@ -112,7 +112,11 @@ class CamLessModel(nn.Module):
             init_disp = float(geometry.depth_to_disp(torch.tensor(init_depth), options.min_depth, options.max_depth))
         self.depth = DepthNet(options.encoder, options.pretrained, options.upsample, options.uncertainty, init_disp)
         self.pose_camera = PoseCameraNet(
-            options.pose_encoder, options.pretrained, options.camera, options.principal_point, options.pose_reading
+            options.pose_encoder,
+            options.pretrained,
+            options.camera_model,
+            options.principal_point,
+            options.pose_reading,
         )
 
     @property
@@ -149,7 +153,7 @@ class CamLessModel(nn.Module):
             out: dict = {"disp": self._given_disparity(batch), "uncertainty": None}
         else:
             out = dict(self.depth(color_aug[0]))
-        if self.options.pose == "given" and self.options.intrinsics == "given":
+        if self.options.pose == "given" and self.options.k_from_data:
             out.update({"axisangle": {}, "translation": {}, "T": {}, "K_pairs": {}})
         else:
             out.update(self.predict_pose(color_aug, batch.get("pixel_aspect", 1.0)))
@@ -185,7 +189,7 @@ class CamLessModel(nn.Module):
         sources = [k for k in SOURCE_OFFSETS if k in color]
         if self.options.pose == "given":
             out["T"] = {k: batch["T"][k] for k in sources}
-        if self.options.intrinsics == "given":
+        if self.options.k_from_data:
             k_norm = batch["K_norm"]
             out["K_norm"] = k_norm
             k_per = {k: k_norm for k in sources}

@@ -39,6 +39,7 @@ class TrainConfig:
     epochs: int = 25
     steps: int | None = None  # bound by optimizer steps instead (smoke runs, tests)
     lr: float = 1e-4
+    focal: float | None = None  # --camera video: this f/W for every video instead of its self-calibration
     camera_lr: float | None = None  # lr of the camera heads' biases (the K they start from); None: lr (the paper)
     camera_warmup: int = 0  # steps during which K stays at its init (no gradient to the camera net); 0: the paper
     lr_step_epochs: int = 15  # lr *= lr_gamma at the END of this many epochs
@@ -67,6 +68,10 @@ class TrainConfig:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, not {v}")
         if self.lr <= 0 or (self.camera_lr is not None and self.camera_lr <= 0):
             raise ConfigError("--lr and --camera-lr must be positive")
+        if self.focal is not None and not (0 < self.focal < 100):  # NaN fails too
+            raise ConfigError(f"--focal is f/W, a positive number such as 0.9; not {self.focal}")
+        if self.focal is not None and self.model.camera != "video":
+            raise ConfigError("--focal gives every video's focal length; it needs --camera video")
         if self.camera_warmup < 0:
             raise ConfigError("--camera-warmup must be >= 0 steps")
         if self.workers < 0 or self.image_every < 0:
@@ -91,11 +96,15 @@ class TrainConfig:
         model_names = {f.name for f in fields(ModelOptions)}
         loss_names = {f.name for f in fields(LossOptions)}
         for k in list(d):  # the flat form: model and loss keys at the top level
-            if k not in names and k in model_names:
+            if k not in names and (k in model_names or k == "intrinsics"):
                 model[k] = d.pop(k)
             elif k not in names and k in loss_names:
                 loss[k] = d.pop(k)
         d.pop("scales", None)  # a fixed 4 in every config written before it went
+        d.pop("cameras", None)  # what the run found (train/cameras.py writes it beside the config), not an option
+        if "intrinsics" in model:  # before --camera video: intrinsics learned | given, camera square | free
+            model["camera_model"] = model.pop("camera", "square")
+            model["camera"] = {"learned": "net", "given": "given"}.get(model.pop("intrinsics"), "net")
         if "uncertainty" in loss:
             loss.pop("uncertainty")  # it follows the model (the loss weights by the head's output)
         unknown = (
@@ -200,7 +209,7 @@ def resolve(out: Path, resume: bool, config: Path | None, flags: dict[str, Any])
 
 
 def configure(**options: Any) -> TrainConfig:
-    """The defaults with options set by name, as flags would (`configure(encoder="resnet18", camera="free", steps=10)`)."""
+    """The defaults with options set by name, as flags would (`configure(encoder="resnet18", camera="net", steps=10)`)."""
     cfg = TrainConfig()
     for name, value in options.items():
         set_option(cfg, name, value)

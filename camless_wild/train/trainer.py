@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import time
 from collections.abc import Callable
@@ -13,6 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from camless_wild import video_cameras
 from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix, resolve_data
 from camless_wild.device import autocast_dtype
 from camless_wild.errors import CamlessError, ConfigError, DataError
@@ -153,13 +155,15 @@ class Trainer:
         self.resume_from = existing if resume else None
         self.datasets, self.weights = load_datasets(cfg.data, cfg.mix)
         m = cfg.model
-        if m.intrinsics == "given":
-            lacking = [d.name for d in self.datasets if not d.has_intrinsics]
-            if lacking:
-                raise DataError(
-                    f"--intrinsics given, but dataset(s) {', '.join(lacking)} carry no intrinsics (in-the-wild video "
-                    f"never does); use --intrinsics learned, or mix only kitti / synthetic shards"
-                )
+        self.cameras = (
+            None  # --camera video | given: the K of every video (video_cameras.py), saved as RUN/cameras.json
+        )
+        if m.k_from_data:
+            self.cameras = video_cameras.assign(
+                [v for d in self.datasets for v in d.camera_inputs()], m.camera, cfg.focal
+            )
+            for d in self.datasets:
+                d.use_cameras(self.cameras)
         if m.pose == "given":
             lacking = [d.name for d in self.datasets if not d.has_pose]
             if lacking:
@@ -185,7 +189,7 @@ class Trainer:
             # DDP waits for a gradient of every parameter unless told otherwise: with K, pose or depth given, K frozen in the
             # warm-up, or the principal point held at the centre, some heads get none in a step
             unused = (
-                m.intrinsics == "given"
+                m.k_from_data
                 or m.pose == "given"
                 or m.depth == "given"
                 or cfg.camera_warmup > 0
@@ -233,7 +237,13 @@ class Trainer:
             from camless_wild.io import write_text_atomic
 
             self.run.mkdir(parents=True, exist_ok=True)
-            write_text_atomic(self.run / "config.json", cfg.to_json())
+            config = cfg.to_dict()
+            if self.cameras is not None:
+                video_cameras.save(self.run, self.cameras)
+                config["cameras"] = self.cameras.summary()  # what the run found; TrainConfig.from_dict skips it
+            write_text_atomic(self.run / "config.json", json.dumps(config, indent=2) + "\n")
+        if self.cameras is not None:
+            self.on_event("cameras", self.cameras.summary())
 
     # --- checkpoints -------------------------------------------------------------------------
     def save(self) -> Path | None:
@@ -320,7 +330,10 @@ class Trainer:
 
     def fit(self) -> dict:
         cfg = self.cfg
-        self.log.open(self.step, cfg.to_dict())
+        config = cfg.to_dict()
+        if self.cameras is not None:
+            config["cameras"] = self.cameras.summary()
+        self.log.open(self.step, config)
         old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
         for s in old:
             signal.signal(s, self._handle_signal)

@@ -1,0 +1,185 @@
+"""The camera of every video a run trains on (METHOD.md 2c): its self-calibration from the shard, the pooled focal length
+for a video whose camera is undetermined, or one f/W for all (--focal); saved as RUN/cameras.json, which evaluation,
+calibrate and predict read.
+
+K is normalised to the stored frames (fx/W, fy/H, cx/W, cy/H): square pixels, so fy/H = f_norm * W / H, and the
+principal point at the image centre, (W - 1) / 2 with pixel centres at integers (geometry's convention; COLMAP's W / 2
+with centres at half-integers is the same point). The trainer's resize to the training size adjusts it with the stretch.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from camless_wild.errors import ConfigError, DataError
+
+FILE = "cameras.json"
+SOURCES = ("self-calibration", "pooled", "focal", "given")
+
+
+@dataclass(frozen=True)
+class VideoInput:
+    """What a shard says about its video's camera."""
+
+    dataset: str
+    video: str  # the shard's name (one shard per video, drive or street)
+    size: tuple[int, int]  # stored frames (W, H)
+    camera: dict | None  # the shard's self-calibration (selfcalib.VideoCamera.as_dict), None before schema 2
+    metadata_K: tuple[float, float, float, float] | None = None  # KITTI's calibration / the synthetic truth
+
+
+@dataclass
+class VideoK:
+    dataset: str
+    video: str
+    size: tuple[int, int]
+    K_norm: tuple[float, float, float, float]  # normalised to the stored frames
+    source: str  # one of SOURCES
+    status: str = ""  # the self-calibration's status and reason, windows agreeing/reconstructed
+    reason: str = ""
+    windows: str = ""
+    f_norm_calibrated: float | None = None
+
+    @property
+    def f_norm(self) -> float:
+        return self.K_norm[0]
+
+
+@dataclass
+class RunCameras:
+    mode: str  # video | given
+    videos: list[VideoK]
+    focal: float | None = None
+    pooled_f_norm: float | None = None
+    pooled_from: list[str] = field(default_factory=list)  # the determined videos the pooled value is the median of
+
+    def K_of(self, dataset: str, video: str) -> tuple[float, float, float, float]:
+        for v in self.videos:
+            if v.dataset == dataset and v.video == video:
+                return v.K_norm
+        raise KeyError(f"{dataset}/{video}")
+
+    def find(self, video: str) -> VideoK | None:
+        """The run's video of this name (a shard name, or a video file's stem), None if the run did not train on it."""
+        for v in self.videos:
+            if v.video == video or Path(v.video).stem == Path(video).stem:
+                return v
+        return None
+
+    def summary(self) -> dict:
+        """The short form config.json, the log and MODEL_CARD.md carry."""
+        pooled = [v.video for v in self.videos if v.source == "pooled"]
+        return {
+            "mode": self.mode,
+            "focal": self.focal,
+            "videos": len(self.videos),
+            "self_calibrated": sum(v.source == "self-calibration" for v in self.videos),
+            "pooled_f_norm": self.pooled_f_norm,
+            "pooled_from": self.pooled_from,
+            "on_pooled_focal": pooled,
+        }
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "summary": self.summary()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RunCameras:
+        videos = [VideoK(**{**v, "size": tuple(v["size"]), "K_norm": tuple(v["K_norm"])}) for v in d.get("videos", [])]
+        return cls(d["mode"], videos, d.get("focal"), d.get("pooled_f_norm"), list(d.get("pooled_from", [])))
+
+
+def centred_K(f_norm: float, size: tuple[int, int]) -> tuple[float, float, float, float]:
+    """Normalised K of square pixels with focal length f_norm * W and the principal point at the image centre."""
+    w, h = size
+    return (float(f_norm), float(f_norm) * w / h, (w - 1) / (2 * w), (h - 1) / (2 * h))
+
+
+def pooled_focal(f_norms: list[float]) -> float:
+    """The median f/W of the determined videos (the middle two averaged for an even count)."""
+    if not f_norms:
+        raise ValueError("no determined video to pool")
+    return float(np.median(np.asarray(f_norms, dtype=np.float64)))
+
+
+def assign(videos: list[VideoInput], mode: str, focal: float | None = None) -> RunCameras:
+    """Each video's K for a run in `mode` (video | given); DataError saying what to do when a camera is missing."""
+    if mode == "given":
+        lacking = sorted({v.dataset for v in videos if v.metadata_K is None})
+        if lacking:
+            raise DataError(
+                f"--camera given, but dataset(s) {', '.join(lacking)} carry no calibration (video from the internet "
+                f"never does); use --camera video (each video's self-calibration) or --camera net"
+            )
+        return RunCameras("given", [VideoK(v.dataset, v.video, v.size, tuple(v.metadata_K), "given") for v in videos])
+    if mode != "video":
+        raise ConfigError(f"a run's cameras are assigned for --camera video or given, not '{mode}'")
+    if focal is not None:
+        return RunCameras(
+            "video",
+            [VideoK(v.dataset, v.video, v.size, centred_K(focal, v.size), "focal", **_calib(v)) for v in videos],
+            focal=float(focal),
+        )
+    missing = [v for v in videos if v.camera is None]
+    if missing:
+        folders = sorted({v.dataset for v in missing})
+        raise DataError(
+            f"{len(missing)} shard(s) of dataset(s) {', '.join(folders)} (e.g. {missing[0].video}) were made before "
+            f"self-calibration and carry no camera; run `camless calibrate DATASET_FOLDER` on each (no decoding "
+            f"again), or pass --focal F or --camera net"
+        )
+    determined = [v for v in videos if v.camera.get("status") == "determined" and v.camera.get("f_norm")]
+    if not determined:
+        reasons = sorted({str(v.camera.get("reason") or "?") for v in videos})
+        raise DataError(
+            f"no video of this run has a determined camera ({len(videos)} undetermined: {'; '.join(reasons)}); "
+            f"pass --focal F (f/W, if you know the camera) or --camera net (the paper's camera network)"
+        )
+    pooled = pooled_focal([float(v.camera["f_norm"]) for v in determined])
+    names = [f"{v.dataset}/{v.video}" for v in determined]
+    out = []
+    for v in videos:
+        if v in determined:
+            out.append(
+                VideoK(
+                    v.dataset, v.video, v.size, centred_K(v.camera["f_norm"], v.size), "self-calibration", **_calib(v)
+                )
+            )
+        else:
+            out.append(VideoK(v.dataset, v.video, v.size, centred_K(pooled, v.size), "pooled", **_calib(v)))
+    return RunCameras("video", out, pooled_f_norm=pooled, pooled_from=names)
+
+
+def _calib(v: VideoInput) -> dict:
+    c = v.camera or {}
+    n = c.get("n_windows")
+    windows = f"{c.get('n_agreeing', 0)}/{n}" if n is not None else ""
+    f = c.get("f_norm")
+    return {
+        "status": str(c.get("status", "")),
+        "reason": str(c.get("reason") or ""),
+        "windows": windows,
+        "f_norm_calibrated": None if f is None else float(f),
+    }
+
+
+def save(run: Path, cameras: RunCameras) -> Path:
+    from camless_wild.io import write_text_atomic
+
+    p = Path(run) / FILE
+    write_text_atomic(p, json.dumps(cameras.to_dict(), indent=2) + "\n")
+    return p
+
+
+def load(run: Path) -> RunCameras | None:
+    """The run's cameras, None for a run that has none (--camera net, or a run made before cameras.json)."""
+    p = Path(run) / FILE
+    if not p.is_file():
+        return None
+    try:
+        return RunCameras.from_dict(json.loads(p.read_text()))
+    except (ValueError, KeyError, TypeError) as e:
+        raise DataError(f"{p} is damaged ({e}); retrain, or restore it from a copy of the run") from None

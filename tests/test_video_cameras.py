@@ -1,0 +1,210 @@
+"""--camera video: each sample's K is its video's self-calibrated camera (pooled for undetermined videos, --focal for
+all), the run's cameras.json; --camera net is the paper's camera net, unchanged."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import SMALL_TRAIN
+
+from camless_wild import video_cameras as vc
+from camless_wild.data.ingest import IngestOptions, ingest
+from camless_wild.data.shards import ShardReader, list_shards, write_camera
+from camless_wild.data.sources import expand_sources
+from camless_wild.data.synth import SynthConfig, write_synthetic
+from camless_wild.errors import CamlessError, DataError
+from camless_wild.geometry import adjust_intrinsics
+from camless_wild.selfcalib import VideoCamera, undetermined
+from camless_wild.train.config import TrainConfig, configure
+from camless_wild.train.trainer import Trainer, model_changes
+
+CAMLESS = str(Path(sys.executable).with_name("camless"))
+
+
+def determined(f_norm: float, size=(640, 192)) -> dict:
+    return VideoCamera("determined", "", size, f_norm * size[0], f_norm, 0.004, 3, 3, 12.0).as_dict()
+
+
+def test_centred_K_and_the_pooled_focal_by_hand():
+    # square pixels: fy/H = f W / H; the centre (W - 1) / 2 with pixel centres at integers
+    assert vc.centred_K(0.7, (640, 192)) == pytest.approx((0.7, 0.7 * 640 / 192, 319.5 / 640, 95.5 / 192))
+    assert vc.pooled_focal([0.55, 0.9, 0.7]) == pytest.approx(0.7)
+    assert vc.pooled_focal([0.5, 0.7]) == pytest.approx(0.6)
+    with pytest.raises(ValueError):
+        vc.pooled_focal([])
+
+
+def _inputs(*cams, sizes=None):
+    return [vc.VideoInput("wild", f"v{i}", (sizes or {}).get(i, (640, 192)), c, None) for i, c in enumerate(cams)]
+
+
+def test_assign_video_pooled_focal_given_and_the_errors():
+    und = undetermined("no turn: 3.1 deg", (640, 192)).as_dict()
+    run = vc.assign(_inputs(determined(0.55, (640, 192)), determined(0.9, (640, 192)), und), "video")
+    assert [v.source for v in run.videos] == ["self-calibration", "self-calibration", "pooled"]
+    assert run.pooled_f_norm == pytest.approx(0.725) and run.pooled_from == ["wild/v0", "wild/v1"]
+    assert run.videos[2].K_norm == pytest.approx(vc.centred_K(0.725, (640, 192)))
+    assert run.videos[2].reason == "no turn: 3.1 deg" and run.summary()["on_pooled_focal"] == ["v2"]
+    # --focal: every video, calibrated or not
+    run = vc.assign(_inputs(determined(0.55, (640, 192)), und), "video", focal=0.8)
+    assert [v.K_norm[0] for v in run.videos] == [0.8, 0.8] and {v.source for v in run.videos} == {"focal"}
+    # the round trip of cameras.json
+    assert vc.RunCameras.from_dict(json.loads(json.dumps(run.to_dict()))) == run
+    with pytest.raises(DataError, match="--focal F .* or --camera net"):
+        vc.assign(_inputs(und, und), "video")
+    with pytest.raises(DataError, match="camless calibrate DATASET_FOLDER"):
+        vc.assign(_inputs(determined(0.55), None), "video")
+    with pytest.raises(DataError, match="carry no calibration"):
+        vc.assign(_inputs(determined(0.55)), "given")
+    given = vc.assign([vc.VideoInput("kitti", "d", (640, 192), None, (0.58, 1.9, 0.5, 0.5))], "given")
+    assert given.videos[0].K_norm == (0.58, 1.9, 0.5, 0.5) and given.videos[0].source == "given"
+
+
+@pytest.fixture(scope="module")
+def videos(tmp_path_factory) -> Path:
+    """Three short streets (16 frames: too few to self-calibrate; stored at ingest's 640x192) given cameras by hand: f/W 0.55 and 0.9
+    determined, one undetermined; and a shard with no camera (made before self-calibration)."""
+    root = tmp_path_factory.mktemp("vc")
+    write_synthetic(root / "video", SynthConfig(width=192, height=64, frames=16, seed=7))
+    ingest(expand_sources([str(root / "video")]), root / "one", IngestOptions(calibrate=False))
+    (shard,) = list_shards(root / "one")
+    data = root / "data" / "wild" / "shards"
+    data.mkdir(parents=True)
+    for name, cam in (
+        ("a", determined(0.55)),
+        ("b", determined(0.9)),
+        ("c", undetermined("no turn: 2.0 deg", (640, 192)).as_dict()),
+    ):
+        shutil.copyfile(shard, data / f"{name}.h5")
+        write_camera(data / f"{name}.h5", cam)
+    old = root / "old" / "wild" / "shards"
+    old.mkdir(parents=True)
+    shutil.copyfile(shard, old / "a.h5")
+    return root
+
+
+def _cfg(data: Path, **kw) -> TrainConfig:
+    base = dict(
+        data=[f"wild={data}"],
+        mix="wild",
+        width=256,
+        height=64,
+        batch_size=2,
+        encoder="resnet18",
+        pose_encoder="resnet18",
+        pretrained="none",
+        workers=0,
+        steps=1,
+        log_every=1,
+        augment=False,
+    )
+    return configure(**{**base, **kw})
+
+
+def test_each_sample_carries_its_videos_K_with_the_stretch(videos, tmp_path):
+    """Stored 640x192, trained at 256x64 (x0.4 across, x1/3 down: a stretch): fx/W stays f, fy/H = f 640 (square
+    pixels) / 3 / 64, the centre moves with the resize (u -> s(u + 1/2) - 1/2): cx = (320 * 0.4 - 0.5) / 256,
+    cy = (96 / 3 - 0.5) / 64. The undetermined video: the median f/W of the others."""
+    t = Trainer(_cfg(videos / "data" / "wild"), tmp_path / "run")
+    ds = t.datasets[0]
+    expect = {"a": 0.55, "b": 0.9, "c": (0.55 + 0.9) / 2}
+    for d, shard in enumerate(ds.shards):
+        j = int(ds.offsets[d])
+        k = t.dataset[(0, j, -1)]["K_norm"].numpy()
+        f = expect[shard.path.stem]
+        assert k == pytest.approx([f, f * 640 / 3 / 64, 127.5 / 256, 31.5 / 64], rel=1e-6), shard.path.stem
+        # the same as geometry's own adjustment of the stored frames' K
+        same = adjust_intrinsics(vc.centred_K(f, (640, 192)), (640, 192), (0.4, 1 / 3), (0, 0, 256, 64))
+        assert k == pytest.approx(same, rel=1e-6)
+        assert float(t.dataset[(0, j, -1)]["pixel_aspect"]) == pytest.approx((1 / 3) / 0.4)
+    t.fit()
+    cams = vc.load(tmp_path / "run")
+    assert {v.video: (v.source, round(v.f_norm, 6)) for v in cams.videos} == {
+        "a": ("self-calibration", 0.55),
+        "b": ("self-calibration", 0.9),
+        "c": ("pooled", 0.725),
+    }
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["cameras"]["pooled_f_norm"] == pytest.approx(0.725) and cfg["cameras"]["on_pooled_focal"] == ["c"]
+    assert TrainConfig.load(tmp_path / "run" / "config.json").model.camera == "video"  # the record is not an option
+    card = (tmp_path / "run" / "MODEL_CARD.md").read_text()
+    assert "pooled f/W 0.7250" in card and "`wild/c`" in card
+    # a resume may not change the camera mode
+    assert model_changes(t.cfg, _cfg(videos / "data" / "wild", camera="net")) == ["model.camera 'video' -> 'net'"]
+
+
+def test_no_determined_camera_and_a_shard_without_one_stop_with_what_to_do(videos, tmp_path):
+    one = tmp_path / "c" / "shards"
+    one.mkdir(parents=True)
+    shutil.copyfile(videos / "data" / "wild" / "shards" / "c.h5", one / "c.h5")
+    with pytest.raises(DataError, match="no video of this run has a determined camera.*--focal F.*--camera net"):
+        Trainer(_cfg(one.parent), tmp_path / "r1")
+    with pytest.raises(DataError, match="carry no camera; run `camless calibrate DATASET_FOLDER`"):
+        Trainer(_cfg(videos / "old" / "wild"), tmp_path / "r2")
+    t = Trainer(_cfg(videos / "old" / "wild", focal=0.8), tmp_path / "r3")  # --focal needs no calibration
+    assert t.dataset[(0, 0, -1)]["K_norm"][0] == pytest.approx(0.8)
+
+
+def test_focal_flag_errors_are_one_line(videos, tmp_path):
+    base = [CAMLESS, "train", *SMALL_TRAIN[:-2], "--data", str(videos / "data"), "--mix", "wild", "--steps", "1"]
+    for bad in ("0", "-0.5", "abc", "nan"):
+        r = subprocess.run([*base, "--focal", bad, "--out", str(tmp_path / bad)], capture_output=True, text=True)
+        assert r.returncode == 2 and r.stderr.count("error:") == 1 and "--focal" in r.stderr, (bad, r.stderr)
+        assert "Traceback" not in r.stderr and not (tmp_path / bad).exists()
+    r = subprocess.run(
+        [*base, "--focal", "0.9", "--camera", "net", "--out", str(tmp_path / "n")], capture_output=True, text=True
+    )
+    assert r.returncode == 2 and "needs --camera video" in r.stderr
+
+
+def test_legacy_configs_map_to_the_camera_modes():
+    old = TrainConfig.from_dict({"model": {"intrinsics": "learned", "camera": "free"}})
+    assert (old.model.camera, old.model.camera_model) == ("net", "free")
+    flat = TrainConfig.from_dict({"intrinsics": "given", "encoder": "resnet18"})
+    assert (flat.model.camera, flat.model.camera_model) == ("given", "square")
+    with pytest.raises(CamlessError, match="needs --camera video"):
+        configure(camera="net", focal=0.9).validate()
+
+
+def test_camera_net_gives_the_losses_of_before_the_camera_modes(videos, tmp_path):
+    """Three steps of --camera net (free camera, learned principal point) on a fixed seed: the losses and K that
+    `intrinsics learned, camera free` gave before this change (measured with the code of commit 23bca9b on the same
+    street, the same options)."""
+    cfg = configure(
+        data=[f"synthetic={videos / 'one'}"],
+        mix="synthetic",
+        width=192,
+        height=64,
+        batch_size=2,
+        encoder="resnet18",
+        pose_encoder="resnet18",
+        pretrained="none",
+        workers=0,
+        steps=3,
+        log_every=1,
+        seed=0,
+        camera_lr=1e-3,
+        principal_point="learned",
+        camera="net",
+        camera_model="free",
+    )
+    Trainer(cfg, tmp_path / "run").fit()
+    recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    got = np.array([(r["loss"], r["fx"], r["fy"]) for r in recs if "loss" in r])
+    before = np.array(
+        [
+            (0.9626506567001343, 0.5, 0.5),
+            (0.8457839488983154, 0.5005550980567932, 0.4994865357875824),
+            (0.6917648315429688, 0.5010478496551514, 0.49903351068496704),
+        ]
+    )
+    np.testing.assert_allclose(got, before, rtol=1e-4)
+    assert not (tmp_path / "run" / vc.FILE).exists()
+    with ShardReader(list_shards(videos / "one")[0]) as r:
+        assert r.video_camera is None
