@@ -38,7 +38,9 @@ def test_initial_camera_for_any_input(camera, pp, expected):
 
 def test_free_camera_starts_exactly_at_the_papers_values():
     model = CamLessModel(
-        ModelOptions(encoder="resnet18", pose_encoder="resnet18", camera="net", camera_model="free", principal_point="learned")
+        ModelOptions(
+            encoder="resnet18", pose_encoder="resnet18", camera="net", camera_model="free", principal_point="learned"
+        )
     )
     color = {k: torch.rand(2, 3, 64, 192) for k in (-1, 0, 1)}
     out = model({"color": color, "color_aug": color})

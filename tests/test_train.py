@@ -76,12 +76,7 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     cfg = json.loads((run / "config.json").read_text())
     m = cfg["model"]  # config.json nests the model's options (and the loss's) under their owners
     assert (m["camera_model"], m["principal_point"], m["pose_reading"]) == ("free", "learned", "plain")
-    assert (
-        cfg["mix"] == "kitti,wild"
-        and m["camera"] == "net"
-        and cfg["width"] == 192
-        and "automask" in cfg["loss"]
-    )
+    assert cfg["mix"] == "kitti,wild" and m["camera"] == "net" and cfg["width"] == 192 and "automask" in cfg["loss"]
     assert ckpt.latest(run).name == "step_00000003.pt"
     assert list((run / "tb").glob("events.out.tfevents.*"))
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -104,7 +99,12 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     assert cfg["camera_warmup"] == 2 and all(abs(x["fx"] - 0.5) < 1e-6 and abs(x["fy"] - 0.5) < 1e-6 for x in recs)
     init = CamLessModel(
         ModelOptions(
-            encoder="resnet18", pose_encoder="resnet18", pretrained="none", camera="net", camera_model="free", principal_point="learned"
+            encoder="resnet18",
+            pose_encoder="resnet18",
+            pretrained="none",
+            camera="net",
+            camera_model="free",
+            principal_point="learned",
         )
     ).state_dict()
     for key in ("pose_camera.camera.inconv1.bias", "pose_camera.camera.inconv2.bias"):

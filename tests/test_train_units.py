@@ -210,9 +210,7 @@ def test_resolve_flags_over_config_and_type_checked_values(tmp_path):
     assert (
         model_changes(
             base,
-            configure(
-                encoder="resnet18", camera="net", camera_model="free", steps=1, size="192x64", pretrained="none"
-            ),
+            configure(encoder="resnet18", camera="net", camera_model="free", steps=1, size="192x64", pretrained="none"),
         )
         == []
     )
