@@ -139,3 +139,60 @@ def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: f
             src = crop_to_source(k, (w0, h0), scale, (x0, y0, w, h))[0]
             out.update(fx=float(src[0] * w0), fy=float(src[1] * h0), cx=float(src[2] * w0), cy=float(src[3] * h0))
     return out
+
+
+def run_camera_of_video(cam, video: Path) -> dict:
+    """The K a --camera video | given run trained a video on (video_cameras.VideoK), in the fields of
+    self_calibrate_video, with fx, fy, cx, cy mapped to the pixels of the video file (ingest's resize and centre crop)."""
+    from camless_wild.errors import SourceError
+
+    try:
+        info = probe(Path(video))
+    except SourceError as e:
+        raise DataError(str(e)) from None
+    w, h = cam.size
+    plan = plan_cover_crop(info.width, info.height, w, h)
+    src = crop_to_source(np.array([cam.K_norm]), (info.width, info.height), plan.scale, plan.crop)[0]
+    return {
+        "video": str(video),
+        "source": "run",
+        "found_by": cam.source,
+        "status": cam.status or cam.source,
+        "reason": cam.reason,
+        "f_norm": cam.f_norm,
+        "f_norm_calibrated": cam.f_norm_calibrated,
+        "windows": cam.windows,
+        "K_norm": list(cam.K_norm),
+        "size": list(cam.size),
+        "source_size": [info.width, info.height],
+        "fx": float(src[0] * info.width),
+        "fy": float(src[1] * info.height),
+        "cx": float(src[2] * info.width),
+        "cy": float(src[3] * info.height),
+    }
+
+
+def self_calibrate_images(
+    read_rgb, n: int, src_size: tuple[int, int], size: tuple[int, int] = (640, 192), threads: int = 0
+) -> dict:
+    """The self-calibration of an image sequence (`read_rgb(i)` the RGB frame i of n, all of src_size), on frames
+    resized to cover `size` and centre-cropped as ingest stores them; the camera's fields and `normalized`, its K
+    (fx/W, fy/H, cx/W, cy/H) in the original frames, None when undetermined. Frames are read only for the windows."""
+    import os
+
+    from camless_wild.data.frames import apply_plan, encode_jpeg
+    from camless_wild.selfcalib import self_calibrate
+
+    w0, h0 = src_size
+    plan = plan_cover_crop(w0, h0, *size)
+
+    def jpeg(i: int) -> bytes:
+        return encode_jpeg(apply_plan(np.ascontiguousarray(read_rgb(i)[..., ::-1]), plan)).tobytes()
+
+    cam = self_calibrate(jpeg, np.zeros(n, np.int32), size, threads or os.cpu_count() or 1).as_dict()
+    out = {**cam, "normalized": None}
+    if cam["f_norm"] is not None:
+        w, h = size
+        k = np.array([[cam["f_norm"], cam["f_norm"] * w / h, (w - 1) / 2 / w, (h - 1) / 2 / h]])
+        out["normalized"] = [float(x) for x in crop_to_source(k, (w0, h0), plan.scale, plan.crop)[0]]
+    return out

@@ -78,25 +78,7 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
         f"{o.width}x{o.height} for {o.steps} steps"
     )
     run = out / "run"
-    cfg = experiment.train_config(
-        world,
-        width=o.width,
-        height=o.height,
-        batch_size=o.batch_size,
-        encoder=o.encoder,
-        pose_encoder=o.pose_encoder,
-        lr=o.lr,
-        steps=o.steps,
-        seed=o.seed,
-        workers=o.workers,
-        log_every=max(1, min(10, o.steps // 10)),
-        val_every=o.val_every,
-        keep_checkpoints=1,  # the demo needs the last one only (each is ~340 MB with the optimizer state)
-        camera=o.camera,
-        camera_model=o.camera_model,
-        principal_point=o.principal_point,
-        image_every=max(1, o.steps // 10),  # disparity / uncertainty pictures in TensorBoard
-    )
+    cfg = demo_train_config(o, world)
     recs, steps = experiment.train(cfg, run, on_event=on_event)
     timings["train"] = time.time() - t0 - timings["render + ingest"]
     say("3/4 evaluating on the held-out street (depth, ATE, intrinsics)")
@@ -172,6 +154,31 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
         "timings": timings,
         "report": str(out / "report.md"),
     }
+
+
+def demo_train_config(o: DemoOptions, world):
+    """The demo's training configuration on a world (experiment.World): shared with benchmarks/camera_modes.py."""
+    from camless_wild import experiment
+
+    return experiment.train_config(
+        world,
+        width=o.width,
+        height=o.height,
+        batch_size=o.batch_size,
+        encoder=o.encoder,
+        pose_encoder=o.pose_encoder,
+        lr=o.lr,
+        steps=o.steps,
+        seed=o.seed,
+        workers=o.workers,
+        log_every=max(1, min(10, o.steps // 10)),
+        val_every=o.val_every,
+        keep_checkpoints=1,  # the demo needs the last one only (each is ~340 MB with the optimizer state)
+        camera=o.camera,
+        camera_model=o.camera_model,
+        principal_point=o.principal_point,
+        image_every=max(1, o.steps // 10),  # disparity / uncertainty pictures in TensorBoard
+    )
 
 
 def write_report(

@@ -30,6 +30,7 @@ class VideoInput:
     size: tuple[int, int]  # stored frames (W, H)
     camera: dict | None  # the shard's self-calibration (selfcalib.VideoCamera.as_dict), None before schema 2
     metadata_K: tuple[float, float, float, float] | None = None  # KITTI's calibration / the synthetic truth
+    source: str = ""  # the shard's source: the video's path or URL, the KITTI drive
 
 
 @dataclass
@@ -43,6 +44,7 @@ class VideoK:
     reason: str = ""
     windows: str = ""
     f_norm_calibrated: float | None = None
+    source_video: str = ""
 
     @property
     def f_norm(self) -> float:
@@ -64,9 +66,11 @@ class RunCameras:
         raise KeyError(f"{dataset}/{video}")
 
     def find(self, video: str) -> VideoK | None:
-        """The run's video of this name (a shard name, or a video file's stem), None if the run did not train on it."""
+        """The run's video of this name (its file name, path or URL, or its shard's name), None if the run did not
+        train on it."""
+        name = Path(video).name
         for v in self.videos:
-            if v.video == video or Path(v.video).stem == Path(video).stem:
+            if video in (v.video, v.source_video) or (v.source_video and Path(v.source_video).name == name):
                 return v
         return None
 
@@ -114,7 +118,10 @@ def assign(videos: list[VideoInput], mode: str, focal: float | None = None) -> R
                 f"--camera given, but dataset(s) {', '.join(lacking)} carry no calibration (video from the internet "
                 f"never does); use --camera video (each video's self-calibration) or --camera net"
             )
-        return RunCameras("given", [VideoK(v.dataset, v.video, v.size, tuple(v.metadata_K), "given") for v in videos])
+        return RunCameras(
+            "given",
+            [VideoK(v.dataset, v.video, v.size, tuple(v.metadata_K), "given", source_video=v.source) for v in videos],
+        )
     if mode != "video":
         raise ConfigError(f"a run's cameras are assigned for --camera video or given, not '{mode}'")
     if focal is not None:
@@ -159,6 +166,7 @@ def _calib(v: VideoInput) -> dict:
     windows = f"{c.get('n_agreeing', 0)}/{n}" if n is not None else ""
     f = c.get("f_norm")
     return {
+        "source_video": v.source,
         "status": str(c.get("status", "")),
         "reason": str(c.get("reason") or ""),
         "windows": windows,

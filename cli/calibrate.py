@@ -19,7 +19,9 @@ Examples:
 
   camless calibrate data/wild                      # the shards of a dataset folder that have no camera yet
 
-  camless calibrate runs/camless dashcam.mp4       # a run's camera net on the video
+  camless calibrate runs/camless                   # the videos a run trained on and their cameras
+
+  camless calibrate runs/camless dashcam.mp4       # the run's K for the video (its camera net's, for --camera net)
 """
 
 
@@ -34,7 +36,11 @@ def _fmt(v, spec: str) -> str:
 @commands.command(epilog=EXAMPLE)
 def calibrate(
     target: Path = typer.Argument(..., help="A video file, a dataset folder (ingest, kitti prepare) or a run folder."),
-    video: Optional[Path] = typer.Argument(None, help="With a run: the video whose camera its camera net estimates."),
+    video: Optional[Path] = typer.Argument(
+        None,
+        help="With a run: a video; the K the run trained it on, else its self-calibration (the camera net's, for a "
+        "--camera net run).",
+    ),
     fps: float = typer.Option(10.0, help="Sampling rate of the frames."),
     size: str = typer.Option("640x192", help="Self-calibration: the frame size ingest stores (resize, centre crop)."),
     force: bool = typer.Option(False, "--force", help="Dataset folder: calibrate every shard again."),
@@ -49,22 +55,71 @@ def calibrate(
     if not target.exists():
         raise DataError(f"{target} does not exist; give a video file, a dataset folder or a run folder")
     if video is not None or _is_run(target):
-        if video is None:
-            raise ConfigError(f"{target} is a run: give the video too (camless calibrate {target} VIDEO)")
-        _camera_net(target, video, fps, json_path, device)
+        from camless_wild import video_cameras
+
+        cams = video_cameras.load(target) if target.is_dir() else None
+        if cams is not None and video is None:
+            _run_cameras(target, cams, json_path)
+        elif cams is not None:
+            cam = cams.find(video.name)
+            if cam is None:  # a video the run did not train on: its own self-calibration
+                _video(video, size, fps, json_path, source="self-calibration")
+            else:
+                _stored(target, cam, video, json_path)
+        elif video is None:
+            raise ConfigError(
+                f"{target} is a run of the camera net: give the video too (camless calibrate {target} VIDEO)"
+            )
+        else:
+            _camera_net(target, video, fps, json_path, device)
     elif target.is_dir():
         _dataset(target, force, json_path)
     else:
         _video(target, size, fps, json_path)
 
 
-def _video(video: Path, size: str, fps: float, json_path: Optional[Path]) -> None:
+def _run_cameras(run: Path, cams, json_path: Optional[Path]) -> None:
+    t = Table(title=f"cameras of the {len(cams.videos)} video(s) {run} trained on (--camera {cams.mode})")
+    for c in ("dataset", "video", "f/W", "fy/H", "cx/W", "cy/H", "found by", "status", "windows"):
+        t.add_column(c)
+    for v in cams.videos:
+        t.add_row(
+            v.dataset,
+            v.video,
+            *[f"{x:.4f}" for x in v.K_norm],
+            v.source,
+            v.status + (f" ({v.reason})" if v.reason else ""),
+            v.windows,
+        )
+    extra = []
+    if cams.pooled_from:
+        extra.append(f"pooled f/W {cams.pooled_f_norm:.4f}: the median of {len(cams.pooled_from)} determined video(s)")
+    emit({"run": str(run), "source": "run", **cams.to_dict()}, json_path, [t, *extra])
+
+
+def _stored(run: Path, cam, video: Path, json_path: Optional[Path]) -> None:
+    from camless_wild.calibrate import run_camera_of_video
+
+    res = run_camera_of_video(cam, video)
+    t = Table(title=f"camera of {video.name} in {run}: {cam.source}" + (f", {cam.status}" if cam.status else ""))
+    for c in ("", "f/W", "fx", "fy", "cx", "cy", "windows agreeing"):
+        t.add_column(c, justify="right" if c else "left")
+    t.add_row(
+        f"stored ({cam.size[0]}x{cam.size[1]} frames; pixels of the video)",
+        f"{res['f_norm']:.4f}",
+        *[f"{res[k]:.1f}" for k in ("fx", "fy", "cx", "cy")],
+        cam.windows,
+    )
+    emit(res, json_path, [t])
+
+
+def _video(video: Path, size: str, fps: float, json_path: Optional[Path], source: str = "self-calibration") -> None:
     from camless_wild.calibrate import self_calibrate_video
     from camless_wild.data.frames import parse_size
 
     w, h = parse_size(size)
     with err.status(f"self-calibrating {escape(video.name)} (structure from motion on the windows that turn)"):
-        res = self_calibrate_video(video, (w, h), fps)
+        res = {"source": source, **self_calibrate_video(video, (w, h), fps)}
     t = Table(title=f"camera of {video.name}: {res['status']}" + (f" ({res['reason']})" if res["reason"] else ""))
     for c in ("", "f/W", "± spread", "fx", "fy", "cx", "cy", "windows agreeing", "s"):
         t.add_column(c, justify="right" if c else "left")
@@ -120,7 +175,7 @@ def _camera_net(run: Path, video: Path, fps: float, json_path: Optional[Path], d
     from camless_wild.inference import load_model
 
     loaded = load_model(run, device)
-    res = calibrate_video(loaded, video, fps)
+    res = {"source": "net", **calibrate_video(loaded, video, fps)}
     w0, h0 = res["source_size"]
     t = Table(title=f"camera of {video.name} ({w0}x{h0}) by the camera net of {run}, {res['n_pairs']} frame pairs")
     for c in ("", "fx", "fy", "cx", "cy"):

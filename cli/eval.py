@@ -167,11 +167,8 @@ def kitti_odom(
     with p:
         res = kitti_odometry(loaded, odom, _seqs(seq), progress=lambda k: p.advance(task, k))
     t = ate_table(f"KITTI odometry ATE (5-frame windows), {loaded.path.name}", res["sequences"], "sequence", pairs=True)
-    _finish(
-        res,
-        json_path,
-        [t, intrinsics_table("learned intrinsics", {s: r["intrinsics"] for s, r in res["sequences"].items()})],
-    )
+    net = {s: r["intrinsics"] for s, r in res["sequences"].items() if "intrinsics" in r}
+    _finish(res, json_path, [t] + ([intrinsics_table("learned intrinsics", net)] if net else []))
 
 
 @group.command(
@@ -190,7 +187,8 @@ def intrinsics(
     json_path: Optional[Path] = json_option("the results"),
     device: Optional[str] = typer.Option(None),
 ) -> None:
-    """Mean and std of the learned fx/W, fy/H, cx/W, cy/H over all pairs, against the calibration or a reference."""
+    """Per sequence: the self-calibrated K (what --camera video trains on) and, for a --camera net run, the camera net's
+    mean ± std over pairs, against calib.txt; or a video's K by the camera net against a reference."""
     from camless_wild.errors import ConfigError
     from camless_wild.eval.report import intrinsics_table
     from camless_wild.inference import load_model
@@ -217,12 +215,25 @@ def intrinsics(
 
     p, task = bar("eval intrinsics", None)
     with p:
-        res = kitti_odometry(loaded, odom, _seqs(seq), progress=lambda k: p.advance(task, k))
-    out = {s: r["intrinsics"] for s, r in res["sequences"].items()}
+        res = kitti_odometry(loaded, odom, _seqs(seq), progress=lambda k: p.advance(task, k), self_calibration=True)
+    seqs = res["sequences"]
+    calib = {s: r["self_calibration"]["intrinsics"] for s, r in seqs.items() if r["self_calibration"]["intrinsics"]}
+    tables = [intrinsics_table("self-calibrated K (one per sequence) vs calibration", calib)] if calib else []
+    for s, r in seqs.items():
+        c = r["self_calibration"]
+        if c["intrinsics"] is None:
+            tables.append(f"sequence {s}: self-calibration {c['status']} ({c['reason']})")
+    net = {s: r["intrinsics"] for s, r in seqs.items() if "intrinsics" in r}
+    if net:
+        tables.append(intrinsics_table("the camera net's K (mean ± std over pairs) vs calibration", net))
     _finish(
-        {"sequences": out, "checkpoint": res["checkpoint"], "config": res["config"]},
+        {
+            "sequences": {s: {k: r[k] for k in ("intrinsics", "self_calibration") if k in r} for s, r in seqs.items()},
+            "checkpoint": res["checkpoint"],
+            "config": res["config"],
+        },
         json_path,
-        [intrinsics_table("learned intrinsics vs calibration", out)],
+        tables,
     )
 
 

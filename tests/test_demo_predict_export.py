@@ -29,7 +29,21 @@ def demo(tmp_path_factory) -> Path:
     """A small demo run (24 s), built once for all xdist workers; the tests only read it."""
 
     def build(out: Path) -> None:
-        r = camless("demo", "--out", out, "--steps", "6", "--size", "192x64", "--frames", "24", "--camera", "square")
+        r = camless(
+            "demo",
+            "--out",
+            out,
+            "--steps",
+            "6",
+            "--size",
+            "192x64",
+            "--frames",
+            "24",
+            "--camera",
+            "net",
+            "--camera-model",
+            "square",
+        )
         assert r.returncode == 0, r.stderr[-3000:]
 
     return built_once(tmp_path_factory, "demo", build)

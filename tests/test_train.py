@@ -207,3 +207,38 @@ def test_torchrun_two_processes_keep_identical_parameters(data, tmp_path):
     assert sum(not torch.equal(a[k], init[k]) for k in a) > 0.9 * len(a)  # they did train
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in recs] == [1, 2, 3]  # rank 0 alone writes
+
+
+def test_kitti_drives_carry_their_camera_and_train_on_it_beside_wild(data, tmp_path):
+    """kitti prepare calibrates each drive (the stand-in's 8 frames: undetermined, too few frames); a drive given a
+    determined camera trains on it, and the wild videos without one train on its pooled f/W (--camera video)."""
+    import shutil
+
+    from camless_wild import video_cameras
+    from camless_wild.data.shards import ShardReader, list_shards, write_camera
+    from camless_wild.selfcalib import VideoCamera, undetermined
+
+    root = tmp_path / "data"
+    for name in ("kitti", "wild"):
+        shutil.copytree(data / name, root / name)
+    (drive,) = list_shards(root / "kitti")
+    with ShardReader(drive) as r:
+        assert r.video_camera["status"] == "undetermined" and r.video_camera["reason"].startswith("too few frames")
+        size = r.size
+    write_camera(drive, VideoCamera("determined", "", size, 0.6 * size[0], 0.6, 0.01, 2, 2, 5.0).as_dict())
+    for s in list_shards(root / "wild"):
+        write_camera(s, undetermined("no turn: 1.0 deg", size).as_dict())
+    r = camless("train", "--data", root, "--mix", "kitti,wild", *SMALL[:-2], "--steps", "1", "--out", tmp_path / "run")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "cameras: 1 of 3 video(s) self-calibrated; 2 undetermined on the pooled f/W 0.6000" in r.stderr
+    cams = video_cameras.load(tmp_path / "run")
+    assert {(v.dataset, v.source, round(v.f_norm, 6)) for v in cams.videos} == {
+        ("kitti", "self-calibration", 0.6),
+        ("wild", "pooled", 0.6),
+    }
+    r = camless("calibrate", tmp_path / "run", "--json", "-")
+    assert r.returncode == 0 and len(json.loads(r.stdout)["videos"]) == 3
+    vid = shared_data("videos", "udacity_lanelines_solidWhiteRight.mp4")
+    r = camless("calibrate", tmp_path / "run", vid, "--json", "-")
+    got = json.loads(r.stdout)
+    assert got["source"] == "run" and got["found_by"] == "pooled" and got["f_norm"] == pytest.approx(0.6)

@@ -38,6 +38,7 @@ class ShardTriplets:
         k = r.intrinsics
         self.metadata_K = None if k is None else tuple(float(x) for x in k)  # KITTI's calibration, the synthetic truth
         self.video_camera = r.video_camera  # the self-calibration (None: made before it, or --calibrate off)
+        self.source = str(r.attrs.get("source", ""))
         # the K a sample carries (normalised to the stored frames): the metadata's until the trainer assigns the run's
         self.K_norm = None if k is None else np.asarray(k, dtype=np.float32)
         r.close()  # reopened in the process that loads
@@ -101,7 +102,7 @@ class NamedDataset:
         """What each shard says about its video's camera (video_cameras.assign's input)."""
         from camless_wild.video_cameras import VideoInput
 
-        return [VideoInput(self.name, s.path.stem, s.size, s.video_camera, s.metadata_K) for s in self.shards]
+        return [VideoInput(self.name, s.path.stem, s.size, s.video_camera, s.metadata_K, s.source) for s in self.shards]
 
     def use_cameras(self, cameras) -> None:
         """Each sample carries the K the run assigned to its video (video_cameras.RunCameras)."""

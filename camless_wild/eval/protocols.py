@@ -158,9 +158,15 @@ def _odom_frames(odom: KittiOdometry, seq: str, n: int, cam: int = 2):
 
 
 def kitti_odometry(
-    loaded: LoadedModel, root: Path, seqs: list[str], progress: Callable[[int], None] | None = None
+    loaded: LoadedModel,
+    root: Path,
+    seqs: list[str],
+    progress: Callable[[int], None] | None = None,
+    self_calibration: bool = False,
 ) -> dict:
-    """ATE over 5-frame windows per sequence (mean, std), plus the per-pair intrinsics, against poses/XX.txt and calib.txt."""
+    """ATE over 5-frame windows per sequence (mean, std), against poses/XX.txt, plus the intrinsics against calib.txt:
+    the camera net's per pair (mean, std) for a --camera net run, and with self_calibration the sequence's own
+    self-calibration (calibrate.self_calibrate_images: what --camera video would train it on)."""
     odom = KittiOdometry(root)
     out = {"sequences": {}, **describe(loaded)}
     for seq in seqs:
@@ -175,12 +181,25 @@ def kitti_odometry(
         ates = ate_windows(T, local_from_global(gt))
         first = _read_rgb(odom.image(seq, 0))
         calib = normalise_K(odom.intrinsics(seq), (first.shape[1], first.shape[0]))
-        out["sequences"][seq] = {
-            "ate_mean": float(ates.mean()),
-            "ate_std": float(ates.std()),
-            "n_pairs": int(len(T)),
-            "intrinsics": intrinsics_summary(Kn, calib),
-        }
+        res = {"ate_mean": float(ates.mean()), "ate_std": float(ates.std()), "n_pairs": int(len(T))}
+        if loaded.config.model.camera == "net":
+            res["intrinsics"] = intrinsics_summary(Kn, calib)
+        if self_calibration:
+            from camless_wild.calibrate import self_calibrate_images
+
+            cam = self_calibrate_images(
+                lambda i, s=seq: _read_rgb(odom.image(s, i)), n, (first.shape[1], first.shape[0])
+            )
+            res["self_calibration"] = {
+                **{
+                    k: cam[k]
+                    for k in ("status", "reason", "f_norm", "f_norm_spread", "n_windows", "n_agreeing", "seconds")
+                },
+                "intrinsics": None
+                if cam["normalized"] is None
+                else intrinsics_summary(np.array([cam["normalized"]]), calib),
+            }
+        out["sequences"][seq] = res
     return out
 
 

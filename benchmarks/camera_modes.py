@@ -1,0 +1,134 @@
+"""The demo's configuration over seeds, with each camera mode (issue 23): `--camera video` (the street's
+self-calibration from ingest), `--camera given` (the true K) and `--camera net` (the paper's camera net).
+
+    python benchmarks/camera_modes.py [--seeds 0,1,2,3,4] [--modes video,given,net] [--steps 500] [--out bench_modes]
+
+Per seed, the demo's world (`camless demo --seed S`: the training street of seed S rendered at 640x192 and calibrated at
+ingest, the held-out street S + 100) is made once and every mode trains on it with the demo's recipe
+(demo.demo_train_config: R18/R18, ESPCN, uncertainty, 192x64, batch 4, 500 steps). Each row: the held-out abs_rel,
+the best constant's, their ratio, the K the run used (video: cameras.json; net: the camera net's mean over held-out
+pairs) against the truth, seconds. Runs are cached in --out (a rerun resumes or reuses them); writes camera_modes.json.
+Bars (issue 23): video <= 0.5x the constant on every seed; video's mean abs_rel within 10 % of given's and <= net's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", default="0,1,2,3,4")
+    ap.add_argument("--modes", default="video,given,net")
+    ap.add_argument("--steps", type=int, default=None, help="default: the demo's")
+    ap.add_argument("--out", type=Path, default=Path("bench_modes"))
+    a = ap.parse_args()
+
+    import numpy as np
+    from rich.console import Console
+    from rich.table import Table
+
+    from camless_wild import experiment, video_cameras
+    from camless_wild.data.synth import SynthConfig
+    from camless_wild.demo import DemoOptions, demo_train_config
+    from camless_wild.eval.protocols import shards as eval_shards
+    from camless_wild.inference import load_model
+
+    console = Console(stderr=True)
+    rows = []
+    for seed in [int(s) for s in a.seeds.split(",")]:
+        base = DemoOptions(seed=seed, **({"steps": a.steps} if a.steps else {}))
+        t0 = time.time()
+        render = SynthConfig(width=base.shard_width, height=base.shard_height)
+        world = experiment.make_world(
+            a.out / f"world_s{seed}",
+            replace(render, frames=base.frames, seed=seed),
+            replace(render, frames=base.val_frames, seed=seed + 100),
+            calibrate=True,
+            workers=base.render_workers,
+        )
+        console.print(f"seed {seed}: world ready in {time.time() - t0:.0f} s")
+        for mode in a.modes.split(","):
+            o = replace(base, camera=mode)
+            run = a.out / f"run_s{seed}_{mode}_{o.steps}"
+            t0 = time.time()
+            try:
+                experiment.train(demo_train_config(o, world), run)
+            except Exception as e:  # a mode that cannot train on this world (e.g. its camera undetermined): say so
+                console.print(f"seed {seed} {mode}: {type(e).__name__}: {e}")
+                rows.append({"seed": seed, "mode": mode, "error": str(e)})
+                continue
+            seconds = time.time() - t0
+            res = eval_shards(load_model(run, "cpu"), [f"{experiment.VAL}={world.val}"])["datasets"][experiment.VAL]
+            cams = video_cameras.load(run)
+            if cams is not None:
+                k = cams.videos[0].K_norm
+                how = cams.videos[0].source
+            else:
+                k = [res["intrinsics"][x]["mean"] for x in ("fx", "fy", "cx", "cy")]
+                how = "camera net, mean over held-out pairs"
+            row = {
+                "seed": seed,
+                "mode": mode,
+                "abs_rel": res["abs_rel"],
+                "constant": world.constant_abs_rel,
+                "ratio": res["abs_rel"] / world.constant_abs_rel,
+                "K": list(k),
+                "truth": list(world.truth),
+                "fx_pct": 100 * (k[0] / world.truth[0] - 1),
+                "fy_pct": 100 * (k[1] / world.truth[1] - 1),
+                "K_from": how,
+                "seconds": seconds,
+            }
+            rows.append(row)
+            console.print(
+                f"seed {seed} {mode}: abs_rel {row['abs_rel']:.4f} ({row['ratio']:.2f}x constant), "
+                f"fx {row['fx_pct']:+.2f} %"
+            )
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "camera_modes.json").write_text(json.dumps(rows, indent=2) + "\n")
+
+    t = Table(title=f"camera modes over seeds: the demo's configuration ({a.out})")
+    for c in ("seed", "mode", "abs_rel", "constant", "x constant", "fx/W err", "fy/H err", "K from", "train s"):
+        t.add_column(c)
+    for r in rows:
+        if "error" in r:
+            t.add_row(str(r["seed"]), r["mode"], "error", "", "", "", "", r["error"][:60], "")
+            continue
+        t.add_row(
+            str(r["seed"]),
+            r["mode"],
+            f"{r['abs_rel']:.4f}",
+            f"{r['constant']:.4f}",
+            f"{r['ratio']:.2f}",
+            f"{r['fx_pct']:+.2f} %",
+            f"{r['fy_pct']:+.2f} %",
+            r["K_from"],
+            f"{r['seconds']:.0f}",
+        )
+    Console().print(t)
+    ok = [r for r in rows if "error" not in r]
+    mean = {m: np.mean([r["abs_rel"] for r in ok if r["mode"] == m]) for m in {r["mode"] for r in ok}}
+    Console().print("mean abs_rel: " + ", ".join(f"{m} {v:.4f}" for m, v in sorted(mean.items())))
+    video = [r for r in rows if r["mode"] == "video"]
+    bars = []
+    if video:
+        bars.append(
+            ("video <= 0.5x constant on every seed", all("error" not in r and r["ratio"] <= 0.5 for r in video))
+        )
+    if "video" in mean and "given" in mean:
+        bars.append(("video within 10 % of given (mean)", mean["video"] <= 1.1 * mean["given"]))
+    if "video" in mean and "net" in mean:
+        bars.append(("video no worse than net (mean)", mean["video"] <= mean["net"]))
+    for name, passed in bars:
+        Console().print(f"{'PASS' if passed else 'FAIL'}: {name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
