@@ -112,6 +112,7 @@ def main() -> int:
     ap.add_argument("--only", default="", help="comma-separated names of STREETS / CLIPS")
     ap.add_argument("--no-plain", action="store_true", help="skip the plain COLMAP anchor")
     ap.add_argument("--repeat", action="store_true", help="calibrate each video twice (same answer?)")
+    ap.add_argument("--table", action="store_true", help="print the table of the last run (--out/calibrate.json)")
     a = ap.parse_args()
 
     import numpy as np
@@ -122,8 +123,8 @@ def main() -> int:
 
     a.out.mkdir(parents=True, exist_ok=True)
     only = set(a.only.split(",")) if a.only else None
-    results = []
-    for name, video, truth, kw in videos(a.out, a.frames, only):
+    results = json.loads((a.out / "calibrate.json").read_text()) if a.table else []
+    for name, video, truth, kw in [] if a.table else videos(a.out, a.frames, only):
         res = self_calibrate_video(video)
         row = {"name": name, "video": str(video), "truth": truth, "spec": kw, "camless": res}
         if a.repeat:
@@ -151,7 +152,8 @@ def main() -> int:
         "spread",
         "status",
         "windows",
-        "s",
+        "calib. s",
+        "with decode s",
         "twice",
         "plain COLMAP",
         "error",

@@ -27,6 +27,7 @@ def main() -> int:
     ap.add_argument("--modes", default="video,given,net")
     ap.add_argument("--steps", type=int, default=None, help="default: the demo's")
     ap.add_argument("--out", type=Path, default=Path("bench_modes"))
+    ap.add_argument("--set", action="append", default=[], help="NAME=VALUE: a training option on top of the demo's")
     a = ap.parse_args()
 
     import numpy as np
@@ -38,6 +39,7 @@ def main() -> int:
     from camless_wild.demo import DemoOptions, demo_train_config
     from camless_wild.eval.protocols import shards as eval_shards
     from camless_wild.inference import load_model
+    from camless_wild.train.config import set_option
 
     console = Console(stderr=True)
     rows = []
@@ -55,10 +57,15 @@ def main() -> int:
         console.print(f"seed {seed}: world ready in {time.time() - t0:.0f} s")
         for mode in a.modes.split(","):
             o = replace(base, camera=mode)
-            run = a.out / f"run_s{seed}_{mode}_{o.steps}"
+            tag = "".join(f"_{x}" for x in a.set).replace("/", "")
+            run = a.out / f"run_s{seed}_{mode}_{o.steps}{tag}"
+            cfg = demo_train_config(o, world)
+            for item in a.set:
+                name, _, value = item.partition("=")
+                set_option(cfg, name, _value(value))
             t0 = time.time()
             try:
-                experiment.train(demo_train_config(o, world), run)
+                experiment.train(cfg, run)
             except Exception as e:  # a mode that cannot train on this world (e.g. its camera undetermined): say so
                 console.print(f"seed {seed} {mode}: {type(e).__name__}: {e}")
                 rows.append({"seed": seed, "mode": mode, "error": str(e)})
@@ -128,6 +135,18 @@ def main() -> int:
     for name, passed in bars:
         Console().print(f"{'PASS' if passed else 'FAIL'}: {name}")
     return 0
+
+
+def _value(text: str):
+    """'10' -> 10, '2e-4' -> 0.0002, 'true' -> True, else the text."""
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 if __name__ == "__main__":
