@@ -177,7 +177,7 @@ def train(
                 loss="-" if d["loss"] is None else f"{d['loss']:.4f}",
             )
         elif kind == "cameras":
-            console.print(camera_line(d))
+            console.print(camera_line(d), soft_wrap=True)
         elif kind == "val":
             console.print(
                 f"validation at step {d['step']}: abs_rel {d.get('val/abs_rel', float('nan')):.4f}  "

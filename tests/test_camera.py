@@ -55,7 +55,7 @@ def test_square_camera_keeps_fy_equal_fx_in_pixels(aspect):
     original frame after calibrate's resize/crop mapping (uniform scale, centre crop)."""
     torch.manual_seed(1)
     model = CamLessModel(
-        ModelOptions(encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False)
+        ModelOptions(encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, camera="net")
     )
     _randomise(model.pose_camera.camera)
     h, w = 64, 192

@@ -176,7 +176,9 @@ def test_given_intrinsics_and_pose_are_used():
 def test_given_depth_is_not_predicted():
     """--depth given: the depth net is not run; "disp" is the true depth's disparity at the decoder's four sizes, and
     the camera net still learns from the warp."""
-    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", depth="given"))
+    model = CamLessModel(
+        ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", depth="given", camera="net")
+    )
     batch = _batch(2, 64, 96)
     batch["depth"] = torch.full((2, 1, 64, 96), 10.0)
     batch["depth"][:, :, :8] = 0  # a hole: the far limit
@@ -281,7 +283,8 @@ def test_channels_last_model_equals_the_nchw_model():
             if dtype == torch.float64:
                 assert g0.norm() > 0 and ((g0 - g1).norm() / g0.norm()).item() <= tol
 
-        model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none")).to(dtype)
+        opts = ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", camera="net")
+        model = CamLessModel(opts).to(dtype)
         nhwc = copy.deepcopy(model).to(memory_format=torch.channels_last)
         color = {k: torch.rand(2, 3, 64, 128, generator=g, dtype=dtype) for k in (-1, 0, 1)}
         batch = {"color": color, "color_aug": color}

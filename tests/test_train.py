@@ -118,7 +118,7 @@ def test_fifty_steps_on_one_batch_reduce_the_loss(data):
     items = [ds[i] for i in (0, 7)]
     batch = {"color": {k: torch.stack([it["color"][k] for it in items]) for k in (-1, 0, 1)}}
     batch["color_aug"] = batch["color"]
-    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18"))
+    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", camera="net"))
     opt = torch.optim.Adam(model.parameters(), 1e-4)
     losses = []
     for step in range(50):

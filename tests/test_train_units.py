@@ -266,7 +266,7 @@ def test_damaged_frames_are_detected_not_trained_on(synthetic, tmp_path):
 
 def test_trainer_runs_nhwc_with_the_fused_adam_and_it_equals_the_loop(synthetic, tmp_path):
     flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
-    flags.update(pose_encoder="resnet18", pretrained="none", steps=1, workers=0)
+    flags.update(pose_encoder="resnet18", pretrained="none", steps=1, workers=0, camera="net")
     t = Trainer(resolve(tmp_path / "run", False, None, flags), tmp_path / "run")
     assert t.model.depth.encoder.conv1.weight.is_contiguous(memory_format=torch.channels_last)
     assert all(g["fused"] for g in t.optimizer.param_groups)
@@ -348,7 +348,7 @@ def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
         for k in (-1, 1):
             assert torch.equal(amp["warped"][s][k], plain["warped"][s][k])
     flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
-    flags.update(pose_encoder="resnet18", pretrained="none", steps=3, workers=0, amp=True, log_every=1)
+    flags.update(pose_encoder="resnet18", pretrained="none", steps=3, workers=0, amp=True, log_every=1, camera="net")
     t = Trainer(resolve(tmp_path / "run", False, None, flags), tmp_path / "run")
     assert t.amp_dtype == torch.bfloat16 and not t.scaler.is_enabled()
     result = t.fit()
