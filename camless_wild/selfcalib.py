@@ -10,7 +10,8 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
    (ORB matches, essential matrix at a guessed focal length) sees across it, and the best MAX_WINDOWS that do not
    overlap are kept (at most MAX_CANDIDATES are scored: the cost per video is bounded whatever its length);
 2. each window is reconstructed by sfm.reconstruct (COLMAP: one camera, focal length free, principal point refined
-   at the end), all windows at once in threads;
+   at the end), all windows at once in threads; a window that fits more than REPROJECTION_RATIO times worse than
+   the best one is mapped once more, started from the best window's focal length, and replaced if it then fits;
 3. the rule: a window counts when the largest model registers at least MIN_REGISTERED of its frames, its mean
    reprojection error is within REPROJECTION_RATIO of the best window's, and its own rotations span at least
    MIN_ROTATION_DEG; the video is `determined` when at least two counting windows, and more than half of them, agree
@@ -247,11 +248,24 @@ def agreeing(f: Sequence[float], tol: float = AGREE) -> list[int]:
     return sorted(int(x) for x in order[start : start + size])
 
 
+def _valid(x: dict) -> bool:
+    return x["f_norm"] is not None and x["registered_fraction"] >= MIN_REGISTERED
+
+
+def worse_fitting(windows: list[dict]) -> list[int]:
+    """The valid windows whose mean reprojection error is over REPROJECTION_RATIO times the best valid window's."""
+    valid = [x for x in windows if _valid(x)]
+    if len(valid) < 2:
+        return []
+    best = min(x["reprojection_px"] for x in valid)
+    return [i for i, x in enumerate(windows) if _valid(x) and x["reprojection_px"] > REPROJECTION_RATIO * best]
+
+
 def decide(windows: list[dict], size: tuple[int, int], seconds: float) -> VideoCamera:
     """Windows (dicts with 'f_norm', 'rotation_deg', 'registered_fraction', 'reprojection_px') -> the video's camera by
     the rule of the module docstring; marks each window's 'counts' and 'agrees'."""
     w = size[0]
-    built = [x for x in windows if x["f_norm"] is not None and x["registered_fraction"] >= MIN_REGISTERED]  # valid
+    built = [x for x in windows if _valid(x)]
     best_fit = min((x["reprojection_px"] for x in built), default=0.0)
     fits = [x for x in built if x["reprojection_px"] <= REPROJECTION_RATIO * best_fit]
     turning = [x for x in fits if x["rotation_deg"] >= MIN_ROTATION_DEG]
@@ -355,8 +369,8 @@ def self_calibrate(
         cache.clear()
         chosen = choose_windows(cands, scores)
 
-        def run(win: Window) -> dict:
-            rec = sfm.reconstruct([jpegs(i) for i in win.frames], size, 1)
+        def run(win: Window, starts: tuple[float, ...] = sfm.STARTS) -> dict:
+            rec = sfm.reconstruct([jpegs(i) for i in win.frames], size, 1, starts)
             return {
                 "frames": list(win.span),
                 "stride": win.frames[1] - win.frames[0],
@@ -378,6 +392,28 @@ def self_calibrate(
         # cores 3 windows take about 1.5 windows' time)
         with sfm.quiet_native_stderr(), ThreadPoolExecutor(len(chosen) if threads >= 2 else 1) as pool:
             windows = list(pool.map(run, chosen))
+            # a window that fits much worse than the best one settled in another basin of the focal length (seen: f/W
+            # 0.25 at 0.95 px beside 0.62 at 0.44 px; the same window started at 0.9 W: 0.61 at 0.45 px, started at 0.62 W
+            # or 0.7 W: 0.25 again): it is mapped again from the other starts, then from the best window's focal length,
+            # and replaced by the first that fits as well as the rule asks; its own answer may still disagree
+            again = worse_fitting(windows)
+            if again:
+                best = min((w for w in windows if _valid(w)), key=lambda w: w["reprojection_px"])
+                bar = REPROJECTION_RATIO * best["reprojection_px"]
+
+                def retry(i: int) -> dict:
+                    tried = {windows[i]["f_norm_start"]}
+                    for start in [*sfm.STARTS, best["f_norm"]]:
+                        if start in tried:
+                            continue
+                        tried.add(start)
+                        w = run(chosen[i], (start,))
+                        if _valid(w) and w["reprojection_px"] <= bar:
+                            return {**w, "restarted_from": start, "first_try": windows[i]}
+                    return windows[i]
+
+                for i, w in zip(again, pool.map(retry, again)):
+                    windows[i] = w
         if on_window:
             on_window(len(windows), len(chosen))
         return decide(windows, size, time.time() - t0)
