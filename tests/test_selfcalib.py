@@ -70,6 +70,19 @@ def test_the_rule_by_hand():
     assert selfcalib.VideoCamera.from_dict(json.loads(json.dumps(c.as_dict()))) == c
 
 
+def test_the_windows_mapped_again_are_the_valid_ones_fitting_worse_than_the_ratio():
+    # best 0.5 px: 0.69 (under 1.4 x 0.5) stays, 0.71 px goes again; an invalid window (None) and an unregistered one do not
+    ws = [
+        window(0.6, rep=0.5),
+        window(0.6, rep=0.69),
+        window(0.3, rep=0.71),
+        window(None, reg=0.0),
+        window(0.6, reg=0.5),
+    ]
+    assert selfcalib.worse_fitting(ws) == [2]
+    assert selfcalib.worse_fitting([window(0.6, rep=0.9)]) == []  # one valid window has no one to be worse than
+
+
 def test_candidate_windows_stay_in_segments_and_are_bounded():
     seg = np.repeat([0, 1, 2], [200, 10, 45])  # a long segment, one too short for a window, one for stride 1
     cands = selfcalib.candidate_windows(seg)
