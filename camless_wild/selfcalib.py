@@ -400,20 +400,17 @@ def self_calibrate(
             if again:
                 best = min((w for w in windows if _valid(w)), key=lambda w: w["reprojection_px"])
                 bar = REPROJECTION_RATIO * best["reprojection_px"]
-
-                def retry(i: int) -> dict:
-                    tried = {windows[i]["f_norm_start"]}
-                    for start in [*sfm.STARTS, best["f_norm"]]:
-                        if start in tried:
-                            continue
-                        tried.add(start)
-                        w = run(chosen[i], (start,))
-                        if _valid(w) and w["reprojection_px"] <= bar:
-                            return {**w, "restarted_from": start, "first_try": windows[i]}
-                    return windows[i]
-
-                for i, w in zip(again, pool.map(retry, again)):
-                    windows[i] = w
+                tries = [
+                    (i, start)
+                    for i in again
+                    for start in dict.fromkeys([*sfm.STARTS, best["f_norm"]])
+                    if start != windows[i]["f_norm_start"]
+                ]
+                redo = list(pool.map(lambda t: run(chosen[t[0]], (t[1],)), tries))  # at once: one round on 2 cores
+                for i in again:
+                    fits = [w for (j, _), w in zip(tries, redo) if j == i and _valid(w) and w["reprojection_px"] <= bar]
+                    if fits:  # the first start, in order, that fits
+                        windows[i] = {**fits[0], "restarted_from": fits[0]["f_norm_start"], "first_try": windows[i]}
         if on_window:
             on_window(len(windows), len(chosen))
         return decide(windows, size, time.time() - t0)
