@@ -90,10 +90,10 @@ def videos(tmp_path_factory) -> Path:
     return root
 
 
-def _cfg(data: Path, **kw) -> TrainConfig:
+def _cfg(data: Path, name: str = "wild", **kw) -> TrainConfig:
     base = dict(
-        data=[f"wild={data}"],
-        mix="wild",
+        data=[f"{name}={data}"],
+        mix=name,
         width=256,
         height=64,
         batch_size=2,
@@ -177,18 +177,12 @@ def test_camera_net_gives_the_losses_of_before_the_camera_modes(videos, tmp_path
     """Three steps of --camera net (free camera, learned principal point) on a fixed seed: the losses and K that
     `intrinsics learned, camera free` gave before this change (measured with the code of commit 23bca9b on the same
     street, the same options, one thread)."""
-    cfg = configure(
-        data=[f"synthetic={videos / 'one'}"],
-        mix="synthetic",
+    cfg = _cfg(
+        videos / "one",
+        "synthetic",
         width=192,
-        height=64,
-        batch_size=2,
-        encoder="resnet18",
-        pose_encoder="resnet18",
-        pretrained="none",
-        workers=0,
+        augment=True,
         steps=3,
-        log_every=1,
         seed=0,
         camera_lr=1e-3,
         principal_point="learned",
