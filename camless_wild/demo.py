@@ -284,7 +284,8 @@ def camera_rows(cams, truth) -> list[str]:
     for v in cams.videos:
         err = 100.0 * (v.K_norm[0] / truth[0] - 1.0)
         rows.append(
-            f"| {v.video} | " + " | ".join(f"{x:.4f}" for x in v.K_norm) + f" | {err:+.2f} % | {v.source} | "
+            f"| {v.video} | " + " | ".join(f"{x:.4f}" for x in v.K_norm) + f" | {err:+.2f} % | {v.source}"
+            f"{f' (refined x{v.refined_scale:.4f})' if v.refined_scale is not None else ''} | "
             f"{v.status}{' (' + v.reason + ')' if v.reason else ''} | {v.windows} |"
         )
     rows += [

@@ -65,6 +65,8 @@ def _camera_lines(run: Path, m: dict) -> list[str]:
     lines = [f"- camera: `--camera {mode}`, the K of each video (`cameras.json`):"]
     for v in cams.videos:
         how = v.source + (f", {v.status} ({v.reason or 'windows ' + v.windows})" if v.status else "")
+        if v.refined_scale is not None:
+            how += f", refined x{v.refined_scale:.4f} by --refine-focal"
         lines.append(f"  - `{v.dataset}/{v.video}`: f/W {v.f_norm:.4f} ({how})")
     if cams.pooled_from and any(v.source == "pooled" for v in cams.videos):
         lines.append(f"  - pooled f/W {cams.pooled_f_norm:.4f}: the median of {', '.join(cams.pooled_from)}")

@@ -10,7 +10,7 @@ with centres at half-integers is the same point). The trainer's resize to the tr
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +45,7 @@ class VideoK:
     windows: str = ""
     f_norm_calibrated: float | None = None
     source_video: str = ""
+    refined_scale: float | None = None  # --refine-focal: K_norm's fx, fy are the assigned ones times this
 
     @property
     def f_norm(self) -> float:
@@ -60,10 +61,21 @@ class RunCameras:
     pooled_from: list[str] = field(default_factory=list)  # the determined videos the pooled value is the median of
 
     def K_of(self, dataset: str, video: str) -> tuple[float, float, float, float]:
-        for v in self.videos:
+        return self.videos[self.index_of(dataset, video)].K_norm
+
+    def index_of(self, dataset: str, video: str) -> int:
+        for i, v in enumerate(self.videos):
             if v.dataset == dataset and v.video == video:
-                return v.K_norm
+                return i
         raise KeyError(f"{dataset}/{video}")
+
+    def refined(self, scales: list[float]) -> RunCameras:
+        """These cameras with each video's fx and fy times its refinement scale (train/focal_refinement.py)."""
+        videos = [
+            replace(v, K_norm=(v.K_norm[0] * s, v.K_norm[1] * s, *v.K_norm[2:]), refined_scale=float(s))
+            for v, s in zip(self.videos, scales)
+        ]
+        return replace(self, videos=videos)
 
     def find(self, video: str) -> VideoK | None:
         """The run's video of this name (its file name, path or URL, or its shard's name), None if the run did not

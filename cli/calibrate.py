@@ -87,7 +87,7 @@ def _run_cameras(run: Path, cams, json_path: Optional[Path]) -> None:
             v.dataset,
             v.video,
             *[f"{x:.4f}" for x in v.K_norm],
-            v.source,
+            v.source + (f", refined x{v.refined_scale:.4f}" if v.refined_scale is not None else ""),
             v.status + (f" ({v.reason})" if v.reason else ""),
             v.windows,
         )

@@ -115,6 +115,21 @@ def train(
         None,
         help=_h("--camera net: steps during which K stays at its init (0: the paper).", "camera_warmup"),
     ),
+    refine_focal: Optional[bool] = typer.Option(
+        None,
+        "--refine-focal/--no-refine-focal",
+        help=_h(
+            "--camera video: learn one scale of each video's focal length from the photometric loss (to measure; "
+            "BENCHMARKS.md).",
+            "refine_focal",
+        ),
+    ),
+    refine_focal_lr: Optional[float] = typer.Option(
+        None, help=_h("--refine-focal: learning rate of the per-video log-scales.", "refine_focal_lr")
+    ),
+    refine_focal_warmup: Optional[int] = typer.Option(
+        None, help=_h("--refine-focal: steps before the focal lengths start to move.", "refine_focal_warmup")
+    ),
     seed: Optional[int] = typer.Option(None, help=_h("Seed of initialisation, data order and augmentation.", "seed")),
     workers: Optional[int] = typer.Option(None, help=_h("DataLoader worker processes.", "workers")),
     amp: Optional[bool] = typer.Option(

@@ -210,3 +210,47 @@ def test_camera_net_gives_the_losses_of_before_the_camera_modes(videos, tmp_path
     assert not (tmp_path / "run" / vc.FILE).exists()
     with ShardReader(list_shards(videos / "one")[0]) as r:
         assert r.video_camera is None
+
+
+def test_focal_refinement_scales_fx_and_fy_of_each_video_by_hand():
+    from camless_wild.train.focal_refinement import FocalRefinement
+
+    r = FocalRefinement(3)
+    with torch.no_grad():
+        r.log_scale.copy_(torch.tensor([0.1, -0.2, 0.0]))
+    k = torch.tensor([[0.5, 1.5, 0.49, 0.48], [0.9, 3.0, 0.5, 0.5]])
+    out = r(k, torch.tensor([1, 0]))
+    want = [[0.5 * np.exp(-0.2), 1.5 * np.exp(-0.2), 0.49, 0.48], [0.9 * np.exp(0.1), 3.0 * np.exp(0.1), 0.5, 0.5]]
+    np.testing.assert_allclose(out.detach().numpy(), want, rtol=1e-6)
+    out.sum().backward()  # d/ds (fx + fy) e^s = (fx + fy) e^s, per video; video 2 is not in the batch
+    np.testing.assert_allclose(r.log_scale.grad.numpy(), [3.9 * np.exp(0.1), 2.0 * np.exp(-0.2), 0.0], rtol=1e-6)
+    frozen = r(k, torch.tensor([1, 0]), frozen=True)
+    assert torch.equal(frozen, out.detach()) and not frozen.requires_grad
+    assert r.scales() == pytest.approx([np.exp(0.1), np.exp(-0.2), 1.0])
+
+
+def test_refine_focal_holds_each_video_in_its_warmup_then_learns_its_scale_and_resumes(videos, tmp_path):
+    """--refine-focal, warm-up 2 steps: steps 1-2 leave every scale at 1; step 3 is the scales' first Adam step, which
+    moves each video in the batch by lr (Adam's first step is lr * sign(gradient)). cameras.json holds the refined K;
+    a resume restores the scales, and may not switch the refinement off."""
+    data = videos / "data" / "wild"
+    kw = dict(steps=2, refine_focal=True, refine_focal_lr=1e-2, refine_focal_warmup=2, batch_size=3)
+    t = Trainer(_cfg(data, **kw), tmp_path / "run")
+    t.fit()
+    assert t.refinement.scales() == [1.0, 1.0, 1.0]
+    assert {v.refined_scale for v in vc.load(tmp_path / "run").videos} == {1.0}
+    t = Trainer(_cfg(data, **{**kw, "steps": 3}), tmp_path / "run", resume=True)
+    t.fit()
+    moved = np.log(t.refinement.scales())
+    assert np.isin(np.round(np.abs(moved), 6), [0.0, 0.01]).all() and (np.abs(moved) > 0).any(), moved
+    cams = vc.load(tmp_path / "run")
+    base = {"a": 0.55, "b": 0.9, "c": 0.725}
+    for v, s in zip(cams.videos, t.refinement.scales()):
+        assert v.refined_scale == pytest.approx(s) and v.f_norm == pytest.approx(base[v.video] * s, rel=1e-6)
+        assert v.K_norm[1] == pytest.approx(base[v.video] * s * 640 / 192, rel=1e-6)
+    again = Trainer(_cfg(data, **{**kw, "steps": 4}), tmp_path / "run", resume=True)
+    assert again.refinement.scales() == pytest.approx(t.refinement.scales(), abs=0)
+    with pytest.raises(CamlessError, match="refine_focal True -> False"):
+        Trainer(_cfg(data, steps=4), tmp_path / "run", resume=True)
+    with pytest.raises(CamlessError, match="needs --camera video"):
+        configure(camera="net", refine_focal=True).validate()

@@ -41,6 +41,7 @@ class ShardTriplets:
         self.source = str(r.attrs.get("source", ""))
         # the K a sample carries (normalised to the stored frames): the metadata's until the trainer assigns the run's
         self.K_norm = None if k is None else np.asarray(k, dtype=np.float32)
+        self.video_index: int | None = None  # the video's place in the run's cameras (set by the trainer)
         r.close()  # reopened in the process that loads
         n = len(seg)
         ok = np.zeros(n, bool)
@@ -71,6 +72,8 @@ class ShardTriplets:
                     adjust_intrinsics(tuple(k), (w0, h0), (width / w0, height / h0), (0, 0, width, height)), np.float32
                 )
             out["K_norm"] = torch.from_numpy(np.array(k, dtype=np.float32))
+        if self.video_index is not None:
+            out["video"] = torch.tensor(self.video_index, dtype=torch.long)
         if self.has_pose:
             pt = r.row("pose", c)
             out["T"] = {k: torch.from_numpy(np.linalg.inv(r.row("pose", c + k)) @ pt).float() for k in (-1, 1)}
@@ -108,6 +111,7 @@ class NamedDataset:
         """Each sample carries the K the run assigned to its video (video_cameras.RunCameras)."""
         for s in self.shards:
             s.K_norm = np.asarray(cameras.K_of(self.name, s.path.stem), dtype=np.float32)
+            s.video_index = cameras.index_of(self.name, s.path.stem)
 
     @property
     def has_intrinsics(self) -> bool:
@@ -215,6 +219,7 @@ class TripletDataset(Dataset):
             k
             for k, ok in (
                 ("K_norm", all(d.has_intrinsics for d in datasets)),
+                ("video", all(s.video_index is not None for d in datasets for s in d.shards)),
                 ("T", all(d.has_pose for d in datasets)),
                 ("depth", all(d.has_depth for d in datasets)),
             )

@@ -40,6 +40,10 @@ class TrainConfig:
     steps: int | None = None  # bound by optimizer steps instead (smoke runs, tests)
     lr: float = 1e-4
     focal: float | None = None  # --camera video: this f/W for every video instead of its self-calibration
+    # --camera video: learn one scale of each video's focal length from the photometric loss (to measure; not the default)
+    refine_focal: bool = False
+    refine_focal_lr: float = 1e-4  # Adam moves a log-scale by ~lr a step: 500 steps move f by at most ~5 %
+    refine_focal_warmup: int = 100  # steps during which every video keeps its assigned focal length
     camera_lr: float | None = None  # lr of the camera heads' biases (the K they start from); None: lr (the paper)
     camera_warmup: int = 0  # steps during which K stays at its init (no gradient to the camera net); 0: the paper
     lr_step_epochs: int = 15  # lr *= lr_gamma at the END of this many epochs
@@ -72,8 +76,12 @@ class TrainConfig:
             raise ConfigError(f"--focal is f/W, a positive number such as 0.9; not {self.focal}")
         if self.focal is not None and self.model.camera != "video":
             raise ConfigError("--focal gives every video's focal length; it needs --camera video")
-        if self.camera_warmup < 0:
-            raise ConfigError("--camera-warmup must be >= 0 steps")
+        if self.camera_warmup < 0 or self.refine_focal_warmup < 0:
+            raise ConfigError("--camera-warmup and --refine-focal-warmup must be >= 0 steps")
+        if not self.refine_focal_lr > 0:
+            raise ConfigError(f"--refine-focal-lr must be positive, not {self.refine_focal_lr}")
+        if self.refine_focal and self.model.camera != "video":
+            raise ConfigError("--refine-focal refines each video's own focal length; it needs --camera video")
         if self.workers < 0 or self.image_every < 0:
             raise ConfigError("--workers and image_every must be >= 0")
         self.model.validate()

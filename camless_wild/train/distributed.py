@@ -49,6 +49,13 @@ def all_true(flag: bool, info: DistInfo) -> bool:
     return bool(t.item() > 0.5)
 
 
+def average_gradient(t: torch.Tensor, info: DistInfo) -> None:
+    """Average t.grad over the ranks in place (for a parameter outside the DDP module)."""
+    if info.world > 1 and t.grad is not None:
+        dist.all_reduce(t.grad, op=dist.ReduceOp.SUM)
+        t.grad /= info.world
+
+
 def barrier(info: DistInfo) -> None:
     if info.world > 1:
         dist.barrier()

@@ -24,6 +24,7 @@ from camless_wild.networks.model import CamLessModel
 from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed
 from camless_wild.train.config import TrainConfig
+from camless_wild.train.focal_refinement import FocalRefinement
 from camless_wild.train.optimizer import Adam
 from camless_wild.train.run_log import RunLog
 
@@ -39,7 +40,7 @@ def model_changes(saved: TrainConfig, cfg: TrainConfig) -> list[str]:
     ]
     out += [
         f"{k} {getattr(saved, k)!r} -> {getattr(cfg, k)!r}"
-        for k in ("width", "height")
+        for k in ("width", "height", "refine_focal")
         if getattr(saved, k) != getattr(cfg, k)
     ]
     return out
@@ -203,11 +204,16 @@ class Trainer:
         cam = self.model.pose_camera.camera
         cam_bias = [cam.inconv1.bias, cam.inconv2.bias]
         rest = [p for p in self.model.parameters() if all(p is not b for b in cam_bias)]
+        groups = [
+            {"params": rest, "lr": cfg.lr},
+            {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr},
+        ]
+        self.refinement = None  # --refine-focal: one learned scale of each video's focal length
+        if cfg.refine_focal:
+            self.refinement = FocalRefinement(len(self.cameras.videos)).to(self.info.device)
+            groups.append({"params": [self.refinement.log_scale], "lr": cfg.refine_focal_lr})
         self.optimizer = Adam(
-            [
-                {"params": rest, "lr": cfg.lr},
-                {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr},
-            ],
+            groups,
             fused=self.info.device.type in ("cpu", "cuda"),  # one kernel for all parameters: 3x faster than the loop
         )
         self.scheduler = torch.optim.lr_scheduler.StepLR(
@@ -239,7 +245,7 @@ class Trainer:
             self.run.mkdir(parents=True, exist_ok=True)
             config = cfg.to_dict()
             if self.cameras is not None:
-                video_cameras.save(self.run, self.cameras)
+                video_cameras.save(self.run, self.run_cameras())
                 config["cameras"] = self.cameras.summary()  # what the run found; TrainConfig.from_dict skips it
             write_text_atomic(self.run / "config.json", json.dumps(config, indent=2) + "\n")
         if self.cameras is not None:
@@ -259,6 +265,9 @@ class Trainer:
             nonfinite=self.nonfinite,
             config=self.cfg.to_dict(),
         )
+        if self.refinement is not None:
+            state["focal_refinement"] = self.refinement.state_dict()
+            video_cameras.save(self.run, self.run_cameras())
         p = ckpt.save(self.run / "checkpoints" / f"step_{self.step:08d}.pt", state)
         ckpt.prune(self.run, self.cfg.keep_checkpoints)
         self.on_event("checkpoint", {"path": str(p), "step": self.step})
@@ -272,9 +281,17 @@ class Trainer:
                 f"--resume: {', '.join(changed)} differ from the run being resumed; keep them or start a new --out"
             )
         ckpt.restore_training_state(ck, path, self.model, self.optimizer, self.scheduler, self.scaler)
+        if self.refinement is not None:
+            self.refinement.load_state_dict(ck["focal_refinement"])
         self.step = int(ck["step"])
         self.nonfinite = int(ck.get("nonfinite", 0))
         self.log.truncate(self.step)
+
+    def run_cameras(self) -> video_cameras.RunCameras | None:
+        """The K of every video as trained so far (refined, with --refine-focal)."""
+        if self.refinement is None:
+            return self.cameras
+        return self.cameras.refined(self.refinement.scales())
 
     # --- the loop -------------------------------------------------------------------------------
     def _handle_signal(self, signum, frame) -> None:
@@ -286,6 +303,9 @@ class Trainer:
             cfg.seed * SEED_STRIDE + self.step
         )  # automask tie-breaks
         self.model.freeze_camera = self.step < cfg.camera_warmup
+        if self.refinement is not None:
+            frozen = self.step < cfg.refine_focal_warmup
+            batch = {**batch, "K_norm": self.refinement(batch["K_norm"], batch["video"], frozen=frozen)}
         with torch.autocast(
             self.info.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None
         ):
@@ -304,6 +324,8 @@ class Trainer:
             return StepResult(None, out, None)
         self.nonfinite_run = 0
         self.scaler.scale(terms.total).backward()
+        if self.refinement is not None:
+            distributed.average_gradient(self.refinement.log_scale, self.info)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         return StepResult(float(terms.total.detach()), out, terms)
@@ -326,6 +348,9 @@ class Trainer:
             rec[f"loss/photometric_{s}"] = float(ps["photometric"])
             rec[f"loss/smoothness_{s}"] = float(ps["smoothness"])
             rec[f"automask_{s}"] = float(ps["automask_fraction"])
+        if self.refinement is not None:
+            scales = self.refinement.scales()
+            rec["focal_scale_min"], rec["focal_scale_max"] = min(scales), max(scales)
         return rec
 
     def fit(self) -> dict:
