@@ -264,30 +264,48 @@ def test_damaged_frames_are_detected_not_trained_on(synthetic, tmp_path):
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
-def test_trainer_runs_nhwc_with_the_fused_adam_and_it_equals_the_loop(synthetic, tmp_path):
+def test_the_trainers_channels_last_weights_reach_the_fused_kernel_as_views_of_their_memory(
+    synthetic, tmp_path, monkeypatch
+):
+    """The guard of train/optimizer.py: in a real training step, every channels_last weight reaches torch's fused Adam
+    kernel as a dense view of its own memory (the same data pointer, contiguous); if torch's Adam stops calling
+    _init_group the way ViewAdam relies on, the kernel gets the channels_last tensors and this fails."""
     flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
     flags.update(pose_encoder="resnet18", pretrained="none", steps=1, workers=0, camera="net")
     t = Trainer(resolve(tmp_path / "run", False, None, flags), tmp_path / "run")
     assert t.model.depth.encoder.conv1.weight.is_contiguous(memory_format=torch.channels_last)
     assert all(g["fused"] for g in t.optimizer.param_groups)
-    # the fused kernel against torch's per-parameter loop (the plain formula), three steps, two groups
-    g = torch.Generator().manual_seed(0)
-    start = [torch.randn(5, 7, generator=g), torch.randn(3, generator=g)]
-    grads = [[torch.randn(p.shape, generator=g) for p in start] for _ in range(3)]
-    finals = []
-    for fused in (False, True):
-        ps = [p.clone().requires_grad_() for p in start]
-        opt = torch.optim.Adam(
-            [{"params": ps[:1]}, {"params": ps[1:], "lr": 1e-2}], lr=1e-3, fused=fused, foreach=False
-        )
-        for gs in grads:
-            for p, gr in zip(ps, gs):
-                p.grad = gr.clone()
-            opt.step()
-        finals.append(torch.cat([p.detach().flatten() for p in ps]))
-    moved = (finals[0] - torch.cat([p.flatten() for p in start])).abs().min().item()
-    assert moved > 1e-4  # the steps did move every parameter
-    assert (finals[0] - finals[1]).abs().max().item() <= 1e-6 * finals[0].abs().max().item()
+    seen = []
+    kernel = torch._fused_adam_
+
+    def spy(params, grads, exp_avgs, exp_avg_sqs, *args, **kwargs):
+        seen.extend((p.data_ptr(), p.is_contiguous()) for p in params)
+        return kernel(params, grads, exp_avgs, exp_avg_sqs, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "_fused_adam_", spy)
+    t.fit()
+    cl = [
+        p
+        for p in t.model.parameters()
+        if p.grad is not None  # a head without a gradient this step (the principal point's) is not stepped
+        and p.dim() == 4
+        and not p.is_contiguous()
+        and p.is_contiguous(memory_format=torch.channels_last)
+    ]
+    assert len(cl) > 20 and seen
+    reached = dict(seen)
+    copied = [tuple(p.shape) for p in cl if reached.get(p.data_ptr()) is not True]
+    assert not copied, f"channels_last weights reached the kernel as copies: {copied[:5]}"
+
+
+def test_the_optimizer_falls_back_to_torchs_adam_when_its_private_hook_changes():
+    from camless_wild.train import optimizer
+
+    assert optimizer.init_group_matches() and optimizer.Adam is optimizer.ViewAdam  # the torch it was written on
+    assert not optimizer.init_group_matches(lambda self, group, params, grads, state: None)
+    with pytest.warns(RuntimeWarning, match="training uses torch's own Adam"):
+        assert optimizer.adam_class(False) is torch.optim.Adam
+    assert optimizer.fused_supported("cpu") and not optimizer.fused_supported("meta")
 
 
 def test_our_adam_hands_channels_last_parameters_to_the_fused_kernel_as_views_bit_for_bit():

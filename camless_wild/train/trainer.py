@@ -25,7 +25,7 @@ from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed
 from camless_wild.train.config import TrainConfig
 from camless_wild.train.focal_refinement import FocalRefinement
-from camless_wild.train.optimizer import Adam
+from camless_wild.train.optimizer import Adam, fused_supported
 from camless_wild.train.run_log import RunLog
 
 SEED_STRIDE = 7919  # a prime: the per-step generator seed (seed * SEED_STRIDE + step) never repeats across seeds < 7919 steps apart
@@ -214,7 +214,7 @@ class Trainer:
             groups.append({"params": [self.refinement.log_scale], "lr": cfg.refine_focal_lr})
         self.optimizer = Adam(
             groups,
-            fused=self.info.device.type in ("cpu", "cuda"),  # one kernel for all parameters: 3x faster than the loop
+            fused=fused_supported(self.info.device.type),  # one kernel for all parameters: 3x faster than the loop
         )
         self.scheduler = torch.optim.lr_scheduler.StepLR(
             self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma
