@@ -36,17 +36,19 @@ def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device
     import torch
 
     from camless_wild.device import autocast_dtype
-    from camless_wild.networks import CamLessModel, ModelOptions
-    from camless_wild.train.optimizer import Adam
+    from camless_wild.networks import ModelOptions
+    from camless_wild.train.config import TrainConfig
+    from camless_wild.train.trainer import build_model, build_optimizer
 
     dtype = autocast_dtype(torch.device(device)) if amp else torch.float32
     scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)  # as the Trainer
 
     torch.manual_seed(0)
-    model = CamLessModel(ModelOptions(**cfg)).to(device, memory_format=torch.channels_last)  # as the Trainer
+    train_cfg = TrainConfig(model=ModelOptions(**cfg), lr=1e-4)
+    model = build_model(train_cfg.model, torch.device(device))  # the Trainer's own builders
     color = {k: torch.rand(batch, 3, height, width, device=device) for k in (-1, 0, 1)}
     b = {"color": color, "color_aug": color, "K_norm": torch.tensor([[0.58, 1.92, 0.5, 0.5]] * batch, device=device)}
-    opt = Adam(model.parameters(), 1e-4, fused=device in ("cpu", "cuda"))  # as the Trainer
+    opt = build_optimizer(model, train_cfg, torch.device(device))
     times = []
     for i in range(repeats + 2):  # 2 warm-up steps
         if device == "cuda":

@@ -122,14 +122,9 @@ def pooled_focal(f_norms: list[float]) -> float:
 
 
 def assign(videos: list[VideoInput], mode: str, focal: float | None = None) -> RunCameras:
-    """Each video's K for a run in `mode` (video | given); DataError saying what to do when a camera is missing."""
-    if mode == "given":
-        lacking = sorted({v.dataset for v in videos if v.metadata_K is None})
-        if lacking:
-            raise DataError(
-                f"--camera given, but dataset(s) {', '.join(lacking)} carry no calibration (video from the internet "
-                f"never does); use --camera video (each video's self-calibration) or --camera net"
-            )
+    """Each video's K for a run in `mode` (video | given: videos that carry their calibration, datasets.check_given);
+    DataError saying what to do when a video's camera is missing."""
+    if mode == "given":  # the data carries its calibration (datasets.check_given)
         return RunCameras(
             "given",
             [VideoK(v.dataset, v.video, v.size, tuple(v.metadata_K), "given", source_video=v.source) for v in videos],

@@ -152,6 +152,14 @@ def test_errors_stop_before_training(synthetic, tmp_path):
             dst.attrs["kind"] = "wild"
     cases = [
         ((["--data", tmp_path / "d", "--mix", "wild", "--camera", "given"]), "carry no calibration"),
+        (
+            (["--data", tmp_path / "d", "--mix", "wild", "--pose", "given"]),
+            "--pose given, but dataset(s) wild carry no poses",
+        ),
+        (
+            (["--data", tmp_path / "d", "--mix", "wild", "--depth", "given"]),
+            "--depth given, but dataset(s) wild carry no depth",
+        ),
         ((["--data", tmp_path / "nowhere", "--mix", "wild"]), "does not exist"),
         ((["--data", tmp_path / "d", "--mix", "kitti,wild"]), "'kitti', which is not among the datasets found: wild"),
         ((["--data", tmp_path / "d", "--mix", "wild", "--config", tmp_path / "missing.json"]), "config file"),

@@ -61,8 +61,6 @@ def test_assign_video_pooled_focal_given_and_the_errors():
         vc.assign(_inputs(und, und), "video")
     with pytest.raises(DataError, match="camless calibrate DATASET_FOLDER"):
         vc.assign(_inputs(determined(0.55), None), "video")
-    with pytest.raises(DataError, match="carry no calibration"):
-        vc.assign(_inputs(determined(0.55)), "given")
     given = vc.assign([vc.VideoInput("kitti", "d", (640, 192), None, (0.58, 1.9, 0.5, 0.5))], "given")
     assert given.videos[0].K_norm == (0.58, 1.9, 0.5, 0.5) and given.videos[0].source == "given"
 

@@ -114,6 +114,11 @@ class NamedDataset:
             s.video_index = cameras.index_of(self.name, s.path.stem)
 
     @property
+    def has_calibration(self) -> bool:
+        """Every shard carries the data's own K (KITTI's calibration, the synthetic truth): what --camera given needs."""
+        return all(s.metadata_K is not None for s in self.shards)
+
+    @property
     def has_intrinsics(self) -> bool:
         return all(s.K_norm is not None for s in self.shards)
 
@@ -196,6 +201,27 @@ def parse_mix(spec: str, available: list[str]) -> dict[str, float | None]:
             raise DataError("--mix weights sum to 0")
         out = {k: v / total for k, v in out.items()}
     return out
+
+
+# what `--X given` reads from the data, and what to tell a user whose data lacks it
+GIVEN_NEEDS = {
+    "camera": (
+        "has_calibration",
+        "calibration (video from the internet never does); use --camera video (each video's self-calibration) or "
+        "--camera net",
+    ),
+    "pose": ("has_pose", "poses; only synthetic shards do"),
+    "depth": ("has_depth", "depth; only synthetic shards do"),
+}
+
+
+def check_given(datasets: list[NamedDataset], options) -> None:
+    """DataError naming the datasets that lack what a `given` model option (camera, pose, depth) reads."""
+    for what, (attr, hint) in GIVEN_NEEDS.items():
+        if getattr(options, what) == "given":
+            lacking = [d.name for d in datasets if not getattr(d, attr)]
+            if lacking:
+                raise DataError(f"--{what} given, but dataset(s) {', '.join(lacking)} carry no {hint}")
 
 
 class TripletDataset(Dataset):

@@ -210,6 +210,33 @@ def _progress(it, progress):
         yield x
 
 
+def _shard_depth(loaded: LoadedModel, path: Path, frames, progress, batch_size: int) -> tuple[list, list]:
+    """Every frame of a shard through the model: (ground-truth depths, predictions at their size)."""
+    with ShardReader(path) as r:
+        depth = r.array("depth")
+    gts, preds = [], []
+    for (disp, _), gt in zip(predict_disparity(loaded, frames, batch_size), depth):
+        gts.append(gt)
+        preds.append(disp_to_gt_size(disp, *gt.shape))
+        if progress:
+            progress(1)
+    return gts, preds
+
+
+def depth_on_datasets(loaded: LoadedModel, datasets, batch_size: int = 8) -> dict:
+    """Median-scaled depth metrics (0 < gt < 80, no crop) over every frame of the datasets' shards that carry depth:
+    the trainer's validation, the same measure as `eval shards`; ValueError when no frame has ground truth."""
+    gts, preds = [], []
+    for ds in datasets:
+        for shard in ds.shards if ds.has_depth else []:
+            with ShardReader(shard.path) as r:
+                frames = r.frames()
+            g, p = _shard_depth(loaded, shard.path, frames, None, batch_size)
+            gts += g
+            preds += p
+    return evaluate_depth(gts, preds, median_scaling=True, garg_crop=False)
+
+
 def shards(
     loaded: LoadedModel, data: list[str], progress: Callable[[int], None] | None = None, batch_size: int = 8
 ) -> dict:
@@ -230,15 +257,12 @@ def shards(
                 calibrated.append(centred_K(cam["f_norm"], shard.size))
             with ShardReader(shard.path) as r:
                 frames = r.frames()
-                depth = r.array("depth")
                 seg = r.array("segment")
                 pose = r.array("pose") if r.has("pose") else None
                 ref = r.intrinsics
-            for (disp, _), gt in zip(predict_disparity(loaded, frames, batch_size), depth):
-                gts.append(gt)
-                preds.append(disp_to_gt_size(disp, *gt.shape))
-                if progress:
-                    progress(1)
+            g, p = _shard_depth(loaded, shard.path, frames, progress, batch_size)
+            gts += g
+            preds += p
             for s in np.unique(seg):
                 idx = np.nonzero(seg == s)[0]
                 if len(idx) < 2:

@@ -10,15 +10,20 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 import cv2
-import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
 from camless_wild import video_cameras
-from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix, resolve_data
+from camless_wild.data.datasets import (
+    MixSampler,
+    TripletDataset,
+    check_given,
+    open_dataset,
+    parse_mix,
+    resolve_data,
+)
 from camless_wild.device import autocast_dtype
 from camless_wild.errors import CamlessError, ConfigError, DataError
-from camless_wild.geometry import disp_to_depth
 from camless_wild.losses import LossOutput
 from camless_wild.networks.model import CamLessModel
 from camless_wild.train import checkpoint as ckpt
@@ -80,36 +85,6 @@ def load_datasets(specs: list[str], mix: str | None):
     return [open_dataset(n, paths[n]) for n in names], weights
 
 
-def depth_metrics_on(
-    model: CamLessModel, datasets, cfg: TrainConfig, device: torch.device, max_images: int = 64
-) -> dict | None:
-    """Median-scaled depth metrics on validation frames with ground truth (no crop; 0 < gt < 80)."""
-    from camless_wild.eval.depth import evaluate_depth
-
-    ds = [d for d in datasets if d.has_depth]
-    if not ds:
-        return None
-    data = TripletDataset(ds, cfg.width, cfg.height, augment_on=False)
-    n = len(data)
-    idx = np.linspace(0, n - 1, min(n, max_images)).round().astype(int)
-    gts, preds = [], []
-    model.eval()
-    with torch.no_grad():
-        for s in range(0, len(idx), 8):
-            items = [data[int(i)] for i in idx[s : s + 8]]
-            img = torch.stack([it["color"][0] for it in items]).to(device)
-            disp = model.depth(img)["disp"][0]
-            depth = disp_to_depth(disp, model.options.min_depth, model.options.max_depth)
-            for it, d in zip(items, depth):
-                gts.append(it["depth"][0].numpy())
-                preds.append(d[0].float().cpu().numpy())
-    model.train()
-    try:
-        return evaluate_depth(gts, preds, median_scaling=True, garg_crop=False)
-    except ValueError:
-        return None
-
-
 def _loader_worker_init(worker_id: int) -> None:
     """OpenCV on one thread in a loader worker, as torch is there: the workers' parallelism is across samples, and a
     worker's extra threads would preempt the training step's on a machine with few cores."""
@@ -133,6 +108,44 @@ def train_loader(dataset: TripletDataset, sampler: MixSampler, cfg: TrainConfig,
     )
 
 
+def build_model(options, device: torch.device) -> CamLessModel:
+    """The network, NHWC (channels_last): the same numbers as NCHW, ~10 % faster on the CPU."""
+    return CamLessModel(options).to(device, memory_format=torch.channels_last)
+
+
+def build_optimizer(
+    model: CamLessModel, cfg: TrainConfig, device: torch.device, refinement: FocalRefinement | None = None
+) -> torch.optim.Optimizer:
+    """Adam with three groups: the networks (lr), the camera heads' biases (camera_lr: the K they start from) and the
+    per-video focal scales of --refine-focal (refine_focal_lr); one fused kernel where torch has one."""
+    cam = model.pose_camera.camera
+    cam_bias = [cam.inconv1.bias, cam.inconv2.bias]
+    rest = [p for p in model.parameters() if all(p is not b for b in cam_bias)]
+    groups = [
+        {"params": rest, "lr": cfg.lr},
+        {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr},
+    ]
+    if refinement is not None:
+        groups.append({"params": [refinement.log_scale], "lr": cfg.refine_focal_lr})
+    return Adam(groups, fused=fused_supported(device.type))  # one kernel for all parameters: 3x faster than the loop
+
+
+def _ddp(model: CamLessModel, cfg: TrainConfig, info) -> torch.nn.Module:
+    m = model.options
+    # DDP waits for a gradient of every parameter unless told otherwise: with K, pose or depth given, K frozen in the
+    # warm-up, or the principal point held at the centre, some heads get none in a step
+    unused = (
+        m.k_from_data
+        or m.pose == "given"
+        or m.depth == "given"
+        or cfg.camera_warmup > 0
+        or m.principal_point == "centre"
+    )
+    return torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=[info.local_rank] if info.device.type == "cuda" else None, find_unused_parameters=unused
+    )
+
+
 class Trainer:
     def __init__(
         self,
@@ -147,80 +160,67 @@ class Trainer:
         self.on_event = on_event or (lambda kind, d: None)
         cfg.validate()
         self.cfg = cfg
+        self.resume_from = self._run_to_resume(resume)
+        self._open_data()
+        self._seed()
+        self.model = build_model(cfg.model, self.info.device)
+        self.forward = _ddp(self.model, cfg, self.info) if self.info.world > 1 else self.model  # what runs a batch
+        self.refinement = None  # --refine-focal: one learned scale of each video's focal length
+        if cfg.refine_focal:
+            self.refinement = FocalRefinement(len(self.cameras.videos)).to(self.info.device)
+        self.optimizer = build_optimizer(self.model, cfg, self.info.device, self.refinement)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(
+            self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma
+        )
+        self.amp_dtype = autocast_dtype(self.info.device) if cfg.amp else None
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+        self._sampling()
+        self.step = 0
+        self.nonfinite = 0
+        self.nonfinite_run = 0
+        self.stop_requested = False
+        self.log = RunLog(self.run, self.info.main)
+        if self.resume_from is not None:
+            self._load(self.resume_from)
+        self._write_run_config()
+        if self.cameras is not None:
+            self.on_event("cameras", self.cameras.summary())
+
+    def _run_to_resume(self, resume: bool) -> Path | None:
         existing = ckpt.latest(self.run)
         if existing is not None and not resume:
             raise ConfigError(
                 f"{self.run} already holds a training run (checkpoints/); pass --resume to continue it, "
                 f"or choose another --out"
             )
-        self.resume_from = existing if resume else None
+        return existing if resume else None
+
+    def _open_data(self) -> None:
+        """The mixed training datasets, the K of every video (--camera video | given), the validation datasets."""
+        cfg = self.cfg
         self.datasets, self.weights = load_datasets(cfg.data, cfg.mix)
-        m = cfg.model
+        check_given(self.datasets, cfg.model)
         self.cameras = (
             None  # --camera video | given: the K of every video (video_cameras.py), saved as RUN/cameras.json
         )
-        if m.k_from_data:
+        if cfg.model.k_from_data:
             self.cameras = video_cameras.assign(
-                [v for d in self.datasets for v in d.camera_inputs()], m.camera, cfg.focal
+                [v for d in self.datasets for v in d.camera_inputs()], cfg.model.camera, cfg.focal
             )
             for d in self.datasets:
                 d.use_cameras(self.cameras)
-        if m.pose == "given":
-            lacking = [d.name for d in self.datasets if not d.has_pose]
-            if lacking:
-                raise DataError(
-                    f"--pose given, but dataset(s) {', '.join(lacking)} carry no poses; only synthetic shards do"
-                )
-        if m.depth == "given":
-            lacking = [d.name for d in self.datasets if not d.has_depth]
-            if lacking:
-                raise DataError(
-                    f"--depth given, but dataset(s) {', '.join(lacking)} carry no depth; only synthetic shards do"
-                )
         self.val_datasets = load_datasets(cfg.val_data, None)[0] if cfg.val_data else []
-        torch.manual_seed(cfg.seed)
-        if cfg.deterministic:
+
+    def _seed(self) -> None:
+        torch.manual_seed(self.cfg.seed)
+        if self.cfg.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
         elif self.info.device.type == "cuda":
             torch.backends.cudnn.benchmark = True  # the input size never changes: let cuDNN pick the fastest kernels
-        # the network itself (self.forward is what runs a batch); NHWC convolutions: the same numbers, ~10 % faster on the CPU
-        self.model = CamLessModel(m).to(self.info.device, memory_format=torch.channels_last)
-        self.forward = self.model
-        if self.info.world > 1:
-            # DDP waits for a gradient of every parameter unless told otherwise: with K, pose or depth given, K frozen in the
-            # warm-up, or the principal point held at the centre, some heads get none in a step
-            unused = (
-                m.k_from_data
-                or m.pose == "given"
-                or m.depth == "given"
-                or cfg.camera_warmup > 0
-                or m.principal_point == "centre"
-            )
-            self.forward = torch.nn.parallel.DistributedDataParallel(
-                self.model,
-                device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None,
-                find_unused_parameters=unused,
-            )
-        cam = self.model.pose_camera.camera
-        cam_bias = [cam.inconv1.bias, cam.inconv2.bias]
-        rest = [p for p in self.model.parameters() if all(p is not b for b in cam_bias)]
-        groups = [
-            {"params": rest, "lr": cfg.lr},
-            {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr},
-        ]
-        self.refinement = None  # --refine-focal: one learned scale of each video's focal length
-        if cfg.refine_focal:
-            self.refinement = FocalRefinement(len(self.cameras.videos)).to(self.info.device)
-            groups.append({"params": [self.refinement.log_scale], "lr": cfg.refine_focal_lr})
-        self.optimizer = Adam(
-            groups,
-            fused=fused_supported(self.info.device.type),  # one kernel for all parameters: 3x faster than the loop
-        )
-        self.scheduler = torch.optim.lr_scheduler.StepLR(
-            self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma
-        )
-        self.amp_dtype = autocast_dtype(self.info.device) if cfg.amp else None
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+
+    def _sampling(self) -> None:
+        """The triplet dataset, the epoch-deterministic sampler, the steps of an epoch and of the run."""
+        cfg = self.cfg
         self.dataset = TripletDataset(self.datasets, cfg.width, cfg.height, augment_on=cfg.augment)
         self.sampler = MixSampler(
             [len(d) for d in self.datasets], self.weights, cfg.seed, cfg.epoch_length, self.info.rank, self.info.world
@@ -232,24 +232,18 @@ class Trainer:
                 f"use a smaller --batch-size or more data"
             )
         self.total_steps = cfg.steps if cfg.steps is not None else cfg.epochs * self.per_epoch
-        self.step = 0
-        self.nonfinite = 0
-        self.nonfinite_run = 0
-        self.stop_requested = False
-        self.log = RunLog(self.run, self.info.main)
-        if self.resume_from is not None:
-            self._load(self.resume_from)
-        if self.info.main:
-            from camless_wild.io import write_text_atomic
 
-            self.run.mkdir(parents=True, exist_ok=True)
-            config = cfg.to_dict()
-            if self.cameras is not None:
-                video_cameras.save(self.run, self.run_cameras())
-                config["cameras"] = self.cameras.summary()  # what the run found; TrainConfig.from_dict skips it
-            write_text_atomic(self.run / "config.json", json.dumps(config, indent=2) + "\n")
+    def _write_run_config(self) -> None:
+        if not self.info.main:
+            return
+        from camless_wild.io import write_text_atomic
+
+        self.run.mkdir(parents=True, exist_ok=True)
+        config = self.cfg.to_dict()
         if self.cameras is not None:
-            self.on_event("cameras", self.cameras.summary())
+            video_cameras.save(self.run, self.run_cameras())
+            config["cameras"] = self.cameras.summary()  # what the run found; TrainConfig.from_dict skips it
+        write_text_atomic(self.run / "config.json", json.dumps(config, indent=2) + "\n")
 
     # --- checkpoints -------------------------------------------------------------------------
     def save(self) -> Path | None:
@@ -393,12 +387,7 @@ class Trainer:
                     self.on_event("step", {"step": self.step, "loss": r.loss, "epoch": epoch})
                     if end_of_epoch:
                         self.scheduler.step()  # at the END of the epoch
-                    if (
-                        cfg.val_every is None
-                        and end_of_epoch
-                        or cfg.val_every is not None
-                        and self.step % cfg.val_every == 0
-                    ):
+                    if self._validation_due(end_of_epoch):
                         self._validate(epoch)
                     if end_of_epoch or self.step % cfg.save_every == 0:
                         self.save()
@@ -430,15 +419,30 @@ class Trainer:
         self.on_event("end", result)
         return result
 
+    def _validation_due(self, end_of_epoch: bool) -> bool:
+        """Every val_every steps, or at each epoch's end when val_every is None (the paper)."""
+        if self.cfg.val_every is None:
+            return end_of_epoch
+        return self.step % self.cfg.val_every == 0
+
     def _validate(self, epoch: int) -> None:
-        if not self.val_datasets or not self.info.main:
+        """Depth on every frame of the validation shards with ground truth, through the model as `eval shards` runs it."""
+        if not self.info.main or not any(d.has_depth for d in self.val_datasets):
             return
-        m = depth_metrics_on(self.model, self.val_datasets, self.cfg, self.info.device)
-        if m is not None:
-            rec = {
-                "step": self.step,
-                "epoch": epoch,
-                **{f"val/{k}": v for k, v in m.items() if isinstance(v, (int, float))},
-            }
-            self.log.write(rec)
-            self.on_event("val", rec)
+        from camless_wild.eval.protocols import depth_on_datasets
+        from camless_wild.inference import LoadedModel
+
+        self.model.eval()
+        try:
+            m = depth_on_datasets(
+                LoadedModel(self.model, self.cfg, self.run, self.step, self.info.device), self.val_datasets
+            )
+        finally:
+            self.model.train()
+        rec = {
+            "step": self.step,
+            "epoch": epoch,
+            **{f"val/{k}": v for k, v in m.items() if isinstance(v, (int, float))},
+        }
+        self.log.write(rec)
+        self.on_event("val", rec)
