@@ -13,6 +13,8 @@ CAMERA_MODES = ("video", "net", "given")  # where K comes from: METHOD.md 2c
 CAMERA_MODELS = ("square", "free")
 PRINCIPAL_POINTS = ("centre", "learned")
 POSE_READINGS = ("plain", "focal")
+UPSAMPLES = ("espcn", "nearest")  # the decoder's: sub-pixel convolution (the paper) | monodepth2's nearest
+LEARNED_OR_GIVEN = ("learned", "given")  # --pose, --depth
 BACKENDS = (
     "auto",
     "torch",
@@ -65,13 +67,13 @@ class ModelOptions:
         check_encoder_name(self.encoder)
         check_encoder_name(self.pose_encoder)
         for name, value, allowed in [
-            ("upsample", self.upsample, ("espcn", "nearest")),
+            ("upsample", self.upsample, UPSAMPLES),
             ("camera", self.camera, CAMERA_MODES),
             ("camera_model", self.camera_model, CAMERA_MODELS),
             ("principal_point", self.principal_point, PRINCIPAL_POINTS),
             ("pose_reading", self.pose_reading, POSE_READINGS),
-            ("pose", self.pose, ("learned", "given")),
-            ("depth", self.depth, ("learned", "given")),
+            ("pose", self.pose, LEARNED_OR_GIVEN),
+            ("depth", self.depth, LEARNED_OR_GIVEN),
         ]:
             if value not in allowed:
                 raise ConfigError(f"{name} must be one of {', '.join(allowed)}, not '{value}'")

@@ -5,7 +5,16 @@ from __future__ import annotations
 
 from enum import Enum
 
-from camless_wild.options import BACKENDS, CAMERA_MODELS, CAMERA_MODES, ENCODERS, POSE_READINGS, PRINCIPAL_POINTS
+from camless_wild.options import (
+    BACKENDS,
+    CAMERA_MODELS,
+    CAMERA_MODES,
+    ENCODERS,
+    LEARNED_OR_GIVEN,
+    POSE_READINGS,
+    PRINCIPAL_POINTS,
+    UPSAMPLES,
+)
 
 
 def _choices(name: str, values) -> type[Enum]:
@@ -13,8 +22,8 @@ def _choices(name: str, values) -> type[Enum]:
 
 
 Encoder = _choices("Encoder", ENCODERS)
-Upsample = _choices("Upsample", ("espcn", "nearest"))
-Source = _choices("Source", ("learned", "given"))  # --pose, --depth
+Upsample = _choices("Upsample", UPSAMPLES)
+LearnedOrGiven = _choices("LearnedOrGiven", LEARNED_OR_GIVEN)  # --pose, --depth
 CameraMode = _choices("CameraMode", CAMERA_MODES)
 CameraModel = _choices("CameraModel", CAMERA_MODELS)
 PrincipalPoint = _choices("PrincipalPoint", PRINCIPAL_POINTS)

@@ -52,9 +52,10 @@ def predict(
     def on_frame(name: str, done: int, expected: int) -> None:
         progress.update(task, completed=done, total=expected or None)
 
-    def on_item(p: str, status: str) -> None:
+    def on_item(
+        p: str, status: str
+    ) -> None:  # the bar keeps the item's count: the last line a log shows is the last video's
         progress.console.print(f"{escape(p)}: {escape(status)}", highlight=False)
-        progress.update(task, completed=0, total=None)
 
     with progress:
         res = run_predict(loaded, list(inputs), out, scale, fps, keys, on_item=on_item, on_frame=on_frame)

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from camless_cli.choices import CameraMode, CameraModel, Encoder, PoseReading, PrincipalPoint, Source, Upsample
+from camless_cli.choices import CameraMode, CameraModel, Encoder, LearnedOrGiven, PoseReading, PrincipalPoint, Upsample
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -101,10 +101,10 @@ def train(
             "pose_reading",
         ),
     ),
-    pose: Optional[Source] = typer.Option(
+    pose: Optional[LearnedOrGiven] = typer.Option(
         None, help=_h("learned, or given (true poses of synthetic shards; for debugging data).", "pose")
     ),
-    depth: Optional[Source] = typer.Option(
+    depth: Optional[LearnedOrGiven] = typer.Option(
         None, help=_h("learned, or given (true depth of synthetic shards; for debugging K).", "depth")
     ),
     lr: Optional[float] = typer.Option(None, help=_h("Learning rate (x0.1 after 15 epochs).", "lr")),

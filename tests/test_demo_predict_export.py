@@ -95,7 +95,7 @@ def test_predict_on_wild_frames_and_a_real_video(demo, tmp_path):
     depth = np.load(tmp_path / "out" / f"{video.stem}_depth.npy")  # one float16 array per video
     assert depth.shape == (8, 720, 1280) and depth.dtype == np.float16  # 1.52 s at 5 fps
     assert len(list((tmp_path / "out" / video.stem).glob("*_disp.png"))) == 8
-    assert "frames" in r.stderr or "predict" in r.stderr  # the progress bar
+    assert "ok: 8 frames" in r.stderr and "8/8" in r.stderr.splitlines()[-1]  # the bar's last line: the video's count
     import av
 
     with av.open(str(tmp_path / "out" / f"{video.stem}_side_by_side.mp4")) as c:

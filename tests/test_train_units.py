@@ -425,3 +425,23 @@ def test_fast_jitter_is_torchvisions_colour_jitter_to_float_rounding():
     p = params[0]
     assert torch.equal(augment.jitter(x[None], p), augment.jitter_plain(x[None], p))  # other shapes: torchvision
     assert not torch.equal(augment.jitter(x, augment.AugmentParams(False, (3, 0, 1, 2), 1.0, 1.0, 1.0, 0.1)), x)
+
+
+def test_option_names_are_unique_across_the_config_dataclasses_and_every_train_flag_is_one():
+    """set_option resolves a flag to the first dataclass with that field: a name in two would set only one."""
+    import inspect
+    from collections import Counter
+    from dataclasses import fields
+
+    from camless_cli.train import train
+    from camless_wild.options import LossOptions, ModelOptions
+    from camless_wild.train.config import NOT_CONFIG, TrainConfig, default_of
+
+    names = [
+        f.name for c in (TrainConfig, ModelOptions, LossOptions) for f in fields(c) if f.name not in ("model", "loss")
+    ]
+    assert [n for n, k in Counter(names).items() if k > 1] == []
+    flags = [p for p in inspect.signature(train).parameters if p not in NOT_CONFIG]
+    for flag in flags:
+        default_of(flag)  # a ConfigError for a flag no option is called
+    assert {"refine_focal", "focal", "camera", "camera_model", "uncertainty"} <= set(flags)

@@ -6,6 +6,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from camless_wild.options import UPSAMPLES
+
 DECODER_CHANNELS = [16, 32, 64, 128, 256]  # ch_i for levels i = 1..5
 OUTPUT_LEVELS = (4, 3, 2, 1)  # decoder levels with a disp_uncert head: scales 1/8, 1/4, 1/2, 1
 
@@ -90,8 +92,8 @@ class DepthDecoder(nn.Module):
         self, num_ch_enc: list[int], upsample: str = "espcn", uncertainty: bool = True, init_disp: float | None = None
     ):
         super().__init__()
-        if upsample not in ("espcn", "nearest"):
-            raise ValueError(f"upsample must be espcn or nearest, not {upsample}")
+        if upsample not in UPSAMPLES:
+            raise ValueError(f"upsample must be one of {', '.join(UPSAMPLES)}, not {upsample}")
         self.upsample_mode = upsample
         self.uncertainty = uncertainty
         up_cls = ESPCNUpsample if upsample == "espcn" else NearestUpsample
