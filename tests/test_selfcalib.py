@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import built_once
 
-from camless_wild import selfcalib, sfm
+from camless_wild import calib_windows, selfcalib, sfm
 from camless_wild.data.synth import SynthConfig, rotation
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
@@ -30,7 +30,7 @@ def test_largest_angle_by_hand():
     assert sfm.largest_angle_deg([rz(0), rz(10), rz(-5)]) == pytest.approx(15.0)
     assert sfm.largest_angle_deg([rz(3)]) == 0.0
     yaw = rotation(np.radians(7), 0, 0)
-    assert selfcalib.rotation_angle_deg(yaw) == pytest.approx(7.0)
+    assert calib_windows.rotation_angle_deg(yaw) == pytest.approx(7.0)
 
 
 def test_agreeing_is_the_largest_set_within_the_tolerance():
@@ -85,18 +85,18 @@ def test_the_windows_mapped_again_are_the_valid_ones_fitting_worse_than_the_rati
 
 def test_candidate_windows_stay_in_segments_and_are_bounded():
     seg = np.repeat([0, 1, 2], [200, 10, 45])  # a long segment, one too short for a window, one for stride 1
-    cands = selfcalib.candidate_windows(seg)
+    cands = calib_windows.candidate_windows(seg)
     for w in cands:
-        assert len(set(seg[list(w.frames)])) == 1 and len(w.frames) <= selfcalib.WINDOW_IMAGES
+        assert len(set(seg[list(w.frames)])) == 1 and len(w.frames) <= calib_windows.WINDOW_IMAGES
     long = [w for w in cands if w.frames[0] < 200]
-    assert all(np.all(np.diff(w.frames) == selfcalib.STRIDE) for w in long) and len(long[0].frames) == 30
+    assert all(np.all(np.diff(w.frames) == calib_windows.STRIDE) for w in long) and len(long[0].frames) == 30
     short = [w for w in cands if w.frames[0] >= 210]
     assert short and all(np.all(np.diff(w.frames) == 1) for w in short)
     assert not [w for w in cands if 200 <= w.frames[0] < 210]
-    many = selfcalib.candidate_windows(np.zeros(100_000, int))
-    assert len(many) == selfcalib.MAX_CANDIDATES and many[-1].frames[-1] > 99_000  # spread over the whole video
-    chosen = selfcalib.choose_windows(cands, list(range(len(cands))))
-    assert len(chosen) == selfcalib.MAX_WINDOWS
+    many = calib_windows.candidate_windows(np.zeros(100_000, int))
+    assert len(many) == calib_windows.MAX_CANDIDATES and many[-1].frames[-1] > 99_000  # spread over the whole video
+    chosen = calib_windows.choose_windows(cands, list(range(len(cands))))
+    assert len(chosen) == calib_windows.MAX_WINDOWS
     assert all(not a.overlaps(b) for i, a in enumerate(chosen) for b in chosen[i + 1 :])
     assert chosen[0] == cands[-1]  # the best score first
 
@@ -109,12 +109,12 @@ def test_two_view_rotation_against_the_renderers_poses():
     r = Renderer(cfg)
     a, b = (r.render(i)[0] for i in (0, 8))
     gray = [np.ascontiguousarray(x.mean(2).astype(np.uint8)) for x in (a, b)]
-    feats = [selfcalib.orb_features(g) for g in gray]
-    R = selfcalib.two_view_rotation(feats[0], feats[1], (cfg.width, cfg.height), cfg.fx_norm * cfg.width)
+    feats = [calib_windows.orb_features(g) for g in gray]
+    R = calib_windows.two_view_rotation(feats[0], feats[1], (cfg.width, cfg.height), cfg.fx_norm * cfg.width)
     true = r.poses[8][:3, :3].T @ r.poses[0][:3, :3]  # camera 0 -> camera 8 (poses are camera -> world)
     assert R is not None
-    truth_deg = selfcalib.rotation_angle_deg(true)
-    assert truth_deg > 2 and selfcalib.rotation_angle_deg(R @ true.T) < 0.2 * truth_deg
+    truth_deg = calib_windows.rotation_angle_deg(true)
+    assert truth_deg > 2 and calib_windows.rotation_angle_deg(R @ true.T) < 0.2 * truth_deg
 
 
 # -- real pycolmap on rendered streets at 640x192 (no ground-truth sidecar: plain videos) -------------------------------
@@ -155,7 +155,7 @@ def test_calibrate_video_finds_the_turning_streets_camera(streets, tmp_path):
         w["frames"] for w in c["windows"]
     )  # 64 frames: two windows of 30 consecutive frames that do not overlap
     assert len(spans) == 2 and spans[0][1] <= spans[1][0] and all(b - a == 30 for a, b in spans)
-    assert all(w["stride"] == 1 and w["images"] == selfcalib.WINDOW_IMAGES for w in c["windows"])
+    assert all(w["stride"] == 1 and w["images"] == calib_windows.WINDOW_IMAGES for w in c["windows"])
 
 
 def test_ingest_stores_the_camera_and_a_kill_during_calibration_costs_only_the_calibration(streets, tmp_path):
