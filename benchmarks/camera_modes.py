@@ -34,12 +34,12 @@ def main() -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from camless_wild import experiment, video_cameras
+    from camless_wild import experiment, run_folder
+    from camless_wild.config import set_option
     from camless_wild.data.synth import SynthConfig
     from camless_wild.demo import DemoOptions, demo_train_config
     from camless_wild.eval.protocols import shards as eval_shards
     from camless_wild.inference import load_model
-    from camless_wild.train.config import set_option
 
     console = Console(stderr=True)
     rows = []
@@ -72,7 +72,7 @@ def main() -> int:
                 continue
             seconds = time.time() - t0
             res = eval_shards(load_model(run, "cpu"), [f"{experiment.VAL}={world.val}"])["datasets"][experiment.VAL]
-            cams = video_cameras.load(run)
+            cams = run_folder.load_cameras(run)
             if cams is not None:
                 k = cams.videos[0].K_norm
                 how = cams.videos[0].source

@@ -40,7 +40,8 @@ def main() -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from camless_wild import experiment, video_cameras
+    from camless_wild import experiment, run_folder
+    from camless_wild.config import configure
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.shards import ShardReader, list_shards
     from camless_wild.data.sources import expand_sources
@@ -48,7 +49,6 @@ def main() -> int:
     from camless_wild.demo import DemoOptions
     from camless_wild.eval.protocols import shards as eval_shards
     from camless_wild.inference import load_model
-    from camless_wild.train.config import configure
 
     console = Console(stderr=True)
     out = a.out
@@ -105,7 +105,7 @@ def main() -> int:
         experiment.train(cfg, run)
         loaded = load_model(run, "cpu")
         ev = eval_shards(loaded, [f"{n}={out / 'data' / f'val_{n}'}" for n in constants])["datasets"]
-        cams = video_cameras.load(run)
+        cams = run_folder.load_cameras(run)
         results[mode] = {"seconds": time.time() - t1, "eval": ev, "cameras": None if cams is None else cams.to_dict()}
     (out / "cameras_mixed.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
 

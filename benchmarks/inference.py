@@ -80,9 +80,9 @@ def main() -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from camless_wild.config import TrainConfig
     from camless_wild.inference import LoadedModel
     from camless_wild.networks.model import CamLessModel, ModelOptions
-    from camless_wild.train.config import TrainConfig
 
     warnings.simplefilter("ignore")
     torch.manual_seed(0)

@@ -58,7 +58,7 @@ def main() -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from camless_wild.train.config import configure
+    from camless_wild.config import configure
     from camless_wild.train.trainer import MixSampler, TripletDataset, load_datasets, train_loader
 
     wild, video = ingested_clip(a.video, w, h, "camless-loader-")

@@ -35,9 +35,9 @@ CONFIGS = {
 def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device: str, amp: bool = False) -> dict:
     import torch
 
+    from camless_wild.config import TrainConfig
     from camless_wild.device import autocast_dtype
     from camless_wild.networks import ModelOptions
-    from camless_wild.train.config import TrainConfig
     from camless_wild.train.trainer import build_model, build_optimizer
 
     dtype = autocast_dtype(torch.device(device)) if amp else torch.float32

@@ -37,7 +37,7 @@ CONFIGS = {
 def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: str, amp: bool, workers: int) -> dict:
     import torch
 
-    from camless_wild.train.config import configure
+    from camless_wild.config import configure
     from camless_wild.train.trainer import Trainer
 
     cfg = configure(

@@ -44,7 +44,7 @@ class DemoOptions:
 
 
 def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) -> dict:
-    from camless_wild import experiment, video_cameras
+    from camless_wild import experiment, run_folder
     from camless_wild.data.shards import ShardReader, list_shards
     from camless_wild.data.synth import SynthConfig
     from camless_wild.eval.protocols import shards as eval_shards
@@ -84,7 +84,7 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     say("3/4 evaluating on the held-out street (depth, ATE, intrinsics)")
     loaded = load_model(run, "cpu")
     res = eval_shards(loaded, [f"{experiment.VAL}={world.val}"])
-    cams = video_cameras.load(run)
+    cams = run_folder.load_cameras(run)
     if cams is not None:  # the camera the run trained with, against the truth (the camera net's K means nothing here)
         k = cams.K_of(experiment.TRAIN, cams.videos[0].video)
         res = {"intrinsics": intrinsics_summary(np.array([k]), world.truth), "cameras": cams.to_dict(), **res}

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from camless_wild.config import TrainConfig, configure
 from camless_wild.data.shards import ShardReader, list_shards
 from camless_wild.data.synth import SynthConfig
-from camless_wild.train.config import TrainConfig, configure
 
 TRAIN, VAL = "synthetic", "held_out"  # the dataset names a world's runs and evaluations use
 

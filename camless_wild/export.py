@@ -54,11 +54,11 @@ def export_weights(loaded: LoadedModel, out: Path) -> Path:
     checkpoint (no optimizer state), accepted wherever a run or checkpoint is."""
     from dataclasses import asdict
 
-    from camless_wild.train import checkpoint as ckpt
+    from camless_wild import run_folder
 
     state = {k: v.detach().cpu() for k, v in loaded.model.state_dict().items()}
     payload = {
-        "format": ckpt.WEIGHTS_FORMAT,
+        "format": run_folder.WEIGHTS_FORMAT,
         "model": state,
         "model_options": asdict(loaded.model.options),
         "config": loaded.config.to_dict(),

@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from camless_wild import run_folder
+from camless_wild.config import TrainConfig
 from camless_wild.data.frames import image_to_tensor
 from camless_wild.errors import WeightsError
 from camless_wild.geometry import disp_to_depth
 from camless_wild.networks.model import CamLessModel, ModelOptions
 from camless_wild.options import BACKENDS
-from camless_wild.train import checkpoint as ckpt
-from camless_wild.train.config import TrainConfig
 
 INTRINSIC_KEYS = ("fx", "fy", "cx", "cy")  # normalised: fx/W, fy/H, cx/W, cy/H
 
@@ -124,8 +124,8 @@ def load_model(run_or_checkpoint: Path, device: str | None = None, backend: str 
     from camless_wild.device import resolve_device
 
     dev = resolve_device(device)  # before any work
-    path = ckpt.find_checkpoint(Path(run_or_checkpoint))
-    ck = ckpt.load(path)
+    path = run_folder.find_checkpoint(Path(run_or_checkpoint))
+    ck = run_folder.load_checkpoint(path)
     try:
         opts_d = dict(ck["model_options"])
         known = {f.name for f in fields(ModelOptions)}

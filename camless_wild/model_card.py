@@ -50,7 +50,7 @@ def _datasets(specs: list[str]) -> list[str]:
 
 
 def _camera_lines(run: Path, m: dict) -> list[str]:
-    from camless_wild.video_cameras import load
+    from camless_wild.run_folder import load_cameras as load
 
     mode = m.get("camera", "net") if "intrinsics" not in m else {"given": "given"}.get(m["intrinsics"], "net")
     if mode == "net":
@@ -76,7 +76,9 @@ def _camera_lines(run: Path, m: dict) -> list[str]:
 def write_model_card(run: Path) -> Path:
     """Render RUN/MODEL_CARD.md from config.json, metrics.jsonl and evaluations.json."""
     run = Path(run)
-    cfg = json.loads((run / "config.json").read_text())
+    from camless_wild.run_folder import CONFIG
+
+    cfg = json.loads((run / CONFIG).read_text())
     m = cfg.get("model", {})
     recs = (
         [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]

@@ -1,6 +1,6 @@
 """The camera of every video a run trains on (METHOD.md 2c): its self-calibration from the shard, the pooled focal length
-for a video whose camera is undetermined, or one f/W for all (--focal); saved as RUN/cameras.json, which evaluation,
-calibrate and predict read.
+for a video whose camera is undetermined, or one f/W for all (--focal); saved as RUN/cameras.json (run_folder.py),
+which evaluation, calibrate and predict read.
 
 K is normalised to the stored frames (fx/W, fy/H, cx/W, cy/H): square pixels, so fy/H = f_norm * W / H, and the
 principal point at the image centre, (W - 1) / 2 with pixel centres at integers (geometry's convention; COLMAP's W / 2
@@ -9,7 +9,6 @@ with centres at half-integers is the same point). The trainer's resize to the tr
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -17,7 +16,6 @@ import numpy as np
 
 from camless_wild.errors import ConfigError, DataError
 
-FILE = "cameras.json"
 SOURCES = ("self-calibration", "pooled", "focal", "given")
 
 
@@ -179,22 +177,3 @@ def _calib(v: VideoInput) -> dict:
         "windows": windows,
         "f_norm_calibrated": None if f is None else float(f),
     }
-
-
-def save(run: Path, cameras: RunCameras) -> Path:
-    from camless_wild.io import write_text_atomic
-
-    p = Path(run) / FILE
-    write_text_atomic(p, json.dumps(cameras.to_dict(), indent=2) + "\n")
-    return p
-
-
-def load(run: Path) -> RunCameras | None:
-    """The run's cameras, None for a run that has none (--camera net, or a run made before cameras.json)."""
-    p = Path(run) / FILE
-    if not p.is_file():
-        return None
-    try:
-        return RunCameras.from_dict(json.loads(p.read_text()))
-    except (ValueError, KeyError, TypeError) as e:
-        raise DataError(f"{p} is damaged ({e}); retrain, or restore it from a copy of the run") from None

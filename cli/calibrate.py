@@ -26,7 +26,9 @@ Examples:
 
 
 def _is_run(p: Path) -> bool:
-    return p.suffix == ".pt" or (p / "config.json").is_file() or (p / "checkpoints").is_dir()
+    from camless_wild.run_folder import CHECKPOINTS, CONFIG
+
+    return p.suffix == ".pt" or (p / CONFIG).is_file() or (p / CHECKPOINTS).is_dir()
 
 
 def _fmt(v, spec: str) -> str:
@@ -55,9 +57,9 @@ def calibrate(
     if not target.exists():
         raise DataError(f"{target} does not exist; give a video file, a dataset folder or a run folder")
     if video is not None or _is_run(target):
-        from camless_wild import video_cameras
+        from camless_wild import run_folder
 
-        cams = video_cameras.load(target) if target.is_dir() else None
+        cams = run_folder.load_cameras(target) if target.is_dir() else None
         if cams is not None and video is None:
             _run_cameras(target, cams, json_path)
         elif cams is not None:

@@ -30,7 +30,7 @@ Examples:
 
 def _h(text: str, name: str) -> str:
     """Help with the default the run will use when neither the flag nor --config / --resume sets it."""
-    from camless_wild.train.config import default_of
+    from camless_wild.config import default_of
 
     return f"{text} (default {default_of(name)}, unless --config or --resume sets it)"  # no [...]: rich markup
 
@@ -155,8 +155,8 @@ def train(
     """Train depth, pose and uncertainty from shards, each video with its own self-calibrated camera (the paper's recipe
     otherwise; --camera net is the paper's camera net)."""
     flags = dict(locals())  # every option by its name: a new option is one parameter here and one field in TrainConfig
+    from camless_wild.config import resolve
     from camless_wild.train import distributed
-    from camless_wild.train.config import resolve
     from camless_wild.train.trainer import Trainer
 
     cfg = resolve(out, resume, config, flags)

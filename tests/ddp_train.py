@@ -5,7 +5,7 @@ from pathlib import Path
 
 import torch
 
-from camless_wild.train.config import configure
+from camless_wild.config import configure
 from camless_wild.train.trainer import Trainer
 
 

@@ -248,13 +248,13 @@ def test_weights_export_round_trip_and_the_onnx_extra(demo, tmp_path):
     """--format weights: a fraction of the training checkpoint, loads wherever a run does, predicts the same."""
     import torch
 
+    from camless_wild import run_folder
     from camless_wild.inference import load_model
     from camless_wild.predict import predict_image
-    from camless_wild.train import checkpoint as ckpt
 
     r = camless("export", demo / "run", "--format", "weights", "--out", tmp_path / "w.pt")
     assert r.returncode == 0, r.stderr[-1500:]
-    full = ckpt.latest(demo / "run")
+    full = run_folder.latest(demo / "run")
     assert (tmp_path / "w.pt").stat().st_size < 0.6 * full.stat().st_size  # no optimizer state
     a, b = load_model(demo / "run", "cpu"), load_model(tmp_path / "w.pt", "cpu")
     assert b.config == a.config and b.step == a.step

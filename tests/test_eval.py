@@ -230,9 +230,9 @@ def test_missing_files_are_counted(run, sample, tmp_path):
 
 
 def test_foreign_or_corrupt_checkpoints_are_clear_errors(run, sample, one_frame, tmp_path):
-    from camless_wild.train import checkpoint as ckpt
+    from camless_wild import run_folder
 
-    ck = ckpt.load(ckpt.latest(run / "run"))
+    ck = run_folder.load_checkpoint(run_folder.latest(run / "run"))
     ck["model_options"]["encoder"] = "resnet50"  # weights of a resnet18 described as a resnet50
     torch.save(ck, tmp_path / "other.pt")
     import torchvision

@@ -15,12 +15,12 @@ import torch
 from conftest import shared_data
 from helpers import SMALL_TRAIN, build_kitti_tree
 
+from camless_wild import run_folder
 from camless_wild.data.datasets import TripletDataset, open_dataset
 from camless_wild.data.ingest import ingest
 from camless_wild.data.kitti.prepare import prepare
 from camless_wild.data.sources import expand_sources
 from camless_wild.networks import CamLessModel, ModelOptions
-from camless_wild.train import checkpoint as ckpt
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 SMALL = SMALL_TRAIN
@@ -77,7 +77,7 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     m = cfg["model"]  # config.json nests the model's options (and the loss's) under their owners
     assert (m["camera_model"], m["principal_point"], m["pose_reading"]) == ("free", "learned", "plain")
     assert cfg["mix"] == "kitti,wild" and m["camera"] == "net" and cfg["width"] == 192 and "automask" in cfg["loss"]
-    assert ckpt.latest(run).name == "step_00000003.pt"
+    assert run_folder.latest(run).name == "step_00000003.pt"
     assert list((run / "tb").glob("events.out.tfevents.*"))
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -91,7 +91,7 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
     recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in recs] == [1, 2, 3]
     assert all(np.isfinite(x["loss"]) and 0 < x["fx"] for x in recs)
-    ck = ckpt.load(ckpt.latest(run))
+    ck = run_folder.load_checkpoint(run_folder.latest(run))
     assert ck["step"] == 3 and ck["model_options"]["camera"] == "net"
     assert (ck["model_options"]["camera_model"], ck["model_options"]["principal_point"]) == ("free", "learned")
     assert cfg["camera_lr"] == 1e-3 and [g["lr"] for g in ck["optimizer"]["param_groups"]] == [1e-4, 1e-3]
@@ -132,7 +132,7 @@ def test_fifty_steps_on_one_batch_reduce_the_loss(data):
 
 
 def _weights(run: Path) -> dict:
-    return ckpt.load(ckpt.latest(run))["model"]
+    return run_folder.load_checkpoint(run_folder.latest(run))["model"]
 
 
 def test_resume_after_a_real_kill_gives_the_same_weights(data, tmp_path):
@@ -161,8 +161,8 @@ def test_resume_after_a_real_kill_gives_the_same_weights(data, tmp_path):
         time.sleep(0.02)
     p.send_signal(signal.SIGKILL)
     p.wait()
-    got = ckpt.latest(run)
-    assert got is not None and ckpt.load(got)["step"] < 8, "the kill must land before the end"
+    got = run_folder.latest(run)
+    assert got is not None and run_folder.load_checkpoint(got)["step"] < 8, "the kill must land before the end"
     r = camless("train", *args, "--out", run, "--resume")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "resuming at step" in r.stderr
@@ -214,7 +214,6 @@ def test_kitti_drives_carry_their_camera_and_train_on_it_beside_wild(data, tmp_p
     determined camera trains on it, and the wild videos without one train on its pooled f/W (--camera video)."""
     import shutil
 
-    from camless_wild import video_cameras
     from camless_wild.data.shards import ShardReader, list_shards, write_camera
     from camless_wild.selfcalib import VideoCamera, undetermined
 
@@ -231,7 +230,7 @@ def test_kitti_drives_carry_their_camera_and_train_on_it_beside_wild(data, tmp_p
     r = camless("train", "--data", root, "--mix", "kitti,wild", *SMALL[:-2], "--steps", "1", "--out", tmp_path / "run")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "cameras: 1 of 3 video(s) self-calibrated; 2 undetermined on the pooled f/W 0.6000" in r.stderr
-    cams = video_cameras.load(tmp_path / "run")
+    cams = run_folder.load_cameras(tmp_path / "run")
     assert {(v.dataset, v.source, round(v.f_norm, 6)) for v in cams.videos} == {
         ("kitti", "self-calibration", 0.6),
         ("wild", "pooled", 0.6),

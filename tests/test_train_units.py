@@ -13,13 +13,13 @@ import torch
 from helpers import SMALL_TRAIN
 from torch.utils.data import default_collate
 
+from camless_wild.config import TrainConfig, configure, resolve
 from camless_wild.data import augment
 from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix
 from camless_wild.data.ingest import ingest
 from camless_wild.data.sources import expand_sources
 from camless_wild.data.synth import SynthConfig, write_synthetic
 from camless_wild.errors import CamlessError
-from camless_wild.train.config import TrainConfig, configure, resolve
 from camless_wild.train.trainer import Trainer
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
@@ -434,8 +434,8 @@ def test_option_names_are_unique_across_the_config_dataclasses_and_every_train_f
     from dataclasses import fields
 
     from camless_cli.train import train
+    from camless_wild.config import NOT_CONFIG, TrainConfig, default_of
     from camless_wild.options import LossOptions, ModelOptions
-    from camless_wild.train.config import NOT_CONFIG, TrainConfig, default_of
 
     names = [
         f.name for c in (TrainConfig, ModelOptions, LossOptions) for f in fields(c) if f.name not in ("model", "loss")

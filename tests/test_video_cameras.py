@@ -14,7 +14,9 @@ import pytest
 import torch
 from helpers import SMALL_TRAIN
 
+from camless_wild import run_folder
 from camless_wild import video_cameras as vc
+from camless_wild.config import TrainConfig, configure
 from camless_wild.data.ingest import IngestOptions, ingest
 from camless_wild.data.shards import ShardReader, list_shards, write_camera
 from camless_wild.data.sources import expand_sources
@@ -22,7 +24,6 @@ from camless_wild.data.synth import SynthConfig, write_synthetic
 from camless_wild.errors import CamlessError, DataError
 from camless_wild.geometry import adjust_intrinsics
 from camless_wild.selfcalib import VideoCamera, undetermined
-from camless_wild.train.config import TrainConfig, configure
 from camless_wild.train.trainer import Trainer, model_changes
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
@@ -123,7 +124,7 @@ def test_each_sample_carries_its_videos_K_with_the_stretch(videos, tmp_path):
         assert k == pytest.approx(same, rel=1e-6)
         assert float(t.dataset[(0, j, -1)]["pixel_aspect"]) == pytest.approx((1 / 3) / 0.4)
     t.fit()
-    cams = vc.load(tmp_path / "run")
+    cams = run_folder.load_cameras(tmp_path / "run")
     assert {v.video: (v.source, round(v.f_norm, 6)) for v in cams.videos} == {
         "a": ("self-calibration", 0.55),
         "b": ("self-calibration", 0.9),
@@ -205,7 +206,7 @@ def test_camera_net_gives_the_losses_of_before_the_camera_modes(videos, tmp_path
     # another CPU's kernels may round differently: the losses to 1e-3, K (the camera net's path) to 2e-6
     np.testing.assert_allclose(got[:, 0], before[:, 0], rtol=1e-3)
     np.testing.assert_allclose(got[:, 1:], before[:, 1:], atol=2e-6)
-    assert not (tmp_path / "run" / vc.FILE).exists()
+    assert not (tmp_path / "run" / run_folder.CAMERAS).exists()
     with ShardReader(list_shards(videos / "one")[0]) as r:
         assert r.video_camera is None
 
@@ -236,12 +237,12 @@ def test_refine_focal_holds_each_video_in_its_warmup_then_learns_its_scale_and_r
     t = Trainer(_cfg(data, **kw), tmp_path / "run")
     t.fit()
     assert t.refinement.scales() == [1.0, 1.0, 1.0]
-    assert {v.refined_scale for v in vc.load(tmp_path / "run").videos} == {1.0}
+    assert {v.refined_scale for v in run_folder.load_cameras(tmp_path / "run").videos} == {1.0}
     t = Trainer(_cfg(data, **{**kw, "steps": 3}), tmp_path / "run", resume=True)
     t.fit()
     moved = np.log(t.refinement.scales())
     assert np.isin(np.round(np.abs(moved), 6), [0.0, 0.01]).all() and (np.abs(moved) > 0).any(), moved
-    cams = vc.load(tmp_path / "run")
+    cams = run_folder.load_cameras(tmp_path / "run")
     base = {"a": 0.55, "b": 0.9, "c": 0.725}
     for v, s in zip(cams.videos, t.refinement.scales()):
         assert v.refined_scale == pytest.approx(s) and v.f_norm == pytest.approx(base[v.video] * s, rel=1e-6)

@@ -1,4 +1,5 @@
-"""Checkpoints: plain state dicts + config + counters, written atomically, loaded with weights_only=True."""
+"""What a training checkpoint holds: plain state dicts + config + counters + RNG states, so that a resume continues
+exactly (the files themselves are run_folder.py's: written atomically, loaded with weights_only=True)."""
 
 from __future__ import annotations
 
@@ -8,14 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from camless_wild.errors import WeightsError
-from camless_wild.io import atomic_output
-
-FORMAT = "camless-checkpoint-1"
-WEIGHTS_FORMAT = (
-    "camless-weights-1"  # `camless export --format weights`: model weights, options and config, no training state
-)
 
 
 def rng_state() -> dict:
@@ -37,60 +30,6 @@ def set_rng_state(st: dict) -> None:
     np.random.set_state(("MT19937", st["numpy"].numpy().astype(np.uint32), st["numpy_pos"], 0, 0.0))
     if "cuda" in st and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(st["cuda"])
-
-
-def save(path: Path, payload: dict) -> Path:
-    path = Path(path)
-    with atomic_output(path) as tmp:
-        with open(tmp, "wb") as f:
-            torch.save({"format": FORMAT, **payload}, f)
-    return path
-
-
-def load(path: Path) -> dict:
-    p = Path(path)
-    if not p.is_file():
-        raise WeightsError(f"checkpoint {p} does not exist")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise WeightsError(
-            f"checkpoint {p} cannot be read ({type(e).__name__}); it is damaged or not a camless checkpoint: "
-            f"use another one from the run's checkpoints/ folder"
-        ) from None
-    if not isinstance(ck, dict) or ck.get("format") not in (FORMAT, WEIGHTS_FORMAT) or "model" not in ck:
-        raise WeightsError(f"{p} is not a camless checkpoint (made by camless train) or weights file (camless export)")
-    return ck
-
-
-def list_checkpoints(run: Path) -> list[Path]:
-    d = Path(run) / "checkpoints"
-    return sorted(d.glob("step_*.pt"), key=lambda p: int(p.stem.split("_")[1])) if d.is_dir() else []
-
-
-def latest(run: Path) -> Path | None:
-    c = list_checkpoints(run)
-    return c[-1] if c else None
-
-
-def prune(run: Path, keep: int) -> None:
-    for p in list_checkpoints(run)[:-keep] if keep > 0 else []:
-        p.unlink(missing_ok=True)
-
-
-def find_checkpoint(run_or_file: Path) -> Path:
-    """A checkpoint file, or the latest checkpoint of a run folder."""
-    p = Path(run_or_file)
-    if p.is_file():
-        return p
-    if p.is_dir():
-        c = latest(p)
-        if c is None:
-            raise WeightsError(
-                f"run folder {p} has no checkpoints (checkpoints/step_*.pt); train first or pass a .pt file"
-            )
-        return c
-    raise WeightsError(f"{p} is neither a checkpoint file nor a run folder")
 
 
 def training_state(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import signal
 import time
 from collections.abc import Callable
@@ -13,7 +12,8 @@ import cv2
 import torch
 from torch.utils.data import DataLoader
 
-from camless_wild import video_cameras
+from camless_wild import run_folder, video_cameras
+from camless_wild.config import TrainConfig
 from camless_wild.data.datasets import (
     MixSampler,
     TripletDataset,
@@ -28,7 +28,6 @@ from camless_wild.losses import LossOutput
 from camless_wild.networks.model import CamLessModel
 from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed
-from camless_wild.train.config import TrainConfig
 from camless_wild.train.focal_refinement import FocalRefinement
 from camless_wild.train.optimizer import Adam, fused_supported
 from camless_wild.train.run_log import RunLog
@@ -187,7 +186,7 @@ class Trainer:
             self.on_event("cameras", self.cameras.summary())
 
     def _run_to_resume(self, resume: bool) -> Path | None:
-        existing = ckpt.latest(self.run)
+        existing = run_folder.latest(self.run)
         if existing is not None and not resume:
             raise ConfigError(
                 f"{self.run} already holds a training run (checkpoints/); pass --resume to continue it, "
@@ -236,14 +235,12 @@ class Trainer:
     def _write_run_config(self) -> None:
         if not self.info.main:
             return
-        from camless_wild.io import write_text_atomic
-
         self.run.mkdir(parents=True, exist_ok=True)
         config = self.cfg.to_dict()
         if self.cameras is not None:
-            video_cameras.save(self.run, self.run_cameras())
+            run_folder.save_cameras(self.run, self.run_cameras())
             config["cameras"] = self.cameras.summary()  # what the run found; TrainConfig.from_dict skips it
-        write_text_atomic(self.run / "config.json", json.dumps(config, indent=2) + "\n")
+        run_folder.write_config(self.run, config)
 
     # --- checkpoints -------------------------------------------------------------------------
     def save(self) -> Path | None:
@@ -261,14 +258,14 @@ class Trainer:
         )
         if self.refinement is not None:
             state["focal_refinement"] = self.refinement.state_dict()
-            video_cameras.save(self.run, self.run_cameras())
-        p = ckpt.save(self.run / "checkpoints" / f"step_{self.step:08d}.pt", state)
-        ckpt.prune(self.run, self.cfg.keep_checkpoints)
+            run_folder.save_cameras(self.run, self.run_cameras())
+        p = run_folder.save_checkpoint(self.run / "checkpoints" / f"step_{self.step:08d}.pt", state)
+        run_folder.prune(self.run, self.cfg.keep_checkpoints)
         self.on_event("checkpoint", {"path": str(p), "step": self.step})
         return p
 
     def _load(self, path: Path) -> None:
-        ck = ckpt.load(path)
+        ck = run_folder.load_checkpoint(path)
         changed = model_changes(TrainConfig.from_dict(ck.get("config", {}), f"checkpoint {path}"), self.cfg)
         if changed:
             raise ConfigError(
