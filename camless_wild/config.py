@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from camless_wild.errors import ConfigError
-from camless_wild.options import LossOptions, ModelOptions
+from camless_wild.options import KERNELS, LossOptions, ModelOptions
 
 
 def _paper_model() -> ModelOptions:
@@ -51,6 +51,7 @@ class TrainConfig:
     epoch_length: int | None = None  # samples per epoch; default: the size of the mixed datasets
     seed: int = 0
     amp: bool = False
+    kernels: str = "fast"  # fast | reference: the plain formulas and torch's Adam loop (tested to agree)
     deterministic: bool = False
     max_nonfinite: int = 20  # consecutive non-finite losses before the run stops
     # logging and checkpoints
@@ -82,6 +83,8 @@ class TrainConfig:
             raise ConfigError(f"--refine-focal-lr must be positive, not {self.refine_focal_lr}")
         if self.refine_focal and self.model.camera != "video":
             raise ConfigError("--refine-focal refines each video's own focal length; it needs --camera video")
+        if self.kernels not in KERNELS:
+            raise ConfigError(f"--kernels must be one of {', '.join(KERNELS)}, not '{self.kernels}'")
         if self.workers < 0 or self.image_every < 0:
             raise ConfigError("--workers and image_every must be >= 0")
         self.model.validate()

@@ -23,6 +23,10 @@ BACKENDS = (
 
 MIN_DEPTH = 0.1  # metres: the disparity's range (monodepth2)
 MAX_DEPTH = 100.0
+KERNELS = ("fast", "reference")  # --kernels: the optimised paths, or the plain formulas they are tested against
+SSIM_C1 = 0.01**2  # SSIM's stabilisers for images in [0, 1] (monodepth2)
+SSIM_C2 = 0.03**2
+PHOTOMETRIC_ALPHA = 0.85  # the SSIM term's weight in the photometric error (monodepth2)
 SIGMA_MIN = 1e-2  # uncertainty clamp: the loss is minimal at sqrt(2L), so this only bites for L < 5e-5
 
 

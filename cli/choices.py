@@ -10,6 +10,7 @@ from camless_wild.options import (
     CAMERA_MODELS,
     CAMERA_MODES,
     ENCODERS,
+    KERNELS,
     LEARNED_OR_GIVEN,
     POSE_READINGS,
     PRINCIPAL_POINTS,
@@ -34,6 +35,7 @@ Executor = _choices("Executor", ("local", "dask"))
 Resize = _choices("Resize", ("crop", "direct"))
 GroundTruth = _choices("GroundTruth", ("auto", "velodyne", "annotated"))
 Backend = _choices("Backend", BACKENDS)
+Kernels = _choices("Kernels", KERNELS)
 OnOff = _choices("OnOff", ("on", "off"))
 
 

@@ -11,7 +11,16 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from camless_cli.choices import CameraMode, CameraModel, Encoder, LearnedOrGiven, PoseReading, PrincipalPoint, Upsample
+from camless_cli.choices import (
+    CameraMode,
+    CameraModel,
+    Encoder,
+    Kernels,
+    LearnedOrGiven,
+    PoseReading,
+    PrincipalPoint,
+    Upsample,
+)
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -146,6 +155,14 @@ def train(
     ),
     log_every: Optional[int] = typer.Option(None, help=_h("Log every N steps.", "log_every")),
     epoch_length: Optional[int] = typer.Option(None, help="Samples per epoch (default: the mixed datasets' size)."),
+    kernels: Optional[Kernels] = typer.Option(
+        None,
+        help=_h(
+            "fast (the optimised loss kernels, dense decoder gradient, fused Adam) or reference (the plain formulas "
+            "they are tested against).",
+            "kernels",
+        ),
+    ),
     deterministic: Optional[bool] = typer.Option(
         None, "--deterministic/--nondeterministic", help="Deterministic kernels."
     ),

@@ -5,6 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from camless_wild import loss_kernels as K
 from camless_wild import losses as L
 
 
@@ -18,8 +19,8 @@ def ssim_reference(x: np.ndarray, y: np.ndarray) -> np.ndarray:
             ma, mb = a.mean(), b.mean()
             va, vb = ((a - ma) ** 2).mean(), ((b - mb) ** 2).mean()
             cov = ((a - ma) * (b - mb)).mean()
-            s = ((2 * ma * mb + L.SSIM_C1) * (2 * cov + L.SSIM_C2)) / (
-                (ma**2 + mb**2 + L.SSIM_C1) * (va + vb + L.SSIM_C2)
+            s = ((2 * ma * mb + K.SSIM_C1) * (2 * cov + K.SSIM_C2)) / (
+                (ma**2 + mb**2 + K.SSIM_C1) * (va + vb + K.SSIM_C2)
             )
             out[i, j] = np.clip((1 - s) / 2, 0, 1)
     return out
@@ -27,7 +28,7 @@ def ssim_reference(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def test_ssim_of_identical_images_is_zero():
     x = torch.rand(2, 3, 7, 9)
-    assert L.ssim_dissimilarity(x, x).abs().max().item() < 1e-6
+    assert K.ssim_dissimilarity(x, x).abs().max().item() < 1e-6
     assert L.photometric_error(x, x).abs().max().item() < 1e-6
 
 
@@ -44,7 +45,7 @@ def test_5x5_example_against_reference():
     rng = np.random.default_rng(0)
     x = rng.random((5, 5)).astype(np.float64)
     y = np.clip(x + 0.2 * rng.standard_normal((5, 5)), 0, 1)
-    got = L.ssim_dissimilarity(torch.from_numpy(x)[None, None], torch.from_numpy(y)[None, None])[0, 0].numpy()
+    got = K.ssim_dissimilarity(torch.from_numpy(x)[None, None], torch.from_numpy(y)[None, None])[0, 0].numpy()
     assert np.allclose(got, ssim_reference(x, y), atol=1e-10)
     pe = L.photometric_error(torch.from_numpy(x)[None, None], torch.from_numpy(y)[None, None])[0, 0].numpy()
     assert np.allclose(pe, 0.85 * ssim_reference(x, y) + 0.15 * np.abs(x - y), atol=1e-10)
@@ -167,37 +168,25 @@ def test_total_loss_switches_change_the_value():
     assert torch.allclose(out.per_scale[0]["photometric"], expected, atol=1e-6)
 
 
-def ssim_plain(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """The straightforward formula (monodepth2's): five avg_pool2d calls on reflection-padded images."""
-    x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
-    num = (2 * mu_x * mu_y + L.SSIM_C1) * (2 * sigma_xy + L.SSIM_C2)
-    den = (mu_x**2 + mu_y**2 + L.SSIM_C1) * (sigma_x + sigma_y + L.SSIM_C2)
-    return torch.clamp((1 - num / den) / 2, 0, 1)
-
-
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 1e-6)])
 def test_box_mean3_equals_avg_pool_forward_and_backward(dtype, tol):
     g = torch.Generator().manual_seed(1)
     x = torch.rand(2, 3, 19, 33, generator=g, dtype=dtype, requires_grad=True)
     up = torch.rand(2, 3, 17, 31, generator=g, dtype=dtype)
-    ours, ref = L.box_mean3(x), F.avg_pool2d(x, 3, 1)
+    ours, ref = K.box_mean3(x), F.avg_pool2d(x, 3, 1)
     assert (ours - ref).abs().max().item() <= tol * ref.abs().max().item()
     (g_ours,) = torch.autograd.grad(ours, x, up)
     (g_ref,) = torch.autograd.grad(ref, x, up)
     assert (g_ours - g_ref).abs().max().item() <= tol * g_ref.abs().max().item()
     # by hand: the corner pixel is in one window only, the centre of a 5x5 image in nine
     one = torch.ones(1, 1, 5, 5, dtype=dtype, requires_grad=True)
-    (gh,) = torch.autograd.grad(L.box_mean3(one).sum(), one)
+    (gh,) = torch.autograd.grad(K.box_mean3(one).sum(), one)
     assert gh[0, 0, 0, 0].item() == pytest.approx(1 / 9) and gh[0, 0, 2, 2].item() == pytest.approx(1.0)
 
 
 def test_box_mean3_gradcheck():
     x = torch.rand(1, 2, 6, 7, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(L.box_mean3, (x,))
+    assert torch.autograd.gradcheck(K.box_mean3, (x,))
 
 
 def test_ssim_with_shared_target_stats_equals_plain_formula():
@@ -207,10 +196,10 @@ def test_ssim_with_shared_target_stats_equals_plain_formula():
     g = torch.Generator().manual_seed(2)
     y = torch.rand(2, 3, 24, 40, generator=g, dtype=torch.float64)
     x = (y + 0.1 * torch.randn(y.shape, generator=g, dtype=torch.float64)).clamp(0, 1).requires_grad_()
-    ref = ssim_plain(x, y)
+    ref = L.ssim_reference(x, y)
     (g_ref,) = torch.autograd.grad(ref.sum(), x)
-    stats = L.window_stats(y)
-    for ours in (L.ssim_dissimilarity(x, y), L.ssim_dissimilarity(x, stats)):
+    stats = K.window_stats(y)
+    for ours in (K.ssim_dissimilarity(x, y), K.ssim_dissimilarity(x, stats)):
         assert (ours - ref).abs().max().item() <= 1e-12
         (g_ours,) = torch.autograd.grad(ours.sum(), x)
         assert (g_ours - g_ref).abs().max().item() <= 1e-12 * g_ref.abs().max().item()
@@ -218,8 +207,8 @@ def test_ssim_with_shared_target_stats_equals_plain_formula():
     assert (L.photometric_error(x, y, target_stats=stats) - pe_plain).abs().max().item() <= 1e-12
 
     x32, y32 = x.detach().float(), y.float()
-    plain_err = (ssim_plain(x32, y32).double() - ref).abs().max().item()
-    ours32 = L.ssim_dissimilarity(x32, L.window_stats(y32)).double()
+    plain_err = (L.ssim_reference(x32, y32).double() - ref).abs().max().item()
+    ours32 = K.ssim_dissimilarity(x32, K.window_stats(y32)).double()
     assert 0 < plain_err < 1e-5
     assert (ours32 - ref).abs().max().item() <= 2 * plain_err
     assert abs(ours32.mean().item() - ref.mean().item()) <= 1e-6 * ref.mean().item()
@@ -237,10 +226,10 @@ def _pe_cases(dtype):
 def test_fused_photometric_error_equals_the_plain_formula_float64():
     """The hand-written backward against autograd through the plain formula: values and gradients to 1e-12."""
     y, xs, up = _pe_cases(torch.float64)
-    stats = L.window_stats(y)
+    stats = K.window_stats(y)
     for x in xs:
         x = x.clone().requires_grad_()
-        ref = L.photometric_error_plain(x, y)
+        ref = K.photometric_error_plain(x, y)
         (g_ref,) = torch.autograd.grad(ref, x, up)
         for ours in (L.photometric_error(x, y), L.photometric_error(x, y, target_stats=stats)):
             assert (ours - ref).abs().max().item() <= 1e-12
@@ -259,10 +248,10 @@ def test_fused_photometric_error_float32_is_as_close_to_the_truth_as_the_plain_f
     y64, xs, up = _pe_cases(torch.float64)
     for x64 in xs:
         x64 = x64.clone().requires_grad_()
-        truth = L.photometric_error_plain(x64, y64)
+        truth = K.photometric_error_plain(x64, y64)
         (g_truth,) = torch.autograd.grad(truth, x64, up)
         x32, y32, up32 = x64.detach().float().requires_grad_(), y64.float(), up.float()
-        plain = L.photometric_error_plain(x32, y32)
+        plain = K.photometric_error_plain(x32, y32)
         (g_plain,) = torch.autograd.grad(plain, x32, up32)
         ours = L.photometric_error(x32, y32)
         (g_ours,) = torch.autograd.grad(ours, x32, up32)
@@ -278,7 +267,7 @@ def test_fused_photometric_error_float32_is_as_close_to_the_truth_as_the_plain_f
 def test_photometric_error_passes_a_gradient_to_a_target_that_needs_one():
     x, y = torch.rand(1, 3, 6, 8, dtype=torch.float64), torch.rand(1, 3, 6, 8, dtype=torch.float64, requires_grad=True)
     (g,) = torch.autograd.grad(L.photometric_error(x, y).sum(), y)
-    (g_ref,) = torch.autograd.grad(L.photometric_error_plain(x, y).sum(), y)
+    (g_ref,) = torch.autograd.grad(K.photometric_error_plain(x, y).sum(), y)
     assert g.abs().sum().item() > 0 and torch.equal(g, g_ref)
 
 
@@ -288,16 +277,54 @@ def test_photometric_error_outside_the_fast_path_is_the_plain_formula():
     g = torch.Generator().manual_seed(5)
     y = torch.rand(2, 3, 6, 8, generator=g, dtype=torch.float64, requires_grad=True)
     x = torch.rand(2, 3, 6, 8, generator=g, dtype=torch.float64)
-    (g_stats,) = torch.autograd.grad(L.photometric_error(x, y.detach(), target_stats=L.window_stats(y)).sum(), y)
-    (g_ref,) = torch.autograd.grad(L.photometric_error_plain(x, y.detach(), target_stats=L.window_stats(y)).sum(), y)
+    (g_stats,) = torch.autograd.grad(L.photometric_error(x, y.detach(), target_stats=K.window_stats(y)).sum(), y)
+    (g_ref,) = torch.autograd.grad(K.photometric_error_plain(x, y.detach(), target_stats=K.window_stats(y)).sum(), y)
     assert g_stats.abs().sum() > 0 and torch.equal(g_stats, g_ref)
     one = x[:1].clone().requires_grad_()
-    assert torch.equal(L.photometric_error(one, y.detach()), L.photometric_error_plain(one, y.detach()))
+    assert torch.equal(L.photometric_error(one, y.detach()), K.photometric_error_plain(one, y.detach()))
     x32 = x.float().requires_grad_()
-    assert torch.equal(L.photometric_error(x32, y.detach()), L.photometric_error_plain(x32, y.detach()))
+    assert torch.equal(L.photometric_error(x32, y.detach()), K.photometric_error_plain(x32, y.detach()))
     second = []
-    for pe in (L.photometric_error, L.photometric_error_plain):
+    for pe in (L.photometric_error, K.photometric_error_plain):
         xg = x.clone().requires_grad_()
         (gx,) = torch.autograd.grad(pe(xg, y.detach()).sum() + (xg**3).sum(), xg, create_graph=True)
         second.append(torch.autograd.grad((gx**2).sum(), xg)[0])
     assert (second[0] - second[1]).abs().max().item() <= 1e-12 * second[1].abs().max().item()
+
+
+def test_the_reflection_padding_adjoint_is_the_transpose_of_the_padding_both_ways():
+    """loss_kernels' adjoint of F.pad(reflect, 1): by torch's internal kernel where it exists, else the plain one; both
+    equal autograd's gradient through F.pad exactly (float64), and <x, pad^T g> = <pad x, g>."""
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(2, 3, 7, 9, generator=g, dtype=torch.float64, requires_grad=True)
+    up = torch.rand(2, 3, 9, 11, generator=g, dtype=torch.float64)
+    (want,) = torch.autograd.grad(F.pad(x, (1, 1, 1, 1), mode="reflect"), x, up)
+    for adjoint in (K.reflection_pad1_adjoint, K.reflection_pad1_adjoint_plain):
+        got = adjoint(up)
+        assert got.shape == x.shape and torch.allclose(got, want, rtol=0, atol=1e-15)
+    assert K._ATEN_REFLECTION_PAD_BACKWARD is not None  # this torch has it: the fast path is the one exercised
+    lhs = (x.detach() * K.reflection_pad1_adjoint_plain(up)).sum()
+    rhs = (F.pad(x.detach(), (1, 1, 1, 1), mode="reflect") * up).sum()
+    assert lhs.item() == pytest.approx(rhs.item(), rel=1e-14)
+
+
+def test_total_loss_reference_kernels_equal_the_fast_ones():
+    g = torch.Generator().manual_seed(6)
+    target = torch.rand(2, 3, 16, 24, generator=g, dtype=torch.float64)
+    sources = {k: torch.rand(2, 3, 16, 24, generator=g, dtype=torch.float64) for k in (-1, 1)}
+    warped = [{k: (target + 0.05 * torch.randn(target.shape, generator=g, dtype=torch.float64)) for k in (-1, 1)}]
+    warped = [{k: v.clamp(0, 1).requires_grad_() for k, v in w.items()} for w in warped]
+    disps = [torch.rand(2, 1, 16, 24, generator=g, dtype=torch.float64, requires_grad=True)]
+    uncs = [torch.rand(2, 1, 16, 24, generator=g, dtype=torch.float64, requires_grad=True)]
+    outs = {}
+    for kernels in ("fast", "reference"):
+        out = L.total_loss(
+            target, sources, warped, disps, uncs, L.LossOptions(), torch.Generator().manual_seed(0), kernels
+        )
+        grads = torch.autograd.grad(out.total, [warped[0][-1], warped[0][1], disps[0], uncs[0]])
+        outs[kernels] = (out.total.detach(), grads)
+    assert abs(outs["fast"][0].item() - outs["reference"][0].item()) <= 1e-12
+    for a, b in zip(outs["fast"][1], outs["reference"][1]):
+        assert (a - b).abs().max().item() <= 1e-12 * max(1.0, b.abs().max().item())
+    with pytest.raises(ValueError, match="kernels must be one of fast, reference"):
+        L.total_loss(target, sources, warped, disps, uncs, kernels="quick")

@@ -445,3 +445,40 @@ def test_option_names_are_unique_across_the_config_dataclasses_and_every_train_f
     for flag in flags:
         default_of(flag)  # a ConfigError for a flag no option is called
     assert {"refine_focal", "focal", "camera", "camera_model", "uncertainty"} <= set(flags)
+
+
+def test_kernels_reference_and_fast_train_the_same_20_steps(synthetic, tmp_path):
+    """--kernels reference (monodepth2's SSIM with avg_pool2d, autograd's decoder gradient, torch's Adam loop) against
+    fast: 20 training steps (the Trainer's model, optimizer, data and step) from the same start, every loss within 1e-5
+    relative. In float64: in float32 the two SSIMs differ by ~1e-6 a pixel, enough to flip auto-mask pixels whose warp
+    and identity errors tie, and one flipped pixel moves the loss by ~1e-5 already at step 1. (NCHW here: the NHWC views
+    of the fused Adam have their own test above.)"""
+    from camless_wild.train import optimizer
+    from camless_wild.train.trainer import to_device, train_loader
+
+    def double(b):
+        if isinstance(b, dict):
+            return {k: double(v) for k, v in b.items()}
+        return b.double() if isinstance(b, torch.Tensor) and b.is_floating_point() else b
+
+    losses = {}
+    for kernels in ("fast", "reference"):
+        flags = dict(data=[str(synthetic)], mix="synthetic", size="64x32", batch_size=1, encoder="resnet18")
+        flags.update(pose_encoder="resnet18", pretrained="none", steps=20, workers=0, seed=3)
+        flags.update(kernels=kernels, camera="given")
+        t = Trainer(resolve(tmp_path / kernels, False, None, flags), tmp_path / kernels)
+        assert t.model.depth.decoder.dense_grad == (kernels == "fast")
+        assert isinstance(t.optimizer, optimizer.ViewAdam) == (kernels == "fast")
+        t.model.double().to(memory_format=torch.contiguous_format)  # float64 convolutions are slow in NHWC
+        got = []
+        t.sampler.set_epoch(0, 0)
+        while len(got) < 20:
+            for batch in train_loader(t.dataset, t.sampler, t.cfg, t.info.device):
+                got.append(t.train_step(double(to_device(batch, t.info.device))).loss)
+                t.step += 1
+                if len(got) == 20:
+                    break
+        losses[kernels] = np.array(got)
+    assert losses["fast"][-1] < 0.95 * losses["fast"][0]  # it trained
+    rel = np.abs(losses["fast"] - losses["reference"]) / np.abs(losses["reference"])
+    assert rel.max() <= 1e-5, rel

@@ -95,6 +95,7 @@ class DepthDecoder(nn.Module):
         if upsample not in UPSAMPLES:
             raise ValueError(f"upsample must be one of {', '.join(UPSAMPLES)}, not {upsample}")
         self.upsample_mode = upsample
+        self.dense_grad = True  # the concatenation's gradient made dense (_DenseGrad); False: autograd's own
         self.uncertainty = uncertainty
         up_cls = ESPCNUpsample if upsample == "espcn" else NearestUpsample
         self.dconv = nn.ModuleDict()
@@ -123,7 +124,7 @@ class DepthDecoder(nn.Module):
             x = F.elu(self.dconv[str(i)](x))
             x = self.up[str(i)](x)
             if i > 1:
-                x = torch.cat([_dense_grad(x), features[i - 2]], 1)
+                x = torch.cat([_dense_grad(x) if self.dense_grad else x, features[i - 2]], 1)
             x = F.elu(self.iconv[str(i)](x))
             if i in OUTPUT_LEVELS:
                 out = torch.sigmoid(self.head[str(i)](x))

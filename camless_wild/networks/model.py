@@ -12,7 +12,7 @@ from camless_wild.networks.camera_net import CameraNet, initial_intrinsics
 from camless_wild.networks.depth_decoder import DepthDecoder
 from camless_wild.networks.encoders import ResnetEncoder
 from camless_wild.networks.pose_decoder import PoseDecoder
-from camless_wild.options import ModelOptions
+from camless_wild.options import KERNELS, ModelOptions
 
 SOURCE_OFFSETS = (-1, 1)
 
@@ -118,6 +118,20 @@ class CamLessModel(nn.Module):
             options.principal_point,
             options.pose_reading,
         )
+
+        self.kernels = "fast"
+
+    @property
+    def kernels(self) -> str:
+        """fast: the optimised loss kernels and the decoder's dense gradient; reference: the plain formulas."""
+        return self._kernels
+
+    @kernels.setter
+    def kernels(self, value: str) -> None:
+        if value not in KERNELS:
+            raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, not {value}")
+        self._kernels = value
+        self.depth.decoder.dense_grad = value == "fast"
 
     @property
     def freeze_camera(self) -> bool:
@@ -235,4 +249,6 @@ class CamLessModel(nn.Module):
         color = batch["color"]
         sources = {k: color[k] for k in SOURCE_OFFSETS if k in color}
         uncert = outputs["uncertainty"] if outputs["uncertainty"] is not None else [None] * len(outputs["disp"])
-        return total_loss(color[0], sources, outputs["warped"], outputs["disp"], uncert, opts, generator)
+        return total_loss(
+            color[0], sources, outputs["warped"], outputs["disp"], uncert, opts, generator, kernels=self.kernels
+        )

@@ -107,16 +107,19 @@ def train_loader(dataset: TripletDataset, sampler: MixSampler, cfg: TrainConfig,
     )
 
 
-def build_model(options, device: torch.device) -> CamLessModel:
+def build_model(options, device: torch.device, kernels: str = "fast") -> CamLessModel:
     """The network, NHWC (channels_last): the same numbers as NCHW, ~10 % faster on the CPU."""
-    return CamLessModel(options).to(device, memory_format=torch.channels_last)
+    model = CamLessModel(options).to(device, memory_format=torch.channels_last)
+    model.kernels = kernels
+    return model
 
 
 def build_optimizer(
     model: CamLessModel, cfg: TrainConfig, device: torch.device, refinement: FocalRefinement | None = None
 ) -> torch.optim.Optimizer:
     """Adam with three groups: the networks (lr), the camera heads' biases (camera_lr: the K they start from) and the
-    per-video focal scales of --refine-focal (refine_focal_lr); one fused kernel where torch has one."""
+    per-video focal scales of --refine-focal (refine_focal_lr); with --kernels fast one fused kernel where torch has
+    one (ViewAdam), with reference torch's Adam as a loop over the parameters."""
     cam = model.pose_camera.camera
     cam_bias = [cam.inconv1.bias, cam.inconv2.bias]
     rest = [p for p in model.parameters() if all(p is not b for b in cam_bias)]
@@ -126,6 +129,8 @@ def build_optimizer(
     ]
     if refinement is not None:
         groups.append({"params": [refinement.log_scale], "lr": cfg.refine_focal_lr})
+    if cfg.kernels == "reference":
+        return torch.optim.Adam(groups, foreach=False, fused=False)
     return Adam(groups, fused=fused_supported(device.type))  # one kernel for all parameters: 3x faster than the loop
 
 
@@ -162,7 +167,7 @@ class Trainer:
         self.resume_from = self._run_to_resume(resume)
         self._open_data()
         self._seed()
-        self.model = build_model(cfg.model, self.info.device)
+        self.model = build_model(cfg.model, self.info.device, cfg.kernels)
         self.forward = _ddp(self.model, cfg, self.info) if self.info.world > 1 else self.model  # what runs a batch
         self.refinement = None  # --refine-focal: one learned scale of each video's focal length
         if cfg.refine_focal:
