@@ -90,15 +90,14 @@ def test_everything_learned_short_run_loss_falls(world, tmp_path):
     t.fit()
     after = loss()
     assert after < 0.9 * before, (before, after)
-    k = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()][-1]
-    assert abs(k["fx"] - 0.5) > 1e-6, k  # the camera learned (K left at its init, exactly 0.5, was the bug of issue 11)
+    # that the camera net's K moves, by exactly lr per element on its first step, is tests/test_train.py's warm-up test
 
 
 def test_rung1_true_depth_and_pose_fed_the_square_camera_reaches_the_truth(world, tmp_path):
     """The first rung of the K ladder: only the camera net learns (true depth and pose fed). fx/W must travel from 0.50 to
-    within 2 % of the street's camera (0.70) within 50 steps (measured: step 40); fy follows fx in pixels. Not tested here, because it does
-    not hold yet: that it then *stays* within 2 % (issue 11 bar 6). At camera lr 1e-2 it overshoots to ~0.76 and wobbles
-    +-5 % (BENCHMARKS.md, the ladder)."""
+    within 2 % of the street's camera (0.70) by step 44 (measured: step 40), approaching it at every logged step; fy
+    follows fx in pixels. It does not *stay* within 2 % (issue 11 bar 6): at camera lr 1e-2 it overshoots (+5.6 % at step
+    50; ~0.76 and +-5 % wobbles later, BENCHMARKS.md, the ladder), so the test bounds the overshoot at 8 %."""
     truth = SynthConfig(width=192, height=64).K_norm
     t = Trainer(
         _cfg(
@@ -117,5 +116,9 @@ def test_rung1_true_depth_and_pose_fed_the_square_camera_reaches_the_truth(world
     t.fit()
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if '"fx"' in x]
     assert recs[0]["fx"] < 0.52
-    assert any(abs(r["fx"] / truth[0] - 1) <= 0.02 for r in recs), [round(r["fx"], 4) for r in recs]
+    err = np.array([r["fx"] / truth[0] - 1 for r in recs])
+    first = int(np.argmax(np.abs(err) <= 0.02))  # measured: -28 % at step 2, -0.06 % at step 40, +5.6 % at step 50
+    assert abs(err[first]) <= 0.02 and recs[first]["step"] <= 44, err.round(4)
+    assert np.all(np.diff(err[: first + 1]) > 0), err.round(4)  # it travels towards the truth, every logged step
+    assert np.abs(err[first:]).max() <= 0.08, err.round(4)  # and then overshoots by a bounded amount (it does not stay)
     assert all(abs(r["fy"] - r["fx"] * 192 / 64) < 1e-5 for r in recs)
