@@ -38,7 +38,11 @@ def ingested_clip(video: Path | None, width: int, height: int, prefix: str) -> t
 
     tmp = Path(tempfile.mkdtemp(prefix=prefix))
     clip = source_video(video, tmp)
-    ingest(expand_sources([str(clip)]), tmp / "wild", IngestOptions(width=width, height=height, calibrate=False))
+    rows, _ = ingest(
+        expand_sources([str(clip)]), tmp / "wild", IngestOptions(width=width, height=height, calibrate=False)
+    )
+    if rows[0].status != "ok":  # e.g. too static at a small size: the static filter counts pixels of the stored frames
+        raise SystemExit(f"error: ingest of {clip} at {width}x{height}: {rows[0].status}: {rows[0].error}")
     return tmp / "wild", clip
 
 

@@ -85,6 +85,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--amp", action="store_true", help="autocast as train --amp: bfloat16 (float16 on older GPUs)")
+    ap.add_argument("--first", type=int, default=None, help="only the first N configurations (a smoke run)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args()
     w, h = map(int, a.size.lower().split("x"))
@@ -108,7 +109,7 @@ def main() -> None:
         "GPU peak MiB",
     ):
         t.add_column(col)
-    for name in CONFIGS:
+    for name in list(CONFIGS)[: a.first]:
         r = subprocess.run(
             [
                 sys.executable,

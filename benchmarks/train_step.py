@@ -24,12 +24,14 @@ import tempfile
 import time
 from pathlib import Path
 
+# the clip is not self-calibrated here (--calibrate off: the step's time is the point), so K comes from the camera net,
+# as in every row measured before --camera video
 CONFIGS = {
     "monodepth2-shaped (R18/R18, nearest, no unc.)": dict(
-        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False
+        encoder="resnet18", pose_encoder="resnet18", upsample="nearest", uncertainty=False, camera="net"
     ),
     "paper (RX50/R50, ESPCN, unc., learned K)": dict(
-        encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True
+        encoder="resnext50_32x4d", pose_encoder="resnet50", upsample="espcn", uncertainty=True, camera="net"
     ),
 }
 
