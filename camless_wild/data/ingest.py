@@ -126,19 +126,6 @@ def filter_into(
     return n
 
 
-def sidecar_attrs(video: Path, plan) -> dict:
-    """Hook for sources with ground truth next to the video (the synthetic world); none for plain videos."""
-    from camless_wild.data import sidecar
-
-    return sidecar.attrs_for(video, plan)
-
-
-def sidecar_datasets(video: Path, plan, source_index) -> dict:
-    from camless_wild.data import sidecar
-
-    return sidecar.datasets_for(video, plan, source_index)
-
-
 def process_source(
     src: Source,
     out: str | Path,
@@ -162,89 +149,121 @@ def process_source(
     return row
 
 
+@dataclass
+class Fetched:
+    """A source's video on this machine (the reader stage): its path, and the download to delete afterwards, if any."""
+
+    path: Path
+    name: str  # what messages call it (the file name of the source)
+    downloaded: Path | None = None
+
+
+def fetch(src: Source, out: Path, options: IngestOptions) -> Fetched:
+    """Reader: a URL is downloaded into out/raw, a file is checked; SourceError when neither gives a video file."""
+    name = src.source.rsplit("/", 1)[-1]
+    if src.kind == "refused":
+        raise SourceError("download_failed", src.reason)
+    if src.kind == "url":
+        path = download(src.source, src.uid, out / RAW_DIR, options.download)
+        return Fetched(path, name, path)
+    path = Path(src.source)
+    if not path.exists():
+        raise SourceError("unavailable", f"{path} does not exist; fix the path in the list or remove it")
+    if not path.is_file():
+        raise SourceError("invalid_video", f"{path} is not a file")
+    return Fetched(path, name)
+
+
+def shard_attrs(src: Source, info, plan, options: IngestOptions) -> dict:
+    """What the shard records about its source and the resize-and-crop plan."""
+    return {
+        "source": src.source,
+        "uid": src.uid,
+        "kind": "wild",
+        "fps": options.fps,
+        "source_fps": info.fps,
+        "source_size": [info.width, info.height],
+        "crop": list(plan.crop),
+        "resize_scale": plan.scale[0],
+        "resized_size": [plan.resized_w, plan.resized_h],
+        "codec": info.codec,
+        **options.motion.as_attrs(),
+    }
+
+
+def check_counts(name: str, counts: FilterCounts, options: IngestOptions) -> None:
+    """The filter's verdict on a whole source: SourceError too_short / too_static when no training triplet is left."""
+    m = options.motion
+    if counts.candidates < m.min_segment:
+        raise SourceError(
+            "too_short",
+            f"{name} gives only {counts.candidates} frames at {options.fps:g} fps (need {m.min_segment}); use longer clips",
+        )
+    if counts.kept == 0:
+        if counts.static >= 0.5 * counts.candidates:
+            raise SourceError(
+                "too_static",
+                f"{name}: {counts.static} of {counts.candidates} frames move less than {m.min_motion:g} px; no moving "
+                f"segment of >= {m.min_segment} frames",
+            )
+        raise SourceError(
+            "too_short",
+            f"{name}: no segment of >= {m.min_segment} moving frames between scene cuts ({counts.candidates} frames at "
+            f"{options.fps:g} fps)",
+        )
+
+
+def error_row(row: ManifestRow, e: Exception) -> None:
+    """A failure as the source's manifest status: SourceError's own, anything else invalid_video saying where."""
+    if isinstance(e, SourceError):
+        row.status, row.error = e.status, " ".join(str(e).split())
+        return
+    tb = traceback.extract_tb(e.__traceback__)[-1]
+    row.status = "invalid_video"
+    row.error = (
+        f"unexpected {type(e).__name__}: {str(e)[:200]} (at {Path(tb.filename).name}:{tb.lineno}); please report it"
+    )
+
+
 def make_shard(
     src: Source, out: str | Path, options: IngestOptions, on_frames: Callable[[int], None] | None = None
 ) -> ManifestRow:
-    """Download (URLs), decode, subsample, resize+crop, drop static frames, write the shard. Never raises for bad input."""
+    """The shard of one source, by stage: fetch (download or file) -> probe and plan the resize and crop -> decode,
+    subsample, drop static frames into the writer -> check what is left -> the sidecar's datasets (ground truth of the
+    synthetic world; none for plain videos) -> commit. Never raises for bad input: the row says what went wrong."""
     import cv2
+
+    from camless_wild.data import sidecar
 
     cv2.setNumThreads(1)  # determinism, and the parallelism is across sources
     out = Path(out)
     t0 = time.time()
     row = ManifestRow(uid=src.uid, source=src.source, status="ok", attempts=1)
     writer = None
-    downloaded: Path | None = None
+    fetched: Fetched | None = None
     try:
-        if src.kind == "refused":
-            raise SourceError("download_failed", src.reason)
-        if src.kind == "url":
-            downloaded = download(src.source, src.uid, out / RAW_DIR, options.download)
-            path = downloaded
-        else:
-            path = Path(src.source)
-            if not path.exists():
-                raise SourceError("unavailable", f"{path} does not exist; fix the path in the list or remove it")
-            if not path.is_file():
-                raise SourceError("invalid_video", f"{path} is not a file")
-        name = src.source.rsplit("/", 1)[-1]
-        info = probe(path, name)
-        plan = check_geometry(info, name, options.width, options.height)
-        attrs = {
-            "source": src.source,
-            "uid": src.uid,
-            "kind": "wild",
-            "fps": options.fps,
-            "source_fps": info.fps,
-            "source_size": [info.width, info.height],
-            "crop": list(plan.crop),
-            "resize_scale": plan.scale[0],
-            "resized_size": [plan.resized_w, plan.resized_h],
-            "codec": info.codec,
-            **options.motion.as_attrs(),
-        }
-        attrs.update(sidecar_attrs(path, plan))
+        fetched = fetch(src, out, options)
+        info = probe(fetched.path, fetched.name)
+        plan = check_geometry(info, fetched.name, options.width, options.height)
+        attrs = {**shard_attrs(src, info, plan, options), **sidecar.attrs_for(fetched.path, plan)}
         stats = DecodeStats()
         writer = ShardWriter(resume.shard_path(out, src), attrs)
-        frames = iter_subsampled(path, options.fps, plan, stats, info.rotation, options.decode_threads)
-        if options.prefetch:
-            frames = prefetch(frames)
-        counts = filter_into(frames, stats, options.motion, writer, on_frames)
-        n_candidates, n_static, kept = counts.candidates, counts.static, counts.kept
+        frames = iter_subsampled(fetched.path, options.fps, plan, stats, info.rotation, options.decode_threads)
+        counts = filter_into(prefetch(frames) if options.prefetch else frames, stats, options.motion, writer, on_frames)
         row.n_decoded = stats.n_decoded
-        check_truncation(info, stats, name)
-        if n_candidates < options.motion.min_segment:
-            raise SourceError(
-                "too_short",
-                f"{name} gives only {n_candidates} frames at {options.fps:g} fps "
-                f"(need {options.motion.min_segment}); use longer clips",
-            )
-        if kept == 0:
-            if n_static >= 0.5 * n_candidates:
-                raise SourceError(
-                    "too_static",
-                    f"{name}: {n_static} of {n_candidates} frames move less than "
-                    f"{options.motion.min_motion:g} px; no moving segment of >= {options.motion.min_segment} frames",
-                )
-            raise SourceError(
-                "too_short",
-                f"{name}: no segment of >= {options.motion.min_segment} moving frames "
-                f"between scene cuts ({n_candidates} frames at {options.fps:g} fps)",
-            )
-        row.n_kept, row.n_segments = kept, writer.segments
+        check_truncation(info, stats, fetched.name)
+        check_counts(fetched.name, counts, options)
+        row.n_kept, row.n_segments = counts.kept, writer.segments
         row.seconds = time.time() - t0
-        notes = []
-        if stats.decode_errors:
-            notes.append(f"{stats.decode_errors} damaged packets skipped")
-        notes += stats.notes
+        notes = ([f"{stats.decode_errors} damaged packets skipped"] if stats.decode_errors else []) + stats.notes
         row.error = "; ".join(notes)
-        extra = sidecar_datasets(path, plan, writer.source_index) if attrs.get("kind") == "synthetic" else {}
-        for key, value in extra.items():
+        for key, value in sidecar.datasets_for(fetched.path, plan, writer.source_index).items():
             writer.add_dataset(key, value)
         writer.commit(
             {
                 "n_decoded": stats.n_decoded,
-                "n_candidates": n_candidates,
-                "n_static": n_static,
+                "n_candidates": counts.candidates,
+                "n_static": counts.static,
                 "decode_errors": stats.decode_errors,
                 "seconds": row.seconds,
                 "note": row.error,
@@ -252,23 +271,14 @@ def make_shard(
         )
         writer = None
         row.shard = str(Path(SHARD_DIR) / f"{src.uid}.h5")
-    except SourceError as e:
-        row.status, row.error = e.status, " ".join(str(e).split())
-    except Exception as e:  # a bug or an unexpected library failure costs only this source
-        tb = traceback.extract_tb(e.__traceback__)[-1]
-        row.status = "invalid_video"
-        row.error = (
-            f"unexpected {type(e).__name__}: {str(e)[:200]} (at {Path(tb.filename).name}:{tb.lineno}); please report it"
-        )
+    except Exception as e:  # bad input, or a bug / an unexpected library failure: either costs only this source
+        error_row(row, e)
     finally:
         if writer is not None:
             writer.abort()
-        if (
-            downloaded is not None
-            and not options.keep_raw
-            and row.status in ("ok", "invalid_video", "truncated", "too_static", "too_short")
-        ):
-            downloaded.unlink(missing_ok=True)
+        done = row.status in ("ok", "invalid_video", "truncated", "too_static", "too_short")
+        if fetched is not None and fetched.downloaded is not None and not options.keep_raw and done:
+            fetched.downloaded.unlink(missing_ok=True)
     if row.status != "ok":
         row.n_kept = row.n_segments = 0
         row.shard = ""

@@ -26,16 +26,24 @@ def find(video: Path) -> Path | None:
         return None
 
 
+def matching(video: Path, plan: CropPlan) -> Path | None:
+    """The video's sidecar when it describes frames of the video's size; None for a plain video (or a stale sidecar)."""
+    p = find(video)
+    if p is None:
+        return None
+    with np.load(p, allow_pickle=False) as z:
+        w, h = (int(v) for v in z["size"])
+    return p if (w, h) == (plan.src_w, plan.src_h) else None
+
+
 def attrs_for(video: Path, plan: CropPlan) -> dict:
     """Extra shard attributes for a video with a sidecar; {} otherwise."""
-    p = find(video)
+    p = matching(video, plan)
     if p is None:
         return {}
     with np.load(p, allow_pickle=False) as z:
         k = tuple(float(v) for v in z["K_normalized"])
         w, h = (int(v) for v in z["size"])
-    if (w, h) != (plan.src_w, plan.src_h):
-        return {}
     from camless_wild.geometry import adjust_intrinsics  # imports torch (~1.6 s): only videos with a sidecar pay it
 
     return {
@@ -54,8 +62,8 @@ def crop_depth(depth: np.ndarray, plan: CropPlan) -> np.ndarray:
 
 
 def datasets_for(video: Path, plan: CropPlan, source_index: np.ndarray) -> dict[str, np.ndarray]:
-    """Ground-truth datasets for the stored frames (by their source frame index)."""
-    p = find(video)
+    """Ground-truth datasets for the stored frames (by their source frame index); {} for a plain video."""
+    p = matching(video, plan)
     if p is None:
         return {}
     with np.load(p, allow_pickle=False) as z:
