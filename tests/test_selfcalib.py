@@ -270,3 +270,55 @@ def test_pycolmap_missing_is_one_error_line_and_keeps_the_shards(streets, tmp_pa
     assert {p: p.stat().st_mtime_ns for p in list_shards(out)} == before  # the work done is kept
     r = camless("info", "--json", "-", env=env)
     assert r.returncode == 0 and json.loads(r.stdout)["pycolmap"] is None
+
+
+def test_eval_intrinsics_on_an_odometry_layout_reports_each_sequences_self_calibration(streets, tmp_path):
+    """`camless eval intrinsics RUN --odom ROOT --seq 09` on a KITTI-odometry stand-in (the turning street's frames as
+    sequences/09/image_2/*.png, its camera as P2 in calib.txt, poses/09.txt): per sequence the self-calibrated K
+    against calib.txt, and for a --camera net run also the camera net's K over pairs (the paper's rows)."""
+    import av
+    import cv2
+
+    root = tmp_path / "odom"
+    images = root / "sequences" / "09" / "image_2"
+    images.mkdir(parents=True)
+    with av.open(str(streets / "turning.mp4")) as c:
+        n = 0
+        for n, frame in enumerate(c.decode(video=0), 1):
+            cv2.imwrite(str(images / f"{n - 1:06d}.png"), frame.to_ndarray(format="bgr24"))
+    t = TURNING
+    fx, cx, cy = t["fx_norm"] * 640, t["cx_norm"] * 640, t["cy_norm"] * 192
+    (root / "sequences" / "09" / "calib.txt").write_text(
+        "".join(f"P{i}: {fx} 0 {cx} 0 0 {fx} {cy} 0 0 0 1 0\n" for i in range(4))
+    )
+    (root / "poses").mkdir()
+    (root / "poses" / "09.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * n)  # ATE is not what this test reads
+    data = tmp_path / "data"
+    r = subprocess.run(
+        [CAMLESS, "ingest", str(streets / "turning.mp4"), "--out", str(data / "wild"), "--calibrate", "off"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr[-1500:]
+    small = ["--size", "192x64", "--batch-size", "2", "--encoder", "resnet18", "--pose-encoder", "resnet18"]
+    r = subprocess.run(
+        [CAMLESS, "train", "--data", str(data), "--mix", "wild", *small, "--pretrained", "none", "--steps", "1"]
+        + ["--workers", "0", "--camera", "net", "--out", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr[-1500:]
+    r = subprocess.run(
+        [CAMLESS, "eval", "intrinsics", str(tmp_path / "run"), "--odom", str(root), "--seq", "09", "--json", "-"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr[-1500:]
+    seq = json.loads(r.stdout)["sequences"]["09"]
+    c = seq["self_calibration"]
+    assert c["status"] == "determined", c
+    assert c["intrinsics"]["fx"]["reference"] == pytest.approx(t["fx_norm"], rel=1e-6)
+    assert abs(c["intrinsics"]["fx"]["pct_error"]) < 5, c["intrinsics"]["fx"]
+    net = seq["intrinsics"]  # the camera net's K, one step from its initialisation (f = W/2): far from the truth
+    assert net["fx"]["reference"] == pytest.approx(t["fx_norm"], rel=1e-6) and abs(net["fx"]["mean"] - 0.5) < 0.01
+    assert "self-calibrated" in r.stderr or "self-calibration" in r.stderr  # the table
