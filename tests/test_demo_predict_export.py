@@ -95,7 +95,9 @@ def test_predict_on_wild_frames_and_a_real_video(demo, tmp_path):
     depth = np.load(tmp_path / "out" / f"{video.stem}_depth.npy")  # one float16 array per video
     assert depth.shape == (8, 720, 1280) and depth.dtype == np.float16  # 1.52 s at 5 fps
     assert len(list((tmp_path / "out" / video.stem).glob("*_disp.png"))) == 8
-    assert "ok: 8 frames" in r.stderr and "8/8" in r.stderr.splitlines()[-1]  # the bar's last line: the video's count
+    assert "ok: 8 frames" in " ".join(r.stderr.split())  # (rich wraps long paths at 80 columns off a terminal)
+    bar = [line for line in r.stderr.splitlines() if line.startswith("predict")]
+    assert bar and "8/8" in bar[-1], bar  # the bar's last state off a terminal: the video's count, not 0/8
     import av
 
     with av.open(str(tmp_path / "out" / f"{video.stem}_side_by_side.mp4")) as c:

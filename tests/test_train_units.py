@@ -452,7 +452,23 @@ def test_kernels_reference_and_fast_train_the_same_20_steps(synthetic, tmp_path)
     fast: 20 training steps (the Trainer's model, optimizer, data and step) from the same start, every loss within 1e-5
     relative. In float64: in float32 the two SSIMs differ by ~1e-6 a pixel, enough to flip auto-mask pixels whose warp
     and identity errors tie, and one flipped pixel moves the loss by ~1e-5 already at step 1. (NCHW here: the NHWC views
-    of the fused Adam have their own test above.)"""
+    of the fused Adam have their own test above.) Even in float64 the agreement holds only where no pixel ties: the
+    minimum over sources and the auto-mask's comparison have gradients that jump, so a rounding difference at a tie
+    becomes a weight difference of order lr; measured: with batch 1 the losses parted from step 3 (8e-6 at step 4), with
+    batch 2 (here) they stay within 1e-13 for 20 steps."""
+    losses = {}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the measurement below was made on one thread (xdist's workers run on one each)
+    try:
+        _twenty_steps(synthetic, tmp_path, losses)
+    finally:
+        torch.set_num_threads(threads)
+    assert losses["fast"][-1] < 0.95 * losses["fast"][0]  # it trained
+    rel = np.abs(losses["fast"] - losses["reference"]) / np.abs(losses["reference"])
+    assert rel.max() <= 1e-5, rel
+
+
+def _twenty_steps(synthetic, tmp_path, losses: dict) -> None:
     from camless_wild.train import optimizer
     from camless_wild.train.trainer import to_device, train_loader
 
@@ -461,9 +477,8 @@ def test_kernels_reference_and_fast_train_the_same_20_steps(synthetic, tmp_path)
             return {k: double(v) for k, v in b.items()}
         return b.double() if isinstance(b, torch.Tensor) and b.is_floating_point() else b
 
-    losses = {}
     for kernels in ("fast", "reference"):
-        flags = dict(data=[str(synthetic)], mix="synthetic", size="64x32", batch_size=1, encoder="resnet18")
+        flags = dict(data=[str(synthetic)], mix="synthetic", size="64x32", batch_size=2, encoder="resnet18")
         flags.update(pose_encoder="resnet18", pretrained="none", steps=20, workers=0, seed=3)
         flags.update(kernels=kernels, camera="given")
         t = Trainer(resolve(tmp_path / kernels, False, None, flags), tmp_path / kernels)
@@ -479,6 +494,3 @@ def test_kernels_reference_and_fast_train_the_same_20_steps(synthetic, tmp_path)
                 if len(got) == 20:
                     break
         losses[kernels] = np.array(got)
-    assert losses["fast"][-1] < 0.95 * losses["fast"][0]  # it trained
-    rel = np.abs(losses["fast"] - losses["reference"]) / np.abs(losses["reference"])
-    assert rel.max() <= 1e-5, rel
