@@ -63,7 +63,8 @@ def main() -> int:
     from rich.table import Table
 
     from camless_wild.config import configure
-    from camless_wild.train.trainer import MixSampler, TripletDataset, load_datasets, train_loader
+    from camless_wild.data.datasets import MixSampler, TripletDataset
+    from camless_wild.train.data_feed import load_datasets, train_loader
 
     wild, video = ingested_clip(a.video, w, h, "camless-loader-")
     t = Table(

@@ -38,7 +38,7 @@ def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device
     from camless_wild.config import TrainConfig
     from camless_wild.device import autocast_dtype
     from camless_wild.networks import ModelOptions
-    from camless_wild.train.trainer import build_model, build_optimizer
+    from camless_wild.train.builders import build_model, build_optimizer
 
     dtype = autocast_dtype(torch.device(device)) if amp else torch.float32
     scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)  # as the Trainer

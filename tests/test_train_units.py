@@ -470,7 +470,7 @@ def test_kernels_reference_and_fast_train_the_same_20_steps(synthetic, tmp_path)
 
 def _twenty_steps(synthetic, tmp_path, losses: dict) -> None:
     from camless_wild.train import optimizer
-    from camless_wild.train.trainer import to_device, train_loader
+    from camless_wild.train.data_feed import to_device, train_loader
 
     def double(b):
         if isinstance(b, dict):

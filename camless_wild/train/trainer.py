@@ -8,9 +8,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-import cv2
 import torch
-from torch.utils.data import DataLoader
 
 from camless_wild import run_folder, video_cameras
 from camless_wild.config import TrainConfig
@@ -18,18 +16,15 @@ from camless_wild.data.datasets import (
     MixSampler,
     TripletDataset,
     check_given,
-    open_dataset,
-    parse_mix,
-    resolve_data,
 )
 from camless_wild.device import autocast_dtype
 from camless_wild.errors import CamlessError, ConfigError, DataError
 from camless_wild.losses import LossOutput
-from camless_wild.networks.model import CamLessModel
 from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed
+from camless_wild.train.builders import build_model, build_optimizer, ddp
+from camless_wild.train.data_feed import load_datasets, to_device, train_loader
 from camless_wild.train.focal_refinement import FocalRefinement
-from camless_wild.train.optimizer import Adam, fused_supported
 from camless_wild.train.run_log import RunLog
 
 SEED_STRIDE = 7919  # a prime: the per-step generator seed (seed * SEED_STRIDE + step) never repeats across seeds < 7919 steps apart
@@ -60,96 +55,6 @@ class StepResult:
     terms: LossOutput | None
 
 
-def to_device(batch: dict, device: torch.device) -> dict:
-    out = {}
-    for k, v in batch.items():
-        if isinstance(v, dict):
-            out[k] = {kk: vv.to(device, non_blocking=True) for kk, vv in v.items()}
-        elif isinstance(v, torch.Tensor):
-            out[k] = v.to(device, non_blocking=True)
-        else:
-            out[k] = v
-    return out
-
-
-def load_datasets(specs: list[str], mix: str | None):
-    paths = resolve_data(specs)
-    if mix is None:
-        names = list(paths)
-        weights = None
-    else:
-        m = parse_mix(mix, list(paths))
-        names = list(m)
-        weights = None if None in m.values() else [m[n] for n in names]
-    return [open_dataset(n, paths[n]) for n in names], weights
-
-
-def _loader_worker_init(worker_id: int) -> None:
-    """OpenCV on one thread in a loader worker, as torch is there: the workers' parallelism is across samples, and a
-    worker's extra threads would preempt the training step's on a machine with few cores."""
-    cv2.setNumThreads(1)
-
-
-def train_loader(dataset: TripletDataset, sampler: MixSampler, cfg: TrainConfig, device: torch.device) -> DataLoader:
-    """The training DataLoader: spawned, persistent workers with 4 batches in flight each; pinned memory for a GPU."""
-    return DataLoader(
-        dataset,
-        batch_size=cfg.batch_size,
-        sampler=sampler,
-        num_workers=cfg.workers,
-        drop_last=True,
-        pin_memory=device.type == "cuda",
-        persistent_workers=cfg.workers > 0,
-        multiprocessing_context="spawn" if cfg.workers else None,
-        prefetch_factor=4 if cfg.workers else None,
-        worker_init_fn=_loader_worker_init if cfg.workers else None,
-        generator=torch.Generator().manual_seed(cfg.seed),
-    )
-
-
-def build_model(options, device: torch.device, kernels: str = "fast") -> CamLessModel:
-    """The network, NHWC (channels_last): the same numbers as NCHW, ~10 % faster on the CPU."""
-    model = CamLessModel(options).to(device, memory_format=torch.channels_last)
-    model.kernels = kernels
-    return model
-
-
-def build_optimizer(
-    model: CamLessModel, cfg: TrainConfig, device: torch.device, refinement: FocalRefinement | None = None
-) -> torch.optim.Optimizer:
-    """Adam with three groups: the networks (lr), the camera heads' biases (camera_lr: the K they start from) and the
-    per-video focal scales of --refine-focal (refine_focal_lr); with --kernels fast one fused kernel where torch has
-    one (ViewAdam), with reference torch's Adam as a loop over the parameters."""
-    cam = model.pose_camera.camera
-    cam_bias = [cam.inconv1.bias, cam.inconv2.bias]
-    rest = [p for p in model.parameters() if all(p is not b for b in cam_bias)]
-    groups = [
-        {"params": rest, "lr": cfg.lr},
-        {"params": cam_bias, "lr": cfg.camera_lr if cfg.camera_lr is not None else cfg.lr},
-    ]
-    if refinement is not None:
-        groups.append({"params": [refinement.log_scale], "lr": cfg.refine_focal_lr})
-    if cfg.kernels == "reference":
-        return torch.optim.Adam(groups, foreach=False, fused=False)
-    return Adam(groups, fused=fused_supported(device.type))  # one kernel for all parameters: 3x faster than the loop
-
-
-def _ddp(model: CamLessModel, cfg: TrainConfig, info) -> torch.nn.Module:
-    m = model.options
-    # DDP waits for a gradient of every parameter unless told otherwise: with K, pose or depth given, K frozen in the
-    # warm-up, or the principal point held at the centre, some heads get none in a step
-    unused = (
-        m.k_from_data
-        or m.pose == "given"
-        or m.depth == "given"
-        or cfg.camera_warmup > 0
-        or m.principal_point == "centre"
-    )
-    return torch.nn.parallel.DistributedDataParallel(
-        model, device_ids=[info.local_rank] if info.device.type == "cuda" else None, find_unused_parameters=unused
-    )
-
-
 class Trainer:
     def __init__(
         self,
@@ -168,7 +73,7 @@ class Trainer:
         self._open_data()
         self._seed()
         self.model = build_model(cfg.model, self.info.device, cfg.kernels)
-        self.forward = _ddp(self.model, cfg, self.info) if self.info.world > 1 else self.model  # what runs a batch
+        self.forward = ddp(self.model, cfg, self.info) if self.info.world > 1 else self.model  # what runs a batch
         self.refinement = None  # --refine-focal: one learned scale of each video's focal length
         if cfg.refine_focal:
             self.refinement = FocalRefinement(len(self.cameras.videos)).to(self.info.device)
