@@ -1,7 +1,8 @@
 """The demo's configuration over seeds, with each camera mode (issue 23): `--camera video` (the street's
 self-calibration from ingest), `--camera given` (the true K) and `--camera net` (the paper's camera net).
 
-    python benchmarks/camera_modes.py [--seeds 0,1,2,3,4] [--modes video,given,net] [--steps 500] [--out bench_modes]
+    python benchmarks/camera_modes.py [--seeds 0,1,2,3,4] [--modes video,given,net] [--steps 500] [--frames 200] [--val-frames 40]
+        [--out bench_modes]
 
 Per seed, the demo's world (`camless demo --seed S`: the training street of seed S rendered at 640x192 and calibrated at
 ingest, the held-out street S + 100) is made once and every mode trains on it with the demo's recipe
@@ -26,6 +27,8 @@ def main() -> int:
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--modes", default="video,given,net")
     ap.add_argument("--steps", type=int, default=None, help="default: the demo's")
+    ap.add_argument("--frames", type=int, default=None, help="frames of the training street; default: the demo's")
+    ap.add_argument("--val-frames", type=int, default=None, help="frames of the held-out street; default: the demo's")
     ap.add_argument("--out", type=Path, default=Path("bench_modes"))
     ap.add_argument("--set", action="append", default=[], help="NAME=VALUE: a training option on top of the demo's")
     a = ap.parse_args()
@@ -44,11 +47,13 @@ def main() -> int:
     console = Console(stderr=True)
     rows = []
     for seed in [int(s) for s in a.seeds.split(",")]:
-        base = DemoOptions(seed=seed, **({"steps": a.steps} if a.steps else {}))
+        sizes = {"steps": a.steps, "frames": a.frames, "val_frames": a.val_frames}
+        base = DemoOptions(seed=seed, **{k: v for k, v in sizes.items() if v})
         t0 = time.time()
         render = SynthConfig(width=base.shard_width, height=base.shard_height)
         world = experiment.make_world(
-            a.out / f"world_s{seed}",
+            a.out
+            / f"world_s{seed}{'' if (a.frames, a.val_frames) == (None, None) else f'_{base.frames}_{base.val_frames}'}",
             replace(render, frames=base.frames, seed=seed),
             replace(render, frames=base.val_frames, seed=seed + 100),
             calibrate=True,

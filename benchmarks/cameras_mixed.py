@@ -2,9 +2,9 @@
 off the centre) and one street that does not turn, ingested into one dataset (self-calibrated at ingest) and mixed in
 one `camless train`; the same data with `--camera net` (the paper's camera) beside it.
 
-    python benchmarks/cameras_mixed.py [--modes video,net] [--steps 1000] [--frames 200] [--out bench_mixed]
+    python benchmarks/cameras_mixed.py [--modes video,net] [--steps 1000] [--frames 200] [--val-frames 40] [--out bench_mixed]
 
-Each camera also has a held-out street (seed + 100, 40 frames) evaluated on its own. The table: per video the K the
+Each camera also has a held-out street (seed + 100, --val-frames frames) evaluated on its own. The table: per video the K the
 run used against the truth and how it was found (video) or the camera net's mean over that camera's held-out pairs
 (net); per held-out street abs_rel against its best constant. Bars: every determined video's K within 3 %, the straight
 street on the pooled f/W (stated in cameras.json), every held-out abs_rel <= 0.5x its constant. Cached in --out.
@@ -34,6 +34,7 @@ def main() -> int:
     ap.add_argument("--modes", default="video,net")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--val-frames", type=int, default=40, help="frames of each held-out street")
     ap.add_argument("--out", type=Path, default=Path("bench_mixed"))
     a = ap.parse_args()
 
@@ -60,7 +61,7 @@ def main() -> int:
             write_synthetic(videos / "train", replace(base, frames=a.frames, **kw), name, workers=2)
         if name != "straight" and not (videos / "val" / name / f"{name}.mp4").exists():
             val = {**kw, "seed": kw["seed"] + 100}
-            write_synthetic(videos / "val" / name, replace(base, frames=40, **val), name, workers=2)
+            write_synthetic(videos / "val" / name, replace(base, frames=a.val_frames, **val), name, workers=2)
     if not (out / "data" / "wild" / "stats.json").exists():
         ingest(expand_sources([str(videos / "train")]), out / "data" / "wild", IngestOptions())
     constants = {}

@@ -29,7 +29,7 @@ NETS = {
 def _time(f, repeats: int, cuda: bool = False) -> float:
     import torch
 
-    for _ in range(3):
+    for _ in range(min(3, repeats)):
         f()
     ts = []
     for _ in range(repeats):
@@ -72,6 +72,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--backends", default="torch,onnxruntime", help="of ours, beside eager (CPU): torch, onnxruntime")
     a = ap.parse_args()
     w, h = map(int, a.size.lower().split("x"))
     import warnings
@@ -106,7 +107,7 @@ def main() -> None:
         with torch.no_grad():
             ref = model.depth(x)["disp"][0]
             rows.append((label, "eager (NCHW)", _time(lambda m=model: m.depth(x), a.repeats, cuda), 0.0))
-        for backend in ("torch",) if cuda else ("torch", "onnxruntime"):
+        for backend in [b for b in a.backends.split(",") if b and not (cuda and b == "onnxruntime")]:
             loaded = LoadedModel(CamLessModel(opts).eval().to(dev), cfg, Path("-"), 0, dev)
             loaded.model.load_state_dict(model.state_dict())
             loaded.use_backend(backend)

@@ -1,9 +1,9 @@
 """Benchmark scripts run at a tiny size and print their table, so that they do not break quietly when the library
 changes (their real sizes are in BENCHMARKS.md). This caught train_step.py training an uncalibrated clip with the
---camera video default. Not yet here (issue 24): monodepth2_step.py and inference.py's monodepth2 row (they need a
-checkout of monodepth2, which is not shipped: its licence is non-commercial); inference.py (36 s at its smallest),
-ingest.py (80 s), calibrate.py, learning.py, k_learning.py, camera_modes.py, cameras_mixed.py (they render and train
-for minutes): each needs a smaller smoke size first."""
+--camera video default. Every script of benchmarks/ is here but monodepth2_step.py (it needs a checkout of
+nianticlabs/monodepth2, which is not shipped: its licence is non-commercial; inference.py's monodepth2 row likewise) and
+gpu.sh (a device script). The sizes are the smallest that still go through every stage a script has: a video too short
+to calibrate takes the "undetermined" path, a two-step run the training, evaluation and table."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from conftest import shared_data
+from helpers import encode_mp4, moving_texture
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
@@ -21,11 +22,33 @@ def _video() -> str:
     return str(shared_data("videos", "udacity_lanelines_solidWhiteRight.mp4"))
 
 
+def _short_clip(tmp: Path) -> str:
+    return str(encode_mp4(tmp / "clip.mp4", moving_texture(30, 320, 240), fps=10))
+
+
 CASES = {
-    "render": lambda: ["--frames", "2"],
-    "k_observability": lambda: ["--pairs", "2", "--fit-steps", "2"],
-    "model_step": lambda: ["--size", "64x32", "--batch", "1", "--repeats", "1", "--first", "1"],
-    "train_step": lambda: [
+    "inference": lambda tmp: ["--size", "64x32", "--repeats", "1", "--backends", "torch"],
+    "ingest": lambda tmp: ["--video", _short_clip(tmp), "--min-frames", "30", "--repeats", "1"],
+    "calibrate": lambda tmp: ["--frames", "12", "--only", "straight", "--out", "c"],
+    "learning": lambda tmp: [
+        *("--steps", "2", "--frames", "6", "--size", "64x32", "--batch", "1", "--val-every", "1"),
+        *("--encoder", "resnet18", "--pose-encoder", "resnet18", "--out", "l"),
+    ],
+    "k_learning": lambda tmp: [
+        *("--rungs", "1", "--cameras", "square", "--steps", "2,2,2", "--camera-warmup", "0,0,0"),
+        *("--frames", "6", "--size", "64x32", "--batch", "1", "--val-every", "1", "--out", "k"),
+    ],
+    "camera_modes": lambda tmp: [
+        *("--seeds", "0", "--modes", "given,video", "--steps", "2", "--frames", "8", "--val-frames", "4"),
+        *("--out", "m"),
+    ],
+    "cameras_mixed": lambda tmp: [
+        *("--modes", "net", "--steps", "2", "--frames", "8", "--val-frames", "4", "--out", "x"),
+    ],
+    "render": lambda tmp: ["--frames", "2"],
+    "k_observability": lambda tmp: ["--pairs", "2", "--fit-steps", "2"],
+    "model_step": lambda tmp: ["--size", "64x32", "--batch", "1", "--repeats", "1", "--first", "1"],
+    "train_step": lambda tmp: [
         "--size",
         "192x64",
         "--batch",
@@ -37,14 +60,14 @@ CASES = {
         "--only",
         "monodepth2",
     ],
-    "loader": lambda: ["--size", "192x64", "--batch", "1", "--workers", "0", "--batches", "2", "--video", _video()],
+    "loader": lambda tmp: ["--size", "192x64", "--batch", "1", "--workers", "0", "--batches", "2", "--video", _video()],
 }
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_benchmark_script_runs_at_a_tiny_size_and_prints_its_table(name, tmp_path):
     r = subprocess.run(
-        [sys.executable, str(BENCH / f"{name}.py"), *CASES[name]()],
+        [sys.executable, str(BENCH / f"{name}.py"), *CASES[name](tmp_path)],
         capture_output=True,
         text=True,
         timeout=300,
