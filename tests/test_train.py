@@ -173,7 +173,10 @@ def test_resume_after_a_real_kill_gives_the_same_weights(data, tmp_path):
     assert steps == sorted(set(steps)), "metrics duplicated after resume"
 
 
-def test_torchrun_two_processes_keep_identical_parameters(data, tmp_path):
+@pytest.mark.parametrize("mode", ["net", "refine"])
+def test_torchrun_two_processes_keep_identical_parameters(mode, data, tmp_path):
+    """Two gloo ranks on different batches end with the same parameters: the networks (DDP), and with --refine-focal
+    the per-video focal scales (their gradient averaged by the trainer: without it the ranks' scales part)."""
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
@@ -192,6 +195,7 @@ def test_torchrun_two_processes_keep_identical_parameters(data, tmp_path):
             str(Path(__file__).with_name("ddp_train.py")),
             str(data / "wild"),
             str(tmp_path),
+            mode,
         ],
         capture_output=True,
         text=True,
@@ -202,7 +206,12 @@ def test_torchrun_two_processes_keep_identical_parameters(data, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     a, b = torch.load(tmp_path / "rank0.pt", weights_only=True), torch.load(tmp_path / "rank1.pt", weights_only=True)
     torch.manual_seed(0)
-    init = dict(CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18")).named_parameters())
+    opts = ModelOptions(encoder="resnet18", pose_encoder="resnet18", camera="video" if mode == "refine" else "net")
+    init = dict(CamLessModel(opts).named_parameters())
+    if mode == "refine":
+        scale_a, scale_b = a.pop("refinement.log_scale"), b.pop("refinement.log_scale")
+        assert scale_a.shape == (2,) and torch.equal(scale_a, scale_b)  # two videos, the same scales on both ranks
+        assert (scale_a != 0).all()  # both moved (lr 1e-2 from step 1)
     assert set(a) == set(init) and all(torch.equal(a[k], b[k]) for k in a)
     assert sum(not torch.equal(a[k], init[k]) for k in a) > 0.9 * len(a)  # they did train
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
