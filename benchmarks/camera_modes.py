@@ -51,9 +51,9 @@ def main() -> int:
         base = DemoOptions(seed=seed, **{k: v for k, v in sizes.items() if v})
         t0 = time.time()
         render = SynthConfig(width=base.shard_width, height=base.shard_height)
+        sized = "" if (a.frames, a.val_frames) == (None, None) else f"_{base.frames}_{base.val_frames}"
         world = experiment.make_world(
-            a.out
-            / f"world_s{seed}{'' if (a.frames, a.val_frames) == (None, None) else f'_{base.frames}_{base.val_frames}'}",
+            a.out / f"world_s{seed}{sized}",  # the demo's worlds keep their plain names (a cache of them is reused)
             replace(render, frames=base.frames, seed=seed),
             replace(render, frames=base.val_frames, seed=seed + 100),
             calibrate=True,
