@@ -74,6 +74,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--backends", default="torch,onnxruntime", help="of ours, beside eager (CPU): torch, onnxruntime")
     a = ap.parse_args()
+    if not set(a.backends.split(",")) <= {"torch", "onnxruntime"}:
+        ap.error(f"--backends: a comma-separated list of torch, onnxruntime, not '{a.backends}'")
     w, h = map(int, a.size.lower().split("x"))
     import warnings
 
