@@ -28,6 +28,10 @@ class DemoOptions:
     seed: int = 0
     val_every: int = 100
     workers: int = 1
+    # off by default here, on in `camless train` (monodepth2's protocol): the demo's street has no static frames
+    # and no objects moving with the camera, which is what the mask is for, and from scratch the mask shut the
+    # regions the first steps got wrong out of the loss for good (BENCHMARKS.md, "automask")
+    automask: bool = False
     # video: the training street is rendered at the shard size (self-calibration needs its pixels: METHOD.md 2c),
     # calibrated at ingest and trained at width x height with that camera; net: the paper's camera net learns K (free
     # model, learned principal point) from streets rendered at the training size
@@ -74,7 +78,8 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     timings["render + ingest"] = time.time() - t0
     how = {"video": "the camera self-calibrated at ingest", "net": "K learned by the camera net", "given": "K given"}
     say(
-        f"2/4 training the camless model ({o.encoder}/{o.pose_encoder}, ESPCN, uncertainty; {how[o.camera]}) at "
+        f"2/4 training the camless model ({o.encoder}/{o.pose_encoder}, ESPCN, uncertainty, auto-masking "
+        f"{'on' if o.automask else 'off'}; {how[o.camera]}) at "
         f"{o.width}x{o.height} for {o.steps} steps"
     )
     run = out / "run"
@@ -118,13 +123,13 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
     tr = [r for r in recs if "loss" in r]
     va = [r for r in recs if "val/abs_rel" in r]
     steps_l = [r["step"] for r in tr]
+    panels_l = {"training loss": (steps_l, [r["loss"] for r in tr])}
+    if o.automask:
+        panels_l["auto-mask fraction (scale 0)"] = (steps_l, [r.get("automask_0", float("nan")) for r in tr])
     viz.plot_grid(
         pics / "loss.png",
-        {
-            "training loss": (steps_l, [r["loss"] for r in tr]),
-            "auto-mask fraction (scale 0)": (steps_l, [r.get("automask_0", float("nan")) for r in tr]),
-        },
-        title="training loss and the share of pixels the auto-mask keeps",
+        panels_l,
+        title="training loss and the share of pixels the auto-mask keeps" if o.automask else "training loss",
     )
     steps_k = [r["step"] for r in tr]
     if cams is None:  # K over the steps: only a camera that is learned moves
@@ -178,6 +183,7 @@ def demo_train_config(o: DemoOptions, world):
         camera_model=o.camera_model,
         principal_point=o.principal_point,
         image_every=max(1, o.steps // 10),  # disparity / uncertainty pictures in TensorBoard
+        automask=o.automask,
     )
 
 
@@ -203,7 +209,8 @@ def write_report(
         "",
         f"A synthetic street (known camera, depth and poses) rendered at {o.render_size[0]}x{o.render_size[1]}, ingested "
         f"with `camless ingest`{CAMERA_HOW[o.camera]}, trained from scratch at {o.width}x{o.height} for {steps} steps "
-        f"({o.encoder} depth / {o.pose_encoder} pose encoder, ESPCN + ICNR decoder, uncertainty), evaluated on a "
+        f"({o.encoder} depth / {o.pose_encoder} pose encoder, ESPCN + ICNR decoder, uncertainty, monodepth2's "
+        f"auto-masking {'on' if o.automask else 'off'}), evaluated on a "
         f"held-out street. Numbers below are read from `eval.json`, written by the evaluator (`camless eval shards`).",
         "",
         "## Depth on held-out frames (median scaled, 0 < depth < 80 m)",
@@ -247,9 +254,15 @@ def write_report(
         "",
         "![loss](pictures/loss.png)",
         "",
-        "The loss can rise while the depth gets better: it is the mean over all pixels of the auto-mask times the "
-        "photometric error, and the auto-mask keeps more pixels as the warp starts to beat the unwarped frame "
-        "(the right panel), so more, harder pixels enter the mean.",
+        (
+            "The loss can rise while the depth gets better: it is the mean over all pixels of the auto-mask times the "
+            "photometric error, and the auto-mask keeps more pixels as the warp starts to beat the unwarped frame "
+            "(the right panel), so more, harder pixels enter the mean."
+            if o.automask
+            else "The loss is not the reconstruction error alone: with the uncertainty it is eq. 3's weighted error "
+            "plus the uncertainty's own term, and it can rise while the depth gets better (it did in the runs of "
+            "BENCHMARKS.md); the held-out abs_rel is the measure."
+        ),
         "",
     ]
     if cams is None:

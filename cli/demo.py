@@ -34,6 +34,11 @@ def demo(
         CameraModel.free,
         help="--camera net: free (the paper: fx, fy, learned principal point) or square (one focal length, centred).",
     ),
+    automask: bool = typer.Option(
+        False,
+        "--automask/--no-automask",
+        help="monodepth2's auto-masking (off in the demo: its street has no static frames; on in camless train).",
+    ),
 ) -> None:
     """The whole path on a built-in synthetic world: render, ingest, train, evaluate, predict; writes OUT/report.md."""
     from camless_wild.data.frames import parse_size
@@ -72,6 +77,7 @@ def demo(
             camera=camera.value,
             camera_model=camera_model.value,
             principal_point="learned" if camera_model.value == "free" else "centre",
+            automask=automask,
         ),
         say=lambda s: console.print(s),
         on_event=on_event,

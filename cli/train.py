@@ -81,6 +81,11 @@ def train(
     uncertainty: Optional[bool] = typer.Option(
         None, "--uncertainty/--no-uncertainty", help=_h("Uncertainty head and loss (eq. 3).", "uncertainty")
     ),
+    automask: Optional[bool] = typer.Option(
+        None,
+        "--automask/--no-automask",
+        help=_h("monodepth2's auto-masking: pixels the unwarped source explains better are left out.", "automask"),
+    ),
     camera: Optional[CameraMode] = typer.Option(
         None,
         help=_h(

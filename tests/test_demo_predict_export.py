@@ -58,6 +58,9 @@ def test_demo_writes_the_report_from_the_evaluator_json(demo):
     panel = cv2.imread(str(demo / frames[0]))
     assert panel.shape[1] > 4 * 192 and panel.shape[0] > 64
     assert "auto-mask" in report
+    # the demo trains without monodepth2's auto-mask (its default, measured in BENCHMARKS.md); camless train keeps it
+    assert json.loads((demo / "run" / "config.json").read_text())["loss"]["automask"] is False
+    assert "auto-masking off" in report
     ev = json.loads((demo / "eval.json").read_text())["datasets"]["held_out"]
     assert f"| camless | {ev['abs_rel']:.3f} | {ev['sq_rel']:.3f} |" in report  # numbers come from the evaluator's JSON
     assert f"{ev['intrinsics']['fx']['mean']:.4f}" in report

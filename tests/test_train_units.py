@@ -444,7 +444,7 @@ def test_option_names_are_unique_across_the_config_dataclasses_and_every_train_f
     flags = [p for p in inspect.signature(train).parameters if p not in NOT_CONFIG]
     for flag in flags:
         default_of(flag)  # a ConfigError for a flag no option is called
-    assert {"refine_focal", "focal", "camera", "camera_model", "uncertainty"} <= set(flags)
+    assert {"refine_focal", "focal", "camera", "camera_model", "uncertainty", "automask"} <= set(flags)
 
 
 def test_kernels_reference_and_fast_train_the_same_20_steps(synthetic, tmp_path):
