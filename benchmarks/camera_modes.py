@@ -6,7 +6,7 @@ self-calibration from ingest), `--camera given` (the true K) and `--camera net` 
 
 Per seed, the demo's world (`camless demo --seed S`: the training street of seed S rendered at 640x192 and calibrated at
 ingest, the held-out street S + 100) is made once and every mode trains on it with the demo's recipe
-(demo.demo_train_config: R18/R18, ESPCN, uncertainty, 192x64, batch 4, 500 steps). Each row: the held-out abs_rel,
+(demo.demo_train_config: R18/R18, ESPCN, uncertainty, no auto-mask, 192x64, batch 4, 500 steps). Each row: the held-out abs_rel,
 the best constant's, their ratio, the K the run used (video: cameras.json; net: the camera net's mean over held-out
 pairs) against the truth, seconds. Runs are cached in --out (a rerun resumes or reuses them); writes camera_modes.json.
 Bars (issue 23): video <= 0.5x the constant on every seed; video's mean abs_rel within 10 % of given's and <= net's.

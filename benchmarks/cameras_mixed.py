@@ -93,6 +93,7 @@ def main() -> int:
             encoder=demo.encoder,
             pose_encoder=demo.pose_encoder,
             lr=demo.lr,
+            automask=demo.automask,
             steps=a.steps,
             workers=demo.workers,
             lr_step_epochs=10**9,
