@@ -86,9 +86,8 @@ def test_predict_on_wild_frames_and_a_real_video(demo, tmp_path):
     for f in wild.glob("*.jpg"):
         h, w = cv2.imread(str(f)).shape[:2]
         d = np.load(tmp_path / "out" / f"{f.stem}_depth.npy")
-        assert (
-            d.shape == (h, w) and np.isfinite(d).all() and d.astype(np.float32).std() > 0
-        )  # (float16 std rounds to 0)
+        # the spread in float32: float16's squares underflow, and a short run's depth varies by well under 1 %
+        assert d.shape == (h, w) and np.isfinite(d).all() and d.astype(np.float32).std() > 0
         disp = cv2.imread(str(tmp_path / "out" / f"{f.stem}_disp.png"))
         assert disp.shape[:2] == (h, w)
         assert cv2.imread(str(tmp_path / "out" / f"{f.stem}_uncertainty.png")).shape[:2] == (h, w)
