@@ -50,6 +50,48 @@ def test_encoder_parameter_counts(name, expected):
     assert n_params(enc) == expected == n_params(ref) - n_params(ref.fc)
 
 
+@pytest.mark.parametrize(
+    "name", ["resnet18", "resnet34", "resnet50", "resnet101", "resnext50_32x4d", "resnext101_32x8d"]
+)
+def test_our_resnets_are_torchvisions_weight_for_weight(name):
+    """networks/resnet.py against torchvision's constructor: the same seed gives the same state dict (names, shapes and
+    values: the same modules built and initialised in the same order), the same output, and the RNG left in the same
+    state (so a run's later draws are unchanged too)."""
+    from camless_wild.networks.resnet import resnet
+
+    torch.manual_seed(7)
+    ours = resnet(name)
+    after_ours = torch.rand(3)
+    torch.manual_seed(7)
+    ref = getattr(tvm, name)(weights=None)
+    after_ref = torch.rand(3)
+    a, b = ours.state_dict(), ref.state_dict()
+    assert list(a) == list(b)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert torch.equal(after_ours, after_ref)
+    if name in ("resnet18", "resnext50_32x4d"):
+        ours.eval(), ref.eval()
+        x = torch.rand(2, 3, 64, 96)
+        with torch.no_grad():
+            assert torch.equal(ours(x), ref(x))
+
+
+def test_the_commands_do_not_import_torchvision():
+    """Importing torchvision imports torch._dynamo (~2 s of every process's start on 2 cores): the library's training,
+    evaluation, inference and export paths do without it; only an ImageNet download and the plain colour jitter's
+    fallback import it, when they run."""
+    code = (
+        "import sys\n"
+        "import camless_cli.app, camless_cli.train, camless_cli.eval, camless_cli.predict, camless_cli.demo\n"
+        "import camless_wild.train.trainer, camless_wild.eval.protocols, camless_wild.inference, camless_wild.export\n"
+        "import camless_wild.data.augment, camless_wild.networks\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'torchvision' or m == 'torch._dynamo'))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "[]", r.stdout
+
+
 def test_pose_encoder_six_channels():
     assert n_params(ResnetEncoder("resnet50", "none", num_input_images=2)) == 23_517_440
 

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import torch
-import torchvision.transforms.functional as TF
 
 from camless_wild.geometry import flip_intrinsics
 
@@ -58,9 +57,12 @@ def draw(
 _LUMA = (0.2989, 0.587, 0.114)
 
 
-def jitter_plain(img: torch.Tensor, p: AugmentParams, adjust_hue: Callable = TF.adjust_hue) -> torch.Tensor:
+def jitter_plain(img: torch.Tensor, p: AugmentParams, adjust_hue: Callable | None = None) -> torch.Tensor:
     """[...,3,H,W] in [0,1] -> torchvision's ColorJitter with these parameters, composed from its functions (the hue
     rotation replaceable: torchvision's computes in float32 whatever the input, so a float64 reference needs another)."""
+    import torchvision.transforms.functional as TF  # here only: importing torchvision costs ~2 s (networks/resnet.py)
+
+    adjust_hue = adjust_hue or TF.adjust_hue
     for i in p.order:
         if i == 0:
             img = TF.adjust_brightness(img, p.brightness)

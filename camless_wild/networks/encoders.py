@@ -1,4 +1,4 @@
-"""ResNet / ResNeXt encoders from torchvision, returning the 5 feature levels of the U-Net."""
+"""ResNet / ResNeXt encoders (torchvision's layout, networks/resnet.py), returning the 5 feature levels of the U-Net."""
 
 from __future__ import annotations
 
@@ -8,20 +8,20 @@ from pathlib import Path
 
 import torch
 import torch.nn as nn
-import torchvision.models as tvm
 
 from camless_wild import options
 from camless_wild.errors import WeightsError
+from camless_wild.networks.resnet import resnet
 from camless_wild.options import check_encoder_name
 
-# name -> (constructor, ImageNet weights enum member name, feature channels), in the order of options.ENCODERS
+# name -> (torchvision's ImageNet weights enum, feature channels), in the order of options.ENCODERS
 _SPECS: dict[str, tuple] = {
-    "resnet18": (tvm.resnet18, "ResNet18_Weights", [64, 64, 128, 256, 512]),
-    "resnet34": (tvm.resnet34, "ResNet34_Weights", [64, 64, 128, 256, 512]),
-    "resnet50": (tvm.resnet50, "ResNet50_Weights", [64, 256, 512, 1024, 2048]),
-    "resnet101": (tvm.resnet101, "ResNet101_Weights", [64, 256, 512, 1024, 2048]),
-    "resnext50_32x4d": (tvm.resnext50_32x4d, "ResNeXt50_32X4D_Weights", [64, 256, 512, 1024, 2048]),
-    "resnext101_32x8d": (tvm.resnext101_32x8d, "ResNeXt101_32X8D_Weights", [64, 256, 512, 1024, 2048]),
+    "resnet18": ("ResNet18_Weights", [64, 64, 128, 256, 512]),
+    "resnet34": ("ResNet34_Weights", [64, 64, 128, 256, 512]),
+    "resnet50": ("ResNet50_Weights", [64, 256, 512, 1024, 2048]),
+    "resnet101": ("ResNet101_Weights", [64, 256, 512, 1024, 2048]),
+    "resnext50_32x4d": ("ResNeXt50_32X4D_Weights", [64, 256, 512, 1024, 2048]),
+    "resnext101_32x8d": ("ResNeXt101_32X8D_Weights", [64, 256, 512, 1024, 2048]),
 }
 
 ENCODERS: dict[str, tuple] = {name: _SPECS[name] for name in options.ENCODERS}
@@ -33,8 +33,10 @@ DOWNLOAD_TIMEOUT_S = 20.0
 
 def imagenet_state_dict(name: str) -> dict[str, torch.Tensor]:
     """ImageNet weights through torchvision's weights API (cached in TORCH_HOME); a clear error offline."""
+    import torchvision.models as tvm  # here only: importing torchvision costs ~2 s (networks/resnet.py)
+
     check_encoder_name(name)
-    weights = getattr(tvm, ENCODERS[name][1]).IMAGENET1K_V1
+    weights = getattr(tvm, ENCODERS[name][0]).IMAGENET1K_V1
     old = socket.getdefaulttimeout()
     socket.setdefaulttimeout(DOWNLOAD_TIMEOUT_S)
     try:
@@ -68,7 +70,7 @@ def load_state_dict_file(path: str | os.PathLike) -> dict[str, torch.Tensor]:
 
 
 class ResnetEncoder(nn.Module):
-    """torchvision ResNet/ResNeXt without fc; input [B, 3*num_input_images, H, W] in [0,1].
+    """A ResNet/ResNeXt of torchvision's layout without fc; input [B, 3*num_input_images, H, W] in [0,1].
 
     Returns 5 features at 1/2 (conv1+bn+relu), 1/4 (layer1), 1/8, 1/16, 1/32 of the input.
     """
@@ -76,11 +78,11 @@ class ResnetEncoder(nn.Module):
     def __init__(self, name: str = "resnext50_32x4d", pretrained: str = "none", num_input_images: int = 1):
         super().__init__()
         check_encoder_name(name)
-        ctor, _, channels = ENCODERS[name]
+        _, channels = ENCODERS[name]
         self.name = name
         self.num_ch_enc = list(channels)
         self.num_input_images = num_input_images
-        net = ctor(weights=None)
+        net = resnet(name)
         if num_input_images > 1:
             net.conv1 = nn.Conv2d(3 * num_input_images, 64, kernel_size=7, stride=2, padding=3, bias=False)
             nn.init.kaiming_normal_(net.conv1.weight, mode="fan_out", nonlinearity="relu")
