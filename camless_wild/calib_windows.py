@@ -60,6 +60,15 @@ def candidate_windows(segments: np.ndarray) -> list[Window]:
     return out
 
 
+def dense(w: Window, images: int = WINDOW_IMAGES) -> Window:
+    """The middle `images` consecutive frames of w's stretch (every frame, not every STRIDE-th): half the rotation
+    between neighbouring images, for a window whose images turned too far apart to be matched."""
+    a, b = w.span
+    n = min(images, b - a)
+    start = a + (b - a - n) // 2
+    return Window(tuple(range(start, start + n)))
+
+
 def gray_frame(jpeg: bytes) -> np.ndarray:
     import cv2
 

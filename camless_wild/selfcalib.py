@@ -10,8 +10,11 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
    (ORB matches, essential matrix at a guessed focal length) sees across it, and the best MAX_WINDOWS that do not
    overlap are kept (at most MAX_CANDIDATES are scored: the cost per video is bounded whatever its length);
 2. each window is reconstructed by sfm.reconstruct (COLMAP: one camera, focal length free, principal point refined
-   at the end), all windows at once in threads; a window that fits more than REPROJECTION_RATIO times worse than
-   the best one is mapped once more, started from the best window's focal length, and replaced if it then fits;
+   at the end), all windows at once in threads; a window taking every STRIDE-th frame that registers too few of
+   them (its images turned too far apart to be matched: seen on a strongly turning wide-angle street) is mapped again
+   on the middle WINDOW_IMAGES consecutive frames of its stretch (calib_windows.dense); a window that fits more than
+   REPROJECTION_RATIO times worse than the best one is mapped once more, started from the best window's focal
+   length, and replaced if it then fits;
 3. the rule: a window counts when the largest model registers at least MIN_REGISTERED of its frames, its mean
    reprojection error is within REPROJECTION_RATIO of the best window's, and its own rotations span at least
    MIN_ROTATION_DEG; the video is `determined` when at least two counting windows, and more than half of them, agree
@@ -37,6 +40,7 @@ from camless_wild.calib_windows import (
     Window,
     candidate_windows,
     choose_windows,
+    dense,
     gray_frame,
     orb_features,
     window_score,
@@ -242,13 +246,15 @@ def self_calibrate(
         cache.clear()
         chosen = choose_windows(cands, scores)
 
+        score_of = {c: float(s) for c, s in zip(cands, scores)}
+
         def run(win: Window, starts: tuple[float, ...] = sfm.STARTS) -> dict:
             rec = sfm.reconstruct([jpegs(i) for i in win.frames], size, 1, starts)
             return {
                 "frames": list(win.span),
                 "stride": win.frames[1] - win.frames[0],
                 "images": len(win.frames),
-                "score_deg": float(scores[cands.index(win)]),
+                "score_deg": score_of[win],
                 "f_norm": rec.f_px / size[0] if rec.valid else None,
                 "principal_point": None if rec.principal_point is None else list(rec.principal_point),
                 "rotation_deg": rec.rotation_deg,
@@ -265,6 +271,13 @@ def self_calibrate(
         # cores 3 windows take about 1.5 windows' time)
         with sfm.quiet_native_stderr(), ThreadPoolExecutor(len(chosen) if threads >= 2 else 1) as pool:
             windows = list(pool.map(run, chosen))
+            sparse = [i for i, w in enumerate(windows) if not _valid(w) and w["stride"] > 1]
+            if sparse:
+                denser = [dense(chosen[i]) for i in sparse]
+                score_of.update({d: score_of[chosen[i]] for i, d in zip(sparse, denser)})
+                for i, d, w in zip(sparse, denser, pool.map(run, denser)):
+                    chosen[i] = d
+                    windows[i] = {**w, "denser_than": windows[i]}
             # a window that fits much worse than the best one settled in another basin of the focal length (seen: f/W
             # 0.25 at 0.95 px beside 0.62 at 0.44 px; the same window started at 0.9 W: 0.61 at 0.45 px, started at 0.62 W
             # or 0.7 W: 0.25 again): it is mapped again from the other starts, then from the best window's focal length,

@@ -101,6 +101,16 @@ def test_candidate_windows_stay_in_segments_and_are_bounded():
     assert chosen[0] == cands[-1]  # the best score first
 
 
+def test_the_denser_window_is_the_middle_of_the_stretch_at_every_frame():
+    # by hand: frames 140, 142, ..., 198 (span 140..199, 59 frames) -> 30 consecutive frames from 140 + (59 - 30) // 2
+    w = calib_windows.Window(tuple(range(140, 199, 2)))
+    assert w.span == (140, 199) and len(w.frames) == 30
+    d = calib_windows.dense(w)
+    assert d.frames == tuple(range(154, 184)) and d.span[0] >= w.span[0] and d.span[1] <= w.span[1]
+    short = calib_windows.Window(tuple(range(10, 30)))  # already every frame and shorter than a window: itself
+    assert calib_windows.dense(short) == short
+
+
 def test_two_view_rotation_against_the_renderers_poses():
     """ORB + essential matrix at the true focal length recovers the rendered camera's rotation between two frames."""
     from camless_wild.data.synth import Renderer
