@@ -11,8 +11,9 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
    overlap are kept (at most MAX_CANDIDATES are scored: the cost per video is bounded whatever its length);
 2. each window is reconstructed by sfm.reconstruct (COLMAP: one camera, focal length free, principal point refined
    at the end), all windows at once in threads; a window taking every STRIDE-th frame that registers too few of
-   them (its images turned too far apart to be matched: seen on a strongly turning wide-angle street) is mapped again
-   on the middle WINDOW_IMAGES consecutive frames of its stretch (calib_windows.dense); a window that fits more than
+   them (its images turned too far apart to be matched: seen on a strongly turning wide-angle street) is mapped again,
+   when the video is undetermined without it, on the middle WINDOW_IMAGES consecutive frames of its stretch
+   (calib_windows.dense); a window that fits more than
    REPROJECTION_RATIO times worse than the best one is mapped once more, started from the best window's focal
    length, and replaced if it then fits;
 3. the rule: a window counts when the largest model registers at least MIN_REGISTERED of its frames, its mean
@@ -272,7 +273,7 @@ def self_calibrate(
         with sfm.quiet_native_stderr(), ThreadPoolExecutor(len(chosen) if threads >= 2 else 1) as pool:
             windows = list(pool.map(run, chosen))
             sparse = [i for i, w in enumerate(windows) if not _valid(w) and w["stride"] > 1]
-            if sparse:
+            if sparse and not decide(windows, size, 0.0).determined:  # only where it can change the answer
                 denser = [dense(chosen[i]) for i in sparse]
                 score_of.update({d: score_of[chosen[i]] for i, d in zip(sparse, denser)})
                 for i, d, w in zip(sparse, denser, pool.map(run, denser)):
