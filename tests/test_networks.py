@@ -55,8 +55,9 @@ def test_encoder_parameter_counts(name, expected):
 )
 def test_our_resnets_are_torchvisions_weight_for_weight(name):
     """networks/resnet.py against torchvision's constructor: the same seed gives the same state dict (names, shapes and
-    values: the same modules built and initialised in the same order), the same output, and the RNG left in the same
-    state (so a run's later draws are unchanged too)."""
+    values: the same modules built and initialised in the same order), the RNG left in the same state (so a run's later
+    draws are unchanged too), and the same output and gradients bit for bit (the shortcut's place in the graph decides
+    the order autograd sums x's gradients in: the other order trained the demo to 0.1777 instead of 0.1817)."""
     from camless_wild.networks.resnet import resnet
 
     torch.manual_seed(7)
@@ -69,11 +70,24 @@ def test_our_resnets_are_torchvisions_weight_for_weight(name):
     assert list(a) == list(b)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert torch.equal(after_ours, after_ref)
-    if name in ("resnet18", "resnext50_32x4d"):
-        ours.eval(), ref.eval()
+    if name in ("resnet18", "resnext50_32x4d"):  # forward and backward as the U-Net uses it, training mode, bit for bit
+
+        def features(n, x):  # every level also feeds the decoder: a block's input then has three gradients to sum
+            out = [n.relu(n.bn1(n.conv1(x)))]
+            for layer in (n.layer1, n.layer2, n.layer3, n.layer4):
+                out.append(layer(n.maxpool(out[-1]) if layer is n.layer1 else out[-1]))
+            return out
+
         x = torch.rand(2, 3, 64, 96)
-        with torch.no_grad():
-            assert torch.equal(ours(x), ref(x))
+        xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
+        fa, fb = features(ours, xa), features(ref, xb)
+        assert all(torch.equal(a, b) for a, b in zip(fa, fb))
+        sum((f**2).mean() for f in fa).backward()
+        sum((f**2).mean() for f in fb).backward()
+        assert torch.equal(xa.grad, xb.grad)
+        assert all(
+            p.grad is q.grad is None or torch.equal(p.grad, q.grad) for p, q in zip(ours.parameters(), ref.parameters())
+        )
 
 
 def test_the_commands_do_not_import_torchvision():

@@ -31,9 +31,11 @@ class BasicBlock(nn.Module):
         self.downsample = downsample
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        identity = x if self.downsample is None else self.downsample(x)
         out = self.bn2(self.conv2(self.relu(self.bn1(self.conv1(x)))))
-        out += identity
+        # the shortcut after the main branch, as torchvision computes it: where x also feeds the decoder autograd sums
+        # its three gradients in torchvision's order, and training is bit for bit torchvision's (the shortcut first
+        # drifted in the last bits from step 3 of the demo and ended at abs_rel 0.1777 instead of 0.1817)
+        out += x if self.downsample is None else self.downsample(x)
         return self.relu(out)
 
 
@@ -61,11 +63,10 @@ class Bottleneck(nn.Module):
         self.downsample = downsample
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        identity = x if self.downsample is None else self.downsample(x)
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.relu(self.bn2(self.conv2(out)))
         out = self.bn3(self.conv3(out))
-        out += identity
+        out += x if self.downsample is None else self.downsample(x)  # after the main branch (BasicBlock says why)
         return self.relu(out)
 
 
