@@ -10,12 +10,11 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
    (ORB matches, essential matrix at a guessed focal length) sees across it, and the best MAX_WINDOWS that do not
    overlap are kept (at most MAX_CANDIDATES are scored: the cost per video is bounded whatever its length);
 2. each window is reconstructed by sfm.reconstruct (COLMAP: one camera, focal length free, principal point refined
-   at the end), all windows at once in threads; a window taking every STRIDE-th frame that registers too few of
+   at the end), all windows at once in threads. A window taking every STRIDE-th frame that registers too few of
    them (its images turned too far apart to be matched: seen on a strongly turning wide-angle street) is mapped again,
    when the video is undetermined without it, on the middle WINDOW_IMAGES consecutive frames of its stretch
-   (calib_windows.dense); a window that fits more than
-   REPROJECTION_RATIO times worse than the best one is mapped once more, started from the best window's focal
-   length, and replaced if it then fits;
+   (calib_windows.dense). A window that fits more than REPROJECTION_RATIO times worse than the best one is mapped
+   once more, started from the best window's focal length, and replaced if it then fits;
 3. the rule: a window counts when the largest model registers at least MIN_REGISTERED of its frames, its mean
    reprojection error is within REPROJECTION_RATIO of the best window's, and its own rotations span at least
    MIN_ROTATION_DEG; the video is `determined` when at least two counting windows, and more than half of them, agree
