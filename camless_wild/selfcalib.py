@@ -14,7 +14,9 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
    them (its images turned too far apart to be matched: seen on a strongly turning wide-angle street) is mapped again,
    when the video is undetermined without it, on the middle WINDOW_IMAGES consecutive frames of its stretch
    (calib_windows.dense). A window that fits more than REPROJECTION_RATIO times worse than the best one is mapped
-   once more, started from the best window's focal length, and replaced if it then fits;
+   once more, from the other start and from the best window's focal length, and replaced if it then fits; this too
+   only when the video is undetermined without it (measured: on a determined video it changed no answer beyond the
+   bar and cost a second round, 14 s of 30);
 3. the rule: a window counts when the largest model registers at least MIN_REGISTERED of its frames, its mean
    reprojection error is within REPROJECTION_RATIO of the best window's, and its own rotations span at least
    MIN_ROTATION_DEG; the video is `determined` when at least two counting windows, and more than half of them, agree
@@ -283,7 +285,7 @@ def self_calibrate(
             # or 0.7 W: 0.25 again): it is mapped again from the other starts, then from the best window's focal length,
             # and replaced by the first that fits as well as the rule asks; its own answer may still disagree
             again = worse_fitting(windows)
-            if again:
+            if again and not decide(windows, size, 0.0).determined:  # a determined video keeps its answer and time
                 best = min((w for w in windows if _valid(w)), key=lambda w: w["reprojection_px"])
                 bar = REPROJECTION_RATIO * best["reprojection_px"]
                 tries = [
