@@ -123,6 +123,19 @@ def measure_monodepth2(root: Path, width: int, height: int, batch: int, repeats:
     }
 
 
+OURS = "monodepth2-shaped (R18/R18, nearest, no unc., given K)"  # the row of model_step.CONFIGS it is compared with
+ROW_KEYS = ("median_s", "min_s", "params_m", "peak_rss_mib")  # what the table reads of each row
+
+
+def measure_ours(common: list[str]) -> dict:
+    """benchmarks/model_step.py's OURS configuration in its own process (its JSON line)."""
+    ours = Path(__file__).with_name("model_step.py")
+    r = subprocess.run([sys.executable, str(ours), "--child", OURS, *common], capture_output=True, text=True)
+    if r.returncode:
+        sys.exit(f"error: our step failed:\n{r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--monodepth2", type=Path, required=True, help="a checkout of nianticlabs/monodepth2")
@@ -154,12 +167,7 @@ def main() -> None:
     rows.append(
         ("monodepth2's own code (R18/R18, separate pose, their trainer's step)", json.loads(r.stdout.split("\n")[-2]))
     )
-    ours = Path(__file__).with_name("model_step.py")
-    name = "monodepth2-shaped (R18/R18, nearest, no unc., given K)"
-    r = subprocess.run(
-        [sys.executable, str(ours), "--child", name, *common], capture_output=True, text=True, check=True
-    )
-    rows.append(("camless " + name, json.loads(r.stdout.strip().splitlines()[-1])))
+    rows.append(("camless " + OURS, measure_ours(common)))
     t = Table(
         title=f"training step (forward+loss+backward+Adam), {a.size}, batch {a.batch}, CPU, median of {a.repeats}"
     )

@@ -1,12 +1,14 @@
 """Benchmark scripts run at a tiny size and print their table, so that they do not break quietly when the library
 changes (their real sizes are in BENCHMARKS.md). This caught train_step.py training an uncalibrated clip with the
---camera video default. Every script of benchmarks/ is here but monodepth2_step.py (it needs a checkout of
-nianticlabs/monodepth2, which is not shipped: its licence is non-commercial; inference.py's monodepth2 row likewise) and
-gpu.sh (a device script). The sizes are the smallest that still go through every stage a script has: a video too short
+--camera video default. Every script of benchmarks/ is here but gpu.sh (a device script). monodepth2_step.py needs a
+checkout of nianticlabs/monodepth2, which is not shipped (its licence is non-commercial; inference.py's monodepth2 row
+likewise): its half that is ours (model_step.py's row) always runs, its monodepth2 half when CAMLESS_MONODEPTH2 names
+a checkout. The sizes are the smallest that still go through every stage a script has: a video too short
 to calibrate takes the "undetermined" path, a two-step run the training, evaluation and table."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -75,3 +77,37 @@ def test_benchmark_script_runs_at_a_tiny_size_and_prints_its_table(name, tmp_pat
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "┃" in r.stdout + r.stderr and "Traceback" not in r.stderr, (r.stdout + r.stderr)[-2000:]
+
+
+def _monodepth2_step():
+    sys.path.insert(0, str(BENCH))
+    try:
+        import monodepth2_step
+    finally:
+        sys.path.remove(str(BENCH))
+    return monodepth2_step
+
+
+TINY_STEP = ["--size", "64x32", "--batch", "1", "--repeats", "1"]
+
+
+def test_monodepth2_step_our_row_runs_at_a_tiny_size():
+    m = _monodepth2_step()
+    row = m.measure_ours(TINY_STEP)  # model_step.py --child OURS in its own process
+    assert set(m.ROW_KEYS) <= set(row) and row["median_s"] > 0
+
+
+def test_monodepth2_step_with_a_checkout_of_monodepth2_prints_its_table(tmp_path):
+    checkout = os.environ.get("CAMLESS_MONODEPTH2")
+    if not checkout:
+        pytest.skip("set CAMLESS_MONODEPTH2 to a checkout of nianticlabs/monodepth2 (not shipped: non-commercial)")
+    r = subprocess.run(
+        # 128x64: their decoder's reflection padding needs 2 pixels at 1/32 of the size
+        [sys.executable, str(BENCH / "monodepth2_step.py"), "--monodepth2", checkout, *TINY_STEP, "--size", "128x64"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "x monodepth2" in r.stdout and "camless " in r.stdout, r.stdout[-2000:]
