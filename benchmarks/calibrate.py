@@ -72,7 +72,10 @@ def videos(out: Path, frames: int, only: set[str] | None) -> list[tuple[str, Pat
             print(f"rendered {video.name} in {time.time() - t0:.0f} s", flush=True)
         rows.append((name, video, cfg.fx_norm, kw))
     for name, file in CLIPS.items():
-        if (only and name not in only) or not (REAL / file).exists():
+        if only and name not in only:
+            continue
+        if not (REAL / file).exists():
+            print(f"{name}: {REAL / file} not found, skipped (the real clips live in ../shared/data/videos)", flush=True)
             continue
         rows.append((name, REAL / file, None, {}))
     return rows
