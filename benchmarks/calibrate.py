@@ -75,7 +75,9 @@ def videos(out: Path, frames: int, only: set[str] | None) -> list[tuple[str, Pat
         if only and name not in only:
             continue
         if not (REAL / file).exists():
-            print(f"{name}: {REAL / file} not found, skipped (the real clips live in ../shared/data/videos)", flush=True)
+            print(
+                f"{name}: {REAL / file} not found, skipped (the real clips live in ../shared/data/videos)", flush=True
+            )
             continue
         rows.append((name, REAL / file, None, {}))
     return rows
