@@ -18,6 +18,10 @@ MIN_IMAGES = 16  # a shorter segment gives no window
 MAX_WINDOWS = 3
 MAX_CANDIDATES = 24
 GUESS_F_NORM = 0.7  # the focal length (f/W) the two-view scores assume; they only rank windows
+# a window repeats another when its frames' median distance to the nearest frame of the other (mean |difference| of
+# 40x12 gray thumbnails, levels of 255) is under this; measured: a looped real clip 0.00, distinct windows of a real
+# drive >= 10, of our streets >= 20
+REPEAT_MAD = 3.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,23 @@ def dense(w: Window, images: int = WINDOW_IMAGES) -> Window:
     n = min(images, b - a)
     start = a + (b - a - n) // 2
     return Window(tuple(range(start, start + n)))
+
+
+def thumbnail(jpeg: bytes) -> np.ndarray:
+    """A frame's 40x12 gray thumbnail [12, 40] float32 (decoded at 1/8 scale, then area-averaged)."""
+    import cv2
+
+    g = cv2.imdecode(np.frombuffer(bytes(jpeg), np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+    if g is None:
+        raise ValueError("not a decodable JPEG")
+    return cv2.resize(g, (40, 12), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def repeats(a: np.ndarray, b: np.ndarray) -> bool:
+    """Thumbnails [A, 12, 40] and [B, 12, 40] of two windows' frames -> whether either window repeats the other's frames
+    (a looped or re-uploaded stretch of video: the same images are not a second, independent view of the camera)."""
+    d = np.abs(a[:, None] - b[None]).mean(axis=(2, 3))  # [A, B]
+    return bool(min(np.median(d.min(axis=1)), np.median(d.min(axis=0))) < REPEAT_MAD)
 
 
 def gray_frame(jpeg: bytes) -> np.ndarray:
@@ -137,16 +158,29 @@ def window_score(
     return sfm.largest_angle_deg(Rs)
 
 
-def choose_windows(candidates: list[Window], scores: Sequence[float], k: int = MAX_WINDOWS) -> list[Window]:
-    """The most windows (up to k) that do not overlap one another, and of those sets the one with the largest total
-    score; best-scoring first (ties keep the earlier)."""
+def choose_windows(
+    candidates: list[Window],
+    scores: Sequence[float],
+    k: int = MAX_WINDOWS,
+    same_frames: Callable[[Window, Window], bool] | None = None,
+) -> list[Window]:
+    """The most windows (up to k) that neither overlap nor (by same_frames, e.g. `repeats` on their thumbnails) repeat
+    one another, and of those sets the one with the largest total score; best-scoring first (ties keep the earlier)."""
     from itertools import combinations
 
     n = len(candidates)
+    conflict: dict[tuple[int, int], bool] = {}
+
+    def clash(a: int, b: int) -> bool:
+        if (a, b) not in conflict:
+            wa, wb = candidates[a], candidates[b]
+            conflict[a, b] = wa.overlaps(wb) or (same_frames is not None and same_frames(wa, wb))
+        return conflict[a, b]
+
     for size in range(min(k, n), 0, -1):
         best: tuple[float, tuple[int, ...]] | None = None
         for combo in combinations(range(n), size):
-            if any(candidates[a].overlaps(candidates[b]) for a, b in combinations(combo, 2)):
+            if any(clash(a, b) for a, b in combinations(combo, 2)):
                 continue
             total = float(sum(scores[i] for i in combo))
             if best is None or total > best[0]:

@@ -8,7 +8,8 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
 1. windows (calib_windows.py): within each segment of the stored frames, candidate windows of WINDOW_IMAGES frames taking every
    STRIDE-th frame, starting every CANDIDATE_STEP frames; each is scored by the rotation a cheap two-view estimate
    (ORB matches, essential matrix at a guessed focal length) sees across it, and the best MAX_WINDOWS that do not
-   overlap are kept (at most MAX_CANDIDATES are scored: the cost per video is bounded whatever its length);
+   overlap and do not repeat one another's images (a looped clip gave three windows of the same 16 frames, agreeing
+   to the last digit) are kept (at most MAX_CANDIDATES are scored: the cost per video is bounded whatever its length);
 2. each window is reconstructed by sfm.reconstruct (COLMAP: one camera, focal length free, principal point refined
    at the end), all windows at once in threads. A window taking every STRIDE-th frame that registers too few of
    them (its images turned too far apart to be matched: seen on a strongly turning wide-angle street) is mapped again,
@@ -45,6 +46,8 @@ from camless_wild.calib_windows import (
     dense,
     gray_frame,
     orb_features,
+    repeats,
+    thumbnail,
     window_score,
 )
 
@@ -229,11 +232,25 @@ def self_calibrate(
     cv2.setNumThreads(1)
     try:
         cands = candidate_windows(segments)
-        if len(cands) < 2 or len(choose_windows(cands, [0.0] * len(cands))) < 2:
+        thumbs: dict[int, np.ndarray] = {}
+
+        def same_frames(a: Window, b: Window) -> bool:
+            for i in (*a.frames, *b.frames):
+                if i not in thumbs:
+                    thumbs[i] = thumbnail(jpegs(i))
+            return repeats(np.stack([thumbs[i] for i in a.frames]), np.stack([thumbs[i] for i in b.frames]))
+
+        apart = choose_windows(cands, [0.0] * len(cands))
+        if len(cands) < 2 or len(apart) < 2 or len(choose_windows(cands, [0.0] * len(cands), 2, same_frames)) < 2:
             n = len(segments)
+            why = (
+                f"{n} moving frames give {len(cands)} window(s) of {MIN_IMAGES} or more frames in one segment"
+                if len(apart) < 2
+                else f"the {len(cands)} windows of {MIN_IMAGES} or more frames of {n} moving frames show the same "
+                "images again (a looped or repeated video)"
+            )
             return undetermined(
-                f"too few frames: {n} moving frames give {len(cands)} window(s) of {MIN_IMAGES} or more frames in "
-                "one segment; two independent windows are needed",
+                f"too few frames: {why}; two independent windows are needed",
                 size,
                 time.time() - t0,
             )
@@ -246,7 +263,8 @@ def self_calibrate(
 
         scores = [window_score(features, c, size, GUESS_F_NORM * size[0]) for c in cands]
         cache.clear()
-        chosen = choose_windows(cands, scores)
+        chosen = choose_windows(cands, scores, same_frames=same_frames)
+        thumbs.clear()
 
         score_of = {c: float(s) for c, s in zip(cands, scores)}
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import built_once
+from conftest import built_once, shared_data
 
 from camless_wild import calib_windows, selfcalib, sfm
 from camless_wild.data.synth import SynthConfig, rotation
@@ -99,6 +99,31 @@ def test_candidate_windows_stay_in_segments_and_are_bounded():
     assert len(chosen) == calib_windows.MAX_WINDOWS
     assert all(not a.overlaps(b) for i, a in enumerate(chosen) for b in chosen[i + 1 :])
     assert chosen[0] == cands[-1]  # the best score first
+
+
+def test_a_window_that_repeats_anothers_images_is_not_a_second_window():
+    rng = np.random.default_rng(0)
+    drive = rng.uniform(0, 255, (60, 12, 40)).astype(np.float32)  # 60 distinct frames
+    a, b = drive[:30], drive[30:]
+    assert not calib_windows.repeats(a, b)
+    # the same frames again, from another phase of a loop and re-encoded (+-2 gray levels): a repeat, either way round
+    again = np.concatenate([a[12:], a[:12]]) + rng.uniform(-2, 2, a.shape).astype(np.float32)
+    assert calib_windows.repeats(again, a) and calib_windows.repeats(a, again)
+    # by hand: every frame 2.9 levels from its twin is a repeat, 3.1 is not (REPEAT_MAD 3.0)
+    assert calib_windows.repeats(a + 2.9, a) and not calib_windows.repeats(a + 3.1, a)
+    # a window half of whose frames repeat: the median decides (15 of 30 frames new: not a repeat)
+    half = np.concatenate([a[:15], b[:15]])
+    assert not calib_windows.repeats(half, a) or not calib_windows.repeats(a, half)
+    W = calib_windows.Window
+    cands = [W(tuple(range(0, 30))), W(tuple(range(30, 60))), W(tuple(range(60, 90)))]
+    same = {(0, 2), (2, 0)}  # window 2 shows window 0's images again
+
+    def same_frames(x, y):
+        return (cands.index(x), cands.index(y)) in same
+
+    chosen = calib_windows.choose_windows(cands, [3.0, 1.0, 2.0], same_frames=same_frames)
+    assert chosen == [cands[0], cands[1]]  # not 0 and 2, the highest total score, since 2 repeats 0
+    assert len(calib_windows.choose_windows(cands, [3.0, 1.0, 2.0])) == 3
 
 
 def test_the_denser_window_is_the_middle_of_the_stretch_at_every_frame():
@@ -237,7 +262,7 @@ def test_calibrate_a_dataset_folder_without_decoding_again(tmp_path):
 
 
 def test_bad_videos_get_a_clear_status(tmp_path):
-    """A 2-frame video, a static one, a portrait one and one with a damaged frame in the middle: a status and a reason,
+    """A 2-frame video, a static one, a portrait one, a looped one and one with a damaged frame in the middle: a status and a reason,
     never a crash, never a focal length without `determined`."""
     from helpers import encode_mp4, moving_texture
 
@@ -251,6 +276,17 @@ def test_bad_videos_get_a_clear_status(tmp_path):
     bad[len(bad) // 2 : len(bad) // 2 + 4000] = np.random.default_rng(0).integers(0, 256, 4000, np.uint8).tobytes()
     damaged = tmp_path / "damaged.mp4"
     damaged.write_bytes(bytes(bad))
+    # a real clip looped (as in benchmarks/ingest.py): before the windows were checked for repeats it came out
+    # `determined` from three copies of one 16-frame stretch agreeing to the last digit
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        from ingest import loop_video
+    finally:
+        sys.path.pop(0)
+    looped = tmp_path / "looped.mp4"
+    loop_video(shared_data("videos", "udacity_vehicle_detection_test_video.mp4"), looped, 456)
+    c = self_calibrate_video(looped)
+    assert c["status"] == "undetermined" and "looped or repeated" in c["reason"], c["reason"]
     for video, reason in ((two, "too few frames"), (static, "too few frames"), (portrait, "unusable video")):
         c = self_calibrate_video(video)
         assert c["status"] == "undetermined" and c["reason"].startswith(reason), (video.name, c["reason"])
