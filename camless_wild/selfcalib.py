@@ -13,7 +13,8 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
 2. each window is reconstructed by sfm.reconstruct (COLMAP: one camera, focal length free, principal point refined
    at the end), all windows at once in threads. A window taking every STRIDE-th frame that registers too few of
    them (its images turned too far apart to be matched: seen on a strongly turning wide-angle street) is mapped again,
-   when the video is undetermined without it, on the middle WINDOW_IMAGES consecutive frames of its stretch
+   when the video is undetermined without it and could be determined with it (denser_round_can_determine), on the
+   middle WINDOW_IMAGES consecutive frames of its stretch
    (calib_windows.dense). A window that fits more than REPROJECTION_RATIO times worse than the best one is mapped
    once more, from the other start and from the best window's focal length, and replaced if it then fits; this too
    only when the video is undetermined without it (measured: on a determined video it changed no answer beyond the
@@ -141,6 +142,16 @@ def worse_fitting(windows: list[dict]) -> list[int]:
         return []
     best = min(x["reprojection_px"] for x in valid)
     return [i for i, x in enumerate(windows) if _valid(x) and x["reprojection_px"] > REPROJECTION_RATIO * best]
+
+
+def denser_round_can_determine(windows: list[dict], sparse: Sequence[int]) -> bool:
+    """Whether mapping the sparse windows (indices) again on consecutive frames can make the video determined: two or
+    more windows that count or may count after it (a valid window turning by MIN_ROTATION_DEG, or a sparse window whose
+    two-view score sees at least half of that; measured: windows turning 14 degrees scored 7.6 and more, the straight
+    street's windows 1.3-2.4)."""
+    turning = sum(_valid(x) and x["rotation_deg"] >= MIN_ROTATION_DEG for x in windows)
+    hopeful = sum(windows[i]["score_deg"] >= MIN_ROTATION_DEG / 2 for i in sparse)
+    return turning + hopeful >= 2
 
 
 def decide(windows: list[dict], size: tuple[int, int], seconds: float) -> VideoCamera:
@@ -292,7 +303,8 @@ def self_calibrate(
         with sfm.quiet_native_stderr(), ThreadPoolExecutor(len(chosen) if threads >= 2 else 1) as pool:
             windows = list(pool.map(run, chosen))
             sparse = [i for i, w in enumerate(windows) if not _valid(w) and w["stride"] > 1]
-            if sparse and not decide(windows, size, 0.0).determined:  # only where it can change the answer
+            # only where it can change the answer (measured: the gentle and straight streets paid 14-20 s for it)
+            if sparse and not decide(windows, size, 0.0).determined and denser_round_can_determine(windows, sparse):
                 denser = [dense(chosen[i]) for i in sparse]
                 score_of.update({d: score_of[chosen[i]] for i, d in zip(sparse, denser)})
                 for i, d, w in zip(sparse, denser, pool.map(run, denser)):

@@ -83,6 +83,21 @@ def test_the_windows_mapped_again_are_the_valid_ones_fitting_worse_than_the_rati
     assert selfcalib.worse_fitting([window(0.6, rep=0.9)]) == []  # one valid window has no one to be worse than
 
 
+def test_the_denser_round_runs_only_where_it_can_make_two_windows_count():
+    def sparse(score):
+        return {**window(None, reg=0.1), "score_deg": score}
+
+    turning, flat = window(0.6, rot=12.0), window(0.6, rot=5.0)
+    # by hand: one turning window and one sparse window whose two-view score sees 4 degrees (half of 8): it may count
+    assert selfcalib.denser_round_can_determine([turning, flat, sparse(4.0)], [2])
+    assert not selfcalib.denser_round_can_determine([turning, flat, sparse(3.9)], [2])
+    # the gentle street: no window turns by 8 degrees, one sparse window: at most one could count
+    assert not selfcalib.denser_round_can_determine([flat, flat, sparse(79.8)], [2])
+    # the straight street: three sparse windows scoring 1.3-2.4 degrees
+    assert not selfcalib.denser_round_can_determine([sparse(2.4), sparse(1.9), sparse(1.3)], [0, 1, 2])
+    assert selfcalib.denser_round_can_determine([sparse(143.0), sparse(9.0), turning], [0, 1])
+
+
 def test_candidate_windows_stay_in_segments_and_are_bounded():
     seg = np.repeat([0, 1, 2], [200, 10, 45])  # a long segment, one too short for a window, one for stride 1
     cands = calib_windows.candidate_windows(seg)
