@@ -251,12 +251,11 @@ def self_calibrate(
                     thumbs[i] = thumbnail(jpegs(i))
             return repeats(np.stack([thumbs[i] for i in a.frames]), np.stack([thumbs[i] for i in b.frames]))
 
-        apart = choose_windows(cands, [0.0] * len(cands))
-        if len(cands) < 2 or len(apart) < 2 or len(choose_windows(cands, [0.0] * len(cands), 2, same_frames)) < 2:
+        if len(choose_windows(cands, [0.0] * len(cands), 2, same_frames)) < 2:
             n = len(segments)
             why = (
                 f"{n} moving frames give {len(cands)} window(s) of {MIN_IMAGES} or more frames in one segment"
-                if len(apart) < 2
+                if len(choose_windows(cands, [0.0] * len(cands), 2)) < 2
                 else f"the {len(cands)} windows of {MIN_IMAGES} or more frames of {n} moving frames show the same "
                 "images again (a looped or repeated video)"
             )

@@ -277,8 +277,8 @@ def test_calibrate_a_dataset_folder_without_decoding_again(tmp_path):
 
 
 def test_bad_videos_get_a_clear_status(tmp_path):
-    """A 2-frame video, a static one, a portrait one, a looped one and one with a damaged frame in the middle: a status and a reason,
-    never a crash, never a focal length without `determined`."""
+    """A 2-frame video, a static one, a portrait one, a looped one and one with a damaged frame in the middle: a
+    status and a reason, never a crash, never a focal length without `determined`."""
     from helpers import encode_mp4, moving_texture
 
     from camless_wild.calibrate import self_calibrate_video
