@@ -121,13 +121,15 @@ def json_on_every_stdout(
     import json
     import subprocess
 
+    import cli_runner
+
     before = dev_stdout_state()
     docs = []
     for mode in modes:
         out_file = tmp_path / "stdout.json"
         with open(out_file, "w") as f:
             stdout = {"file": f, "pipe": subprocess.PIPE, "devnull": subprocess.DEVNULL}[mode]
-            r = subprocess.run(cmd, stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=timeout)
+            r = cli_runner.run(cmd, stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=timeout)
         assert r.returncode == 0, (mode, r.stderr[-2000:])
         if mode != "devnull":
             docs.append(json.loads(out_file.read_text() if mode == "file" else r.stdout))

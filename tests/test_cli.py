@@ -4,13 +4,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cli_runner
+
 from camless_wild import __version__
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 
 
 def run(*args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([CAMLESS, *args], capture_output=True, text=True, timeout=120, **kw)
+    return cli_runner.run([CAMLESS, *args], capture_output=True, text=True, timeout=120, **kw)
 
 
 def test_version_and_help():

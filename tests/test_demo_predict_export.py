@@ -3,10 +3,10 @@
 import json
 import re
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
+import cli_runner
 import cv2
 import numpy as np
 import pytest
@@ -21,7 +21,7 @@ CAMLESS = str(Path(sys.executable).with_name("camless"))
 
 
 def camless(*args, **kw):
-    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900, **kw)
+    return cli_runner.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900, **kw)
 
 
 @pytest.fixture(scope="module")

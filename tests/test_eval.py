@@ -1,10 +1,10 @@
 """Evaluation protocols: metrics by hand, the full Eigen evaluator on the real KITTI frame, ATE on real poses, end to end."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
+import cli_runner
 import numpy as np
 import pytest
 import torch
@@ -22,7 +22,7 @@ KEYS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3"]
 
 
 def camless(*args):
-    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=600)
+    return cli_runner.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=600)
 
 
 def test_metrics_by_hand():

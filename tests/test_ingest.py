@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import cli_runner
 import h5py
 import numpy as np
 import pandas as pd
@@ -28,7 +29,7 @@ SLIDES = "video2dataset_test_video_static_slides.mp4"
 
 
 def camless(*args, **kw):
-    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=600, **kw)
+    return cli_runner.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=600, **kw)
 
 
 def manifest(out: Path) -> pd.DataFrame:

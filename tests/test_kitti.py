@@ -1,9 +1,9 @@
 """KITTI: the Eigen ground truth on the real frame, intrinsics, split lists, and `kitti prepare` on a built tree."""
 
-import subprocess
 import sys
 from pathlib import Path
 
+import cli_runner
 import cv2
 import h5py
 import numpy as np
@@ -21,7 +21,7 @@ FX, FY, CX, CY = 721.5377, 721.5377, 609.5593, 172.854  # P_rect_02 of 2011_09_2
 
 
 def camless(*args):
-    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=300)
+    return cli_runner.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=300)
 
 
 @pytest.fixture(scope="module")

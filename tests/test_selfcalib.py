@@ -7,6 +7,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import cli_runner
 import numpy as np
 import pytest
 from conftest import built_once, shared_data
@@ -18,7 +19,7 @@ CAMLESS = str(Path(sys.executable).with_name("camless"))
 
 
 def camless(*args, **kw):
-    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900, **kw)
+    return cli_runner.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=900, **kw)
 
 
 def window(f, rot=12.0, reg=1.0, rep=0.5):
@@ -355,21 +356,21 @@ def test_eval_intrinsics_on_an_odometry_layout_reports_each_sequences_self_calib
     (root / "poses").mkdir()
     (root / "poses" / "09.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * n)  # ATE is not what this test reads
     data = tmp_path / "data"
-    r = subprocess.run(
+    r = cli_runner.run(
         [CAMLESS, "ingest", str(streets / "turning.mp4"), "--out", str(data / "wild"), "--calibrate", "off"],
         capture_output=True,
         text=True,
     )
     assert r.returncode == 0, r.stderr[-1500:]
     small = ["--size", "192x64", "--batch-size", "2", "--encoder", "resnet18", "--pose-encoder", "resnet18"]
-    r = subprocess.run(
+    r = cli_runner.run(
         [CAMLESS, "train", "--data", str(data), "--mix", "wild", *small, "--pretrained", "none", "--steps", "1"]
         + ["--workers", "0", "--camera", "net", "--out", str(tmp_path / "run")],
         capture_output=True,
         text=True,
     )
     assert r.returncode == 0, r.stderr[-1500:]
-    r = subprocess.run(
+    r = cli_runner.run(
         [CAMLESS, "eval", "intrinsics", str(tmp_path / "run"), "--odom", str(root), "--seq", "09", "--json", "-"],
         capture_output=True,
         text=True,

@@ -1,10 +1,10 @@
 """The synthetic world: analytic road depth, consistent poses (library warping), faithful mp4, seeds, and ingest with ground truth."""
 
-import subprocess
 import sys
 from pathlib import Path
 
 import av
+import cli_runner
 import h5py
 import numpy as np
 import pytest
@@ -138,7 +138,7 @@ def test_the_same_world_encodes_to_the_same_bytes(tmp_path):
 
 
 def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
-    r = subprocess.run(
+    r = cli_runner.run(
         [
             CAMLESS,
             "synth",
@@ -160,7 +160,7 @@ def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
         timeout=300,
     )
     assert r.returncode == 0, r.stderr
-    r = subprocess.run(
+    r = cli_runner.run(
         [
             CAMLESS,
             "ingest",
@@ -207,7 +207,7 @@ def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
 
 
 def test_synth_cli_errors(tmp_path):
-    r = subprocess.run(
+    r = cli_runner.run(
         [CAMLESS, "synth", "--out", str(tmp_path), "--size", "15x9"], capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 2 and "even and at least 16" in r.stderr

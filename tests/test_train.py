@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import cli_runner
 import numpy as np
 import pytest
 import torch
@@ -45,7 +46,7 @@ def data(tmp_path_factory) -> Path:
 
 
 def camless(*args, **kw):
-    return subprocess.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=600, **kw)
+    return cli_runner.run([CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=600, **kw)
 
 
 def test_a_few_steps_on_kitti_and_wild(data, tmp_path):

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cli_runner
 import h5py
 import numpy as np
 import pytest
@@ -133,7 +134,7 @@ def test_config_round_trip_and_bad_config(tmp_path):
 
 def _train(*args) -> subprocess.CompletedProcess:
     base = ["train", *SMALL_TRAIN, "--steps", "2"]
-    return subprocess.run([CAMLESS, *base, *map(str, args)], capture_output=True, text=True, timeout=300)
+    return cli_runner.run([CAMLESS, *base, *map(str, args)], capture_output=True, text=True, timeout=300)
 
 
 def test_errors_stop_before_training(synthetic, tmp_path):

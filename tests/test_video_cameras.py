@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
+import cli_runner
 import numpy as np
 import pytest
 import torch
@@ -154,10 +154,10 @@ def test_no_determined_camera_and_a_shard_without_one_stop_with_what_to_do(video
 def test_focal_flag_errors_are_one_line(videos, tmp_path):
     base = [CAMLESS, "train", *SMALL_TRAIN[:-2], "--data", str(videos / "data"), "--mix", "wild", "--steps", "1"]
     for bad in ("0", "-0.5", "abc", "nan"):
-        r = subprocess.run([*base, "--focal", bad, "--out", str(tmp_path / bad)], capture_output=True, text=True)
+        r = cli_runner.run([*base, "--focal", bad, "--out", str(tmp_path / bad)], capture_output=True, text=True)
         assert r.returncode == 2 and r.stderr.count("error:") == 1 and "--focal" in r.stderr, (bad, r.stderr)
         assert "Traceback" not in r.stderr and not (tmp_path / bad).exists()
-    r = subprocess.run(
+    r = cli_runner.run(
         [*base, "--focal", "0.9", "--camera", "net", "--out", str(tmp_path / "n")], capture_output=True, text=True
     )
     assert r.returncode == 2 and "needs --camera video" in r.stderr
