@@ -56,12 +56,12 @@ def main() -> int:
     t0 = time.time()
     base = SynthConfig(width=640, height=192)
     videos = out / "videos"
-    for name, kw in CAMERAS.items():
+    for name, kw in CAMERAS.items():  # rendered in render_workers(cfg) processes: 2 at 200 frames, 1 for a few
         if not (videos / "train" / f"{name}.mp4").exists():
-            write_synthetic(videos / "train", replace(base, frames=a.frames, **kw), name, workers=2)
+            write_synthetic(videos / "train", replace(base, frames=a.frames, **kw), name)
         if name != "straight" and not (videos / "val" / name / f"{name}.mp4").exists():
             val = {**kw, "seed": kw["seed"] + 100}
-            write_synthetic(videos / "val" / name, replace(base, frames=a.val_frames, **val), name, workers=2)
+            write_synthetic(videos / "val" / name, replace(base, frames=a.val_frames, **val), name)
     if not (out / "data" / "wild" / "stats.json").exists():
         ingest(expand_sources([str(videos / "train")]), out / "data" / "wild", IngestOptions())
     constants = {}

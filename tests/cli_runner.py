@@ -2,7 +2,8 @@
 libraries once. Importing torch, cv2, h5py, av and pycolmap costs a fresh interpreter 2.5-5 s of CPU on the build
 machine, and the suite runs about a hundred commands.
 
-`run(cmd, ...)` takes what `subprocess.run` takes, for a `cmd` that starts with the installed `camless`. It returns a
+`run(cmd, ...)` takes what `subprocess.run` takes, for a `cmd` that starts with the installed `camless` (or is
+`[sys.executable, SCRIPT.py, ...]`, a benchmark script, run as `python SCRIPT.py` runs it). It returns a
 `subprocess.CompletedProcess`. The command runs as the installed entry point runs it: `camless_cli.app.main` with the
 test's argv, environment and working folder, and its own stdin (/dev/null), stdout and stderr (pipes, the file given,
 or /dev/null). It exits as the interpreter would (threads joined, atexit, streams flushed; only the modules' teardown is left
@@ -110,6 +111,15 @@ def _become_the_command(req: dict, fds: list[int]) -> None:
     sys.stdin = sys.__stdin__ = open(0, closefd=False)
     sys.stdout = sys.__stdout__ = open(1, "w", buffering=1 if os.isatty(1) else -1, closefd=False)
     sys.stderr = sys.__stderr__ = open(2, "w", buffering=1, errors="backslashreplace", closefd=False)
+    if (
+        req["argv"][0] != CAMLESS
+    ):  # python SCRIPT ARGS: run as `python SCRIPT` would, the script's folder first on the path
+        import runpy
+
+        script = req["argv"][1]
+        sys.argv = list(req["argv"][1:])
+        sys.path[0] = os.path.dirname(os.path.abspath(script))
+        os._exit(_exit_status(lambda: runpy.run_path(script, run_name="__main__") and None))
     main = types.ModuleType("__main__")
     main.__file__ = req["argv"][0]  # multiprocessing's spawned children start from the entry script
     sys.modules["__main__"] = main
@@ -197,13 +207,15 @@ def run(
     cwd=None,
     env: dict | None = None,
 ) -> subprocess.CompletedProcess:
-    """subprocess.run(cmd, ...) for cmd = [CAMLESS, args...], from the fork server (see the module's docstring)."""
+    """subprocess.run(cmd, ...) for cmd = [CAMLESS, args...] or [sys.executable, SCRIPT.py, args...], from the fork
+    server (see the module's docstring); any other cmd goes to subprocess.run."""
     cmd = [str(c) for c in cmd]
     if capture_output:
         stdout = stderr = subprocess.PIPE
     kw = dict(stdout=stdout, stderr=stderr, text=text, timeout=timeout, cwd=cwd, env=env)
     path = None
-    if cmd[0] == CAMLESS and env is None and os.environ.get("CAMLESS_TEST_FRESH") != "1":
+    script = len(cmd) > 1 and cmd[0] == sys.executable and cmd[1].endswith(".py") and os.path.isfile(cmd[1])
+    if (cmd[0] == CAMLESS or script) and env is None and os.environ.get("CAMLESS_TEST_FRESH") != "1":
         path = _server_path()
     if path is None:
         return subprocess.run(cmd, **kw)

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cli_runner
 import pytest
 from conftest import shared_data
 from helpers import encode_mp4, moving_texture
@@ -41,11 +42,11 @@ CASES = {
         *("--frames", "6", "--size", "64x32", "--batch", "1", "--val-every", "1", "--out", "k"),
     ],
     "camera_modes": lambda tmp: [
-        *("--seeds", "0", "--modes", "given,video", "--steps", "2", "--frames", "8", "--val-frames", "4"),
+        *("--seeds", "0", "--modes", "given,video", "--steps", "2", "--frames", "6", "--val-frames", "3"),
         *("--out", "m"),
     ],
     "cameras_mixed": lambda tmp: [
-        *("--modes", "net", "--steps", "2", "--frames", "8", "--val-frames", "4", "--out", "x"),
+        *("--modes", "net", "--steps", "2", "--frames", "4", "--val-frames", "3", "--out", "x"),
     ],
     "render": lambda tmp: ["--frames", "2"],
     "k_observability": lambda tmp: ["--pairs", "2", "--fit-steps", "2"],
@@ -68,7 +69,7 @@ CASES = {
 
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_benchmark_script_runs_at_a_tiny_size_and_prints_its_table(name, tmp_path):
-    r = subprocess.run(
+    r = cli_runner.run(
         [sys.executable, str(BENCH / f"{name}.py"), *CASES[name](tmp_path)],
         capture_output=True,
         text=True,

@@ -73,7 +73,9 @@ def test_everything_learned_short_run_loss_falls(world, tmp_path):
 
     from camless_wild.data.datasets import TripletDataset
 
-    t = Trainer(_cfg(world, steps=30, val_data=[]), tmp_path / "run")
+    # measured (2026-12-18), the loss on the 8 fixed triplets after / before: 0.665 at 10 steps, 0.654 at 15, 0.677 at
+    # 20, 0.669 at 30 (it falls within the first 10 steps, then holds)
+    t = Trainer(_cfg(world, steps=10, val_data=[]), tmp_path / "run")
     fixed = TripletDataset(t.datasets, 192, 64, augment_on=False)
     items = [fixed[i] for i in range(0, len(fixed), len(fixed) // 8)][:8]
     batch = {"color": {k: torch.stack([it["color"][k] for it in items]) for k in (-1, 0, 1)}}

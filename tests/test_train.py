@@ -113,16 +113,19 @@ def test_a_few_steps_on_kitti_and_wild(data, tmp_path):
         assert torch.allclose(delta, torch.full_like(delta, 1e-3), rtol=1e-3), (key, delta)
 
 
-def test_fifty_steps_on_one_batch_reduce_the_loss(data):
+def test_twenty_five_steps_on_one_batch_reduce_the_loss(data):
+    """The model fits one batch of two real triplets (96x32: the size does not matter here, the step count does).
+    Measured (2026-12-18): the loss at step 25 is 0.572x its first value, 0.557x at step 50; at 192x64 0.699x at
+    step 25 and 0.658x at step 50, too close to the bar to be a test of fitting."""
     torch.manual_seed(0)
-    ds = TripletDataset([open_dataset("wild", data / "wild")], 192, 64, augment_on=False)
+    ds = TripletDataset([open_dataset("wild", data / "wild")], 96, 32, augment_on=False)
     items = [ds[i] for i in (0, 7)]
     batch = {"color": {k: torch.stack([it["color"][k] for it in items]) for k in (-1, 0, 1)}}
     batch["color_aug"] = batch["color"]
     model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18", camera="net"))
     opt = torch.optim.Adam(model.parameters(), 1e-4)
     losses = []
-    for step in range(50):
+    for step in range(25):
         g = torch.Generator().manual_seed(step)
         loss = model.loss(batch, model(batch), generator=g).total
         opt.zero_grad()
@@ -143,6 +146,8 @@ def test_resume_after_a_real_kill_gives_the_same_weights(data, tmp_path):
         "--mix",
         "kitti,wild",
         *SMALL,
+        "--size",  # the last --size wins: 96x32, a third of 192x64's step, is enough to resume
+        "96x32",
         "--steps",
         "8",
         "--save-every",
