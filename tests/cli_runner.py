@@ -111,9 +111,7 @@ def _become_the_command(req: dict, fds: list[int]) -> None:
     sys.stdin = sys.__stdin__ = open(0, closefd=False)
     sys.stdout = sys.__stdout__ = open(1, "w", buffering=1 if os.isatty(1) else -1, closefd=False)
     sys.stderr = sys.__stderr__ = open(2, "w", buffering=1, errors="backslashreplace", closefd=False)
-    if (
-        req["argv"][0] != CAMLESS
-    ):  # python SCRIPT ARGS: run as `python SCRIPT` would, the script's folder first on the path
+    if req["script"]:  # python SCRIPT ARGS: as `python SCRIPT` runs it, the script's folder first on the path
         import runpy
 
         script = req["argv"][1]
@@ -240,7 +238,7 @@ def run(
     out_fd = target(stdout, "out", 1)
     err_fd = target(stderr, "err", 2)
     fds = [devnull, out_fd, err_fd]
-    body = json.dumps({"argv": cmd, "env": dict(os.environ), "cwd": str(cwd or os.getcwd())}).encode()
+    body = json.dumps({"argv": cmd, "script": script, "env": dict(os.environ), "cwd": str(cwd or os.getcwd())}).encode()
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
         sock.connect(path)

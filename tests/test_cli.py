@@ -22,6 +22,28 @@ def test_version_and_help():
     assert r.returncode == 0 and "Usage" in r.stdout and "info" in r.stdout
 
 
+def test_the_fork_server_runs_a_command_as_a_fresh_interpreter_does(tmp_path):
+    """tests/cli_runner.py (the suite's commands, forked from a process that imported the libraries): the same status,
+    stdout and stderr as the installed command in a fresh interpreter; a timeout kills the command."""
+    import time
+
+    for args in (
+        ["--version"],
+        ["no-such-command"],
+        ["train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "run")],
+    ):
+        forked = cli_runner.run([CAMLESS, *args], capture_output=True, text=True, timeout=120)
+        fresh = subprocess.run([CAMLESS, *args], capture_output=True, text=True, timeout=120)
+        assert (forked.returncode, forked.stdout, forked.stderr) == (fresh.returncode, fresh.stdout, fresh.stderr), args
+    t0 = time.monotonic()
+    try:
+        cli_runner.run([CAMLESS, "demo", "--out", str(tmp_path / "demo")], capture_output=True, timeout=1)
+    except subprocess.TimeoutExpired:
+        assert time.monotonic() - t0 < 30
+    else:
+        raise AssertionError("the demo finished within 1 s")
+
+
 def test_the_cli_starts_without_torch():
     """--help, completion and argument errors need no networks: the CLI imports torch only inside a command that runs
     (camless --help took 3.2 s when it did, 0.2 s now). The library's names are the ones the networks implement."""
