@@ -62,7 +62,9 @@ def _serve(path: str) -> None:
     while True:
         ready, _, _ = select.select([listener, sys.stdin], [], [])
         if sys.stdin in ready and not sys.stdin.buffer.read1(1):
-            return  # the test process is gone
+            os.unlink(path)  # the test process is gone
+            os.rmdir(os.path.dirname(path))
+            return
         if listener not in ready:
             continue
         conn, _ = listener.accept()
