@@ -230,7 +230,7 @@ def _start() -> tuple[subprocess.Popen, str] | bool:
     )
     ready = select.select([p.stdout], [], [], START_SECONDS)[0] and p.stdout.readline() == b"ready\n"
     if ready and not select.select([p.stderr], [], [], 0)[0]:
-        p.stderr.close()  # nothing printed while importing; a later write would get SIGPIPE, like a closed terminal
+        p.stderr.close()  # nothing printed while importing; a later write fails with EPIPE, as on a closed terminal
         return p, os.path.join(folder, "s")
     p.kill()
     p.wait()
@@ -263,6 +263,12 @@ def _decode(b: bytes | None, text: bool) -> str | bytes | None:
     if b is None or not text:
         return b
     return b.decode().replace("\r\n", "\n").replace("\r", "\n")  # subprocess's text mode: universal newlines
+
+
+def _number(line: bytes, cmd: list[str]) -> int:
+    if not line.strip():
+        raise RuntimeError(f"the fork server went away while running {cmd}; CAMLESS_TEST_FRESH=1 runs without it")
+    return int(line)
 
 
 def run(
@@ -326,10 +332,10 @@ def run(
         sock.settimeout(timeout)
         with sock.makefile("rb") as lines:
             try:
-                pid = int(lines.readline())
+                pid = _number(lines.readline(), cmd)
                 if deadline is not None:
                     sock.settimeout(max(0.01, deadline - time.monotonic()))
-                code = int(lines.readline())
+                code = _number(lines.readline(), cmd)
             except BaseException as e:  # a timeout, or the test interrupted: the command goes too, as with subprocess
                 if pid is not None:
                     os.kill(pid, 9)
