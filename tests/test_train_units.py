@@ -495,3 +495,47 @@ def _twenty_steps(synthetic, tmp_path, losses: dict) -> None:
                 if len(got) == 20:
                     break
         losses[kernels] = np.array(got)
+
+
+_FAULTS = """
+import resource, sys, torch
+from camless_wild.config import TrainConfig
+from camless_wild.cpu_memory import keep_freed_memory
+from camless_wild.networks import ModelOptions
+from camless_wild.train.builders import build_model, build_optimizer
+
+torch.manual_seed(0)
+cfg = TrainConfig(model=ModelOptions(encoder="resnet18", pose_encoder="resnet18", camera="given"))
+model = build_model(cfg.model, torch.device("cpu"))
+opt = build_optimizer(model, cfg, torch.device("cpu"))
+color = {k: torch.rand(2, 3, 32, 96) for k in (-1, 0, 1)}
+batch = {"color": color, "color_aug": color, "K_norm": torch.tensor([[0.7, 2.1, 0.5, 0.5]] * 2)}
+
+def faults(steps):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(steps):
+        loss = model.loss(batch, model(batch)).total
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+faults(1)
+plain = faults(2)
+first = keep_freed_memory()
+faults(1)
+kept = faults(2)
+print(plain, first, keep_freed_memory(), kept)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
+def test_training_steps_stop_page_faulting_freed_tensors_in_again_once_memory_is_kept(tmp_path):
+    # measured: 2 steps of R18/R18 at 96x32 page-faulted 136,000-142,000 pages in plain glibc, 20-3,500 kept
+    script = tmp_path / "faults.py"
+    script.write_text(_FAULTS)
+    out = cli_runner.run([sys.executable, script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    plain, first, again, kept = out.stdout.split()
+    assert (first, again) == ("True", "True")
+    assert int(kept) * 10 < int(plain), (plain, kept)

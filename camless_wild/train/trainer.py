@@ -12,6 +12,7 @@ import torch
 
 from camless_wild import run_folder, video_cameras
 from camless_wild.config import TrainConfig
+from camless_wild.cpu_memory import keep_freed_memory
 from camless_wild.data.datasets import (
     MixSampler,
     TripletDataset,
@@ -65,6 +66,8 @@ class Trainer:
         on_event: Callable[[str, dict], None] | None = None,
     ):
         self.info = distributed.setup(device)
+        if self.info.device.type == "cpu":
+            keep_freed_memory()
         self.run = Path(run)
         self.on_event = on_event or (lambda kind, d: None)
         cfg.validate()
