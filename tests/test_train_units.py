@@ -504,6 +504,7 @@ from camless_wild.cpu_memory import keep_freed_memory
 from camless_wild.networks import ModelOptions
 from camless_wild.train.builders import build_model, build_optimizer
 
+torch.set_num_threads(2)  # as a training on this machine's 2 cores (on 1 thread: 18,000-44,000 plain, 4-5,800 kept)
 torch.manual_seed(0)
 cfg = TrainConfig(model=ModelOptions(encoder="resnet18", pose_encoder="resnet18", camera="given"))
 model = build_model(cfg.model, torch.device("cpu"))
@@ -534,7 +535,8 @@ def test_training_steps_stop_page_faulting_freed_tensors_in_again_once_memory_is
     # measured: 2 steps of R18/R18 at 96x32 page-faulted 136,000-142,000 pages in plain glibc, 20-3,500 kept
     script = tmp_path / "faults.py"
     script.write_text(_FAULTS)
-    out = cli_runner.run([sys.executable, script], capture_output=True, text=True, timeout=300)
+    # a fresh interpreter: a forked copy of the fork server starts from the server's heap (it once gave 34,548 / 6,843)
+    out = subprocess.run([sys.executable, script], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     plain, first, again, kept = out.stdout.split()
     assert (first, again) == ("True", "True")
