@@ -498,44 +498,40 @@ def _twenty_steps(synthetic, tmp_path, losses: dict) -> None:
 
 
 _FAULTS = """
-import resource, sys, torch
-from camless_wild.config import TrainConfig
+import resource, torch
 from camless_wild.cpu_memory import keep_freed_memory
-from camless_wild.networks import ModelOptions
-from camless_wild.train.builders import build_model, build_optimizer
 
-torch.set_num_threads(2)  # as a training on this machine's 2 cores (on 1 thread: 18,000-44,000 plain, 4-5,800 kept)
+torch.set_num_threads(2)
 torch.manual_seed(0)
-cfg = TrainConfig(model=ModelOptions(encoder="resnet18", pose_encoder="resnet18", camera="given"))
-model = build_model(cfg.model, torch.device("cpu"))
-opt = build_optimizer(model, cfg, torch.device("cpu"))
-color = {k: torch.rand(2, 3, 32, 96) for k in (-1, 0, 1)}
-batch = {"color": color, "color_aug": color, "K_norm": torch.tensor([[0.7, 2.1, 0.5, 0.5]] * 2)}
+# ResNet's last stage at a small training size, NHWC as the Trainer's model: its 9.4 MB weight gradients, made and freed
+# every step, are what page-faulted (the profile of R18/R18 at 96x32 and 192x64)
+net = torch.nn.Sequential(torch.nn.Conv2d(512, 512, 3, padding=1), torch.nn.ReLU(), torch.nn.Conv2d(512, 512, 3, padding=1))
+net = net.to(memory_format=torch.channels_last)
+x = torch.rand(4, 512, 2, 6).contiguous(memory_format=torch.channels_last)
 
 def faults(steps):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(steps):
-        loss = model.loss(batch, model(batch)).total
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        net.zero_grad(set_to_none=True)
+        net(x).square().mean().backward()
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
 
-faults(1)
-plain = faults(2)
+faults(2)
+plain = faults(4)
 first = keep_freed_memory()
-faults(1)
-kept = faults(2)
+faults(2)
+kept = faults(4)
 print(plain, first, keep_freed_memory(), kept)
 """
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
-def test_training_steps_stop_page_faulting_freed_tensors_in_again_once_memory_is_kept(tmp_path):
-    # measured: 2 steps of R18/R18 at 96x32 page-faulted 136,000-142,000 pages in plain glibc, 20-3,500 kept
+def test_backward_steps_stop_page_faulting_freed_gradients_in_again_once_memory_is_kept(tmp_path):
+    # measured: 4 steps page-faulted 83,800 pages in plain glibc, 0 kept (1 or 2 threads); with the whole R18/R18 model
+    # at 96x32 on 2 threads, 136,000-142,000 against 20-3,500 (0.48 -> 0.36 s a step)
     script = tmp_path / "faults.py"
     script.write_text(_FAULTS)
-    # a fresh interpreter: a forked copy of the fork server starts from the server's heap (it once gave 34,548 / 6,843)
+    # a fresh interpreter: a forked copy of the fork server starts from the server's heap
     out = subprocess.run([sys.executable, script], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     plain, first, again, kept = out.stdout.split()
