@@ -13,11 +13,43 @@ import torch
 from camless_wild import geometry as g
 from camless_wild.data import sidecar
 from camless_wild.data.frames import decode_jpeg, plan_width_crop
-from camless_wild.data.street import CAM_HEIGHT, GROUND, SKY, PixelGrid
+from camless_wild.data.street import CAM_HEIGHT, GROUND, SKY, Noise, PixelGrid
 from camless_wild.data.synth import Renderer, SynthConfig, write_synthetic
 from camless_wild.losses import photometric_error
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
+
+
+def plain_noise(table: np.ndarray, u: np.ndarray, v: np.ndarray, scale: float, octaves: int) -> np.ndarray:
+    """Value noise as first written: bilinear with smoothstep on the periodic lattice `table` [S, S], indexed [j, i]."""
+    size = len(table)
+    total = np.zeros(u.shape, np.float32)
+    amp, norm = 1.0, 0.0
+    for o in range(octaves):
+        s = scale / (2**o)
+        x, y = u / s, v / s
+        x0, y0 = np.floor(x), np.floor(y)
+        fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
+        fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+        i0 = x0.astype(np.int64) % size
+        j0 = (y0.astype(np.int64) + 37 * o) % size
+        i1, j1 = (i0 + 1) % size, (j0 + 1) % size
+        a = table[j0, i0] * (1 - fx) + table[j0, i1] * fx
+        b = table[j1, i0] * (1 - fx) + table[j1, i1] * fx
+        total += amp * (a * (1 - fy) + b * fy)
+        norm += amp
+        amp *= 0.5
+    return total / norm
+
+
+@pytest.mark.parametrize("size", [256, 100])
+def test_value_noise_gives_the_plain_formulas_bits(size):
+    rng = np.random.default_rng(3)
+    noise = Noise(np.random.default_rng(0), size)
+    u = np.concatenate([rng.uniform(-2000, 2000, 20000), rng.uniform(-3, 3, 5000), np.arange(-600, 600, 0.25)])
+    v = rng.permutation(u) + 0.5
+    for scale, octaves in [(1.5, 4), (0.25, 2), (2.0, 4), (1.0, 1), (0.8, 3)]:
+        assert np.array_equal(noise(u, v, scale, octaves), plain_noise(noise.table, u, v, scale, octaves))
 
 
 def test_road_depth_is_the_analytic_plane_intersection():

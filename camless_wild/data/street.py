@@ -86,6 +86,11 @@ class Noise:
         self.size = size
 
     def __call__(self, u: np.ndarray, v: np.ndarray, scale: float, octaves: int = 3) -> np.ndarray:
+        # the plain formula is tests/test_synth.py's: t[j, i] with % size; here one flat gather per corner and & for a
+        # power-of-two lattice (the same lattice indices, so the same bits; half the time of a frame's shading)
+        size = self.size
+        flat = self.table.ravel()
+        wrap = (lambda k: k & (size - 1)) if size & (size - 1) == 0 else (lambda k: k % size)
         total = np.zeros(u.shape, np.float32)
         amp, norm = 1.0, 0.0
         for o in range(octaves):
@@ -94,12 +99,12 @@ class Noise:
             x0, y0 = np.floor(x), np.floor(y)
             fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
             fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
-            i0 = x0.astype(np.int64) % self.size
-            j0 = (y0.astype(np.int64) + 37 * o) % self.size
-            i1, j1 = (i0 + 1) % self.size, (j0 + 1) % self.size
-            t = self.table
-            a = t[j0, i0] * (1 - fx) + t[j0, i1] * fx
-            b = t[j1, i0] * (1 - fx) + t[j1, i1] * fx
+            i0 = wrap(x0.astype(np.int64))
+            j0 = wrap(y0.astype(np.int64) + 37 * o)
+            i1, j1 = wrap(i0 + 1), wrap(j0 + 1)
+            r0, r1 = j0 * size, j1 * size
+            a = flat.take(r0 + i0) * (1 - fx) + flat.take(r0 + i1) * fx
+            b = flat.take(r1 + i0) * (1 - fx) + flat.take(r1 + i1) * fx
             total += amp * (a * (1 - fy) + b * fy)
             norm += amp
             amp *= 0.5
