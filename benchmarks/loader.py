@@ -11,6 +11,7 @@ started (the first 4 batches per worker are not timed). A step of batch B is fed
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 import time
@@ -55,6 +56,15 @@ def main() -> int:
     ap.add_argument("--video", type=Path, default=None)
     a = ap.parse_args()
     w, h = (int(v) for v in a.size.split("x"))
+    wild, video = ingested_clip(a.video, w, h, "camless-loader-")
+    try:
+        return _table(a, w, h, wild, video)
+    finally:
+        shutil.rmtree(wild.parent, ignore_errors=True)
+
+
+def _table(a, w: int, h: int, wild: Path, video: Path) -> int:
+    """The loader timed with each number of workers on the ingested clip; the table printed."""
     import os
     import platform
 
@@ -66,7 +76,6 @@ def main() -> int:
     from camless_wild.data.datasets import MixSampler, TripletDataset
     from camless_wild.train.data_feed import load_datasets, train_loader
 
-    wild, video = ingested_clip(a.video, w, h, "camless-loader-")
     t = Table(
         title=f"shard loader, {a.size}, batch {a.batch}, augmentation on, {video.name}, "
         f"{os.cpu_count()} CPUs, {platform.machine()}"

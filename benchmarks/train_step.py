@@ -18,6 +18,7 @@ import argparse
 import json
 import platform
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -56,7 +57,7 @@ def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: 
         amp=amp,
         **CONFIGS[name],
     )
-    times = []
+    times, compute = [], []
     state = {"t": None}
 
     def on_event(kind, d):
@@ -68,9 +69,17 @@ def child(name: str, data: str, w: int, h: int, batch: int, steps: int, device: 
                 times.append(now - state["t"])
             state["t"] = now
 
-    run = Path(tempfile.mkdtemp(prefix="camless-ts-")) / "run"
-    t = Trainer(cfg, run, device=device, on_event=on_event)
-    compute = []
+    tmp = Path(tempfile.mkdtemp(prefix="camless-ts-"))  # removed at the end: a paper-model run leaves ~900 MB
+    try:
+        return _timed_fit(Trainer(cfg, tmp / "run", device=device, on_event=on_event), times, compute, batch, device)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _timed_fit(t, times: list, compute: list, batch: int, device: str) -> dict:
+    """Trainer t's fit with each step's compute timed into `compute` (on_event fills `times`) -> the row's numbers."""
+    import torch
+
     step_fn = t.train_step
 
     def timed_step(batch):  # forward + loss + backward + optimizer, without waiting for the loader
@@ -185,10 +194,19 @@ def main() -> int:
         print(json.dumps(child(a.child, a.data, w, h, a.batch, a.steps, a.device, a.amp, a.workers)))
         return 0
     from loader import ingested_clip  # the shared clip, or a rendered street where it is absent (a GPU machine)
+
+    wild, _ = ingested_clip(None, w, h, "camless-ts-data-")
+    try:
+        return _table(a, wild)
+    finally:
+        shutil.rmtree(wild.parent, ignore_errors=True)
+
+
+def _table(a, wild: Path) -> int:
+    """Each configuration (or the rounds against model_step.py) on the ingested clip; the table printed."""
     from rich.console import Console
     from rich.table import Table
 
-    wild, _ = ingested_clip(None, w, h, "camless-ts-data-")
     t = Table(
         title=f"train step incl. data loading ({a.workers} workers), {a.size}, batch {a.batch}, {a.device}"
         f"{' AMP' if a.amp else ''}, {platform.machine()}"
