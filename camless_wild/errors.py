@@ -17,6 +17,10 @@ class DataError(CamlessError):
     """Input data (videos, shards, datasets, split lists) that is missing or unusable."""
 
 
+class OutputError(CamlessError):
+    """An output that cannot be written: a full disk, a file size limit, a folder without write permission."""
+
+
 class SourceError(CamlessError):
     """One ingest source failed; `status` is one of the manifest statuses."""
 

@@ -537,3 +537,33 @@ def test_backward_steps_stop_page_faulting_freed_gradients_in_again_once_memory_
     plain, first, again, kept = out.stdout.split()
     assert (first, again) == ("True", "True")
     assert int(kept) * 10 < int(plain), (plain, kept)
+
+
+_FULL = """
+import resource, signal, sys, torch
+from pathlib import Path
+from camless_wild.errors import OutputError
+from camless_wild.run_folder import save_checkpoint
+
+out = Path(sys.argv[1])
+save_checkpoint(out / "step_00000001.pt", {"w": torch.zeros(1000)})
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails (EFBIG), as on a full disk
+resource.setrlimit(resource.RLIMIT_FSIZE, (4 << 20, 4 << 20))
+try:
+    save_checkpoint(out / "step_00000002.pt", {"w": torch.zeros(4 << 20)})
+except OutputError as e:
+    print(e)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE and SIGXFSZ as on Linux")
+def test_a_checkpoint_the_disk_refuses_is_one_clear_error_and_the_last_one_stays(tmp_path):
+    # seen: a full disk during `camless train` gave torch's "[enforce fail at inline_container.cc:672] unexpected pos"
+    script = tmp_path / "full.py"
+    script.write_text(_FULL)
+    out = subprocess.run([sys.executable, script, tmp_path], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith(f"cannot write checkpoint {tmp_path / 'step_00000002.pt'} (the write failed; ")
+    assert "rerun with --resume" in out.stdout and "inline_container" not in out.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["full.py", "step_00000001.pt"]  # no partial file, no temp
+    assert torch.load(tmp_path / "step_00000001.pt", weights_only=True)["w"].shape == (1000,)
