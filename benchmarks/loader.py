@@ -37,13 +37,17 @@ def ingested_clip(video: Path | None, width: int, height: int, prefix: str) -> t
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.sources import expand_sources
 
-    tmp = Path(tempfile.mkdtemp(prefix=prefix))
-    clip = source_video(video, tmp)
-    rows, _ = ingest(
-        expand_sources([str(clip)]), tmp / "wild", IngestOptions(width=width, height=height, calibrate=False)
-    )
-    if rows[0].status != "ok":  # e.g. too static at a small size: the static filter counts pixels of the stored frames
-        raise SystemExit(f"error: ingest of {clip} at {width}x{height}: {rows[0].status}: {rows[0].error}")
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))  # the caller removes it; removed here when the ingest fails
+    try:
+        clip = source_video(video, tmp)
+        rows, _ = ingest(
+            expand_sources([str(clip)]), tmp / "wild", IngestOptions(width=width, height=height, calibrate=False)
+        )
+        if rows[0].status != "ok":  # e.g. too static at a small size: the static filter counts pixels of stored frames
+            raise SystemExit(f"error: ingest of {clip} at {width}x{height}: {rows[0].status}: {rows[0].error}")
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return tmp / "wild", clip
 
 

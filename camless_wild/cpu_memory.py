@@ -13,12 +13,11 @@ untouched (only where the memory comes from changes); the cost is that the proce
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 
 M_TRIM_THRESHOLD = -1  # glibc's mallopt parameters (malloc.h)
 M_MMAP_THRESHOLD = -3
-# allocations up to this come from the heap; a glibc that caps the threshold lower (older ones: 32 MB) gets its cap
+# allocations up to this come from the heap; a glibc that refuses the larger value gets 32 MB (its documented maximum)
 MMAP_THRESHOLDS = (256 << 20, 32 << 20)
 TRIM_THRESHOLD = 1 << 30  # freed memory at the top of the heap kept up to this
 
@@ -35,7 +34,7 @@ def keep_freed_memory() -> bool:
     if not sys.platform.startswith("linux"):
         return _done
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc = ctypes.CDLL(None)  # the C library this process already runs on
         mallopt = libc.mallopt
         if not hasattr(libc, "gnu_get_libc_version"):  # only glibc has it (musl's mallopt does nothing)
             return _done

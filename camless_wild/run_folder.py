@@ -74,10 +74,11 @@ def save_checkpoint(path: Path, payload: dict) -> Path:
             free = f"{shutil.disk_usage(path.parent).free / 2**20:.0f} MB free there"
         except OSError:
             free = "free space unknown"
-        why = e.strerror if isinstance(e, OSError) and e.strerror else "the write failed"
+        cause = e if isinstance(e, OSError) else e.__context__  # torch's RuntimeError carries the OSError behind it
+        why = cause.strerror if isinstance(cause, OSError) and cause.strerror else "the write failed"
         raise OutputError(
-            f"cannot write checkpoint {path} ({why}; {free}): free some space or choose another --out, then rerun "
-            "with --resume: the run goes on from its last checkpoint"
+            f"cannot write checkpoint {path} ({why}; {free}): make room for it, then rerun the same command with "
+            "--resume: the run goes on from its last checkpoint"
         ) from None
     return path
 

@@ -1,6 +1,7 @@
 """Training data pieces: mixing fractions, augmentation sharing, triplets, the config file, clear errors before training."""
 
 import json
+import platform
 import re
 import subprocess
 import sys
@@ -525,7 +526,7 @@ print(plain, first, keep_freed_memory(), kept)
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
 def test_backward_steps_stop_page_faulting_freed_gradients_in_again_once_memory_is_kept(tmp_path):
     # measured: 4 steps page-faulted 83,800 pages in plain glibc, 0 kept (1 or 2 threads); with the whole R18/R18 model
     # at 96x32 on 2 threads, 136,000-142,000 against 20-3,500 (0.48 -> 0.36 s a step)
@@ -563,7 +564,7 @@ def test_a_checkpoint_the_disk_refuses_is_one_clear_error_and_the_last_one_stays
     script.write_text(_FULL)
     out = subprocess.run([sys.executable, script, tmp_path], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.startswith(f"cannot write checkpoint {tmp_path / 'step_00000002.pt'} (the write failed; ")
-    assert "rerun with --resume" in out.stdout and "inline_container" not in out.stdout
+    assert out.stdout.startswith(f"cannot write checkpoint {tmp_path / 'step_00000002.pt'} (File too large; ")
+    assert "rerun the same command with --resume" in out.stdout and "inline_container" not in out.stdout
     assert sorted(p.name for p in tmp_path.iterdir()) == ["full.py", "step_00000001.pt"]  # no partial file, no temp
     assert torch.load(tmp_path / "step_00000001.pt", weights_only=True)["w"].shape == (1000,)
