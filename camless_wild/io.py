@@ -9,12 +9,14 @@ replace the machine's link with a file. Standard output is written through `sys.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import shutil
 import stat
 from collections.abc import Iterator
 from pathlib import Path
 
-from camless_wild.errors import ConfigError
+from camless_wild.errors import ConfigError, OutputError
 
 _SYSTEM = (Path("/dev"), Path("/proc"), Path("/sys"))
 _ALLOWED = (Path("/dev/shm"),)
@@ -71,10 +73,23 @@ def output_target(path: Path) -> Path:
     return chain[-1]
 
 
+# the system refused the bytes: a full disk or quota, a file size limit, a read-only file system
+_REFUSED = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS}
+
+
+def _refusal(e: BaseException) -> OSError | None:
+    """The OSError behind e when it is a refused write (a writer may wrap it: torch's zip writer raises a RuntimeError,
+    "unexpected pos ...", with the OSError as its context)."""
+    for cause in (e, e.__context__):
+        if isinstance(cause, OSError) and cause.errno in _REFUSED:
+            return cause
+    return None
+
+
 @contextlib.contextmanager
-def atomic_output(path: Path) -> Iterator[Path]:
+def atomic_output(path: Path, then: str = "rerun") -> Iterator[Path]:
     """`with atomic_output(p) as tmp: write(tmp)`: renamed over p (or over a symlink's target) on success, removed on
-    any error."""
+    any error; a write the system refuses (full disk, size limit) is an OutputError saying to make room, then `then`."""
     path = output_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
@@ -82,9 +97,16 @@ def atomic_output(path: Path) -> Iterator[Path]:
     try:
         yield tmp
         atomic_replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         tmp.unlink(missing_ok=True)
-        raise
+        refused = _refusal(e)
+        if refused is None:
+            raise
+        try:
+            free = f"{shutil.disk_usage(path.parent).free / 2**20:.0f} MB free there"
+        except OSError:
+            free = "free space unknown"
+        raise OutputError(f"cannot write {path} ({refused.strerror}; {free}): make room for it, then {then}") from None
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> Path:

@@ -11,12 +11,10 @@ A weights file (`camless export --format weights`) stands in for a checkpoint wh
 from __future__ import annotations
 
 import json
-import re
-import shutil
 from pathlib import Path
 
 from camless_wild.config import TrainConfig
-from camless_wild.errors import DataError, OutputError, WeightsError
+from camless_wild.errors import DataError, WeightsError
 from camless_wild.io import atomic_output, write_text_atomic
 from camless_wild.video_cameras import RunCameras
 
@@ -61,25 +59,10 @@ def save_checkpoint(path: Path, payload: dict) -> Path:
     import torch  # here: the CLI reads run folders without loading torch
 
     path = Path(path)
-    try:
-        with atomic_output(path) as tmp:
-            with open(tmp, "wb") as f:
-                torch.save({"format": FORMAT, **payload}, f)
-    except (OSError, RuntimeError) as e:
-        # torch's zip writer reports a failed write as RuntimeError ("unexpected pos ..." on a full disk, "file write
-        # failed"); other RuntimeErrors are not the disk's
-        if isinstance(e, RuntimeError) and not re.search(r"unexpected pos|write failed|failed writing", str(e)):
-            raise
-        try:
-            free = f"{shutil.disk_usage(path.parent).free / 2**20:.0f} MB free there"
-        except OSError:
-            free = "free space unknown"
-        cause = e if isinstance(e, OSError) else e.__context__  # torch's RuntimeError carries the OSError behind it
-        why = cause.strerror if isinstance(cause, OSError) and cause.strerror else "the write failed"
-        raise OutputError(
-            f"cannot write checkpoint {path} ({why}; {free}): make room for it, then rerun the same command with "
-            "--resume: the run goes on from its last checkpoint"
-        ) from None
+    resume = "rerun the same command with --resume: the run goes on from its last checkpoint"
+    with atomic_output(path, then=resume) as tmp:
+        with open(tmp, "wb") as f:
+            torch.save({"format": FORMAT, **payload}, f)
     return path
 
 

@@ -544,6 +544,7 @@ _FULL = """
 import resource, signal, sys, torch
 from pathlib import Path
 from camless_wild.errors import OutputError
+from camless_wild.io import write_text_atomic
 from camless_wild.run_folder import save_checkpoint
 
 out = Path(sys.argv[1])
@@ -554,17 +555,24 @@ try:
     save_checkpoint(out / "step_00000002.pt", {"w": torch.zeros(4 << 20)})
 except OutputError as e:
     print(e)
+try:  # any atomic write, through the same writer
+    write_text_atomic(out / "big.json", "x" * (5 << 20))
+except OutputError as e:
+    print(e)
 """
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE and SIGXFSZ as on Linux")
-def test_a_checkpoint_the_disk_refuses_is_one_clear_error_and_the_last_one_stays(tmp_path):
+def test_a_write_the_disk_refuses_is_one_clear_error_and_the_last_checkpoint_stays(tmp_path):
     # seen: a full disk during `camless train` gave torch's "[enforce fail at inline_container.cc:672] unexpected pos"
     script = tmp_path / "full.py"
     script.write_text(_FULL)
     out = subprocess.run([sys.executable, script, tmp_path], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.startswith(f"cannot write checkpoint {tmp_path / 'step_00000002.pt'} (File too large; ")
-    assert "rerun the same command with --resume" in out.stdout and "inline_container" not in out.stdout
+    checkpoint, other = out.stdout.splitlines()
+    assert checkpoint.startswith(f"cannot write {tmp_path / 'step_00000002.pt'} (File too large; ")
+    assert checkpoint.endswith("rerun the same command with --resume: the run goes on from its last checkpoint")
+    assert "inline_container" not in checkpoint
+    assert other.startswith(f"cannot write {tmp_path / 'big.json'} (File too large; ") and other.endswith("then rerun")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["full.py", "step_00000001.pt"]  # no partial file, no temp
     assert torch.load(tmp_path / "step_00000001.pt", weights_only=True)["w"].shape == (1000,)
