@@ -163,8 +163,8 @@ def train(
     kernels: Optional[Kernels] = typer.Option(
         None,
         help=_h(
-            "fast (the optimised loss kernels, dense decoder gradient, fused Adam) or reference (the plain formulas "
-            "they are tested against).",
+            "fast (the optimised loss kernels, dense decoder gradient, fused Adam, small convolutions as matrix "
+            "products) or reference (the plain formulas and oneDNN's convolutions they are tested against).",
             "kernels",
         ),
     ),

@@ -50,6 +50,7 @@ CASES = {
     ],
     "render": lambda tmp: ["--frames", "2"],
     "k_observability": lambda tmp: ["--pairs", "2", "--fit-steps", "2"],
+    "matmul_conv": lambda tmp: ["--size", "64x32", "--batch", "1", "--repeats", "1", "--steps", "1"],
     "model_step": lambda tmp: ["--size", "64x32", "--batch", "1", "--repeats", "1", "--first", "1"],
     "train_step": lambda tmp: [
         "--size",

@@ -58,10 +58,12 @@ def test_our_resnets_are_torchvisions_weight_for_weight(name):
     values: the same modules built and initialised in the same order), the RNG left in the same state (so a run's later
     draws are unchanged too), and the same output and gradients bit for bit (the shortcut's place in the graph decides
     the order autograd sums x's gradients in: the other order trained the demo to 0.1777 instead of 0.1817)."""
+    from camless_wild.networks.matmul_conv import set_matmul
     from camless_wild.networks.resnet import resnet
 
     torch.manual_seed(7)
     ours = resnet(name)
+    set_matmul(ours, False)  # oneDNN, as torchvision: the matrix products round differently (their own test below)
     after_ours = torch.rand(3)
     torch.manual_seed(7)
     ref = getattr(tvm, name)(weights=None)
@@ -377,3 +379,93 @@ def test_dense_grad_keeps_the_decoder_gradients_bit_for_bit(monkeypatch):
             runs.append(grads)
         monkeypatch.undo()
         assert all(torch.equal(a, b) for a, b in zip(*runs))
+
+
+def _graph_ops(t: torch.Tensor) -> list[str]:
+    """The names of the autograd nodes behind t."""
+    seen, todo, names = set(), [t.grad_fn], []
+    while todo:
+        f = todo.pop()
+        if f is None or f in seen:
+            continue
+        seen.add(f)
+        names.append(type(f).__name__)
+        todo += [n for n, _ in f.next_functions]
+    return names
+
+
+@pytest.mark.parametrize("k,bias,nhwc", [(3, False, True), (3, True, False), (5, True, True), (1, True, True)])
+def test_matmul_conv_equals_the_convolution(k, bias, nhwc):
+    """networks/matmul_conv.py's two products against F.conv2d (stride 1, padding k//2): outputs and the three gradients
+    in float64 to 1e-12, gradcheck, the input's memory format kept for the output and its gradient, the weight's for its
+    gradient."""
+    from camless_wild.networks.matmul_conv import MatmulConv2dFunction
+
+    g = torch.Generator().manual_seed(k)
+    fmt = torch.channels_last if nhwc else torch.contiguous_format
+    x = torch.randn(2, 5, 3, 4, generator=g, dtype=torch.float64).to(memory_format=fmt).requires_grad_()
+    w = torch.randn(7, 5, k, k, generator=g, dtype=torch.float64).to(memory_format=fmt).requires_grad_()
+    b = torch.randn(7, generator=g, dtype=torch.float64).requires_grad_() if bias else None
+    up = torch.randn(2, 7, 3, 4, generator=g, dtype=torch.float64)
+    ours = MatmulConv2dFunction.apply(x, w, b)
+    ref = F.conv2d(x, w, b, padding=k // 2)
+    assert (ours - ref).abs().max().item() <= 1e-12 * ref.abs().max().item()
+    assert ours.is_contiguous(memory_format=fmt)
+    inputs = [x, w] + ([b] if bias else [])
+    got = torch.autograd.grad(ours, inputs, up)
+    for a, r in zip(got, torch.autograd.grad(ref, inputs, up)):
+        assert (a - r).abs().max().item() <= 1e-12 * r.abs().max().item()
+    assert got[0].is_contiguous(memory_format=fmt) and got[1].is_contiguous(memory_format=fmt)
+    assert torch.autograd.gradcheck(lambda *t: MatmulConv2dFunction.apply(*t, *([] if bias else [None])), inputs)
+
+
+def test_the_training_step_takes_the_products_where_the_rule_says_and_equals_onednns():
+    """A training forward of the model at 96x32 (channels_last, as the Trainer runs it) takes the products for the layers
+    the rule picks (out ch >= 2 x rows, weight >= 2^16: layer4's 512 convolutions, among others) and none else; with
+    `kernels = "reference"`, or without autograd, none. The loss and every gradient equal oneDNN's (float64, 1e-10)."""
+    import copy
+
+    from camless_wild.networks import matmul_conv
+    from camless_wild.options import LossOptions
+
+    torch.manual_seed(0)
+    opts = ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", camera="given")
+    model = CamLessModel(opts).double().to(memory_format=torch.channels_last)
+    color = {i: torch.rand(2, 3, 32, 96, dtype=torch.float64) for i in (-1, 0, 1)}
+    batch = {
+        "color": color,
+        "color_aug": color,
+        "K_norm": torch.tensor([[0.7, 2.1, 0.5, 0.5]] * 2, dtype=torch.float64),
+    }
+    picked = []
+    hooks = [
+        m.register_forward_hook(
+            lambda m, i, o: picked.append(
+                m.computable()
+                and i[0].shape[0] * i[0].shape[2] * i[0].shape[3] * matmul_conv.OUT_PER_ROW <= m.out_channels
+                and m.weight.numel() >= matmul_conv.WEIGHT_MIN
+            )
+        )
+        for m in model.modules()
+        if isinstance(m, matmul_conv.Conv2d)
+    ]
+    runs = []
+    for kernels in ("fast", "reference"):
+        m = copy.deepcopy(model)
+        m.kernels = kernels
+        picked.clear()
+        loss = m.loss(batch, m(batch), LossOptions(automask=False)).total
+        n = _graph_ops(loss).count("MatmulConv2dFunctionBackward")
+        assert n == (sum(picked) if kernels == "fast" else 0), (kernels, n, sum(picked))
+        runs.append((loss.item(), torch.autograd.grad(loss, list(m.parameters()), allow_unused=True)))
+        with torch.no_grad():
+            assert "MatmulConv2dFunction" not in str(m(batch)["disp"][0].grad_fn)
+    for h in hooks:
+        h.remove()
+    assert sum(picked) >= 9  # layer4's stride-1 convolutions of both encoders, the pose decoder's 3x3s, ...
+    (l0, g0), (l1, g1) = runs
+    assert abs(l0 - l1) <= 1e-12 * abs(l1)
+    for a, b in zip(g0, g1):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert (a - b).abs().max().item() <= 1e-10 * max(b.abs().max().item(), 1e-30)

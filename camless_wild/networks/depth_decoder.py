@@ -6,6 +6,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from camless_wild.networks.matmul_conv import Conv2d
 from camless_wild.options import UPSAMPLES
 
 DECODER_CHANNELS = [16, 32, 64, 128, 256]  # ch_i for levels i = 1..5
@@ -13,7 +14,7 @@ OUTPUT_LEVELS = (4, 3, 2, 1)  # decoder levels with a disp_uncert head: scales 1
 
 
 def conv(in_ch: int, out_ch: int, k: int = 3) -> nn.Conv2d:
-    return nn.Conv2d(in_ch, out_ch, k, padding=k // 2)
+    return Conv2d(in_ch, out_ch, k, padding=k // 2)
 
 
 def icnr_(weight: torch.Tensor, scale: int = 2, init=nn.init.kaiming_normal_) -> torch.Tensor:

@@ -11,6 +11,7 @@ import torch.nn as nn
 
 from camless_wild import options
 from camless_wild.errors import WeightsError
+from camless_wild.networks.matmul_conv import Conv2d
 from camless_wild.networks.resnet import resnet
 from camless_wild.options import check_encoder_name
 
@@ -84,7 +85,7 @@ class ResnetEncoder(nn.Module):
         self.num_input_images = num_input_images
         net = resnet(name)
         if num_input_images > 1:
-            net.conv1 = nn.Conv2d(3 * num_input_images, 64, kernel_size=7, stride=2, padding=3, bias=False)
+            net.conv1 = Conv2d(3 * num_input_images, 64, kernel_size=7, stride=2, padding=3, bias=False)
             nn.init.kaiming_normal_(net.conv1.weight, mode="fan_out", nonlinearity="relu")
         del net.fc
         net.fc = None

@@ -11,6 +11,7 @@ from camless_wild.losses import LossOptions, LossOutput, total_loss
 from camless_wild.networks.camera_net import CameraNet, initial_intrinsics
 from camless_wild.networks.depth_decoder import DepthDecoder
 from camless_wild.networks.encoders import ResnetEncoder
+from camless_wild.networks.matmul_conv import set_matmul
 from camless_wild.networks.pose_decoder import PoseDecoder
 from camless_wild.options import KERNELS, ModelOptions
 
@@ -123,7 +124,8 @@ class CamLessModel(nn.Module):
 
     @property
     def kernels(self) -> str:
-        """fast: the optimised loss kernels and the decoder's dense gradient; reference: the plain formulas."""
+        """fast: the optimised loss kernels, the decoder's dense gradient and the small convolutions as matrix products
+        (networks/matmul_conv.py); reference: the plain formulas and oneDNN's convolutions."""
         return self._kernels
 
     @kernels.setter
@@ -132,6 +134,7 @@ class CamLessModel(nn.Module):
             raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, not {value}")
         self._kernels = value
         self.depth.decoder.dense_grad = value == "fast"
+        set_matmul(self, value == "fast")
 
     @property
     def freeze_camera(self) -> bool:

@@ -6,6 +6,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from camless_wild.networks.matmul_conv import Conv2d
+
 POSE_SCALE = 0.01
 
 
@@ -18,10 +20,10 @@ class PoseDecoder(nn.Module):
 
     def __init__(self, in_ch: int):
         super().__init__()
-        self.pconv0 = nn.Conv2d(in_ch, 256, 1)
-        self.pconv1 = nn.Conv2d(256, 256, 3, padding=1)
-        self.pconv2 = nn.Conv2d(256, 256, 3, padding=1)
-        self.pconv3 = nn.Conv2d(256, 6, 1)
+        self.pconv0 = Conv2d(in_ch, 256, 1)
+        self.pconv1 = Conv2d(256, 256, 3, padding=1)
+        self.pconv2 = Conv2d(256, 256, 3, padding=1)
+        self.pconv3 = Conv2d(256, 6, 1)
 
     def forward(self, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """feature [B,C,h,w] -> (axis-angle [B,3], translation [B,3])."""

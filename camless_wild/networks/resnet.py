@@ -8,13 +8,15 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+from camless_wild.networks.matmul_conv import Conv2d
+
 
 def _conv3x3(cin: int, cout: int, stride: int = 1, groups: int = 1) -> nn.Conv2d:
-    return nn.Conv2d(cin, cout, kernel_size=3, stride=stride, padding=1, groups=groups, bias=False)
+    return Conv2d(cin, cout, kernel_size=3, stride=stride, padding=1, groups=groups, bias=False)
 
 
 def _conv1x1(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
-    return nn.Conv2d(cin, cout, kernel_size=1, stride=stride, bias=False)
+    return Conv2d(cin, cout, kernel_size=1, stride=stride, bias=False)
 
 
 class BasicBlock(nn.Module):
@@ -76,7 +78,7 @@ class ResNet(nn.Module):
     def __init__(self, block: type, layers: list[int], groups: int = 1, width_per_group: int = 64):
         super().__init__()
         self._block, self._groups, self._width, self._cin = block, groups, width_per_group, 64
-        self.conv1 = nn.Conv2d(3, 64, kernel_size=7, stride=2, padding=3, bias=False)
+        self.conv1 = Conv2d(3, 64, kernel_size=7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(64)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
