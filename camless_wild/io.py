@@ -77,13 +77,22 @@ def output_target(path: Path) -> Path:
 _REFUSED = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS}
 
 
-def _refusal(e: BaseException) -> OSError | None:
+def refused_write(e: BaseException) -> OSError | None:
     """The OSError behind e when it is a refused write (a writer may wrap it: torch's zip writer raises a RuntimeError,
-    "unexpected pos ...", with the OSError as its context)."""
+    "unexpected pos ...", with the OSError as its context; h5py raises OSError with the errno)."""
     for cause in (e, e.__context__):
         if isinstance(cause, OSError) and cause.errno in _REFUSED:
             return cause
     return None
+
+
+def refused_write_error(path: Path, refused: OSError, then: str) -> OutputError:
+    """The one line for a write the system refused: what, why, the free space, and what to do."""
+    try:
+        free = f"{shutil.disk_usage(Path(path).parent).free / 2**20:.0f} MB free there"
+    except OSError:
+        free = "free space unknown"
+    return OutputError(f"cannot write {path} ({os.strerror(refused.errno)}; {free}): make room for it, then {then}")
 
 
 @contextlib.contextmanager
@@ -99,14 +108,10 @@ def atomic_output(path: Path, then: str = "rerun") -> Iterator[Path]:
         atomic_replace(tmp, path)
     except BaseException as e:
         tmp.unlink(missing_ok=True)
-        refused = _refusal(e)
+        refused = refused_write(e)
         if refused is None:
             raise
-        try:
-            free = f"{shutil.disk_usage(path.parent).free / 2**20:.0f} MB free there"
-        except OSError:
-            free = "free space unknown"
-        raise OutputError(f"cannot write {path} ({refused.strerror}; {free}): make room for it, then {then}") from None
+        raise refused_write_error(path, refused, then) from None
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> Path:

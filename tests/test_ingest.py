@@ -321,3 +321,48 @@ def test_exit_status_strict_and_json_summary_on_stdout(tmp_path):
     ] == 1
     r = camless("ingest", mixed, "--out", tmp_path / "b", "--size", "320x96", "--strict", "--calibrate", "off")
     assert r.returncode == 1 and "1 of 2 sources failed" in r.stderr
+
+
+_LIMITED = """
+import os, resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails (EFBIG), as on a full disk
+resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), int(sys.argv[1])))
+os.execv(sys.argv[2], sys.argv[2:])
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE and SIGXFSZ as on Linux")
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_shard_the_disk_refuses_stops_the_ingest_with_one_line_and_keeps_the_sources_done(tmp_path, workers):
+    """A full disk (here a file size limit, which the kernel refuses the same way) used to mark each good video
+    invalid_video ("unexpected OSError ... please report it"), delete its download, and end in HDF5's crash at exit
+    (h5py issues 914, 2160). Now: the short video's shard is written, the long one's is refused before HDF5 writes it,
+    the ingest stops with one error line (exit 2), the manifest holds the short video only, and a rerun with room
+    makes the long one and keeps the short one's shard as it was."""
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    encode_mp4(videos / "a_short.mp4", moving_texture(60, 320, 96, seed=1), fps=10)
+    encode_mp4(videos / "b_long.mp4", moving_texture(300, 320, 96, seed=2), fps=10)
+    out = tmp_path / "out"
+    script = tmp_path / "limited.py"
+    script.write_text(_LIMITED)
+    args = ["ingest", videos, "--out", out, "--size", "320x96", "--calibrate", "off", "--workers", workers]
+    limit = 3_500_000  # measured: the short shard 1.3 MB, the long one 6.4 MB (ROOM_MARGIN 1 MB on top of each)
+    r = subprocess.run(
+        [sys.executable, script, str(limit), CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=300
+    )
+    text = r.stdout + r.stderr
+    assert r.returncode == 2, text
+    errors = [x for x in text.splitlines() if x.startswith("error:")]
+    assert len(errors) == 1 and "cannot write" in errors[0] and "(File too large; " in errors[0], text
+    assert errors[0].endswith("make room for it, then rerun the same command: the sources already done are kept")
+    assert "Traceback" not in text and "Exception ignored" not in text, text
+    m = manifest(out)
+    assert list(m.source.map(lambda s: s.rsplit("/", 1)[-1])) == ["a_short.mp4"] and list(m.status) == ["ok"]
+    short = out / m.shard[0]
+    before = short.read_bytes()
+    assert sorted(p.name for p in (out / "shards").iterdir()) == [short.name]  # no temp file left
+    r = camless(*args)
+    assert r.returncode == 0, r.stdout + r.stderr
+    m = manifest(out)
+    assert sorted(m.status) == ["ok", "ok"] and short.read_bytes() == before

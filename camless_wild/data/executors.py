@@ -2,7 +2,9 @@
 
 A task is a picklable callable `task(item, on_frames) -> result` (e.g. `functools.partial` of a module-level function);
 `on_frames(n)` reports progress and is None where no progress channel exists (Dask). A task should not raise for bad
-input; when its process dies or the cluster loses it, `on_failed(item, message)` is called instead of `on_done`.
+input; when its process dies or the cluster loses it, `on_failed(item, message)` is called instead of `on_done`. A task
+that raises OutputError (the disk refused a write: a condition of the machine, not of the item) stops the whole run:
+the error reaches the caller, every item done before it stays done.
 """
 
 from __future__ import annotations
@@ -48,8 +50,11 @@ def _worker(wid: int, task: Task, tasks, results) -> None:
         try:
             result = task(item, lambda n: results.put(("frames", wid, n)))
         except Exception as e:  # the task's own error, reported as the item's failure; the worker lives on
-            from camless_wild.errors import CamlessError
+            from camless_wild.errors import CamlessError, OutputError
 
+            if isinstance(e, OutputError):
+                results.put(("stop", wid, str(e)))
+                return
             results.put(("failed", wid, str(e) if isinstance(e, CamlessError) else f"{type(e).__name__}: {e}"))
             continue
         results.put(("done", wid, result))
@@ -94,6 +99,10 @@ def run_local(
 
     def handle(msg) -> None:
         kind, w, payload = msg
+        if kind == "stop":
+            from camless_wild.errors import OutputError
+
+            raise OutputError(payload)
         if kind == "frames":
             on_frames(payload)
         elif kind in ("done", "failed"):
@@ -143,6 +152,8 @@ def run_dask(
     key: Callable[[Any], str] = str,
 ) -> None:
     """The same task on a Dask cluster (a local one on loopback when no scheduler is given)."""
+    from camless_wild.errors import OutputError
+
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError:
@@ -168,6 +179,8 @@ def run_dask(
             item = futures[fut]
             try:
                 result = fut.result()
+            except OutputError:
+                raise
             except Exception as e:  # the worker died
                 on_failed(item, f"the Dask task failed ({type(e).__name__}: {str(e)[:150]})")
                 continue

@@ -24,6 +24,7 @@ from camless_wild.data.shards import SHARD_DIR, ShardWriter
 from camless_wild.data.sources import Source
 from camless_wild.data.video import DecodeStats, check_geometry, check_truncation, iter_subsampled, prefetch, probe
 from camless_wild.errors import ConfigError, SourceError
+from camless_wild.io import refused_write, refused_write_error
 
 RAW_DIR = "raw"
 
@@ -230,7 +231,8 @@ def make_shard(
 ) -> ManifestRow:
     """The shard of one source, by stage: fetch (download or file) -> probe and plan the resize and crop -> decode,
     subsample, drop static frames into the writer -> check what is left -> the sidecar's datasets (ground truth of the
-    synthetic world; none for plain videos) -> commit. Never raises for bad input: the row says what went wrong."""
+    synthetic world; none for plain videos) -> commit. Never raises for bad input: the row says what went wrong. A
+    write the disk refuses is not the video's fault: OutputError, which stops the whole ingest (executors.py)."""
     import cv2
 
     from camless_wild.data import sidecar
@@ -241,6 +243,7 @@ def make_shard(
     row = ManifestRow(uid=src.uid, source=src.source, status="ok", attempts=1)
     writer = None
     fetched: Fetched | None = None
+    refused = None
     try:
         fetched = fetch(src, out, options)
         info = probe(fetched.path, fetched.name)
@@ -272,13 +275,18 @@ def make_shard(
         writer = None
         row.shard = str(Path(SHARD_DIR) / f"{src.uid}.h5")
     except Exception as e:  # bad input, or a bug / an unexpected library failure: either costs only this source
-        error_row(row, e)
+        refused = refused_write(e)
+        if refused is None:
+            error_row(row, e)
     finally:
         if writer is not None:
             writer.abort()
-        done = row.status in ("ok", "invalid_video", "truncated", "too_static", "too_short")
+        done = refused is None and row.status in ("ok", "invalid_video", "truncated", "too_static", "too_short")
         if fetched is not None and fetched.downloaded is not None and not options.keep_raw and done:
             fetched.downloaded.unlink(missing_ok=True)
+    if refused is not None:  # the disk's fault, not the video's: the whole ingest stops, this source stays to do
+        shard = resume.shard_path(out, src)
+        raise refused_write_error(shard, refused, "rerun the same command: the sources already done are kept")
     if row.status != "ok":
         row.n_kept = row.n_segments = 0
         row.shard = ""

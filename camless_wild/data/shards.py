@@ -14,7 +14,10 @@ point at the centre of the stored frames) and `video_camera_status`. A shard wit
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import shutil
 import zlib
 from pathlib import Path
 
@@ -32,6 +35,17 @@ CORE = {"frames": None, "timestamp": "f8", "source_index": "i8", "segment": "i4"
 SHARD_DIR = "shards"  # DATASET/shards/<name>.h5 beside manifest.csv and stats.json
 OPTIONAL = {"depth": "f4", "pose": "f8", "is_target": "u1"}
 CHECKSUM = "crc32"  # u4 per frame: zlib.crc32 of the JPEG bytes (shards of schema 1 written before it have none)
+ROOM_MARGIN = 1 << 20  # bytes kept free beyond a write's data, for HDF5's own metadata and the commit
+
+
+def _fsize_limit() -> float:
+    """The process's file size limit (RLIMIT_FSIZE), or infinity."""
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        return float("inf")
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    return float("inf") if soft == resource.RLIM_INFINITY else float(soft)
 
 
 class ShardWriter:
@@ -46,6 +60,7 @@ class ShardWriter:
         self.f = h5py.File(self.tmp, "w", track_order=True)
         self.n = 0
         self.segments = 0
+        self.written = 0  # bytes of data handed to HDF5 so far (_check_room)
         self.source_index: list[int] = []  # the stored frames' source frame numbers, for sidecar ground truth
         vlen = h5py.vlen_dtype(np.uint8)
         self.d = {
@@ -71,6 +86,18 @@ class ShardWriter:
                 v = json.dumps(v)
             self.f.attrs[k] = v
 
+    def _check_room(self, nbytes: int) -> None:
+        """Refuse, before HDF5 meets it, a write the file system would refuse (a full disk, a file size limit): after a
+        failed write HDF5 can neither flush nor close the file, and crashes the process when it tries (h5py issues 914,
+        2160). The OSError (ENOSPC or EFBIG) is the one the system would raise; the temp file stays whole, so abort()
+        closes it."""
+        self.written += nbytes
+        need = nbytes + nbytes // 10 + ROOM_MARGIN
+        if shutil.disk_usage(self.tmp.parent).free < need:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.tmp))
+        if self.written + nbytes // 10 + ROOM_MARGIN > _fsize_limit():
+            raise OSError(errno.EFBIG, os.strerror(errno.EFBIG), str(self.tmp))
+
     def add_segment(
         self, jpegs: list[np.ndarray], timestamps: list[float], source_index: list[int], motion: list[float]
     ) -> None:
@@ -81,6 +108,7 @@ class ShardWriter:
             raise ValueError(
                 f"a segment of {n} frames with {len(timestamps)} timestamps, {len(source_index)} indices, {len(motion)} motions"
             )
+        self._check_room(sum(len(j) for j in jpegs) + 40 * n)
         a, b = self.n, self.n + n
         for d in self.d.values():
             d.resize((b,))
@@ -104,6 +132,7 @@ class ShardWriter:
             raise ValueError(f"unknown shard dataset {name!r}; the format has {', '.join(OPTIONAL)}")
         if len(data) != self.n:
             raise ValueError(f"{name}: {len(data)} rows for {self.n} frames")
+        self._check_room(np.asarray(data).nbytes)
         data = np.asarray(data, dtype=OPTIONAL[name])
         chunks = (1,) + tuple(data.shape[1:]) if data.ndim > 1 else None
         self.f.create_dataset(
