@@ -22,6 +22,7 @@ from camless_wild.data.resume import shard_path
 from camless_wild.data.shards import SHARD_DIR, ShardWriter, read_attrs
 from camless_wild.errors import DataError
 from camless_wild.geometry import adjust_intrinsics
+from camless_wild.io import refused_write, refused_write_error
 
 
 def crop_plan(resize: str, src_w: int, src_h: int, out_w: int, out_h: int) -> CropPlan:
@@ -196,8 +197,12 @@ def drive_shard(
                 on_frames(len(run))
         writer.add_dataset("is_target", np.array(is_target, dtype=np.uint8))
         path = writer.commit({"seconds": time.time() - t0})
-    except BaseException:
+    except BaseException as e:
         writer.abort()
+        refused = refused_write(e)
+        if refused is not None:  # a full disk: the whole prepare stops with one line (data/executors.py)
+            then = "rerun the same command: the drives already prepared are kept"
+            raise refused_write_error(writer.path, refused, then) from None
         raise
     return ManifestRow(
         uid=job.uid,
