@@ -120,7 +120,6 @@ def main() -> None:
         if rows > a.rows_max:
             continue
         dnn, mm = time_conv(m, shape, a.repeats)
-        fast = rows * matmul_conv.OUT_PER_ROW <= m.out_channels and m.weight.numel() >= matmul_conv.WEIGHT_MIN
         t.add_row(
             str(shape),
             f"{m.kernel_size[0]}x{m.kernel_size[1]}",
@@ -129,7 +128,7 @@ def main() -> None:
             f"{dnn * 1e3:.2f}",
             f"{mm * 1e3:.2f}",
             f"{mm / dnn:.2f}",
-            "products" if fast else "oneDNN",
+            "products" if m.faster(shape) else "oneDNN",
         )
     console.print(t)
     if a.steps <= 0:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import sys
 
 import typer
@@ -10,7 +9,6 @@ from rich.console import Console
 from rich.markup import escape
 
 from camless_wild import CamlessError, __version__
-from camless_wild.errors import OutputError
 
 app = typer.Typer(
     name="camless",
@@ -58,12 +56,6 @@ def main(argv: list[str] | None = None) -> None:
     except CamlessError as e:
         msg = " ".join(str(e).split())
         console.print(f"[bold red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True)
-        if isinstance(e, OutputError):
-            # after a refused write HDF5 holds a file it can neither flush nor close, and its exit handler then crashes
-            # the process (h5py issues 914, 2160): leave without it (every finished output is already on disk)
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(2)
         sys.exit(2)
 
 

@@ -132,8 +132,8 @@ class ShardWriter:
             raise ValueError(f"unknown shard dataset {name!r}; the format has {', '.join(OPTIONAL)}")
         if len(data) != self.n:
             raise ValueError(f"{name}: {len(data)} rows for {self.n} frames")
-        self._check_room(np.asarray(data).nbytes)
         data = np.asarray(data, dtype=OPTIONAL[name])
+        self._check_room(data.nbytes)
         chunks = (1,) + tuple(data.shape[1:]) if data.ndim > 1 else None
         self.f.create_dataset(
             name,

@@ -107,18 +107,21 @@ class Conv2d(nn.Conv2d):
             and self.padding_mode == "zeros"
         )
 
+    def faster(self, shape: tuple[int, ...]) -> bool:
+        """Whether the products measured faster for an input of this shape [B, C, H, W] (OUT_PER_ROW, WEIGHT_MIN)."""
+        rows = shape[0] * shape[2] * shape[3]
+        return rows * OUT_PER_ROW <= self.out_channels and self.weight.numel() >= WEIGHT_MIN and self.computable()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (
             self.matmul
             and x.dim() == 4
-            and x.shape[0] * x.shape[2] * x.shape[3] * OUT_PER_ROW <= self.out_channels
-            and self.weight.numel() >= WEIGHT_MIN
             and x.device.type == "cpu"
             and torch.is_grad_enabled()
             and not torch.jit.is_tracing()
             and not torch.jit.is_scripting()
             and not torch.is_autocast_enabled("cpu")
-            and self.computable()
+            and self.faster(x.shape)
         ):
             return MatmulConv2dFunction.apply(x, self.weight, self.bias)
         return super().forward(x)
