@@ -4,7 +4,7 @@ A task is a picklable callable `task(item, on_frames) -> result` (e.g. `functool
 `on_frames(n)` reports progress and is None where no progress channel exists (Dask). A task should not raise for bad
 input; when its process dies or the cluster loses it, `on_failed(item, message)` is called instead of `on_done`. A task
 that raises OutputError (the disk refused a write: a condition of the machine, not of the item) stops the whole run:
-the error reaches the caller, every item done before it stays done.
+no item starts after it, the pool's items in flight finish (Dask's are cancelled), then the error reaches the caller.
 """
 
 from __future__ import annotations
@@ -84,6 +84,7 @@ def run_local(
     results = ctx.Queue()
     pending = list(reversed(items))
     slots: dict[int, tuple] = {}  # worker id -> (process, its task queue, the item it holds or None)
+    stop: list[str] = []  # an OutputError's message: no new items, the ones in flight finish, then it is raised
 
     def start(w: int) -> None:
         tq = ctx.Queue()
@@ -99,10 +100,12 @@ def run_local(
 
     def handle(msg) -> None:
         kind, w, payload = msg
-        if kind == "stop":
-            from camless_wild.errors import OutputError
-
-            raise OutputError(payload)
+        if kind == "stop":  # that worker has exited
+            stop.append(payload)
+            pending.clear()
+            p, tq, _ = slots[w]
+            slots[w] = (p, tq, None)
+            return
         if kind == "frames":
             on_frames(payload)
         elif kind in ("done", "failed"):
@@ -140,6 +143,10 @@ def run_local(
                 p.terminate()
         for p, _, _ in slots.values():
             p.join(timeout=5)
+    if stop:
+        from camless_wild.errors import OutputError
+
+        raise OutputError(stop[0])
 
 
 def run_dask(
