@@ -10,7 +10,9 @@ defaults fail on driving video, measured on the windows of `benchmarks/calibrate
   mean reprojection error wins (it was the one nearest the truth on every window measured);
 - the initial pair may have less triangulation angle and more forward motion (INIT_*): with COLMAP's values a third of
   the windows registered 2-4 of 30 frames;
-- bounded bundle adjustments and MAX_MAPPING_SECONDS: a real clip without rotation took 29 s for 30 frames.
+- bounded bundle adjustments and at most MAX_MODELS models: a real clip without rotation took 29 s for 30 frames. The
+  bounds count iterations, not seconds, so that the answer does not depend on the machine's speed (a wall-time bound
+  of 10 s cut a window's mapping on a slow day and moved the answer in the fourth digit).
 
 Seeds are fixed and every stage runs on one thread, so the same frames give the same answer (COLMAP's RANSAC and mapper
 draw random numbers; with several extraction threads it stores features in arrival order and the answer moved).
@@ -47,7 +49,7 @@ INIT_MIN_TRI_ANGLE = 8.0  # degrees (COLMAP: 16)
 INIT_MAX_FORWARD_MOTION = 0.99  # (COLMAP: 0.95)
 MAX_REPROJECTION_PX = 2.0  # COLMAP drops observations beyond 4 px; a mean beyond 2 px is a broken model
 PP_MAX_SHIFT = 0.15  # of the image size: a principal point refined further from the centre is not believed
-MAX_MAPPING_SECONDS = 10  # per start: a window the mapper cannot settle in this time is not worth more
+MAX_MODELS = 3  # per start (COLMAP: 50); measured: at most 2 on every window of benchmarks/calibrate.py
 
 
 class SfmUnavailable(CamlessError):
@@ -201,8 +203,32 @@ def _options(pycolmap, plain: bool = False, threads: int = 1):
     mapping.ba_local_max_num_iterations = 10
     mapping.ba_global_max_refinements = 2
     mapping.ba_local_max_refinements = 1
-    mapping.max_runtime_seconds = MAX_MAPPING_SECONDS
+    mapping.max_num_models = MAX_MODELS  # no max_runtime_seconds: a time bound makes the answer the machine's
     return extraction, matching, pairing, verification, mapping
+
+
+WORK_PREFIX = "camless-sfm-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # alive, but another user's
+        return True
+    return True
+
+
+def work_folder(root: Path | None = None) -> Path:
+    """A new temp folder for one window's COLMAP files (images, databases, models: ~2 MB), named after this process;
+    the folders of processes that are gone (killed during calibration: their `finally` never ran) are removed first."""
+    root = Path(root or tempfile.gettempdir())
+    for old in root.glob(f"{WORK_PREFIX}*-*"):
+        pid = old.name[len(WORK_PREFIX) :].split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    return Path(tempfile.mkdtemp(prefix=f"{WORK_PREFIX}{os.getpid()}-", dir=root))
 
 
 def _summary(model, n_images: int, seconds: float, start: float | None, n_models: int) -> Reconstruction:
@@ -264,7 +290,7 @@ def reconstruct(
     extraction, matching, pairing, verification, mapping = _options(pycolmap, plain, threads)
     if plain:
         starts = (None,)
-    work = Path(tempfile.mkdtemp(prefix="camless-sfm-"))
+    work = work_folder()
     try:
         images = work / "images"
         images.mkdir()

@@ -4,6 +4,7 @@ renderer's own poses; real pycolmap on small rendered streets (a turning one wit
 import json
 import subprocess
 import sys
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -152,6 +153,32 @@ def test_the_denser_window_is_the_middle_of_the_stretch_at_every_frame():
     assert calib_windows.dense(short) == short
 
 
+def test_the_mappers_bounds_count_work_not_seconds():
+    """A bound in seconds makes the answer depend on the machine's speed (a 10 s bound cut a window's mapping on a slow
+    day): every bound of the mapper counts iterations or models."""
+    mapping = sfm._options(sfm.load_pycolmap())[4]
+    assert mapping.max_runtime_seconds <= 0  # COLMAP: -1, no time bound
+    assert mapping.max_num_models == sfm.MAX_MODELS and mapping.init_num_trials > 0
+    assert 0 < mapping.ba_global_max_num_iterations <= 50 and 0 < mapping.ba_local_max_num_iterations <= 50
+
+
+def test_the_work_folders_of_processes_that_are_gone_are_removed(tmp_path):
+    """A process killed while COLMAP works leaves its folder (its `finally` never runs); the next one removes it, and
+    keeps those of processes still alive."""
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    dead = tmp_path / f"{sfm.WORK_PREFIX}{gone.pid}-abc"
+    (dead / "images").mkdir(parents=True)
+    (dead / "images" / "000000.jpg").write_bytes(b"x")
+    alive = tmp_path / f"{sfm.WORK_PREFIX}1-abc"  # pid 1 (init) is alive
+    other = tmp_path / "camless-sfm-nopid"
+    alive.mkdir()
+    other.mkdir()
+    new = sfm.work_folder(tmp_path)
+    assert not dead.exists() and alive.is_dir() and other.is_dir()
+    assert new.is_dir() and new.name.startswith(f"{sfm.WORK_PREFIX}{__import__('os').getpid()}-")
+
+
 def test_two_view_rotation_against_the_renderers_poses():
     """ORB + essential matrix at the true focal length recovers the rendered camera's rotation between two frames."""
     from camless_wild.data.synth import Renderer
@@ -250,6 +277,8 @@ def test_ingest_stores_the_camera_and_a_kill_during_calibration_costs_only_the_c
     assert len(m) == 1 and m.status[0] == "ok" and m.calib_status[0] == "undetermined" and m.f_norm[0] == ""
     assert float(m.calib_seconds[0]) > 0 and m.calib_windows[0] == f"0/{cam['n_windows']}"
     assert "cameras: 0 of 1 videos determined" in r.stdout
+    # the killed process's COLMAP folder (left behind: the kill skips its cleanup) went with the next calibration
+    assert not list(Path(tempfile.gettempdir()).glob(f"{sfm.WORK_PREFIX}{p.pid}-*"))
 
 
 def test_calibrate_a_dataset_folder_without_decoding_again(tmp_path):
