@@ -275,8 +275,10 @@ def write_report(
         "",
         " | ".join(f"{a}: {b:.0f} s" for a, b in timings.items()),
         "",
-        "Run it again with more steps (`camless demo --steps 2000`) for a better model; the run folder is `run/` "
-        "(TensorBoard: `tensorboard --logdir run/tb`).",
+        # no claim that more steps give a better model: that is not measured at this size
+        "`camless demo --steps N` trains longer"
+        + (" (the held-out abs_rel over the steps is the picture above)" if have_val else "")
+        + "; the run folder is `run/` (TensorBoard: `tensorboard --logdir run/tb`).",
         "",
     ]
     write_text_atomic(out / "report.md", "\n".join(lines))
