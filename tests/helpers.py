@@ -136,3 +136,25 @@ def json_on_every_stdout(
         assert dev_stdout_state() == before, f"/dev/stdout changed: {before} -> {dev_stdout_state()}"
     assert all(set(d) == set(docs[0]) for d in docs)
     return docs[0]
+
+
+_FILE_SIZE_LIMITED = """
+import os, resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails (EFBIG), as on a full disk
+resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), int(sys.argv[1])))
+os.execv(sys.argv[2], sys.argv[2:])
+"""
+
+
+def run_with_file_size_limit(limit: int, cmd: list, timeout: int = 300):
+    """cmd (program and arguments) in a fresh process whose files may not grow past `limit` bytes: the kernel refuses
+    such a write as it refuses one to a full disk. The CompletedProcess, text captured."""
+    import subprocess
+    import sys
+
+    return subprocess.run(
+        [sys.executable, "-c", _FILE_SIZE_LIMITED, str(limit), *map(str, cmd)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )

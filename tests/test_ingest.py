@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from conftest import shared_data
-from helpers import HttpServer, encode_mp4, moving_texture
+from helpers import HttpServer, encode_mp4, moving_texture, run_with_file_size_limit
 
 from camless_wild.data.download import DownloadOptions
 from camless_wild.data.frames import decode_jpeg
@@ -323,14 +323,6 @@ def test_exit_status_strict_and_json_summary_on_stdout(tmp_path):
     assert r.returncode == 1 and "1 of 2 sources failed" in r.stderr
 
 
-_LIMITED = """
-import os, resource, signal, sys
-signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails (EFBIG), as on a full disk
-resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), int(sys.argv[1])))
-os.execv(sys.argv[2], sys.argv[2:])
-"""
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE and SIGXFSZ as on Linux")
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_shard_the_disk_refuses_stops_the_ingest_with_one_line_and_keeps_the_sources_done(tmp_path, workers):
@@ -344,13 +336,9 @@ def test_a_shard_the_disk_refuses_stops_the_ingest_with_one_line_and_keeps_the_s
     encode_mp4(videos / "a_short.mp4", moving_texture(60, 320, 96, seed=1), fps=10)
     encode_mp4(videos / "b_long.mp4", moving_texture(300, 320, 96, seed=2), fps=10)
     out = tmp_path / "out"
-    script = tmp_path / "limited.py"
-    script.write_text(_LIMITED)
     args = ["ingest", videos, "--out", out, "--size", "320x96", "--calibrate", "off", "--workers", workers]
     limit = 3_500_000  # measured: the short shard 1.3 MB, the long one 6.4 MB (ROOM_MARGIN 1 MB on top of each)
-    r = subprocess.run(
-        [sys.executable, script, str(limit), CAMLESS, *map(str, args)], capture_output=True, text=True, timeout=300
-    )
+    r = run_with_file_size_limit(limit, [CAMLESS, *args])
     text = r.stdout + r.stderr
     assert r.returncode == 2, text
     errors = [x for x in text.splitlines() if x.startswith("error:")]

@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 from conftest import shared_data
-from helpers import build_kitti_tree
+from helpers import build_kitti_tree, run_with_file_size_limit
 
 from camless_wild.data.kitti import groundtruth, layout
 from camless_wild.data.kitti import prepare as kitti_prepare
@@ -185,6 +185,36 @@ def test_kitti_prepare_on_a_built_tree(tree, tmp_path):
         assert tuple(f.attrs["intrinsics_normalized"]) == pytest.approx(
             (FX / 1242, FY / 375, (CX + 0.5) / 1242 - 0.5 / 320, (CY + 0.5) / 375 - 0.5 / 96), rel=1e-6
         )
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE and SIGXFSZ as on Linux")
+def test_a_drive_the_disk_refuses_stops_kitti_prepare_with_one_line_and_a_rerun_finishes(tree, tmp_path):
+    """A full disk (a file size limit here, which the kernel refuses the same way): one error line and exit 2, no
+    traceback and no temp file left; with room again the same command prepares every drive."""
+    from camless_wild.data.shards import list_shards
+
+    split = tmp_path / "split.txt"
+    split.write_text(
+        "2011_09_26/2011_09_26_drive_0001_sync 3 l\n2011_09_26/2011_09_26_drive_0001_sync 4 l\n"
+        "2011_09_26/2011_09_26_drive_0002_sync 1 l\n"
+    )
+    out = tmp_path / "kitti"
+    args = ["kitti", "prepare", tree, "--split", split, "--out", out, "--size", "320x96"]
+    # measured: each shard ~103 kB, refused with the 1 MB of ShardWriter's ROOM_MARGIN on top under a 1.05 MB limit
+    r = run_with_file_size_limit(1_050_000, [CAMLESS, *args])
+    text = r.stdout + r.stderr
+    assert r.returncode == 2, text
+    errors = [x for x in text.splitlines() if x.startswith("error:")]
+    assert len(errors) == 1 and "cannot write" in errors[0] and "(File too large; " in errors[0], text
+    assert errors[0].endswith("then rerun the same command: the drives already prepared are kept"), errors
+    assert "Traceback" not in text and "Exception ignored" not in text, text
+    assert not list(out.rglob("*.h5")) and not list(out.rglob("*.tmp*"))
+    r = camless(*args)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.stem for p in list_shards(out)) == [
+        "2011_09_26_drive_0001_sync_02",
+        "2011_09_26_drive_0002_sync_02",
+    ]
 
 
 def test_kitti_prepare_clear_errors(tree, tmp_path):
