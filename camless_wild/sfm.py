@@ -212,11 +212,11 @@ WORK_PREFIX = "camless-sfm-"
 
 def _pid_alive(pid: int) -> bool:
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
     except ProcessLookupError:
         return False
-    except OSError:  # alive, but another user's
-        return True
+    except OSError:  # it exists, but is another user's
+        pass
     return True
 
 

@@ -2,6 +2,7 @@
 renderer's own poses; real pycolmap on small rendered streets (a turning one within 5 %, a straight one undetermined)."""
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -176,7 +177,7 @@ def test_the_work_folders_of_processes_that_are_gone_are_removed(tmp_path):
     other.mkdir()
     new = sfm.work_folder(tmp_path)
     assert not dead.exists() and alive.is_dir() and other.is_dir()
-    assert new.is_dir() and new.name.startswith(f"{sfm.WORK_PREFIX}{__import__('os').getpid()}-")
+    assert new.is_dir() and new.name.startswith(f"{sfm.WORK_PREFIX}{os.getpid()}-")
 
 
 def test_two_view_rotation_against_the_renderers_poses():
@@ -239,7 +240,6 @@ def test_calibrate_video_finds_the_turning_streets_camera(streets, tmp_path):
 def test_ingest_stores_the_camera_and_a_kill_during_calibration_costs_only_the_calibration(streets, tmp_path):
     """The straight street: ingest killed while it calibrates, then the same command again; the shard is kept (not
     decoded again) and gets the camera, `undetermined`; the manifest has one row with the calibration columns."""
-    import os
     import signal
     import time
 
@@ -343,8 +343,6 @@ def test_bad_videos_get_a_clear_status(tmp_path):
 
 
 def test_pycolmap_missing_is_one_error_line_and_keeps_the_shards(streets, tmp_path):
-    import os
-
     from camless_wild.data.shards import list_shards
 
     fake = tmp_path / "fake"
