@@ -198,6 +198,8 @@ def test_torchrun_two_processes_keep_identical_parameters(mode, data, tmp_path):
             "127.0.0.1",
             "--master_port",
             str(port),
+            "--log-dir",  # without it torchrun leaves a torchelastic_* folder in the system's temp dir each run
+            str(tmp_path / "torchrun"),
             str(Path(__file__).with_name("ddp_train.py")),
             str(data / "wild"),
             str(tmp_path),
