@@ -2,10 +2,10 @@
 
     python benchmarks/learning.py [--steps 2000] [--size 192x64] [--batch 4] [--out bench_learning]
         [--yaw A --pitch A --roll A] [--camera-lr LR] [--camera-warmup STEPS] [--encoder NAME --pose-encoder NAME]
-        [--camera square|free] [--principal-point centre|learned] [--pose-reading plain|focal]
+        [--camera net|given] [--camera-model square|free] [--principal-point centre|learned] [--pose-reading plain|focal]
 
     the run recorded in session 2 (BENCHMARKS.md), with the paper's camera:
-        --steps 1300 --camera-lr 3e-3 --camera-warmup 600 --camera free --principal-point learned
+        --steps 1300 --camera-lr 3e-3 --camera-warmup 600 --camera-model free --principal-point learned
 
 Renders a training street (seed 0) and a held-out one (seed 100), ingests both through the real ingest path, trains the
 paper's model (RX50 depth, R50 pose, ESPCN + ICNR, uncertainty, learned K) from scratch with --pretrained none, and
@@ -35,8 +35,10 @@ def main() -> int:
     ap.add_argument("--val-every", type=int, default=100)
     ap.add_argument("--encoder", default="resnext50_32x4d")
     ap.add_argument("--pose-encoder", default="resnet50")
-    ap.add_argument("--intrinsics", default="learned", help="learned (the camera net: --camera net) | given")
-    ap.add_argument("--camera", default="square", help="the camera net's model: square (default) | free (the paper)")
+    ap.add_argument("--camera", default="net", choices=("net", "given"), help="net: the paper's camera net | given")
+    ap.add_argument(
+        "--camera-model", default="square", help="the camera net's model: square (default) | free (the paper)"
+    )
     ap.add_argument("--principal-point", default="centre", help="centre (default) | learned (the paper)")
     ap.add_argument("--pose-reading", default="plain", help="plain (default, the paper) | focal")
     ap.add_argument("--pose", default="learned")
@@ -71,7 +73,7 @@ def main() -> int:
     )
     truth, constant = world.truth, world.constant_abs_rel
     run = out / (
-        f"run_{a.encoder}_{a.pose}_{a.intrinsics}_{a.camera}_pp{a.principal_point}_{a.pose_reading}_lr{a.lr:g}"
+        f"run_{a.encoder}_{a.pose}_{a.camera}_{a.camera_model}_pp{a.principal_point}_{a.pose_reading}_lr{a.lr:g}"
         f"_cam{a.camera_lr or a.lr:g}_warm{a.camera_warmup}"
     )
     cfg = experiment.train_config(
@@ -81,8 +83,8 @@ def main() -> int:
         batch_size=a.batch,
         encoder=a.encoder,
         pose_encoder=a.pose_encoder,
-        camera="net" if a.intrinsics == "learned" else "given",
-        camera_model=a.camera,
+        camera=a.camera,
+        camera_model=a.camera_model,
         principal_point=a.principal_point,
         pose_reading=a.pose_reading,
         pose=a.pose,
@@ -129,7 +131,7 @@ def main() -> int:
     )
     from camless_wild.networks.camera_net import initial_intrinsics
 
-    init = initial_intrinsics(a.camera, w / h)
+    init = initial_intrinsics(a.camera_model, w / h)
     last, best = va[-1], min(va, key=lambda r: r["val/abs_rel"])
     k = tr[-1]
     res = {
@@ -155,14 +157,14 @@ def main() -> int:
     }
     (out / "learning.json").write_text(json.dumps(res, indent=2, default=str))
     t = Table(
-        title=f"learning on the synthetic world: {a.encoder}/{a.pose_encoder}, pose {a.pose}, K {a.intrinsics}, {a.size}"
+        title=f"learning on the synthetic world: {a.encoder}/{a.pose_encoder}, pose {a.pose}, K {a.camera}, {a.size}"
     )
     for c in ("quantity", "value"):
         t.add_column(c)
     t.add_row("steps / wall time", f"{steps} / {res['seconds'] / 60:.1f} min")
     t.add_row("street: yaw / pitch / roll amplitude", f"{a.yaw:g} / {a.pitch:g} / {a.roll:g} rad")
     t.add_row("K frozen for / camera lr", f"{a.camera_warmup} steps / {a.camera_lr or a.lr:g}")
-    t.add_row("camera / principal point / pose reading", f"{a.camera} / {a.principal_point} / {a.pose_reading}")
+    t.add_row("camera / principal point / pose reading", f"{a.camera_model} / {a.principal_point} / {a.pose_reading}")
     t.add_row("held-out abs_rel: best constant", f"{constant:.4f}")
     t.add_row(
         "held-out abs_rel: final (best, step)", f"{last['val/abs_rel']:.4f} ({best['val/abs_rel']:.4f}, {best['step']})"

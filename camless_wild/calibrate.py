@@ -156,8 +156,8 @@ def run_camera_of_video(cam, video: Path) -> dict:
     return {
         "video": str(video),
         "source": "run",
-        "found_by": cam.source,
-        "status": cam.status or cam.source,
+        "found_by": cam.found_by,
+        "status": cam.status or cam.found_by,
         "reason": cam.reason,
         "f_norm": cam.f_norm,
         "f_norm_calibrated": cam.f_norm_calibrated,

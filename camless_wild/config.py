@@ -112,7 +112,7 @@ class TrainConfig:
             elif k not in names and k in loss_names:
                 loss[k] = d.pop(k)
         d.pop("scales", None)  # a fixed 4 in every config written before it went
-        d.pop("cameras", None)  # what the run found (train/cameras.py writes it beside the config), not an option
+        d.pop("cameras", None)  # what the run found (video_cameras.py sums it up, the trainer writes it), not an option
         if "intrinsics" in model:  # before --camera video: intrinsics learned | given, camera square | free
             model["camera_model"] = model.pop("camera", "square")
             model["camera"] = {"learned": "net", "given": "given"}.get(model.pop("intrinsics"), "net")
@@ -202,12 +202,12 @@ def set_option(cfg: TrainConfig, name: str, value: Any) -> None:
     raise ConfigError(f"no configuration option is called '{name}'")
 
 
-def resolve(out: Path, resume: bool, config: Path | None, flags: dict[str, Any]) -> TrainConfig:
-    """The config a `camless train` call means: the run's own config.json when resuming (unless --config), else --config,
-    else the defaults; then every flag that was given (not None, not empty) on top."""
-    out = Path(out)
-    if resume and config is None and (out / "config.json").is_file():
-        cfg = TrainConfig.load(out / "config.json")
+def resolve(run_config: TrainConfig | None, config: Path | None, flags: dict[str, Any]) -> TrainConfig:
+    """The config a `camless train` call means: the run's own (run_config, read by run_folder.resolve_config when
+    resuming) unless --config is given, else --config, else the defaults; then every flag that was given (not None, not
+    empty) on top."""
+    if run_config is not None and config is None:
+        cfg = run_config
     elif config is not None:
         cfg = TrainConfig.load(config)
     else:

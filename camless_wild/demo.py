@@ -300,7 +300,7 @@ def camera_rows(cams, truth) -> list[str]:
     for v in cams.videos:
         err = 100.0 * (v.K_norm[0] / truth[0] - 1.0)
         rows.append(
-            f"| {v.video} | " + " | ".join(f"{x:.4f}" for x in v.K_norm) + f" | {err:+.2f} % | {v.source}"
+            f"| {v.video} | " + " | ".join(f"{x:.4f}" for x in v.K_norm) + f" | {err:+.2f} % | {v.found_by}"
             f"{f' (refined x{v.refined_scale:.4f})' if v.refined_scale is not None else ''} | "
             f"{v.status}{' (' + v.reason + ')' if v.reason else ''} | {v.windows} |"
         )
@@ -311,7 +311,7 @@ def camera_rows(cams, truth) -> list[str]:
         "at its own size with this K scaled by the resize's stretch.",
         "",
     ]
-    if cams.pooled_from and any(v.source == "pooled" for v in cams.videos):
+    if cams.pooled_from and any(v.found_by == "pooled" for v in cams.videos):
         rows += [
             f"Undetermined videos train on the pooled f/W {cams.pooled_f_norm:.4f} (median of the determined).",
             "",

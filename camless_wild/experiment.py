@@ -86,10 +86,11 @@ def train(
     cfg: TrainConfig, run: Path, device: str | None = None, on_event: Callable[[str, dict], None] | None = None
 ) -> tuple[list[dict], int]:
     """Train (resuming a run left in `run`); the run's metrics records and the step it ended at."""
+    from camless_wild.run_folder import latest
     from camless_wild.train.trainer import Trainer
 
     run = Path(run)
-    trainer = Trainer(cfg, run, resume=(run / "checkpoints").is_dir(), device=device, on_event=on_event)
+    trainer = Trainer(cfg, run, resume=latest(run) is not None, device=device, on_event=on_event)
     trainer.fit()
     return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()], trainer.step
 

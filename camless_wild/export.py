@@ -10,9 +10,10 @@ import torch
 from camless_wild.errors import ConfigError
 from camless_wild.inference import DepthOutputs, LoadedModel
 from camless_wild.io import atomic_output
+from camless_wild.options import EXPORT_FORMATS, EXPORT_PARTS
 
-FORMATS = ("onnx", "torchscript", "weights")  # weights: the whole model for camless itself (predict, eval, calibrate)
-WHAT = ("depth", "pose", "all")
+FORMATS = EXPORT_FORMATS
+WHAT = EXPORT_PARTS
 
 
 DepthExport = DepthOutputs  # the depth net as exported (image -> disparity, uncertainty)

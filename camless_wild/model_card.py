@@ -64,11 +64,11 @@ def _camera_lines(run: Path, m: dict) -> list[str]:
         return [f"- camera: `--camera {mode}`"]
     lines = [f"- camera: `--camera {mode}`, the K of each video (`cameras.json`):"]
     for v in cams.videos:
-        how = v.source + (f", {v.status} ({v.reason or 'windows ' + v.windows})" if v.status else "")
+        how = v.found_by + (f", {v.status} ({v.reason or 'windows ' + v.windows})" if v.status else "")
         if v.refined_scale is not None:
             how += f", refined x{v.refined_scale:.4f} by --refine-focal"
         lines.append(f"  - `{v.dataset}/{v.video}`: f/W {v.f_norm:.4f} ({how})")
-    if cams.pooled_from and any(v.source == "pooled" for v in cams.videos):
+    if cams.pooled_from and any(v.found_by == "pooled" for v in cams.videos):
         lines.append(f"  - pooled f/W {cams.pooled_f_norm:.4f}: the median of {', '.join(cams.pooled_from)}")
     return lines
 
@@ -76,9 +76,9 @@ def _camera_lines(run: Path, m: dict) -> list[str]:
 def write_model_card(run: Path) -> Path:
     """Render RUN/MODEL_CARD.md from config.json, metrics.jsonl and evaluations.json."""
     run = Path(run)
-    from camless_wild.run_folder import CONFIG
+    from camless_wild.run_folder import read_config_dict
 
-    cfg = json.loads((run / CONFIG).read_text())
+    cfg = read_config_dict(run)
     m = cfg.get("model", {})
     recs = (
         [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]

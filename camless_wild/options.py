@@ -24,6 +24,13 @@ BACKENDS = (
 MIN_DEPTH = 0.1  # metres: the disparity's range (monodepth2)
 MAX_DEPTH = 100.0
 KERNELS = ("fast", "reference")  # --kernels: the optimised paths, or the plain formulas they are tested against
+# the other commands' closed sets (their modules import them from here, and the CLI lists them)
+EXPORT_FORMATS = ("onnx", "torchscript", "weights")  # weights: the whole model for camless itself (predict, eval, ...)
+EXPORT_PARTS = ("depth", "pose", "all")
+EXECUTORS = ("local", "dask")  # ingest's: a local process pool, or a Dask cluster
+KITTI_RESIZES = ("crop", "direct")  # width kept and a centre crop of the height (in the wild) | a stretch (monodepth2)
+GROUND_TRUTHS = ("auto", "velodyne", "annotated")  # auto: annotated for eigen_benchmark, velodyne otherwise
+ON_OFF = ("on", "off")
 SSIM_C1 = 0.01**2  # SSIM's stabilisers for images in [0, 1] (monodepth2)
 SSIM_C2 = 0.03**2
 PHOTOMETRIC_ALPHA = 0.85  # the SSIM term's weight in the photometric error (monodepth2)
@@ -42,7 +49,7 @@ class ModelOptions:
     pretrained: str = "none"  # none | imagenet | path to a torchvision state dict (both encoders)
     upsample: str = "espcn"  # espcn | nearest
     uncertainty: bool = True
-    # video: each sample's K is its video's self-calibrated camera (batch["K_norm"], train/cameras.py); net: the paper's
+    # video: each sample's K is its video's self-calibrated camera (batch["K_norm"], video_cameras.py); net: the paper's
     # camera net on the pose features; given: the K of the data's metadata (KITTI's calibration, the synthetic truth)
     camera: str = "video"
     camera_model: str = (

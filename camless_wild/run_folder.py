@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
-from camless_wild.config import TrainConfig
+from camless_wild.config import TrainConfig, resolve
 from camless_wild.errors import DataError, WeightsError
 from camless_wild.io import atomic_output, write_text_atomic
 from camless_wild.video_cameras import RunCameras
@@ -35,6 +36,18 @@ def write_config(run: Path, config: dict) -> Path:
 
 def read_config(run: Path) -> TrainConfig:
     return TrainConfig.load(Path(run) / CONFIG)
+
+
+def read_config_dict(run: Path) -> dict:
+    """config.json as written: the TrainConfig's fields and the "cameras" summary."""
+    return json.loads((Path(run) / CONFIG).read_text())
+
+
+def resolve_config(run: Path, resume: bool, config: Path | None, flags: dict[str, Any]) -> TrainConfig:
+    """The config of a `camless train` call into `run` (config.resolve): on --resume the run's own config.json, when it
+    has one, is the base."""
+    own = read_config(run) if resume and (Path(run) / CONFIG).is_file() else None
+    return resolve(own, config, flags)
 
 
 def save_cameras(run: Path, cameras: RunCameras) -> Path:
@@ -82,6 +95,10 @@ def load_checkpoint(path: Path) -> dict:
     if not isinstance(ck, dict) or ck.get("format") not in (FORMAT, WEIGHTS_FORMAT) or "model" not in ck:
         raise WeightsError(f"{p} is not a camless checkpoint (made by camless train) or weights file (camless export)")
     return ck
+
+
+def checkpoint_path(run: Path, step: int) -> Path:
+    return Path(run) / CHECKPOINTS / f"step_{step:08d}.pt"
 
 
 def list_checkpoints(run: Path) -> list[Path]:

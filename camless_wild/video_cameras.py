@@ -16,7 +16,7 @@ import numpy as np
 
 from camless_wild.errors import ConfigError, DataError
 
-SOURCES = ("self-calibration", "pooled", "focal", "given")
+FOUND_BY = ("self-calibration", "pooled", "focal", "given")  # how a video's K was found
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class VideoK:
     video: str
     size: tuple[int, int]
     K_norm: tuple[float, float, float, float]  # normalised to the stored frames
-    source: str  # one of SOURCES
+    found_by: str  # one of FOUND_BY
     status: str = ""  # the self-calibration's status and reason, windows agreeing/reconstructed
     reason: str = ""
     windows: str = ""
@@ -86,12 +86,12 @@ class RunCameras:
 
     def summary(self) -> dict:
         """The short form config.json, the log and MODEL_CARD.md carry."""
-        pooled = [v.video for v in self.videos if v.source == "pooled"]
+        pooled = [v.video for v in self.videos if v.found_by == "pooled"]
         return {
             "mode": self.mode,
             "focal": self.focal,
             "videos": len(self.videos),
-            "self_calibrated": sum(v.source == "self-calibration" for v in self.videos),
+            "self_calibrated": sum(v.found_by == "self-calibration" for v in self.videos),
             "pooled_f_norm": self.pooled_f_norm,
             "pooled_from": self.pooled_from,
             "on_pooled_focal": pooled,
@@ -102,8 +102,15 @@ class RunCameras:
 
     @classmethod
     def from_dict(cls, d: dict) -> RunCameras:
-        videos = [VideoK(**{**v, "size": tuple(v["size"]), "K_norm": tuple(v["K_norm"])}) for v in d.get("videos", [])]
+        videos = [VideoK(**_video_k_fields(v)) for v in d.get("videos", [])]
         return cls(d["mode"], videos, d.get("focal"), d.get("pooled_f_norm"), list(d.get("pooled_from", [])))
+
+
+def _video_k_fields(v: dict) -> dict:
+    v = {**v, "size": tuple(v["size"]), "K_norm": tuple(v["K_norm"])}
+    if "source" in v:  # cameras.json written before the field was named found_by
+        v["found_by"] = v.pop("source")
+    return v
 
 
 def centred_K(f_norm: float, size: tuple[int, int]) -> tuple[float, float, float, float]:

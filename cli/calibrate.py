@@ -89,7 +89,7 @@ def _run_cameras(run: Path, cams, json_path: Optional[Path]) -> None:
             v.dataset,
             v.video,
             *[f"{x:.4f}" for x in v.K_norm],
-            v.source + (f", refined x{v.refined_scale:.4f}" if v.refined_scale is not None else ""),
+            v.found_by + (f", refined x{v.refined_scale:.4f}" if v.refined_scale is not None else ""),
             v.status + (f" ({v.reason})" if v.reason else ""),
             v.windows,
         )
@@ -103,7 +103,7 @@ def _stored(run: Path, cam, video: Path, json_path: Optional[Path]) -> None:
     from camless_wild.calibrate import run_camera_of_video
 
     res = run_camera_of_video(cam, video)
-    t = Table(title=f"camera of {video.name} in {run}: {cam.source}" + (f", {cam.status}" if cam.status else ""))
+    t = Table(title=f"camera of {video.name} in {run}: {cam.found_by}" + (f", {cam.status}" if cam.status else ""))
     for c in ("", "f/W", "fx", "fy", "cx", "cy", "windows agreeing"):
         t.add_column(c, justify="right" if c else "left")
     t.add_row(

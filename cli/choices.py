@@ -10,8 +10,14 @@ from camless_wild.options import (
     CAMERA_MODELS,
     CAMERA_MODES,
     ENCODERS,
+    EXECUTORS,
+    EXPORT_FORMATS,
+    EXPORT_PARTS,
+    GROUND_TRUTHS,
     KERNELS,
+    KITTI_RESIZES,
     LEARNED_OR_GIVEN,
+    ON_OFF,
     POSE_READINGS,
     PRINCIPAL_POINTS,
     UPSAMPLES,
@@ -29,14 +35,14 @@ CameraMode = _choices("CameraMode", CAMERA_MODES)
 CameraModel = _choices("CameraModel", CAMERA_MODELS)
 PrincipalPoint = _choices("PrincipalPoint", PRINCIPAL_POINTS)
 PoseReading = _choices("PoseReading", POSE_READINGS)
-ExportFormat = _choices("ExportFormat", ("onnx", "torchscript", "weights"))
-ExportWhat = _choices("ExportWhat", ("depth", "pose", "all"))
-Executor = _choices("Executor", ("local", "dask"))
-Resize = _choices("Resize", ("crop", "direct"))
-GroundTruth = _choices("GroundTruth", ("auto", "velodyne", "annotated"))
+ExportFormat = _choices("ExportFormat", EXPORT_FORMATS)
+ExportWhat = _choices("ExportWhat", EXPORT_PARTS)
+Executor = _choices("Executor", EXECUTORS)
+Resize = _choices("Resize", KITTI_RESIZES)
+GroundTruth = _choices("GroundTruth", GROUND_TRUTHS)
 Backend = _choices("Backend", BACKENDS)
 Kernels = _choices("Kernels", KERNELS)
-OnOff = _choices("OnOff", ("on", "off"))
+OnOff = _choices("OnOff", ON_OFF)
 
 
 def value(v):

@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -469,3 +470,17 @@ def test_the_training_step_takes_the_products_where_the_rule_says_and_equals_one
         assert (a is None) == (b is None)
         if a is not None:
             assert (a - b).abs().max().item() <= 1e-10 * max(b.abs().max().item(), 1e-30)
+
+
+def test_the_readmes_library_example_runs_as_written():
+    """README's "The model (library)" block, executed as it stands (it broke quietly once: the default camera became
+    `video`, which needs K_norm in the batch)."""
+    import re
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## The model (library)") :]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["out"]["K_norm"].shape == (2, 4) and torch.isfinite(scope["loss"].total)
+    assert scope["K_learned"].shape == (2, 4)

@@ -248,7 +248,7 @@ def test_kitti_drives_carry_their_camera_and_train_on_it_beside_wild(data, tmp_p
     assert r.returncode == 0, r.stderr[-2000:]
     assert "cameras: 1 of 3 video(s) self-calibrated; 2 undetermined on the pooled f/W 0.6000" in r.stderr
     cams = run_folder.load_cameras(tmp_path / "run")
-    assert {(v.dataset, v.source, round(v.f_norm, 6)) for v in cams.videos} == {
+    assert {(v.dataset, v.found_by, round(v.f_norm, 6)) for v in cams.videos} == {
         ("kitti", "self-calibration", 0.6),
         ("wild", "pooled", 0.6),
     }

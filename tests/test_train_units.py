@@ -188,7 +188,7 @@ def test_errors_stop_before_training(synthetic, tmp_path):
             flags[flag.lstrip("-").replace("-", "_")] = [str(value)] if flag == "--data" else value
         config = flags.pop("config", None)
         with pytest.raises(CamlessError, match=re.escape(msg)):
-            Trainer(resolve(tmp_path / f"run{i}", False, config, flags), tmp_path / f"run{i}")
+            Trainer(resolve(None, config, flags), tmp_path / f"run{i}")
         assert not (tmp_path / f"run{i}" / "checkpoints").exists()
     # the CLI contract, once: an existing run is not overwritten without --resume (exit 2, one error line, no traceback)
     # an existing run is not overwritten without --resume
@@ -200,13 +200,16 @@ def test_errors_stop_before_training(synthetic, tmp_path):
 
 
 def test_resolve_flags_over_config_and_type_checked_values(tmp_path):
+    from camless_wild.run_folder import resolve_config
     from camless_wild.train.trainer import model_changes
 
     base = configure(encoder="resnet18", camera="net", camera_model="free", steps=7, size="192x64")
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.json").write_text(base.to_json())
     # resuming reads the run's own config; flags that are given win, None / empty flags are not given
-    cfg = resolve(tmp_path / "run", True, None, {"steps": 9, "data": [], "lr": None, "automask": False, "out": "x"})
+    cfg = resolve_config(
+        tmp_path / "run", True, None, {"steps": 9, "data": [], "lr": None, "automask": False, "out": "x"}
+    )
     assert (cfg.model.encoder, cfg.model.camera_model, cfg.steps, cfg.loss.automask, cfg.lr) == (
         "resnet18",
         "free",
@@ -215,7 +218,7 @@ def test_resolve_flags_over_config_and_type_checked_values(tmp_path):
         1e-4,
     )
     with pytest.raises(CamlessError, match="no configuration option is called 'steeps'"):
-        resolve(tmp_path / "run", True, None, {"steeps": 3})
+        resolve_config(tmp_path / "run", True, None, {"steeps": 3})
     # what a resume may not change: the model (pretrained aside) and the size
     assert (
         model_changes(
@@ -282,7 +285,7 @@ def test_the_trainers_channels_last_weights_reach_the_fused_kernel_as_views_of_t
     _init_group the way ViewAdam relies on, the kernel gets the channels_last tensors and this fails."""
     flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
     flags.update(pose_encoder="resnet18", pretrained="none", steps=1, workers=0, camera="net")
-    t = Trainer(resolve(tmp_path / "run", False, None, flags), tmp_path / "run")
+    t = Trainer(resolve(None, None, flags), tmp_path / "run")
     assert t.model.depth.encoder.conv1.weight.is_contiguous(memory_format=torch.channels_last)
     assert all(g["fused"] for g in t.optimizer.param_groups)
     seen = []
@@ -377,7 +380,7 @@ def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
             assert torch.equal(amp["warped"][s][k], plain["warped"][s][k])
     flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
     flags.update(pose_encoder="resnet18", pretrained="none", steps=3, workers=0, amp=True, log_every=1, camera="net")
-    t = Trainer(resolve(tmp_path / "run", False, None, flags), tmp_path / "run")
+    t = Trainer(resolve(None, None, flags), tmp_path / "run")
     assert t.amp_dtype == torch.bfloat16 and not t.scaler.is_enabled()
     result = t.fit()
     assert result["step"] == 3 and result["nonfinite_skipped"] == 0 and np.isfinite(result["last"]["loss"])
@@ -483,7 +486,7 @@ def _twenty_steps(synthetic, tmp_path, losses: dict) -> None:
         flags = dict(data=[str(synthetic)], mix="synthetic", size="64x32", batch_size=2, encoder="resnet18")
         flags.update(pose_encoder="resnet18", pretrained="none", steps=20, workers=0, seed=3)
         flags.update(kernels=kernels, camera="given")
-        t = Trainer(resolve(tmp_path / kernels, False, None, flags), tmp_path / kernels)
+        t = Trainer(resolve(None, None, flags), tmp_path / kernels)
         assert t.model.depth.decoder.dense_grad == (kernels == "fast")
         assert isinstance(t.optimizer, optimizer.ViewAdam) == (kernels == "fast")
         t.model.double().to(memory_format=torch.contiguous_format)  # float64 convolutions are slow in NHWC

@@ -49,21 +49,25 @@ def _inputs(*cams, sizes=None):
 def test_assign_video_pooled_focal_given_and_the_errors():
     und = undetermined("no turn: 3.1 deg", (640, 192)).as_dict()
     run = vc.assign(_inputs(determined(0.55, (640, 192)), determined(0.9, (640, 192)), und), "video")
-    assert [v.source for v in run.videos] == ["self-calibration", "self-calibration", "pooled"]
+    assert [v.found_by for v in run.videos] == ["self-calibration", "self-calibration", "pooled"]
     assert run.pooled_f_norm == pytest.approx(0.725) and run.pooled_from == ["wild/v0", "wild/v1"]
     assert run.videos[2].K_norm == pytest.approx(vc.centred_K(0.725, (640, 192)))
     assert run.videos[2].reason == "no turn: 3.1 deg" and run.summary()["on_pooled_focal"] == ["v2"]
     # --focal: every video, calibrated or not
     run = vc.assign(_inputs(determined(0.55, (640, 192)), und), "video", focal=0.8)
-    assert [v.K_norm[0] for v in run.videos] == [0.8, 0.8] and {v.source for v in run.videos} == {"focal"}
+    assert [v.K_norm[0] for v in run.videos] == [0.8, 0.8] and {v.found_by for v in run.videos} == {"focal"}
     # the round trip of cameras.json
     assert vc.RunCameras.from_dict(json.loads(json.dumps(run.to_dict()))) == run
+    written_before = run.to_dict()  # cameras.json of runs made before the field was named found_by
+    for v in written_before["videos"]:
+        v["source"] = v.pop("found_by")
+    assert vc.RunCameras.from_dict(written_before) == run
     with pytest.raises(DataError, match="--focal F .* or --camera net"):
         vc.assign(_inputs(und, und), "video")
     with pytest.raises(DataError, match="camless calibrate DATASET_FOLDER"):
         vc.assign(_inputs(determined(0.55), None), "video")
     given = vc.assign([vc.VideoInput("kitti", "d", (640, 192), None, (0.58, 1.9, 0.5, 0.5))], "given")
-    assert given.videos[0].K_norm == (0.58, 1.9, 0.5, 0.5) and given.videos[0].source == "given"
+    assert given.videos[0].K_norm == (0.58, 1.9, 0.5, 0.5) and given.videos[0].found_by == "given"
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +129,7 @@ def test_each_sample_carries_its_videos_K_with_the_stretch(videos, tmp_path):
         assert float(t.dataset[(0, j, -1)]["pixel_aspect"]) == pytest.approx((1 / 3) / 0.4)
     t.fit()
     cams = run_folder.load_cameras(tmp_path / "run")
-    assert {v.video: (v.source, round(v.f_norm, 6)) for v in cams.videos} == {
+    assert {v.video: (v.found_by, round(v.f_norm, 6)) for v in cams.videos} == {
         "a": ("self-calibration", 0.55),
         "b": ("self-calibration", 0.9),
         "c": ("pooled", 0.725),

@@ -15,6 +15,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from camless_wild import options
+
 Task = Callable[[Any, Callable[[int], None] | None], Any]
 
 
@@ -198,7 +200,7 @@ def run_dask(
             cluster.close()
 
 
-EXECUTORS = ("local", "dask")
+EXECUTORS = options.EXECUTORS
 
 
 def run(

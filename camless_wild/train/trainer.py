@@ -172,7 +172,7 @@ class Trainer:
         if self.refinement is not None:
             state["focal_refinement"] = self.refinement.state_dict()
             run_folder.save_cameras(self.run, self.run_cameras())
-        p = run_folder.save_checkpoint(self.run / "checkpoints" / f"step_{self.step:08d}.pt", state)
+        p = run_folder.save_checkpoint(run_folder.checkpoint_path(self.run, self.step), state)
         run_folder.prune(self.run, self.cfg.keep_checkpoints)
         self.on_event("checkpoint", {"path": str(p), "step": self.step})
         return p

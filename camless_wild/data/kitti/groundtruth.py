@@ -11,6 +11,7 @@ import numpy as np
 
 from camless_wild.data.kitti.layout import KittiRaw, read_calib_file, read_split
 from camless_wild.errors import DataError
+from camless_wild.options import GROUND_TRUTHS
 
 
 def load_velodyne(path: Path) -> np.ndarray:
@@ -82,8 +83,8 @@ def export_gt(
         on_total(len(lines))
     if source == "auto":
         source = "annotated" if split == "eigen_benchmark" else "velodyne"
-    if source not in ("velodyne", "annotated"):
-        raise DataError(f"ground truth source must be velodyne, annotated or auto, not '{source}'")
+    if source not in GROUND_TRUTHS[1:]:
+        raise DataError(f"ground truth source must be one of {', '.join(GROUND_TRUTHS)}, not '{source}'")
     missing = []
     for ln in lines:
         need = (

@@ -23,6 +23,7 @@ from camless_wild.data.shards import SHARD_DIR, ShardWriter, read_attrs
 from camless_wild.errors import DataError
 from camless_wild.geometry import adjust_intrinsics
 from camless_wild.io import refused_write, refused_write_error
+from camless_wild.options import KITTI_RESIZES
 
 
 def crop_plan(resize: str, src_w: int, src_h: int, out_w: int, out_h: int) -> CropPlan:
@@ -36,7 +37,7 @@ def crop_plan(resize: str, src_w: int, src_h: int, out_w: int, out_h: int) -> Cr
                 f"a {src_w}x{src_h} image cannot fill a {out_w}x{out_h} crop at width {out_w}; use --resize direct"
             )
         return plan
-    raise DataError(f"--resize must be crop or direct, not '{resize}'")
+    raise DataError(f"--resize must be one of {', '.join(KITTI_RESIZES)}, not '{resize}'")
 
 
 def segments_of(indices: list[int]) -> list[list[int]]:
