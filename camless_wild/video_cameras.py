@@ -40,8 +40,11 @@ class VideoK:
     found_by: str  # one of FOUND_BY
     status: str = ""  # the self-calibration's status and reason, windows agreeing/reconstructed
     reason: str = ""
-    windows: str = ""
+    windows: str = ""  # agreeing/reconstructed
     f_norm_calibrated: float | None = None
+    f_norm_spread: float | None = None  # the self-calibration's (selfcalib.VideoCamera), whatever K the run used
+    calib_seconds: float | None = None
+    calib_windows: list = field(default_factory=list)  # the self-calibration's windows, as `camless calibrate` gives
     source_video: str = ""
     refined_scale: float | None = None  # --refine-focal: K_norm's fx, fy are the assigned ones times this
 
@@ -183,4 +186,7 @@ def _calib(v: VideoInput) -> dict:
         "reason": str(c.get("reason") or ""),
         "windows": windows,
         "f_norm_calibrated": None if f is None else float(f),
+        "f_norm_spread": c.get("f_norm_spread"),
+        "calib_seconds": c.get("seconds"),
+        "calib_windows": list(c.get("windows") or []),
     }

@@ -258,3 +258,12 @@ def test_kitti_drives_carry_their_camera_and_train_on_it_beside_wild(data, tmp_p
     r = camless("calibrate", tmp_path / "run", vid, "--json", "-")
     got = json.loads(r.stdout)
     assert got["source"] == "run" and got["found_by"] == "pooled" and got["f_norm"] == pytest.approx(0.6)
+    # the fields of a video's self-calibration (`camless calibrate VIDEO --json -`), here of the shard's undetermined one
+    assert {k: got[k] for k in ("status", "reason", "f_norm_spread", "windows", "seconds")} == {
+        "status": "undetermined",
+        "reason": "no turn: 1.0 deg",
+        "f_norm_spread": None,
+        "windows": [],
+        "seconds": 0.0,
+    }
+    assert all(isinstance(got[k], float) for k in ("fx", "fy", "cx", "cy"))
