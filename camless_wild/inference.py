@@ -52,6 +52,13 @@ class LoadedModel:
     def size(self) -> tuple[int, int]:
         return self.config.width, self.config.height
 
+    def run_cameras(self):
+        """The K of every video the run trained on (run_folder.load_cameras, video_cameras.RunCameras) when the model is
+        a checkpoint inside its run folder (RUN/checkpoints/); None for a --camera net run or a file on its own."""
+        if self.path.parent.name != run_folder.CHECKPOINTS:
+            return None
+        return run_folder.load_cameras(self.path.parent.parent)
+
     def use_backend(self, name: str) -> str:
         """torch (channels_last on the CPU), onnxruntime (CPU; needs the [export] extra) or auto; returns the one in use."""
         from camless_wild.errors import ConfigError

@@ -149,8 +149,8 @@ def test_ate_on_real_odometry_poses():
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
-    """A real checkpoint: camless synth -> camless ingest -> camless train (a few steps); built once for all xdist
-    workers, the tests only read it."""
+    """A real checkpoint: camless synth -> camless ingest (not calibrated) -> camless train (a few steps, --focal); built
+    once for all xdist workers, the tests only read it."""
 
     def build(root: Path) -> None:
         r = camless("synth", "--out", root / "video", "--frames", "16", "--size", "192x64", "--seed", "9")
@@ -159,9 +159,11 @@ def run(tmp_path_factory) -> Path:
             "ingest", root / "video", "--out", root / "data" / "synthetic", "--size", "192x64", "--calibrate", "off"
         )
         assert r.returncode == 0, r.stderr[-2000:]
+        flags = [x for x in SMALL_TRAIN if x not in ("--camera", "net")]  # --camera video, on a given focal length
         r = camless(
-            "train", "--data", root / "data", "--mix", "synthetic", *SMALL_TRAIN, "--steps", "2", "--out", root / "run"
-        )
+            "train", "--data", root / "data", "--mix", "synthetic", *flags, "--focal", "0.65", "--steps", "2",
+            "--out", root / "run",
+        )  # fmt: skip
         assert r.returncode == 0, r.stderr[-2000:]
 
     return built_once(tmp_path_factory, "evalrun", build)
@@ -195,6 +197,8 @@ def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     assert all(k in s for k in KEYS + ["n_images", "split", "checkpoint", "config"])
     d = s["datasets"]["synthetic"]
     assert d["n_images"] >= 14 and 0 < d["ate_mean"] < 10 and d["intrinsics"]["fx"]["reference"] == pytest.approx(0.7)
+    # the K the run trained the street with (--focal 0.65, its cameras.json), not a self-calibration (the shard has none)
+    assert d["intrinsics"]["source"] == "run" and d["intrinsics"]["fx"]["mean"] == pytest.approx(0.65)
 
 
 def test_eval_json_to_every_stdout(run, tmp_path):

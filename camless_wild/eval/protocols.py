@@ -240,7 +240,9 @@ def depth_on_datasets(loaded: LoadedModel, datasets, batch_size: int = 8) -> dic
 def shards(
     loaded: LoadedModel, data: list[str], progress: Callable[[int], None] | None = None, batch_size: int = 8
 ) -> dict:
-    """Depth (median scaled, 0 < gt < 80, no crop), ATE and intrinsics against shards that carry ground truth."""
+    """Depth (median scaled, 0 < gt < 80, no crop), ATE and intrinsics against shards that carry ground truth. The
+    intrinsics: the camera net's over frame pairs (--camera net), else for each video the K the run trained it with
+    (its cameras.json) or, for a video it did not train on, the shard's self-calibration ("source" says which)."""
     paths = resolve_data(data)
     out = {"datasets": {}, **describe(loaded)}
     for name, root in paths.items():
@@ -249,12 +251,18 @@ def shards(
             raise DataError(
                 f"dataset '{name}' has no ground-truth depth in its shards (only synthetic shards do); use eval kitti-*"
             )
-        gts, preds, ates, ks, refs, calibrated = [], [], [], [], [], []
+        gts, preds, ates, ks, refs, calibrated, found = [], [], [], [], [], [], set()
         net = loaded.config.model.camera == "net"
+        cams = None if net else loaded.run_cameras()
         for shard in ds.shards:
             cam = shard.video_camera
-            if cam and cam.get("status") == "determined":
+            trained = cams.find(shard.path.stem) if cams is not None else None
+            if trained is not None:  # a video the run trained on: the K it trained with (self-calibrated, pooled, ...)
+                calibrated.append(trained.K_norm)
+                found.add("run")
+            elif cam and cam.get("status") == "determined":
                 calibrated.append(centred_K(cam["f_norm"], shard.size))
+                found.add("self-calibration")
             with ShardReader(shard.path) as r:
                 frames = r.frames()
                 seg = r.array("segment")
@@ -285,7 +293,7 @@ def shards(
         ref = refs[0] if refs and all(r == refs[0] for r in refs) else None
         if ks and net:  # the camera net's K over pairs
             res["intrinsics"] = intrinsics_summary(np.concatenate(ks), ref)
-        elif calibrated:  # a run that does not learn K: the shards' self-calibration against their calibration
-            res["intrinsics"] = {**intrinsics_summary(np.array(calibrated), ref), "source": "self-calibration"}
+        elif calibrated:  # a run that does not learn K: the K it trained each video with, else the shard's self-calibration
+            res["intrinsics"] = {**intrinsics_summary(np.array(calibrated), ref), "source": ", ".join(sorted(found))}
         out["datasets"][name] = res
     return out
