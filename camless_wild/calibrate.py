@@ -95,6 +95,36 @@ def calibrate_video(
     return out
 
 
+def net_cameras_of_run(loaded: LoadedModel, max_pairs: int = 100) -> list[dict]:
+    """A --camera net run's videos (the shards of its config's --data) and the camera net's K on each: mean and std of
+    (fx/W, fy/H, cx/W, cy/H) over up to max_pairs consecutive pairs of its stored frames. DataError when the run's data
+    is gone (then `camless calibrate RUN VIDEO` still answers for a video file)."""
+    from camless_wild.data.datasets import open_dataset, resolve_data
+    from camless_wild.data.shards import ShardReader
+    from camless_wild.inference import intrinsics_summary, predict_pairs
+
+    try:
+        datasets = [open_dataset(name, root) for name, root in resolve_data(loaded.config.data).items()]
+    except DataError as e:
+        raise DataError(
+            f"the run's training data cannot be read ({e}); give a video: camless calibrate RUN VIDEO"
+        ) from None
+    out = []
+    for ds in datasets:
+        for shard in ds.shards:
+            with ShardReader(shard.path) as r:
+                seg = r.array("segment")
+                ks = []
+                for s in np.unique(seg):
+                    idx = np.nonzero(seg == s)[0][: max_pairs - sum(len(k) for k in ks) + 1]
+                    if len(idx) >= 2:
+                        ks.append(predict_pairs(loaded, [r.frame(int(i)) for i in idx])[1])
+            if ks:
+                k = intrinsics_summary(np.concatenate(ks), shard.metadata_K)
+                out.append({"dataset": ds.name, "video": shard.path.stem, "source_video": shard.source, **k})
+    return out
+
+
 def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: float = 10.0, threads: int = 0) -> dict:
     """The self-calibration of a video file, exactly as `camless ingest` makes it: decoded at fps, resized and cropped to
     size, static frames dropped, into a temporary shard whose frames selfcalib reads. The camera's fields (status,

@@ -52,7 +52,7 @@ def calibrate(
     """The camera of a video: its self-calibration from its own frames (structure from motion on the windows that turn,
     status determined or undetermined), or with a run, the run's camera net (mean ± std over frame pairs); fx, fy, cx, cy
     in pixels of the original video."""
-    from camless_wild.errors import ConfigError, DataError
+    from camless_wild.errors import DataError
 
     if not target.exists():
         raise DataError(f"{target} does not exist; give a video file, a dataset folder or a run folder")
@@ -69,9 +69,7 @@ def calibrate(
             else:
                 _stored(target, cam, video, json_path)
         elif video is None:
-            raise ConfigError(
-                f"{target} is a run of the camera net: give the video too (camless calibrate {target} VIDEO)"
-            )
+            _net_run_cameras(target, json_path, device)
         else:
             _camera_net(target, video, fps, json_path, device)
     elif target.is_dir():
@@ -170,6 +168,22 @@ def _dataset(folder: Path, force: bool, json_path: Optional[Path]) -> None:
             f"{r.calib_seconds:.1f}",
         )
     emit({"folder": str(folder), "calibrated": [r.__dict__ for r in rows]}, json_path, [t])
+
+
+def _net_run_cameras(run: Path, json_path: Optional[Path], device: Optional[str]) -> None:
+    from camless_wild.calibrate import net_cameras_of_run
+    from camless_wild.inference import load_model
+
+    loaded = load_model(run, device)
+    with err.status(f"the camera net of {escape(str(run))} on the videos it trained on"):
+        videos = net_cameras_of_run(loaded)
+    t = Table(title=f"cameras of the {len(videos)} video(s) {run} trained on (--camera net: mean ± std over pairs)")
+    for c in ("dataset", "video", "fx/W", "fy/H", "cx/W", "cy/H", "pairs"):
+        t.add_column(c)
+    for v in videos:
+        k = [f"{v[n]['mean']:.4f} ± {v[n]['std']:.4f}" for n in ("fx", "fy", "cx", "cy")]
+        t.add_row(v["dataset"], v["video"], *k, str(v["n_pairs"]))
+    emit({"run": str(run), "source": "net", "mode": "net", "videos": videos}, json_path, [t])
 
 
 def _camera_net(run: Path, video: Path, fps: float, json_path: Optional[Path], device: Optional[str]) -> None:

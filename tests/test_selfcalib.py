@@ -411,3 +411,8 @@ def test_eval_intrinsics_on_an_odometry_layout_reports_each_sequences_self_calib
     net = seq["intrinsics"]  # the camera net's K, one step from its initialisation (f = W/2): far from the truth
     assert net["fx"]["reference"] == pytest.approx(t["fx_norm"], rel=1e-6) and abs(net["fx"]["mean"] - 0.5) < 0.01
     assert "self-calibrated" in r.stderr or "self-calibration" in r.stderr  # the table
+    # `camless calibrate RUN` of a --camera net run: its videos, each with the camera net's K over its frame pairs
+    r = cli_runner.run([CAMLESS, "calibrate", str(tmp_path / "run"), "--json", "-"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-1500:]
+    (v,) = json.loads(r.stdout)["videos"]
+    assert v["dataset"] == "wild" and v["n_pairs"] == TURNING["frames"] - 1 and abs(v["fx"]["mean"] - 0.5) < 0.01
