@@ -207,7 +207,9 @@ def test_camera_net_gives_the_losses_of_before_the_camera_modes(videos, tmp_path
             (0.6922053098678589, 0.5010479688644409, 0.49903348088264465),
         ]
     )
-    # another CPU's kernels may round differently: the losses to 1e-3, K (the camera net's path) to 2e-6
+    # K (the camera net's path) to 2e-6; the losses to 1e-3: a float32 loss moves with the convolutions' summation
+    # order (measured 2026-12-18: -1.5e-4 / -2.2e-4 / -3.3e-4 at steps 1-3 with session 18's matrix-product
+    # convolutions, +1.5e-4 / -3.2e-4 / -0.7e-4 with --kernels reference, against these values of commit 23bca9b)
     np.testing.assert_allclose(got[:, 0], before[:, 0], rtol=1e-3)
     np.testing.assert_allclose(got[:, 1:], before[:, 1:], atol=2e-6)
     assert not (tmp_path / "run" / run_folder.CAMERAS).exists()
