@@ -355,6 +355,33 @@ def test_our_adam_hands_channels_last_parameters_to_the_fused_kernel_as_views_bi
     assert finals[1][0].is_contiguous(memory_format=cl)
 
 
+def test_without_a_fused_kernel_the_optimizer_is_torchs_adam_bit_for_bit():
+    """The fallback for a torch without a fused Adam on the device (pyproject allows torch >= 2.3; the CPU's came in
+    2.4): build_optimizer then asks for fused=False, and train.optimizer.Adam steps exactly as torch's Adam does."""
+    from camless_wild.networks import CamLessModel, ModelOptions
+    from camless_wild.train.builders import build_optimizer
+    from camless_wild.train.optimizer import Adam
+
+    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18"))
+    opt = build_optimizer(model, TrainConfig(), torch.device("meta"))  # a device without a fused Adam
+    assert isinstance(opt, Adam) and not opt.defaults["fused"]
+    cl = torch.channels_last
+    g = torch.Generator().manual_seed(1)
+    start = [torch.randn(4, 3, 3, 3, generator=g).to(memory_format=cl), torch.randn(5, generator=g)]
+    grads = [[torch.randn(p.shape, generator=g).to(memory_format=cl if p.dim() == 4 else torch.contiguous_format)
+              for p in start] for _ in range(3)]  # fmt: skip
+    finals = []
+    for cls in (torch.optim.Adam, Adam):
+        ps = [p.clone().requires_grad_() for p in start]
+        opt = cls(ps, lr=1e-3, fused=False)
+        for gs in grads:
+            for p, gr in zip(ps, gs):
+                p.grad = gr.clone()
+            opt.step()
+        finals.append([p.detach().clone() for p in ps] + [opt.state[p]["exp_avg_sq"] for p in ps])
+    assert (finals[1][0] - start[0]).abs().min().item() > 0 and all(torch.equal(a, b) for a, b in zip(*finals))
+
+
 def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
     """--amp autocasts the networks only: with depth, pose and K given, the warp under bfloat16 autocast is the float32
     warp exactly (a bfloat16 bmm would move a pixel coordinate of 192 by up to 0.5 px), and training steps stay finite."""
