@@ -49,14 +49,37 @@ def _register() -> None:
 _register()
 
 
+def _error(msg: str, code: int) -> None:
+    console.print(f"[bold red]error:[/] {escape(' '.join(msg.split()))}", highlight=False, soft_wrap=True)
+    sys.exit(code)
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: a CamlessError becomes one line on stderr and exit status 2."""
+    """Entry point: a CamlessError becomes one line on stderr and exit status 2, and so does a usage error (an unknown
+    option, a value of the wrong type or out of range: click's message and where the command's --help is)."""
+    try:  # typer >= 0.2x carries its own copy of click
+        from typer._click import exceptions as click_errors
+    except ImportError:
+        from click import exceptions as click_errors
+
     try:
-        app(args=argv, prog_name="camless")
+        rv = app(args=argv, prog_name="camless", standalone_mode=False)
     except CamlessError as e:
-        msg = " ".join(str(e).split())
-        console.print(f"[bold red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True)
-        sys.exit(2)
+        _error(str(e), 2)
+    except click_errors.NoArgsIsHelpError as e:  # `camless` or a group alone: its help, as click shows it
+        from typer import rich_utils
+
+        rich_utils.rich_format_error(e)
+        sys.exit(e.exit_code)
+    except click_errors.UsageError as e:
+        where = f" (camless {' '.join(e.ctx.command_path.split()[1:])} --help)" if e.ctx is not None else ""
+        _error(e.format_message() + where.replace("camless  --help", "camless --help"), e.exit_code)
+    except click_errors.ClickException as e:
+        _error(e.format_message(), e.exit_code)
+    except click_errors.Abort:
+        _error("aborted", 1)
+    if isinstance(rv, int):  # typer.Exit(code) and ctx.exit(code) come back as their code without standalone_mode
+        sys.exit(rv)
 
 
 if __name__ == "__main__":  # run as a file: use the package module, where the commands are registered

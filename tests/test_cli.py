@@ -103,9 +103,21 @@ def test_info_lists_engines():
     assert "torch" in r.stdout and "resnext50_32x4d" in r.stdout
 
 
-def test_unknown_command_is_a_usage_error():
-    r = run("no-such-command")
-    assert r.returncode == 2 and "No such command" in r.stderr
+def test_usage_errors_are_one_line_and_exit_2():
+    """An unknown command or option, a value of the wrong type or not among the choices, an extra argument: one line
+    `error: ...` naming where the --help is (click's own display is a box of five or six lines)."""
+    for args, says in (
+        (["no-such-command"], "error: No such command 'no-such-command'. (camless --help)"),
+        (["train", "--workers", "abc"], "error: Invalid value for '--workers'"),
+        (["ingest", "x", "--executor", "bogus"], "'bogus' is not one of 'local', 'dask'. (camless ingest --help)"),
+        (["info", "extra"], "error: Got unexpected extra argument(s) (extra) (camless info --help)"),
+        (["train", "--no-such-option"], "error: No such option: --no-such-option"),
+    ):
+        r = run(*args)
+        lines = [line for line in r.stderr.splitlines() if line.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and says in lines[0], (args, r.stderr)
+    r = run()  # no command: the help, as before
+    assert r.returncode == 2 and "Usage: camless" in r.stdout + r.stderr
 
 
 def test_camless_error_is_one_line_and_exit_2():
