@@ -59,18 +59,48 @@ def _link_chain(path: Path) -> list[Path]:
     return chain
 
 
-def output_target(path: Path) -> Path:
-    """The file a write to `path` replaces: symlinks followed; ConfigError for a folder or a system path on the way."""
-    chain = _link_chain(Path(path))
+def _refuse_system(path: Path, chain: list[Path], what: str) -> None:
     for p in chain + [Path(os.path.realpath(q.parent)) / q.name for q in chain]:  # folders that are links, too
         if any(p.is_relative_to(s) for s in _SYSTEM) and not any(p.is_relative_to(a) for a in _ALLOWED):
-            raise ConfigError(
-                f"will not write {path}: it is a system path ({p}), not a file; give a file's path, or --json - "
-                "for standard output"
-            )
+            raise ConfigError(f"will not write {path}: it is a system path ({p}), not {what}")
+
+
+def _refuse_file_above(path: Path, target: Path) -> None:
+    """ConfigError when an existing path above target is not a folder (mkdir would fail there)."""
+    for above in target.parents:
+        if above.exists():
+            if not above.is_dir():
+                raise ConfigError(f"will not write {path}: {above} is a file, not a folder; give a path in a folder")
+            return
+
+
+def output_target(path: Path) -> Path:
+    """The file a write to `path` replaces: symlinks followed; ConfigError for a folder or a system path on the way, or
+    a file where a folder above it must be."""
+    chain = _link_chain(Path(path))
+    _refuse_system(path, chain, "a file; give a file's path")
     if chain[-1].is_dir():
         raise ConfigError(f"will not write {path}: it is a folder; give a file's path")
+    _refuse_file_above(path, chain[-1])
     return chain[-1]
+
+
+def output_folder(path: Path, create: bool = False) -> Path:
+    """A folder a command writes into (--out): ConfigError for a system path, an existing file, or a file where a folder
+    above it must be; with create, made when missing (OutputError when the system refuses)."""
+    path = Path(path)
+    chain = _link_chain(path)
+    _refuse_system(path, chain, "a folder of yours; give another --out")
+    target = chain[-1]
+    if target.exists() and not target.is_dir():
+        raise ConfigError(f"will not write into {path}: it is a file, not a folder; give a folder's path")
+    _refuse_file_above(path, target)
+    if create:
+        try:
+            target.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OutputError(f"cannot create the folder {path} ({e.strerror}); give another --out") from None
+    return path
 
 
 # the system refused the bytes: a full disk or quota, a file size limit, a read-only file system
@@ -100,7 +130,10 @@ def atomic_output(path: Path, then: str = "rerun") -> Iterator[Path]:
     """`with atomic_output(p) as tmp: write(tmp)`: renamed over p (or over a symlink's target) on success, removed on
     any error; a write the system refuses (full disk, size limit) is an OutputError saying to make room, then `then`."""
     path = output_target(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot create the folder {path.parent} for {path.name} ({e.strerror})") from None
     tmp = temp_path(path)
     tmp.unlink(missing_ok=True)
     try:

@@ -45,6 +45,28 @@ def bar(label: str, total: int | None, *columns: ProgressColumn) -> tuple[Progre
 def _check_json_path(value):
     """--json is checked before any work: `-` (stdout) or a path the atomic writer accepts (camless_wild.io)."""
     if value is not None and str(value) != "-":
+        from camless_wild.errors import ConfigError
+        from camless_wild.io import output_target
+
+        try:
+            output_target(value)
+        except ConfigError as e:
+            raise ConfigError(f"{e}, or --json - for standard output") from None
+    return value
+
+
+def check_out_folder(value):
+    """--out FOLDER is checked before any work (camless_wild.io.output_folder): not a file, not a system path."""
+    if value is not None:
+        from camless_wild.io import output_folder
+
+        output_folder(value)
+    return value
+
+
+def check_out_file(value):
+    """--out FILE is checked before any work: a path the atomic writer accepts (camless_wild.io.output_target)."""
+    if value is not None:
         from camless_wild.io import output_target
 
         output_target(value)

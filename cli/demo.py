@@ -10,6 +10,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from camless_cli.choices import CameraMode, CameraModel
+from camless_cli.console import check_out_folder
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -17,7 +18,11 @@ commands = typer.Typer()  # registered by camless_cli.app
 @commands.command(epilog="Examples:\n\n  camless demo\n\n  camless demo --out demo --steps 2000 --size 320x96")
 def demo(
     out: Path = typer.Option(
-        Path("demo"), "--out", "-o", help="Folder for the videos, shards, run, pictures and report.md."
+        Path("demo"),
+        "--out",
+        "-o",
+        help="Folder for the videos, shards, run, pictures and report.md.",
+        callback=check_out_folder,
     ),
     steps: int = typer.Option(
         500,

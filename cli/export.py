@@ -8,6 +8,7 @@ import typer
 from rich.console import Console
 
 from camless_cli.choices import ExportFormat, ExportWhat
+from camless_cli.console import check_out_file
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -22,7 +23,9 @@ def export(
     format: ExportFormat = typer.Option(
         ..., "--format", help="onnx, torchscript, or weights (for camless predict / eval / calibrate)."
     ),
-    out: Path = typer.Option(..., "--out", "-o", help="Output file (with --what all: _depth and _pose are added)."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Output file (with --what all: _depth and _pose are added).", callback=check_out_file
+    ),
     what: ExportWhat = typer.Option(
         ExportWhat.depth, help="depth (disparity + uncertainty), pose (pose + camera) or all."
     ),

@@ -13,7 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from camless_cli.choices import Executor, OnOff
-from camless_cli.console import json_option, json_to_stdout, write_result
+from camless_cli.console import check_out_folder, json_option, json_to_stdout, write_result
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -34,7 +34,9 @@ def ingest(
         ...,
         help="URL lists (.txt one per line), URL tables (.csv, .tsv, .parquet with a url column), URLs, video files or folders.",
     ),
-    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder: shards/, manifest.csv, stats.json."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Dataset folder: shards/, manifest.csv, stats.json.", callback=check_out_folder
+    ),
     fps: float = typer.Option(10.0, help="Frames per second to sample, by timestamp."),
     size: str = typer.Option("640x192", help="Stored frame size WxH (resize to the width, centre crop)."),
     min_motion: float = typer.Option(

@@ -8,7 +8,7 @@ import typer
 from rich.table import Table
 
 from camless_cli.choices import GroundTruth, OnOff, Resize
-from camless_cli.console import bar
+from camless_cli.console import bar, check_out_file, check_out_folder
 from camless_cli.console import out as stdout
 
 group = typer.Typer(
@@ -25,7 +25,7 @@ def prepare(
     split: str = typer.Option(
         "eigen_zhou", help="Split name (eigen_zhou, eigen_zhou_val, eigen, ...) or a split file."
     ),
-    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder for the shards."),
+    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder for the shards.", callback=check_out_folder),
     resize: Resize = typer.Option(
         Resize.crop, help="crop: width 640 keeping aspect + centre crop (in-the-wild); direct: stretch (monodepth2)."
     ),
@@ -77,7 +77,7 @@ def prepare(
 def export_gt(
     root: Path = typer.Argument(..., help="KITTI raw root (with data_depth_annotated/ for eigen_benchmark)."),
     split: str = typer.Option("eigen", help="eigen, eigen_benchmark or a split file."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output .npz."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output .npz.", callback=check_out_file),
     source: GroundTruth = typer.Option(
         GroundTruth.auto, help="velodyne (Eigen protocol), annotated (improved GT) or auto (by split)."
     ),

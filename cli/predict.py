@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from camless_cli.choices import Backend
+from camless_cli.console import check_out_folder
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -20,7 +21,7 @@ commands = typer.Typer()  # registered by camless_cli.app
 def predict(
     run: Path = typer.Argument(..., help="Run folder or checkpoint file."),
     inputs: list[str] = typer.Argument(..., help="Images, folders or videos."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder.", callback=check_out_folder),
     scale: float = typer.Option(
         1.0, help="Multiply the relative depth by this to make it metric (e.g. from a known height)."
     ),

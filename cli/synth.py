@@ -8,6 +8,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from camless_cli.console import check_out_folder
 from camless_wild.data.synth import SynthConfig
 
 commands = typer.Typer()  # registered by camless_cli.app
@@ -18,7 +19,9 @@ commands = typer.Typer()  # registered by camless_cli.app
     "  camless ingest data/synth --out data/synthetic --size 192x64"
 )
 def synth(
-    out: Path = typer.Option(..., "--out", "-o", help="Folder for <name>.mp4 and <name>.npz."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Folder for <name>.mp4 and <name>.npz.", callback=check_out_folder
+    ),
     frames: int = typer.Option(100, min=3, help="Number of frames."),
     size: str = typer.Option("192x64", help="Frame size WxH."),
     seed: int = typer.Option(0, help="World and trajectory seed: the same seed gives the same world."),

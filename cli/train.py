@@ -21,6 +21,7 @@ from camless_cli.choices import (
     PrincipalPoint,
     Upsample,
 )
+from camless_cli.console import check_out_folder
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -60,7 +61,9 @@ def _focal(value: Optional[str]) -> Optional[float]:
 
 @commands.command(epilog=EXAMPLE)
 def train(
-    out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.json, checkpoints/, metrics.jsonl, tb/."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Run folder: config.json, checkpoints/, metrics.jsonl, tb/.", callback=check_out_folder
+    ),
     data: Optional[list[str]] = typer.Option(
         None, help="DIR with one sub-folder per dataset, or name=PATH (repeatable)."
     ),

@@ -230,3 +230,23 @@ def test_json_to_stdout_and_the_atomic_writer_keeps_special_files(tmp_path):
             r.stderr
         )
     assert dev_stdout_state() == before and not (tmp_path / "o").exists()
+
+
+def test_an_output_path_blocked_by_a_file_or_a_system_path_is_one_line_before_any_work(tmp_path):
+    """--out FOLDER and --out / --json FILE are checked before the command works: a file where a folder must be (the
+    output itself, or a folder above it) and a system path are one `error:` line, exit 2, nothing written."""
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    for args in (
+        ["info", "--json", str(blocker / "x.json")],
+        ["synth", "--out", str(blocker)],
+        ["synth", "--out", str(blocker / "sub")],
+        ["ingest", str(tmp_path / "none.mp4"), "--out", "/proc/camless-test"],
+        ["train", "--data", str(tmp_path), "--out", str(blocker)],
+        ["export", str(tmp_path), "--format", "weights", "--out", str(blocker / "w.pt")],
+        ["kitti", "export-gt", str(tmp_path), "--out", "/proc/x.npz"],
+    ):
+        r = run(*args)
+        lines = [line for line in r.stderr.splitlines() if line.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: will not write"), (args, r.stderr)
+    assert blocker.read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
