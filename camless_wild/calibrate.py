@@ -129,7 +129,8 @@ def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: f
     """The self-calibration of a video file, exactly as `camless ingest` makes it: decoded at fps, resized and cropped to
     size, static frames dropped, into a temporary shard whose frames selfcalib reads. The camera's fields (status,
     reason, f_norm of the stored frames, f_norm_spread, windows, seconds) and fx, fy, cx, cy in pixels of the original
-    video (None when undetermined); a video ingest refuses is `undetermined` with the reason."""
+    video (None when undetermined); a video ingest refuses is `undetermined` with the reason, a file that is not a video
+    at all a DataError."""
     import os
     import tempfile
     import time
@@ -138,12 +139,17 @@ def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: f
     from camless_wild.data.ingest import IngestOptions, make_shard
     from camless_wild.data.shards import read_attrs
     from camless_wild.data.sources import expand_sources
+    from camless_wild.errors import SourceError
     from camless_wild.selfcalib import undetermined
     from camless_wild.sfm import load_pycolmap
 
     video = Path(video)
     if not video.is_file():
         raise DataError(f"video {video} does not exist")
+    try:
+        probe(video)  # a file that is no video at all is an error; a video ingest refuses (portrait...) is undetermined
+    except SourceError as e:
+        raise DataError(str(e)) from None
     load_pycolmap()
     t0 = time.time()
     (src,) = expand_sources([str(video)])

@@ -7,6 +7,7 @@ their owners; the rest is data, optimisation and logging. `resolve` turns --resu
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from enum import Enum
@@ -71,22 +72,24 @@ class TrainConfig:
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, not {v}")
-        if self.lr <= 0 or (self.camera_lr is not None and self.camera_lr <= 0):
-            raise ConfigError("--lr and --camera-lr must be positive")
+        for name in ("lr", "camera_lr", "refine_focal_lr", "lr_gamma"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):  # NaN and inf too: they would train NaN weights
+                raise ConfigError(f"--{name.replace('_', '-')} must be a positive finite number, not {v}")
         if self.focal is not None and not (0 < self.focal < 100):  # NaN fails too
             raise ConfigError(f"--focal is f/W, a positive number such as 0.9; not {self.focal}")
         if self.focal is not None and self.model.camera != "video":
             raise ConfigError("--focal gives every video's focal length; it needs --camera video")
         if self.camera_warmup < 0 or self.refine_focal_warmup < 0:
             raise ConfigError("--camera-warmup and --refine-focal-warmup must be >= 0 steps")
-        if not self.refine_focal_lr > 0:
-            raise ConfigError(f"--refine-focal-lr must be positive, not {self.refine_focal_lr}")
         if self.refine_focal and self.model.camera != "video":
             raise ConfigError("--refine-focal refines each video's own focal length; it needs --camera video")
         if self.kernels not in KERNELS:
             raise ConfigError(f"--kernels must be one of {', '.join(KERNELS)}, not '{self.kernels}'")
-        if self.workers < 0 or self.image_every < 0:
-            raise ConfigError("--workers and image_every must be >= 0")
+        if self.workers < 0:
+            raise ConfigError(f"--workers must be >= 0, not {self.workers}")
+        if self.image_every < 0:
+            raise ConfigError(f"image_every (steps between TensorBoard images) must be >= 0, not {self.image_every}")
         self.model.validate()
         return self
 

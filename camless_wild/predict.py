@@ -227,9 +227,10 @@ def predict(
                 if on_frame:
                     on_frame(p.name, n, expected)
         except (av.error.FFmpegError, SourceError) as e:
-            report["skipped"].append(f"{p}: cannot decode ({e.__class__.__name__})")
+            why = str(e) if isinstance(e, SourceError) else f"cannot decode ({e.__class__.__name__}: {e})"
+            report["skipped"].append(f"{p}: {why}")
             if on_item:
-                on_item(str(p), f"skipped after {n} frames: cannot decode")
+                on_item(str(p), f"skipped after {n} frames: {why}")
         finally:
             if writer is not None:
                 for pkt in st.encode():

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from camless_cli.console import emit, err, escape, json_option
+from camless_cli.console import emit, err, escape, json_option, positive_finite
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -43,7 +43,7 @@ def calibrate(
         help="With a run: a video; the K the run trained it on, else its self-calibration (the camera net's, for a "
         "--camera net run).",
     ),
-    fps: float = typer.Option(10.0, help="Sampling rate of the frames."),
+    fps: float = typer.Option(10.0, help="Sampling rate of the frames.", callback=positive_finite),
     size: str = typer.Option("640x192", help="Self-calibration: the frame size ingest stores (resize, centre crop)."),
     force: bool = typer.Option(False, "--force", help="Dataset folder: calibrate every shard again."),
     json_path: Optional[Path] = json_option("the result"),

@@ -64,6 +64,17 @@ def check_out_folder(value):
     return value
 
 
+def positive_finite(ctx, param, value):
+    """A number option that must be positive and finite (a rate, a scale): ConfigError otherwise (NaN, inf, 0, < 0)."""
+    import math
+
+    if value is not None and not (math.isfinite(value) and value > 0):
+        from camless_wild.errors import ConfigError
+
+        raise ConfigError(f"{param.opts[0]} must be a positive finite number, not {value}")
+    return value
+
+
 def check_out_file(value):
     """--out FILE is checked before any work: a path the atomic writer accepts (camless_wild.io.output_target)."""
     if value is not None:

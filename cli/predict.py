@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from camless_cli.choices import Backend
-from camless_cli.console import check_out_folder
+from camless_cli.console import check_out_folder, positive_finite
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -23,9 +23,13 @@ def predict(
     inputs: list[str] = typer.Argument(..., help="Images, folders or videos."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder.", callback=check_out_folder),
     scale: float = typer.Option(
-        1.0, help="Multiply the relative depth by this to make it metric (e.g. from a known height)."
+        1.0,
+        help="Multiply the relative depth by this to make it metric (e.g. from a known height).",
+        callback=positive_finite,
     ),
-    fps: Optional[float] = typer.Option(None, help="For videos: sample at this rate (default: every frame)."),
+    fps: Optional[float] = typer.Option(
+        None, help="For videos: sample at this rate (default: every frame).", callback=positive_finite
+    ),
     save: str = typer.Option(
         "disp,unc,depth",
         help="What to write per frame: disp (PNG), unc (uncertainty PNG), depth (float16 .npy; one [N,H,W] array per video).",
@@ -56,7 +60,7 @@ def predict(
     def on_item(
         p: str, status: str
     ) -> None:  # the bar keeps the item's count: the last line a log shows is the last video's
-        progress.console.print(f"{escape(p)}: {escape(status)}", highlight=False)
+        progress.console.print(f"{escape(p)}: {escape(status)}", highlight=False, soft_wrap=True)
 
     with progress:
         res = run_predict(loaded, list(inputs), out, scale, fps, keys, on_item=on_item, on_frame=on_frame)
@@ -65,4 +69,8 @@ def predict(
         + (f"; {len(res['skipped'])} skipped" if res["skipped"] else "")
     )
     for s in res["skipped"]:
-        console.print(f"[yellow]skipped[/] {escape(s)}")
+        console.print(f"[yellow]skipped[/] {escape(s)}", soft_wrap=True)
+    if res["files"] == 0:
+        from camless_wild.errors import DataError
+
+        raise DataError(f"nothing predicted: none of the {len(inputs)} input(s) could be read (skipped above)")

@@ -8,6 +8,7 @@ stats.json, and resumes through data/resume.py.
 from __future__ import annotations
 
 import functools
+import math
 import os
 import time
 import traceback
@@ -44,14 +45,14 @@ class IngestOptions:
 
     def validate(self) -> IngestOptions:
         """ConfigError for options no source could satisfy; returns self."""
-        if not self.fps > 0:
-            raise ConfigError(f"--fps must be positive, not {self.fps}")
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise ConfigError(f"--fps must be a positive finite number, not {self.fps}")
         for name, v in (("width", self.width), ("height", self.height)):
             if v <= 0 or v % 32:
                 raise ConfigError(
                     f"--size: the {name} must be a positive multiple of 32 (the encoder downsamples 32x), not {v}"
                 )
-        if self.motion.min_motion < 0:
+        if not self.motion.min_motion >= 0:  # NaN too
             raise ConfigError(f"--min-motion must be >= 0, not {self.motion.min_motion}")
         if self.motion.min_segment < 3:
             raise ConfigError(
