@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> None:
         _error(e.format_message() + where.replace("camless  --help", "camless --help"), e.exit_code)
     except click_errors.ClickException as e:
         _error(e.format_message(), e.exit_code)
-    except click_errors.Abort:
+    except typer.Abort:
         _error("aborted", 1)
     if isinstance(rv, int):  # typer.Exit(code) and ctx.exit(code) come back as their code without standalone_mode
         sys.exit(rv)

@@ -40,7 +40,7 @@ def synth(
 ) -> None:
     """Render a synthetic driving sequence (known camera, depth and poses) as H.264 mp4 + npz ground truth."""
     from camless_wild.data.frames import parse_size
-    from camless_wild.data.synth import write_synthetic
+    from camless_wild.data.synth import file_stem, write_synthetic
 
     w, h = parse_size(size, multiple=2, minimum=16)  # H.264 with 4:2:0 chroma
     cfg = SynthConfig(
@@ -55,7 +55,8 @@ def synth(
         yaw_amplitude=yaw,
         pitch_amplitude=pitch,
         roll_amplitude=roll,
-    )
+    ).validate()
+    file_stem(cfg, name)  # before the bar: a bad name is one line
     p = Progress(
         TextColumn("[bold]synth"),
         BarColumn(),

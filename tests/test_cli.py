@@ -250,3 +250,24 @@ def test_an_output_path_blocked_by_a_file_or_a_system_path_is_one_line_before_an
         lines = [line for line in r.stderr.splitlines() if line.strip()]
         assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: will not write"), (args, r.stderr)
     assert blocker.read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_numbers_no_command_can_use_are_one_line_before_any_work(tmp_path):
+    """NaN, inf, zero or negative where a rate, a scale or a learning rate must be positive (NaN learning rates trained
+    NaN weights, exit 0), a synthetic camera or name that cannot be: one `error:` line, exit 2, nothing written."""
+    out = tmp_path / "o"
+    for args, says in (
+        (["calibrate", str(tmp_path / "v.mp4"), "--fps", "inf"], "--fps must be a positive finite number"),
+        (["predict", str(tmp_path), "x.jpg", "--out", str(out), "--scale", "nan"], "--scale must be a positive"),
+        (["predict", str(tmp_path), "x.mp4", "--out", str(out), "--fps", "-1"], "--fps must be a positive"),
+        (["ingest", str(tmp_path / "v.mp4"), "--out", str(out), "--fps", "inf"], "--fps must be a positive"),
+        (["train", "--data", str(tmp_path), "--out", str(out), "--lr", "nan"], "--lr must be a positive finite"),
+        (["train", "--data", str(tmp_path), "--out", str(out), "--camera-lr", "inf"], "--camera-lr must be"),
+        (["synth", "--out", str(out), "--fx", "0"], "--fx must be f/W"),
+        (["synth", "--out", str(out), "--fps", "-1"], "--fps must be a frame rate"),
+        (["synth", "--out", str(out), "--name", "../escape"], "--name is a file stem inside --out"),
+    ):
+        r = run(*args)
+        lines = [line for line in r.stderr.splitlines() if line.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and says in lines[0], (args, r.stderr)
+    assert list(tmp_path.iterdir()) == []

@@ -8,6 +8,7 @@ The camera drives forward with smooth yaw (turning left and right), small pitch 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -36,6 +37,28 @@ class SynthConfig:
     @property
     def K_norm(self) -> tuple[float, float, float, float]:
         return (self.fx_norm, self.fx_norm * self.width / self.height, self.cx_norm, self.cy_norm)
+
+    def validate(self) -> SynthConfig:
+        """ConfigError for a camera or a motion no video can have; returns self."""
+        from camless_wild.errors import ConfigError
+
+        checks = (
+            ("--fps", self.fps, math.isfinite(self.fps) and round(self.fps) >= 1, "a frame rate of 1 or more"),
+            ("--fx", self.fx_norm, math.isfinite(self.fx_norm) and 0 < self.fx_norm < 100, "f/W, e.g. 0.7"),
+            ("--cx", self.cx_norm, math.isfinite(self.cx_norm) and 0 <= self.cx_norm <= 1, "cx/W, within 0..1"),
+            ("--cy", self.cy_norm, math.isfinite(self.cy_norm) and 0 <= self.cy_norm <= 1, "cy/H, within 0..1"),
+            ("speed", self.speed, math.isfinite(self.speed) and self.speed > 0, "metres a frame, above 0"),
+            ("supersample", self.supersample, self.supersample >= 1, "samples a pixel's side, 1 or more"),
+            ("blur", self.blur, math.isfinite(self.blur) and self.blur >= 0, "a sigma in pixels, 0 or more"),
+        )
+        for name, value, ok, what in checks:
+            if not ok:
+                raise ConfigError(f"{name} must be {what}, not {value}")
+        for name in ("yaw", "pitch", "roll"):
+            v = getattr(self, f"{name}_amplitude")
+            if not (math.isfinite(v) and abs(v) < 1.5):
+                raise ConfigError(f"--{name} is an amplitude in radians (e.g. 0.1), not {v}")
+        return self
 
     @property
     def K(self) -> np.ndarray:
@@ -159,6 +182,17 @@ def render_frames(cfg: SynthConfig, workers: int | None = None):
         yield from pool.imap(_render_one, range(cfg.frames), chunksize=2)
 
 
+def file_stem(cfg: SynthConfig, name: str | None = None) -> str:
+    """The file stem of cfg's video and sidecar: `name`, or one made of the seed, size and frames; ConfigError for a
+    name that is not a plain file stem (it would write outside the output folder)."""
+    from camless_wild.errors import ConfigError
+
+    stem = name or f"synth_s{cfg.seed}_{cfg.width}x{cfg.height}_{cfg.frames}"
+    if Path(stem).name != stem or stem in (".", "..") or "\0" in stem:
+        raise ConfigError(f"--name is a file stem inside --out (no folders), not '{stem}'")
+    return stem
+
+
 def write_synthetic(
     out_dir: Path, cfg: SynthConfig, name: str | None = None, progress=None, workers: int | None = None
 ) -> tuple[Path, Path]:
@@ -168,9 +202,10 @@ def write_synthetic(
 
     from camless_wild.io import atomic_replace
 
+    cfg.validate()
+    stem = file_stem(cfg, name)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    stem = name or f"synth_s{cfg.seed}_{cfg.width}x{cfg.height}_{cfg.frames}"
     mp4, npz = out_dir / f"{stem}.mp4", out_dir / f"{stem}.npz"
     poses = trajectory(cfg)
     depths = np.zeros((cfg.frames, cfg.height, cfg.width), np.float32)
