@@ -104,8 +104,11 @@ class TrainConfig:
         """A config from its JSON form (also the flat form of runs before the nested config); ConfigError naming the
         key when a key is unknown or a value has the wrong type."""
         d = dict(d)
-        model = dict(d.pop("model", None) or {})
-        loss = dict(d.pop("loss", None) or {})
+        for part in ("model", "loss"):
+            if part in d and not isinstance(d[part], dict):
+                raise ConfigError(f"{where}: '{part}' must be an object of options ({{...}}), not {d[part]!r}")
+        model = dict(d.pop("model", {}))
+        loss = dict(d.pop("loss", {}))
         names = {f.name for f in fields(cls)}
         model_names = {f.name for f in fields(ModelOptions)}
         loss_names = {f.name for f in fields(LossOptions)}

@@ -144,7 +144,16 @@ def kitti_eigen_benchmark(
 
 
 def _seqs(text: str) -> list[str]:
-    return [f"{int(s):02d}" for s in text.split(",") if s.strip()]
+    """--seq "09,10" -> ["09", "10"]; ConfigError otherwise (also the options' callback: checked before any work)."""
+    from camless_wild.errors import ConfigError
+
+    try:
+        seqs = [f"{int(s):02d}" for s in text.split(",") if s.strip()]
+    except ValueError:
+        seqs = []
+    if not seqs or any(int(s) < 0 for s in seqs):
+        raise ConfigError(f"--seq is a comma-separated list of sequence numbers such as 09,10, not '{text}'")
+    return seqs
 
 
 @group.command(
@@ -153,7 +162,7 @@ def _seqs(text: str) -> list[str]:
 def kitti_odom(
     run: Path = typer.Argument(...),
     odom: Path = typer.Option(..., help="KITTI odometry root (sequences/, poses/)."),
-    seq: str = typer.Option("09,10", help="Comma-separated sequences."),
+    seq: str = typer.Option("09,10", help="Comma-separated sequences.", callback=lambda v: _seqs(v) and v),
     json_path: Optional[Path] = json_option("the results"),
     device: Optional[str] = typer.Option(None),
 ) -> None:
@@ -179,7 +188,7 @@ def kitti_odom(
 def intrinsics(
     run: Path = typer.Argument(...),
     odom: Optional[Path] = typer.Option(None, help="KITTI odometry root."),
-    seq: str = typer.Option("09,10"),
+    seq: str = typer.Option("09,10", help="Comma-separated sequences.", callback=lambda v: _seqs(v) and v),
     video: Optional[Path] = typer.Option(
         None, help="Any video: estimate its camera (normalised to the original frames)."
     ),

@@ -266,6 +266,7 @@ def test_numbers_no_command_can_use_are_one_line_before_any_work(tmp_path):
         (["synth", "--out", str(out), "--fx", "0"], "--fx must be f/W"),
         (["synth", "--out", str(out), "--fps", "-1"], "--fps must be a frame rate"),
         (["synth", "--out", str(out), "--name", "../escape"], "--name is a file stem inside --out"),
+        (["eval", "kitti-odom", str(tmp_path), "--odom", str(tmp_path), "--seq", "ab,,"], "--seq is a comma-sep"),
     ):
         r = run(*args)
         lines = [line for line in r.stderr.splitlines() if line.strip()]

@@ -36,6 +36,8 @@ def test_refused_schemes_and_local_paths(tmp_path):
     f.write_bytes(b"x")
     assert make_source(str(f)).kind == "file"
     assert make_source("v.mp4", base=tmp_path).source == str(f.resolve())
+    s = make_source("a\0b.mp4")  # a list file with a NUL byte in a line: that source refused, not a traceback
+    assert s.kind == "refused" and "NUL" in s.reason
 
 
 def test_list_parsing_comments_blanks_duplicates_and_csv(tmp_path):

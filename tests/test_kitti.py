@@ -13,7 +13,7 @@ from helpers import build_kitti_tree, run_with_file_size_limit
 
 from camless_wild.data.kitti import groundtruth, layout
 from camless_wild.data.kitti import prepare as kitti_prepare
-from camless_wild.errors import CamlessError
+from camless_wild.errors import CamlessError, DataError
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
@@ -102,6 +102,12 @@ def test_export_gt_cli_and_missing_files(sample, tmp_path):
     r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt2.npz", "--skip-missing")
     assert r.returncode == 0 and "2 skipped" in r.stdout
     assert len(groundtruth.load_gt(tmp_path / "gt2.npz")[0]) == 1
+    np.save(tmp_path / "plain.npy", np.zeros(3))
+    (tmp_path / "text.npz").write_text("not a zip")
+    np.savez(tmp_path / "other.npz", x=np.zeros(2))
+    for name in ("plain.npy", "text.npz", "other.npz"):  # a file that is not ground truth: one clear error
+        with pytest.raises(DataError, match="is not a ground-truth .npz"):
+            groundtruth.load_gt(tmp_path / name)
 
 
 @pytest.fixture(scope="module")

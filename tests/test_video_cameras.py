@@ -21,7 +21,7 @@ from camless_wild.data.ingest import IngestOptions, ingest
 from camless_wild.data.shards import ShardReader, list_shards, write_camera
 from camless_wild.data.sources import expand_sources
 from camless_wild.data.synth import SynthConfig, write_synthetic
-from camless_wild.errors import CamlessError, DataError
+from camless_wild.errors import CamlessError, ConfigError, DataError
 from camless_wild.geometry import adjust_intrinsics
 from camless_wild.selfcalib import VideoCamera, undetermined
 from camless_wild.train.trainer import Trainer, model_changes
@@ -165,6 +165,12 @@ def test_focal_flag_errors_are_one_line(videos, tmp_path):
         [*base, "--focal", "0.9", "--camera", "net", "--out", str(tmp_path / "n")], capture_output=True, text=True
     )
     assert r.returncode == 2 and "needs --camera video" in r.stderr
+
+
+def test_a_config_whose_model_or_loss_is_not_an_object_is_refused():
+    for bad in ({"loss": "x"}, {"model": None}, {"model": [1, 2]}):  # "model": null once meant the defaults, silently
+        with pytest.raises(ConfigError, match="must be an object of options"):
+            TrainConfig.from_dict(bad)
 
 
 def test_legacy_configs_map_to_the_camera_modes():

@@ -69,6 +69,8 @@ def make_source(text: str, base: Path | None = None) -> Source:
             )
         norm = normalise_url(text)
         return Source(uid_for(norm), norm, "url")
+    if "\0" in text:
+        return Source(uid_for(text), text.replace("\0", "\\0"), "refused", "a NUL byte in the path: not a file name")
     p = Path(text).expanduser()
     if not p.is_absolute() and base is not None:
         p = base / p

@@ -162,12 +162,20 @@ def load_gt(path: Path) -> tuple[list[np.ndarray], list[str]]:
     """Ground truth written by export_gt (also reads monodepth2's gt_depths.npz `data` arrays)."""
     if not Path(path).is_file():
         raise DataError(f"ground truth file {path} does not exist; make it with camless kitti export-gt")
+    not_gt = DataError(f"{path} is not a ground-truth .npz (camless kitti export-gt, or monodepth2's gt_depths.npz)")
     try:
         z = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError):
+        raise not_gt from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise not_gt
+    try:
         if "data" in z.files:
             raise ValueError
         keys = sorted(k for k in z.files if k.startswith("depth_"))
         return [z[k] for k in keys], [str(x) for x in z["files"]]
+    except KeyError:
+        raise not_gt from None
     except ValueError:
         data = _object_arrays(Path(path), "data")  # monodepth2's object array, without unpickling arbitrary objects
         return [np.asarray(d, dtype=np.float32) for d in data], []
