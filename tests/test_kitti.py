@@ -102,6 +102,9 @@ def test_export_gt_cli_and_missing_files(sample, tmp_path):
     r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt2.npz", "--skip-missing")
     assert r.returncode == 0 and "2 skipped" in r.stdout
     assert len(groundtruth.load_gt(tmp_path / "gt2.npz")[0]) == 1
+    split.write_text(f"{DRIVE} 0000000006 l\n{DRIVE} 0000000007 l\n")  # nothing there: no empty file written
+    r = camless("kitti", "export-gt", sample, "--split", split, "--out", tmp_path / "gt3.npz", "--skip-missing")
+    assert r.returncode == 2 and "none of the 2 split frames" in r.stderr and not (tmp_path / "gt3.npz").exists()
     np.save(tmp_path / "plain.npy", np.zeros(3))
     (tmp_path / "text.npz").write_text("not a zip")
     np.savez(tmp_path / "other.npz", x=np.zeros(2))

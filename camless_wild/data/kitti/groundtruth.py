@@ -103,6 +103,11 @@ def export_gt(
             f"{len(missing)} of {len(lines)} split frames have no {source} ground truth under {kitti.root} "
             f"(first: {', '.join(first)}); add the files or pass --skip-missing"
         )
+    if len(missing) == len(lines):
+        raise DataError(
+            f"none of the {len(lines)} split frames has {source} ground truth under {kitti.root}; is it the KITTI raw "
+            "root (the folder of the DATE folders), with the velodyne_points or the annotated depth unpacked?"
+        )
     skip = set(missing)
     arrays: dict[str, np.ndarray] = {}
     files = []
