@@ -44,9 +44,14 @@ def read_config_dict(run: Path) -> dict:
 
 
 def resolve_config(run: Path, resume: bool, config: Path | None, flags: dict[str, Any]) -> TrainConfig:
-    """The config of a `camless train` call into `run` (config.resolve): on --resume the run's own config.json, when it
-    has one, is the base."""
-    own = read_config(run) if resume and (Path(run) / CONFIG).is_file() else None
+    """The config of a `camless train` call into `run` (config.resolve): on --resume the run's own config.json is the
+    base, or, where it went missing, the one its latest checkpoint carries."""
+    own = None
+    if resume and (Path(run) / CONFIG).is_file():
+        own = read_config(run)
+    elif resume and latest(run) is not None:
+        ck = load_checkpoint(latest(run))
+        own = TrainConfig.from_dict(ck.get("config") or {}, f"the config in checkpoint {latest(run)}")
     return resolve(own, config, flags)
 
 

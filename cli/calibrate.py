@@ -56,6 +56,11 @@ def calibrate(
 
     if not target.exists():
         raise DataError(f"{target} does not exist; give a video file, a dataset folder or a run folder")
+    if video is not None and not _is_run(target):
+        raise DataError(
+            f"camless calibrate RUN VIDEO: {target} is not a run (a folder with config.json or checkpoints/, or a .pt "
+            f"file); for a video alone: camless calibrate VIDEO"
+        )
     if video is not None or _is_run(target):
         from camless_wild import run_folder
 
@@ -170,11 +175,24 @@ def _dataset(folder: Path, force: bool, json_path: Optional[Path]) -> None:
     emit({"folder": str(folder), "calibrated": [r.__dict__ for r in rows]}, json_path, [t])
 
 
+def _check_net(loaded, run: Path) -> None:
+    """A run without cameras.json must be a --camera net run: its camera net is what it learned K with."""
+    from camless_wild.errors import DataError
+
+    mode = loaded.config.model.camera
+    if mode != "net":
+        raise DataError(
+            f"{run} trained with --camera {mode} but its cameras.json is missing (a checkpoint outside its run "
+            f"folder, or the file was removed): give the run folder, or self-calibrate the video: camless calibrate VIDEO"
+        )
+
+
 def _net_run_cameras(run: Path, json_path: Optional[Path], device: Optional[str]) -> None:
     from camless_wild.calibrate import net_cameras_of_run
     from camless_wild.inference import load_model
 
     loaded = load_model(run, device)
+    _check_net(loaded, run)
     with err.status(f"the camera net of {escape(str(run))} on the videos it trained on"):
         videos = net_cameras_of_run(loaded)
     t = Table(title=f"cameras of the {len(videos)} video(s) {run} trained on (--camera net: mean ± std over pairs)")
@@ -191,6 +209,7 @@ def _camera_net(run: Path, video: Path, fps: float, json_path: Optional[Path], d
     from camless_wild.inference import load_model
 
     loaded = load_model(run, device)
+    _check_net(loaded, run)
     res = {"source": "net", **calibrate_video(loaded, video, fps)}
     w0, h0 = res["source_size"]
     t = Table(title=f"camera of {video.name} ({w0}x{h0}) by the camera net of {run}, {res['n_pairs']} frame pairs")

@@ -180,12 +180,14 @@ def train(
     """Train depth, pose and uncertainty from shards, each video with its own self-calibrated camera (the paper's recipe
     otherwise; --camera net is the paper's camera net)."""
     flags = dict(locals())  # every option by its name: a new option is one parameter here and one field in TrainConfig
-    from camless_wild.run_folder import resolve_config
+    from camless_wild.run_folder import latest, resolve_config
     from camless_wild.train import distributed
     from camless_wild.train.trainer import Trainer
 
     cfg = resolve_config(out, resume, config, flags)
     console = Console(stderr=True)
+    if resume and latest(out) is None:
+        console.print(f"--resume: {out} holds no checkpoint yet; a new run starts there", highlight=False)
     progress = Progress(
         TextColumn("[bold]train"),
         TextColumn("epoch {task.fields[epoch]}"),

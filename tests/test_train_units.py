@@ -197,6 +197,10 @@ def test_errors_stop_before_training(synthetic, tmp_path):
     assert (
         r.returncode == 2 and "--resume" in r.stderr and r.stderr.count("error:") == 1 and "Traceback" not in r.stderr
     )
+    (last,) = (tmp_path / "ok" / "checkpoints").glob("step_*.pt")
+    last.write_bytes(last.read_bytes()[:1000])  # cut short (a disk that filled up): --resume says what to do
+    r = _train("--data", tmp_path / "d", "--mix", "wild", "--out", tmp_path / "ok", "--resume")
+    assert r.returncode == 2 and "error: --resume: checkpoint" in r.stderr and "start a new --out" in r.stderr
 
 
 def test_resolve_flags_over_config_and_type_checked_values(tmp_path):

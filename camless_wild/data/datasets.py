@@ -145,8 +145,9 @@ def open_dataset(name: str, root: Path) -> NamedDataset:
     return ds
 
 
-def resolve_data(data: list[str]) -> dict[str, Path]:
-    """--data DIR (one sub-folder per dataset name) and/or --data name=PATH -> {name: path}."""
+def resolve_data(data: list[str], option: str = "--data") -> dict[str, Path]:
+    """--data DIR (one sub-folder per dataset name) and/or --data name=PATH -> {name: path}; `option` names the flag in
+    the messages (--data, --val)."""
     out: dict[str, Path] = {}
     for item in data:
         if "=" in item:
@@ -155,8 +156,9 @@ def resolve_data(data: list[str]) -> dict[str, Path]:
             continue
         root = Path(item)
         if not root.is_dir():
+            what = "is a file, not a folder" if root.exists() else "does not exist"
             raise DataError(
-                f"--data {root} does not exist; pass the folder that holds one sub-folder per dataset (e.g. data/wild)"
+                f"{option} {root} {what}; pass the folder that holds one sub-folder per dataset (e.g. data/wild)"
             )
         if (root / "shards").is_dir() or list(root.glob("*.h5")):
             out[root.name] = root
@@ -166,7 +168,7 @@ def resolve_data(data: list[str]) -> dict[str, Path]:
                 out[sub.name] = sub
     if not out:
         raise DataError(
-            f"no datasets found in --data {' '.join(data)}; each dataset is a folder with shards/ (from camless ingest)"
+            f"no datasets found in {option} {' '.join(data)}; each dataset is a folder with shards/ (from camless ingest)"
         )
     return out
 

@@ -22,8 +22,8 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return out
 
 
-def load_datasets(specs: list[str], mix: str | None):
-    paths = resolve_data(specs)
+def load_datasets(specs: list[str], mix: str | None, option: str = "--data"):
+    paths = resolve_data(specs, option)
     if mix is None:
         names = list(paths)
         weights = None

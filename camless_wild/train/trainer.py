@@ -19,7 +19,7 @@ from camless_wild.data.datasets import (
     check_given,
 )
 from camless_wild.device import autocast_dtype
-from camless_wild.errors import CamlessError, ConfigError, DataError
+from camless_wild.errors import CamlessError, ConfigError, DataError, WeightsError
 from camless_wild.losses import LossOutput
 from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed
@@ -121,7 +121,7 @@ class Trainer:
             )
             for d in self.datasets:
                 d.use_cameras(self.cameras)
-        self.val_datasets = load_datasets(cfg.val_data, None)[0] if cfg.val_data else []
+        self.val_datasets = load_datasets(cfg.val_data, None, "--val")[0] if cfg.val_data else []
 
     def _seed(self) -> None:
         torch.manual_seed(self.cfg.seed)
@@ -178,7 +178,12 @@ class Trainer:
         return p
 
     def _load(self, path: Path) -> None:
-        ck = run_folder.load_checkpoint(path)
+        try:
+            ck = run_folder.load_checkpoint(path)
+        except WeightsError as e:
+            before = [p for p in run_folder.list_checkpoints(self.run) if p != path]
+            then = f"delete it and rerun: --resume goes on from {before[-1].name}" if before else "start a new --out"
+            raise WeightsError(f"--resume: {str(e).split(';')[0]}; {then}") from None
         changed = model_changes(TrainConfig.from_dict(ck.get("config", {}), f"checkpoint {path}"), self.cfg)
         if changed:
             raise ConfigError(
