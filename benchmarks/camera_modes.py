@@ -80,7 +80,7 @@ def main() -> int:
             cams = run_folder.load_cameras(run)
             if cams is not None:
                 k = cams.videos[0].K_norm
-                how = cams.videos[0].source
+                how = cams.videos[0].found_by
             else:
                 k = [res["intrinsics"][x]["mean"] for x in ("fx", "fy", "cx", "cy")]
                 how = "camera net, mean over held-out pairs"

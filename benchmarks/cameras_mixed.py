@@ -134,11 +134,11 @@ def main() -> int:
             tr = truth[name][0]
             if mode != "net":
                 v = by[name]
-                f, how = v["K_norm"][0], f"{v['source']} ({v['status']}{', ' + v['reason'] if v['reason'] else ''})"
-                if v["source"] == "self-calibration":
+                f, how = v["K_norm"][0], f"{v['found_by']} ({v['status']}{', ' + v['reason'] if v['reason'] else ''})"
+                if v["found_by"] == "self-calibration":
                     bars.append((f"{mode} {name}: K within 3 %", abs(f / tr - 1) <= 0.03))
                 if name == "straight":
-                    bars.append((f"{mode} straight on the pooled f/W", v["source"] == "pooled"))
+                    bars.append((f"{mode} straight on the pooled f/W", v["found_by"] == "pooled"))
             else:
                 f = res["eval"][name]["intrinsics"]["fx"]["mean"] if name in res["eval"] else float("nan")
                 how = "camera net, held-out pairs"

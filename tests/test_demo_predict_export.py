@@ -83,8 +83,8 @@ def test_predict_on_wild_frames_and_a_real_video(demo, tmp_path):
     r = camless("predict", demo / "run", inputs, video, "--out", tmp_path / "out", "--fps", "5")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "broken.jpg" in r.stderr and "skipped" in r.stderr
-    r = camless("predict", demo / "run", inputs / "broken.jpg", "--out", tmp_path / "nothing")  # nothing to predict
-    assert r.returncode == 2 and "error: nothing predicted" in r.stderr, r.stderr[-2000:]
+    none = camless("predict", demo / "run", inputs / "broken.jpg", "--out", tmp_path / "nothing")  # nothing to predict
+    assert none.returncode == 2 and "error: nothing predicted" in none.stderr, none.stderr[-2000:]
     for f in wild.glob("*.jpg"):
         h, w = cv2.imread(str(f)).shape[:2]
         d = np.load(tmp_path / "out" / f"{f.stem}_depth.npy")

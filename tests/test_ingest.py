@@ -272,7 +272,8 @@ def test_help_has_an_example_and_empty_list_is_an_error(tmp_path):
     with pytest.raises(CamlessError, match="multiples of 32"):
         parse_size("640x100")
     for bad, msg in (
-        (dict(fps=0), "--fps must be positive"),
+        (dict(fps=0), "--fps must be a positive finite number"),
+        (dict(fps=float("inf")), "--fps must be a positive finite number"),
         (dict(width=100), "multiple of 32"),
         (dict(motion=MotionOptions(min_motion=-1)), "--min-motion"),
         (dict(download=DownloadOptions(cookies=str(tmp_path / "no_cookies.txt"))), "cookies file"),
