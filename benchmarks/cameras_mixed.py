@@ -1,8 +1,10 @@
 """Several cameras in one run (issue 23): three turning streets with cameras fx/W 0.55, 0.70, 0.90 (principal points
 off the centre) and one street that does not turn, ingested into one dataset (self-calibrated at ingest) and mixed in
-one `camless train`; the same data with `--camera net` (the paper's camera) beside it.
+one `camless train`; the same data with `--camera net` (the paper's camera) beside it, and with --modes refine, `--camera
+video --refine-focal` (each video's focal length refined photometrically from its self-calibration or the pooled one).
 
-    python benchmarks/cameras_mixed.py [--modes video,net] [--steps 1000] [--frames 200] [--val-frames 40] [--out bench_mixed]
+    python benchmarks/cameras_mixed.py [--modes video,net,refine] [--steps 1000] [--frames 200] [--val-frames 40]
+        [--out bench_mixed]
 
 Each camera also has a held-out street (seed + 100, --val-frames frames) evaluated on its own. The table: per video the K the
 run used against the truth and how it was found (video) or the camera net's mean over that camera's held-out pairs
@@ -100,7 +102,8 @@ def main() -> int:
             save_every=10**9,
             image_every=0,
             keep_checkpoints=1,
-            camera=mode,
+            camera="video" if mode == "refine" else mode,
+            refine_focal=mode == "refine",
             **({"camera_model": demo.camera_model, "principal_point": demo.principal_point} if mode == "net" else {}),
         )
         t1 = time.time()
@@ -135,6 +138,8 @@ def main() -> int:
             if mode != "net":
                 v = by[name]
                 f, how = v["K_norm"][0], f"{v['found_by']} ({v['status']}{', ' + v['reason'] if v['reason'] else ''})"
+                if v.get("refined_scale") is not None:
+                    how += f", refined x{v['refined_scale']:.4f}"
                 if v["found_by"] == "self-calibration":
                     bars.append((f"{mode} {name}: K within 3 %", abs(f / tr - 1) <= 0.03))
                 if name == "straight":
