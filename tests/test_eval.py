@@ -201,6 +201,17 @@ def test_end_to_end_kitti_and_shards(run, sample, one_frame, tmp_path):
     assert d["intrinsics"]["source"] == "run" and d["intrinsics"]["fx"]["mean"] == pytest.approx(0.65)
 
 
+def test_calibrate_of_a_video_run_without_its_cameras_is_one_error_line(run, tmp_path):
+    """A --camera video run whose cameras.json went missing is not a camera-net run: one error line (it printed the
+    untrained camera net's K)."""
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    (copy / "config.json").write_text((run / "run" / "config.json").read_text())
+    (copy / "checkpoints").symlink_to(run / "run" / "checkpoints")
+    r = camless("calibrate", copy, "--json", "-")
+    assert r.returncode == 2 and "trained with --camera video but its cameras.json is missing" in r.stderr, r.stderr
+
+
 def test_eval_json_to_every_stdout(run, tmp_path):
     from helpers import json_on_every_stdout
 

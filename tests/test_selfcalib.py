@@ -304,6 +304,11 @@ def test_calibrate_a_dataset_folder_without_decoding_again(tmp_path):
     assert r.returncode == 0 and json.loads(r.stdout)["calibrated"] == []
     r = camless("calibrate", tmp_path / "nowhere")
     assert r.returncode == 2 and r.stderr.count("error:") == 1
+    (tmp_path / "text.mp4").write_text("not a video")  # a file that is no video at all: an error, not a status
+    r = camless("calibrate", tmp_path / "text.mp4")
+    assert r.returncode == 2 and r.stderr.strip().startswith("error: text.mp4 is not a video"), r.stderr
+    r = camless("calibrate", tmp_path / "text.mp4", tmp_path / "text.mp4")  # RUN VIDEO without a run
+    assert r.returncode == 2 and "is not a run" in r.stderr, r.stderr
 
 
 def test_bad_videos_get_a_clear_status(tmp_path):
