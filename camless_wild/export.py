@@ -12,10 +12,6 @@ from camless_wild.inference import DepthOutputs, LoadedModel
 from camless_wild.io import atomic_output
 from camless_wild.options import EXPORT_FORMATS, EXPORT_PARTS
 
-FORMATS = EXPORT_FORMATS
-WHAT = EXPORT_PARTS
-
-
 DepthExport = DepthOutputs  # the depth net as exported (image -> disparity, uncertainty)
 
 
@@ -71,10 +67,10 @@ def export_weights(loaded: LoadedModel, out: Path) -> Path:
 
 
 def check_options(fmt: str, what: str) -> None:
-    if fmt not in FORMATS:
-        raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, not '{fmt}'")
-    if what not in WHAT:
-        raise ConfigError(f"--what must be one of {', '.join(WHAT)}, not '{what}'")
+    if fmt not in EXPORT_FORMATS:
+        raise ConfigError(f"--format must be one of {', '.join(EXPORT_FORMATS)}, not '{fmt}'")
+    if what not in EXPORT_PARTS:
+        raise ConfigError(f"--what must be one of {', '.join(EXPORT_PARTS)}, not '{what}'")
     if fmt == "onnx":
         try:
             import onnx  # noqa: F401  (torch's exporter writes through it)

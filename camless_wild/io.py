@@ -85,9 +85,9 @@ def output_target(path: Path) -> Path:
     return chain[-1]
 
 
-def output_folder(path: Path, create: bool = False) -> Path:
-    """A folder a command writes into (--out): ConfigError for a system path, an existing file, or a file where a folder
-    above it must be; with create, made when missing (OutputError when the system refuses)."""
+def output_folder(path: Path) -> Path:
+    """A folder a command writes into (--out), checked before any work: ConfigError for a system path, an existing
+    file, or a file where a folder above it must be (the command makes the folder itself)."""
     path = Path(path)
     chain = _link_chain(path)
     _refuse_system(path, chain, "a folder of yours; give another --out")
@@ -95,11 +95,6 @@ def output_folder(path: Path, create: bool = False) -> Path:
     if target.exists() and not target.is_dir():
         raise ConfigError(f"will not write into {path}: it is a file, not a folder; give a folder's path")
     _refuse_file_above(path, target)
-    if create:
-        try:
-            target.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise OutputError(f"cannot create the folder {path} ({e.strerror}); give another --out") from None
     return path
 
 

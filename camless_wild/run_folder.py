@@ -46,12 +46,11 @@ def read_config_dict(run: Path) -> dict:
 def resolve_config(run: Path, resume: bool, config: Path | None, flags: dict[str, Any]) -> TrainConfig:
     """The config of a `camless train` call into `run` (config.resolve): on --resume the run's own config.json is the
     base, or, where it went missing, the one its latest checkpoint carries."""
-    own = None
-    if resume and (Path(run) / CONFIG).is_file():
+    own, last = None, latest(run) if resume and config is None else None
+    if resume and config is None and (Path(run) / CONFIG).is_file():
         own = read_config(run)
-    elif resume and latest(run) is not None:
-        ck = load_checkpoint(latest(run))
-        own = TrainConfig.from_dict(ck.get("config") or {}, f"the config in checkpoint {latest(run)}")
+    elif last is not None:
+        own = TrainConfig.from_dict(load_checkpoint(last).get("config") or {}, f"the config in checkpoint {last}")
     return resolve(own, config, flags)
 
 

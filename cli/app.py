@@ -72,8 +72,8 @@ def main(argv: list[str] | None = None) -> None:
         rich_utils.rich_format_error(e)
         sys.exit(e.exit_code)
     except click_errors.UsageError as e:
-        where = f" (camless {' '.join(e.ctx.command_path.split()[1:])} --help)" if e.ctx is not None else ""
-        _error(e.format_message() + where.replace("camless  --help", "camless --help"), e.exit_code)
+        where = " (" + " ".join(["camless", *e.ctx.command_path.split()[1:], "--help"]) + ")" if e.ctx else ""
+        _error(e.format_message() + where, e.exit_code)
     except click_errors.ClickException as e:
         _error(e.format_message(), e.exit_code)
     except typer.Abort:

@@ -46,10 +46,9 @@ def _check_json_path(value):
     """--json is checked before any work: `-` (stdout) or a path the atomic writer accepts (camless_wild.io)."""
     if value is not None and str(value) != "-":
         from camless_wild.errors import ConfigError
-        from camless_wild.io import output_target
 
         try:
-            output_target(value)
+            check_out_file(value)
         except ConfigError as e:
             raise ConfigError(f"{e}, or --json - for standard output") from None
     return value

@@ -27,7 +27,7 @@ def demo(
     steps: int = typer.Option(
         500,
         min=1,
-        help="Training steps (500: 5-6 minutes of training at 192x64 on 2 slow CPU cores, measured; the demo 7.5 in all).",
+        help="Training steps (500: 5-6 minutes of training at 192x64 on 2 slow CPU cores, measured; the demo 7.5-9 in all).",
     ),
     size: str = typer.Option("192x64", help="Training size WxH."),
     frames: int = typer.Option(200, min=10, help="Frames of the training street."),

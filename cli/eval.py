@@ -156,13 +156,18 @@ def _seqs(text: str) -> list[str]:
     return seqs
 
 
+def _check_seqs(value: str) -> str:
+    _seqs(value)
+    return value
+
+
 @group.command(
     "kitti-odom", epilog="Example:\n\n  camless eval kitti-odom runs/camless --odom /data/kitti_odometry --seq 09,10"
 )
 def kitti_odom(
     run: Path = typer.Argument(...),
     odom: Path = typer.Option(..., help="KITTI odometry root (sequences/, poses/)."),
-    seq: str = typer.Option("09,10", help="Comma-separated sequences.", callback=lambda v: _seqs(v) and v),
+    seq: str = typer.Option("09,10", help="Comma-separated sequences.", callback=_check_seqs),
     json_path: Optional[Path] = json_option("the results"),
     device: Optional[str] = typer.Option(None),
 ) -> None:
@@ -188,7 +193,7 @@ def kitti_odom(
 def intrinsics(
     run: Path = typer.Argument(...),
     odom: Optional[Path] = typer.Option(None, help="KITTI odometry root."),
-    seq: str = typer.Option("09,10", help="Comma-separated sequences.", callback=lambda v: _seqs(v) and v),
+    seq: str = typer.Option("09,10", help="Comma-separated sequences.", callback=_check_seqs),
     video: Optional[Path] = typer.Option(
         None, help="Any video: estimate its camera (normalised to the original frames)."
     ),

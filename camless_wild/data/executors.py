@@ -200,9 +200,6 @@ def run_dask(
             cluster.close()
 
 
-EXECUTORS = options.EXECUTORS
-
-
 def run(
     executor: str,
     task: Task,
@@ -223,4 +220,4 @@ def run(
     else:
         from camless_wild.errors import ConfigError
 
-        raise ConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, not '{executor}'")
+        raise ConfigError(f"--executor must be one of {', '.join(options.EXECUTORS)}, not '{executor}'")

@@ -26,6 +26,7 @@ from camless_wild.data.sources import Source
 from camless_wild.data.video import DecodeStats, check_geometry, check_truncation, iter_subsampled, prefetch, probe
 from camless_wild.errors import ConfigError, SourceError
 from camless_wild.io import refused_write, refused_write_error
+from camless_wild.options import EXECUTORS
 
 RAW_DIR = "raw"
 
@@ -316,8 +317,8 @@ def ingest(
 ) -> tuple[list[ManifestRow], dict]:
     """Run (or resume) an ingest into `out`. Returns the manifest rows of this run's sources and the stats."""
     options.validate()
-    if executor not in executors.EXECUTORS:
-        raise ConfigError(f"--executor must be one of {', '.join(executors.EXECUTORS)}, not '{executor}'")
+    if executor not in EXECUTORS:
+        raise ConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, not '{executor}'")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()

@@ -293,9 +293,7 @@ def shards(
         ref = refs[0] if refs and all(r == refs[0] for r in refs) else None
         if ks and net:  # the camera net's K over pairs
             res["intrinsics"] = intrinsics_summary(np.concatenate(ks), ref)
-        elif (
-            calibrated
-        ):  # a run that does not learn K: the K it trained each video with, else the shard's self-calibration
+        elif calibrated:  # the K the run trained each video with, else the shard's self-calibration
             res["intrinsics"] = {**intrinsics_summary(np.array(calibrated), ref), "source": ", ".join(sorted(found))}
         out["datasets"][name] = res
     return out

@@ -180,10 +180,10 @@ class Trainer:
     def _load(self, path: Path) -> None:
         try:
             ck = run_folder.load_checkpoint(path)
-        except WeightsError as e:
+        except WeightsError:
             before = [p for p in run_folder.list_checkpoints(self.run) if p != path]
             then = f"delete it and rerun: --resume goes on from {before[-1].name}" if before else "start a new --out"
-            raise WeightsError(f"--resume: {str(e).split(';')[0]}; {then}") from None
+            raise WeightsError(f"--resume: checkpoint {path} cannot be read (damaged or cut short); {then}") from None
         changed = model_changes(TrainConfig.from_dict(ck.get("config", {}), f"checkpoint {path}"), self.cfg)
         if changed:
             raise ConfigError(
