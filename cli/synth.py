@@ -16,6 +16,7 @@ commands = typer.Typer()  # registered by camless_cli.app
 
 @commands.command(
     epilog="Examples:\n\n  camless synth --out data/synth --frames 200 --size 192x64 --seed 0\n\n"
+    "  camless synth --out data/synth --size 640x192 --fx 0.9 --k1 -0.25 --bonnet 0.15 --overlay\n\n"
     "  camless ingest data/synth --out data/synthetic --size 192x64"
 )
 def synth(
@@ -36,6 +37,12 @@ def synth(
         help="Amplitude (rad) of the roll oscillation. Focal lengths are observable only "
         "through rotation: raise these to make learned intrinsics identifiable.",
     ),
+    k1: float = typer.Option(
+        0.0, help="Radial distortion k1 of the lens (x_d = x_u (1 + k1 r^2 + k2 r^4); barrel below 0, e.g. -0.25)."
+    ),
+    k2: float = typer.Option(0.0, help="Radial distortion k2 of the lens."),
+    bonnet: float = typer.Option(0.0, help="Show the car's bonnet over this share of the height (e.g. 0.15); 0: none."),
+    overlay: bool = typer.Option(False, "--overlay", help="Burn a logo and a clock into the top-left corner."),
     name: str = typer.Option(None, help="File stem (default synth_s<seed>_<W>x<H>_<N>)."),
 ) -> None:
     """Render a synthetic driving sequence (known camera, depth and poses) as H.264 mp4 + npz ground truth."""
@@ -55,6 +62,10 @@ def synth(
         yaw_amplitude=yaw,
         pitch_amplitude=pitch,
         roll_amplitude=roll,
+        k1=k1,
+        k2=k2,
+        bonnet=bonnet,
+        overlay=overlay,
     ).validate()
     file_stem(cfg, name)  # before the bar: a bad name is one line
     p = Progress(
@@ -73,4 +84,5 @@ def synth(
     Console().print(
         f"{frames} frames {w}x{h} -> {mp4}\nground truth (depth, poses, K) -> {npz}\n"
         f"camera: fx/W {fxn:.4f}  fy/H {fyn:.4f}  cx/W {cxn:.4f}  cy/H {cyn:.4f}"
+        + ("" if k1 == 0 and k2 == 0 else f"  k1 {k1:g}  k2 {k2:g}")
     )

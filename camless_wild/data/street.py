@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from camless_wild.lens import distort, is_pinhole, undistort
+
 CAM_HEIGHT = 1.5
 ROAD_HALF = 5.5
 SKY, GROUND, FACADE, SIDEWALL, BOX = 0, 1, 2, 3, 4
@@ -37,6 +39,31 @@ class PixelGrid:
     width: int
     height: int
     sets: int = 1  # ray sets stacked one after the other (the sub-pixel samples), each the full grid
+    lens: tuple[float, float] = (0.0, 0.0)  # (k1, k2) of lens.py: the pixels' rays were undistorted
+
+    def _rectangle(self, xs: np.ndarray, ys: np.ndarray) -> tuple[float, float, float, float]:
+        """The pixel rectangle (u0, u1, v0, v1) holding the image through the lens of the normalised rectangle spanned by
+        xs, ys (undistorted coordinates of one object's corners): the rectangle, clipped to what the frame's rays
+        reach, has its boundary sampled and distorted (a monotone radial map takes the boundary to the boundary, so the
+        bounding box of the one is the other's), plus 2 pixels for the curve between samples."""
+        if not hasattr(self, "_reach"):
+            w, h = self.width, self.height
+            t = np.linspace(0, 1, 65)
+            u = np.r_[t * w - 0.5, np.full(65, w - 0.5), t * w - 0.5, np.full(65, -0.5)]  # the frame's outer edges
+            v = np.r_[np.full(65, -0.5), t * h - 0.5, np.full(65, h - 0.5), t * h - 0.5]
+            x, y = undistort((u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], *self.lens)
+            object.__setattr__(self, "_reach", (x.min(), x.max(), y.min(), y.max()))
+        rx0, rx1, ry0, ry1 = self._reach
+        x0, x1 = max(float(xs.min()), rx0), min(float(xs.max()), rx1)
+        y0, y1 = max(float(ys.min()), ry0), min(float(ys.max()), ry1)
+        if x0 > x1 or y0 > y1:
+            return 1.0, 0.0, 1.0, 0.0  # empty
+        t = np.linspace(0, 1, 33)
+        bx = np.r_[x0 + t * (x1 - x0), np.full(33, x1), x0 + t * (x1 - x0), np.full(33, x0)]
+        by = np.r_[np.full(33, y0), y0 + t * (y1 - y0), np.full(33, y1), y0 + t * (y1 - y0)]
+        dx, dy = distort(bx, by, *self.lens)
+        u, v = self.K[0, 0] * dx + self.K[0, 2], self.K[1, 1] * dy + self.K[1, 2]
+        return u.min() - 1, u.max() + 1, v.min() - 1, v.max() + 1
 
     def candidates(self, corners: np.ndarray, o: np.ndarray) -> list[np.ndarray]:
         """Corners of convex objects [B, C, 3] (world) seen from o -> per object the indices of the rays that can hit it:
@@ -52,8 +79,11 @@ class PixelGrid:
         v = self.K[1, 1] * cam[..., 1] / zs + self.K[1, 2]
         out = []
         n = self.width * self.height
+        bent = not is_pinhole(*self.lens)
         for b in range(len(corners)):
             ub, vb = u[b], v[b]
+            if bent and front[b]:
+                ub, vb = cam[b, :, 0] / z[b], cam[b, :, 1] / z[b]  # normalised, to _rectangle below
             if not front[b]:
                 ahead, behind = cam[b][z[b] > near], cam[b][z[b] <= near]
                 if not len(ahead):
@@ -67,6 +97,11 @@ class PixelGrid:
                 pz = np.maximum(pts[:, 2], near)
                 ub = np.clip(self.K[0, 0] * pts[:, 0] / pz + self.K[0, 2], -1e7, 1e7)
                 vb = np.clip(self.K[1, 1] * pts[:, 1] / pz + self.K[1, 2], -1e7, 1e7)
+                if bent:
+                    ub, vb = pts[:, 0] / pz, pts[:, 1] / pz
+            if bent:
+                u0f, u1f, v0f, v1f = self._rectangle(ub, vb)
+                ub, vb = np.array([u0f, u1f]), np.array([v0f, v1f])
             # 1 pixel of margin: the rays are within 1/4 pixel of the centres (supersampling), plus round-off
             u0, u1 = max(int(np.floor(ub.min())) - 1, 0), min(int(np.ceil(ub.max())) + 1, self.width - 1)
             v0, v1 = max(int(np.floor(vb.min())) - 1, 0), min(int(np.ceil(vb.max())) + 1, self.height - 1)

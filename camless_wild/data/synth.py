@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from camless_wild.data.street import PixelGrid, World
+from camless_wild.lens import covers_frame, is_pinhole, undistort
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,10 @@ class SynthConfig:
     roll_amplitude: float = 0.015
     supersample: int = 2
     blur: float = 0.0  # sigma (pixels) of a Gaussian lens blur of the colour image; 0: none
+    k1: float = 0.0  # radial distortion (lens.py, COLMAP's RADIAL): x_d = x_u (1 + k1 r^2 + k2 r^4); 0, 0: a pinhole
+    k2: float = 0.0
+    bonnet: float = 0.0  # the car's bonnet: a static band over this share of the frame's height at its centre; 0: none
+    overlay: bool = False  # a burned-in logo and clock in the top-left corner (the clock ticks once a second)
 
     @property
     def K_norm(self) -> tuple[float, float, float, float]:
@@ -50,6 +55,9 @@ class SynthConfig:
             ("speed", self.speed, math.isfinite(self.speed) and self.speed > 0, "metres a frame, above 0"),
             ("supersample", self.supersample, self.supersample >= 1, "samples a pixel's side, 1 or more"),
             ("blur", self.blur, math.isfinite(self.blur) and self.blur >= 0, "a sigma in pixels, 0 or more"),
+            ("--k1", self.k1, math.isfinite(self.k1) and abs(self.k1) < 2, "a radial coefficient, e.g. -0.1"),
+            ("--k2", self.k2, math.isfinite(self.k2) and abs(self.k2) < 2, "a radial coefficient, e.g. 0.02"),
+            ("--bonnet", self.bonnet, math.isfinite(self.bonnet) and 0 <= self.bonnet <= 0.5, "a share 0..0.5 of H"),
         )
         for name, value, ok, what in checks:
             if not ok:
@@ -58,6 +66,14 @@ class SynthConfig:
             v = getattr(self, f"{name}_amplitude")
             if not (math.isfinite(v) and abs(v) < 1.5):
                 raise ConfigError(f"--{name} is an amplitude in radians (e.g. 0.1), not {v}")
+        fx, _, cx, cy = self.K_norm
+        if not covers_frame(
+            self.k1, self.k2, self.width, self.height, fx * self.width, cx * self.width, cy * self.height
+        ):
+            raise ConfigError(
+                f"the lens k1 {self.k1:g}, k2 {self.k2:g} folds back inside the frame at f/W {fx:g} (two directions "
+                "would land on one pixel): give a smaller |k1| or |k2|, or a longer focal length"
+            )
         return self
 
     @property
@@ -96,13 +112,17 @@ def trajectory(cfg: SynthConfig) -> np.ndarray:
 
 
 def pixel_rays(cfg: SynthConfig, offsets: list[tuple[float, float]]) -> list[np.ndarray]:
-    """Camera-frame rays with z = 1, [H*W, 3], for each sub-pixel offset (pixel centres at integers)."""
+    """Camera-frame rays with z = 1, [H*W, 3], for each sub-pixel offset (pixel centres at integers); through the lens
+    (cfg.k1, cfg.k2) the pixel's distorted normalised coordinates are undistorted first."""
     Kinv = np.linalg.inv(cfg.K)
     v, u = np.meshgrid(np.arange(cfg.height, dtype=np.float64), np.arange(cfg.width, dtype=np.float64), indexing="ij")
     out = []
     for du, dv in offsets:
         pix = np.stack([u.ravel() + du, v.ravel() + dv, np.ones(u.size)], 1)
-        out.append(pix @ Kinv.T)
+        rays = pix @ Kinv.T
+        if not is_pinhole(cfg.k1, cfg.k2):
+            rays[:, 0], rays[:, 1] = undistort(rays[:, 0], rays[:, 1], cfg.k1, cfg.k2)
+        out.append(rays)
     return out
 
 
@@ -125,7 +145,7 @@ class Renderer:
         # with one sample a pixel the sample is the centre ray
         sets = self.sub_rays + ([self.centre_rays] if cfg.supersample > 1 else [])
         n = cfg.height * cfg.width
-        grid = PixelGrid(cfg.K, R, cfg.width, cfg.height, len(sets)) if self.cull else None
+        grid = PixelGrid(cfg.K, R, cfg.width, cfg.height, len(sets), (cfg.k1, cfg.k2)) if self.cull else None
         d = np.concatenate(sets) @ R.T
         hit = self.world.intersect(o, d, grid)
         m = n * len(self.sub_rays)
@@ -141,6 +161,10 @@ class Renderer:
         img = (col * 255 + 0.5).clip(0, 255).astype(np.uint8).reshape(cfg.height, cfg.width, 3)
         t, kind = hit[0][-n:], hit[1][-n:]
         depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(cfg.height, cfg.width)  # rays have z = 1
+        if cfg.bonnet > 0 or cfg.overlay:
+            from camless_wild.data.car import draw_car
+
+            draw_car(img, depth, cfg.bonnet, cfg.overlay, i / cfg.fps)
         return img, depth, kind.reshape(cfg.height, cfg.width)
 
 
