@@ -50,14 +50,35 @@ STREETS = {
     "straight": dict(
         seed=608, fx_norm=0.60, cx_norm=0.50, cy_norm=0.50, yaw_amplitude=0.0, pitch_amplitude=0.0, roll_amplitude=0.0
     ),
+    # lenses that bend (barrel, monotone over the whole frame) and the fx0.70 street seen with a bonnet and an overlay
+    "k1-0.10": dict(seed=609, fx_norm=0.70, cx_norm=0.50, cy_norm=0.50, k1=-0.10),
+    "k1-0.25": dict(seed=610, fx_norm=0.90, cx_norm=0.51, cy_norm=0.48, k1=-0.25),
+    "bonnet": dict(seed=603, fx_norm=0.70, cx_norm=0.54, cy_norm=0.50, bonnet=0.15, overlay=True),
 }
-CLIPS = {
+CLIPS = {  # ../shared/data/videos: real clips whose calibration is not known here
     "solidWhiteRight": "udacity_lanelines_solidWhiteRight.mp4",
     "vehicle_test": "udacity_vehicle_detection_test_video.mp4",
+    "static_slides": "video2dataset_test_video_static_slides.mp4",
 }
+OURS = REPO / "benchmarks" / "data"  # real sequences with published calibrations (SOURCES.md, cameras.json)
 
 
-def videos(out: Path, frames: int, only: set[str] | None) -> list[tuple[str, Path, float | None, dict]]:
+def machine_gflops() -> float:
+    """The machine's speed now (../shared/tools/machine_speed.py: a 2048^2 float32 matmul on 2 threads, GF/s)."""
+    import importlib.util
+
+    tool = REPO.parent / "shared" / "tools" / "machine_speed.py"
+    spec = importlib.util.spec_from_file_location("machine_speed", tool)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return float(mod.gflops(2))
+
+
+REFERENCE_GFLOPS = 300.0
+
+
+def videos(out: Path, frames: int, only: set[str] | None) -> list[dict]:
+    """Every video of the table: name, video, truth f/W and k1 (None: unknown), whether it turns, the street's spec."""
     from camless_wild.data.synth import SynthConfig, write_synthetic
 
     rows = []
@@ -70,7 +91,17 @@ def videos(out: Path, frames: int, only: set[str] | None) -> list[tuple[str, Pat
             t0 = time.time()
             write_synthetic(out, cfg, video.stem)
             print(f"rendered {video.name} in {time.time() - t0:.0f} s", flush=True)
-        rows.append((name, video, cfg.fx_norm, kw))
+        turns = max(cfg.yaw_amplitude, cfg.pitch_amplitude, cfg.roll_amplitude) > 0
+        rows.append(dict(name=name, video=video, truth=cfg.fx_norm, k1=cfg.k1, turns=turns, spec=kw, kind="synthetic"))
+    cams = json.loads((OURS / "cameras.json").read_text()) if (OURS / "cameras.json").exists() else {}
+    for file, c in cams.items():
+        name = Path(file).stem
+        if only and name not in only:
+            continue
+        spec = {"cx_norm": round(c["cx_norm"], 4), "cy_norm": round(c["cy_norm"], 4), "model": c["model"]}
+        rows.append(
+            dict(name=name, video=OURS / file, truth=c["fx_norm"], k1=c["k1"], turns=c["turns"], spec=spec, kind="real")
+        )
     for name, file in CLIPS.items():
         if only and name not in only:
             continue
@@ -79,7 +110,7 @@ def videos(out: Path, frames: int, only: set[str] | None) -> list[tuple[str, Pat
                 f"{name}: {REAL / file} not found, skipped (the real clips live in ../shared/data/videos)", flush=True
             )
             continue
-        rows.append((name, REAL / file, None, {}))
+        rows.append(dict(name=name, video=REAL / file, truth=None, k1=None, turns=None, spec={}, kind="real"))
     return rows
 
 
@@ -110,17 +141,93 @@ def plain_colmap(video: Path) -> dict:
     }
 
 
+def error(answer: float | None, truth: float | None) -> float | None:
+    return None if answer is None or truth is None else 100 * (answer / truth - 1)
+
+
+def bars(results: list[dict]) -> list[str]:
+    """The issue's bars, each checked on the table: one line each, 'met' or 'NOT met' with the rows that miss it."""
+    import numpy as np
+
+    out = []
+
+    def line(what: str, bad: list[str], extra: str = "") -> None:
+        out.append(f"{'met    ' if not bad else 'NOT met'} {what}{extra}" + ("" if not bad else ": " + ", ".join(bad)))
+
+    syn = [r for r in results if r["kind"] == "synthetic"]
+    turning = [r for r in syn if r["turns"]]
+    errs = [error(r["camless"]["f_norm"], r["truth"]) for r in turning]
+    bad = [r["name"] for r, e in zip(turning, errs) if r["camless"]["status"] != "determined" or abs(e) > 3]
+    ok = [abs(e) for e in errs if e is not None]
+    med = float(np.median(ok)) if ok else float("nan")
+    line(
+        "every turning synthetic street determined within 3 %",
+        bad,
+        f" (|error| median {med:.2f} %, max {max(ok, default=float('nan')):.2f} % over {len(ok)})",
+    )
+    line("turning synthetic streets: median |error| <= 1 %", [] if med <= 1 else [f"{med:.2f} %"])
+    still = [r for r in results if r["turns"] is False or r["name"] == "static_slides"]
+    line(
+        "the straight street and every real video without motion undetermined",
+        [r["name"] for r in still if r["camless"]["status"] == "determined"],
+    )
+    bent = [r for r in syn if r["k1"]]
+    line(
+        "distorted streets: f within 3 %, k1 within 0.03",
+        [
+            r["name"]
+            for r in bent
+            if r["camless"]["f_norm"] is None
+            or abs(error(r["camless"]["f_norm"], r["truth"])) > 3
+            or abs(r["camless"]["k1"] - r["k1"]) > 0.03
+        ],
+    )
+    line(
+        "pinhole streets: |k1| <= 0.02",
+        [r["name"] for r in syn if not r["k1"] and abs(r["camless"].get("k1") or 0) > 0.02],
+    )
+    by = {r["name"]: r for r in results}
+    if "bonnet" in by and "fx0.70" in by:
+        a, b = by["bonnet"]["camless"]["f_norm"], by["fx0.70"]["camless"]["f_norm"]
+        line(
+            "the bonnet and overlay street: the answer of fx0.70 within 1 %",
+            [] if a and b and abs(a / b - 1) <= 0.01 else [f"{a} against {b}"],
+        )
+    real = [r for r in results if r["kind"] == "real" and r["turns"]]
+    line(
+        "every real sequence that turns determined within 3 %",
+        [
+            r["name"]
+            for r in real
+            if r["camless"]["status"] != "determined" or abs(error(r["camless"]["f_norm"], r["truth"])) > 3
+        ],
+    )
+    far = [
+        r["name"]
+        for r in results
+        if r["truth"] and r["camless"]["status"] == "determined" and abs(error(r["camless"]["f_norm"], r["truth"])) > 5
+    ]
+    line("no determined answer more than 5 % off", far)
+    twice = [r for r in results if "same_twice" in r]
+    if twice:
+        line("the same answer twice", [r["name"] for r in twice if not r["same_twice"]])
+    line(
+        "<= 30 s a video at the reference speed",
+        [f"{r['name']} {r['reference_seconds']:.0f} s" for r in results if r["reference_seconds"] > 30],
+    )
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("bench_calibrate"))
     ap.add_argument("--frames", type=int, default=200)
-    ap.add_argument("--only", default="", help="comma-separated names of STREETS / CLIPS")
+    ap.add_argument("--only", default="", help="comma-separated names of STREETS / clips")
     ap.add_argument("--no-plain", action="store_true", help="skip the plain COLMAP anchor")
     ap.add_argument("--repeat", action="store_true", help="calibrate each video twice (same answer?)")
     ap.add_argument("--table", action="store_true", help="print the table of the last run (--out/calibrate.json)")
     a = ap.parse_args()
 
-    import numpy as np
     from rich.console import Console
     from rich.table import Table
 
@@ -128,73 +235,89 @@ def main() -> int:
 
     a.out.mkdir(parents=True, exist_ok=True)
     only = set(a.only.split(",")) if a.only else None
-    results = json.loads((a.out / "calibrate.json").read_text()) if a.table else []
-    for name, video, truth, kw in [] if a.table else videos(a.out, a.frames, only):
-        res = self_calibrate_video(video)
-        row = {"name": name, "video": str(video), "truth": truth, "spec": kw, "camless": res}
-        if a.repeat:
-            again = self_calibrate_video(video)
-            row["same_twice"] = again["f_norm"] == res["f_norm"] and again["status"] == res["status"]
-        if not a.no_plain:
-            row["plain"] = plain_colmap(video)
-        results.append(row)
-        err = "-" if truth is None or res["f_norm"] is None else f"{100 * (res['f_norm'] / truth - 1):+.2f} %"
-        print(
-            f"{name}: {res['status']} f/W {res['f_norm']} ({err}) in {res['seconds']:.1f} s; {res['reason']}",
-            flush=True,
-        )
-        (a.out / "calibrate.json").write_text(json.dumps(results, indent=2, default=str))
+    saved = json.loads((a.out / "calibrate.json").read_text()) if a.table else {}
+    results, speed = saved.get("rows", []), saved.get("speed", {})
+    if not a.table:
+        todo = videos(a.out, a.frames, only)
+        speed["before"] = machine_gflops()
+        for v in todo:
+            g0 = machine_gflops()
+            res = self_calibrate_video(v["video"])
+            g1 = machine_gflops()
+            row = {**v, "video": str(v["video"]), "camless": res, "gflops": (g0 + g1) / 2}
+            row["reference_seconds"] = res["seconds"] * row["gflops"] / REFERENCE_GFLOPS
+            if a.repeat:
+                again = self_calibrate_video(v["video"])
+                row["same_twice"] = all(again[k] == res[k] for k in ("status", "f_norm", "k1"))
+            if not a.no_plain:
+                row["plain"] = plain_colmap(v["video"])
+            results.append(row)
+            e = error(res["f_norm"], v["truth"])
+            print(
+                f"{v['name']}: {res['status']} f/W {res['f_norm']} ({'-' if e is None else f'{e:+.2f} %'}) k1 {res['k1']} "
+                f"in {res['seconds']:.1f} s ({row['reference_seconds']:.1f} s at the reference speed); {res['reason']}",
+                flush=True,
+            )
+            speed["after"] = machine_gflops()
+            (a.out / "calibrate.json").write_text(json.dumps({"rows": results, "speed": speed}, indent=2, default=str))
 
     t = Table(
-        title=f"self-calibration on unseen cameras, 640x192, {a.frames} synthetic frames at 10 fps (os.cpu_count {os.cpu_count()})"
+        title=f"self-calibration on unseen cameras, 640x192 ({a.frames} synthetic frames at 10 fps; real clips as ingest "
+        f"stores them); machine {speed.get('before', 0):.0f} GF/s before, {speed.get('after', 0):.0f} after (reference "
+        f"{REFERENCE_GFLOPS:.0f})"
     )
-    for c in (
+    cols = (
         "video",
         "truth f/W",
-        "cx/W, cy/H",
+        "truth k1",
+        "turns",
         "answer",
         "error",
-        "spread",
+        "k1",
+        "lens",
+        "pp",
         "status",
+        "by",
         "windows",
-        "calib. s",
-        "with decode s",
+        "s",
+        "GF/s",
+        "ref. s",
         "twice",
         "plain COLMAP",
         "error",
         "registered",
         "s",
-    ):
+    )
+    for c in cols:
         t.add_column(c)
-    errs = []
     for r in results:
         c, tr, p = r["camless"], r["truth"], r.get("plain")
-        e = None if tr is None or c["f_norm"] is None else 100 * (c["f_norm"] / tr - 1)
-        if e is not None and r["spec"].get("yaw_amplitude", 1) > 0:
-            errs.append(abs(e))
-        pe = None if tr is None or not p or p["f_norm"] is None else 100 * (p["f_norm"] / tr - 1)
+        e, pe = error(c["f_norm"], tr), error(None if not p else p["f_norm"], tr)
         t.add_row(
             r["name"],
-            "-" if tr is None else f"{tr:.3f}",
-            f"{r['spec'].get('cx_norm', '-')}, {r['spec'].get('cy_norm', '-')}",
+            "-" if tr is None else f"{tr:.4f}",
+            "-" if r["k1"] is None else f"{r['k1']:+.3f}",
+            {True: "yes", False: "no"}.get(r["turns"], "?"),
             "-" if c["f_norm"] is None else f"{c['f_norm']:.4f}",
             "-" if e is None else f"{e:+.2f} %",
-            "-" if c["f_norm_spread"] is None else f"{c['f_norm_spread']:.4f}",
+            "-" if c["f_norm"] is None else f"{c['k1']:+.3f}",
+            c.get("lens", "-"),
+            c.get("principal_point_from", "-") if c["f_norm"] is not None else "-",
             c["status"] + ("" if not c["reason"] else f" ({c['reason'].split(':')[0]})"),
+            c.get("decided_by") or "-",
             f"{c['n_agreeing']}/{c['n_windows']}",
-            f"{c['calibration_seconds']:.1f}",
             f"{c['seconds']:.1f}",
+            f"{r['gflops']:.0f}",
+            f"{r['reference_seconds']:.1f}",
             {True: "same", False: "DIFFERENT"}.get(r.get("same_twice"), "-"),
             "-" if not p or p["f_norm"] is None else f"{p['f_norm']:.4f}",
             "-" if pe is None else f"{pe:+.2f} %",
             "-" if not p else f"{p['registered']}/{p['frames']} ({p.get('models', 0)} models)",
             "-" if not p or "seconds" not in p else f"{p['seconds']:.0f}",
         )
-    Console(width=200).print(t)
-    if errs:
-        print(
-            f"turning synthetic streets: |error| median {np.median(errs):.2f} %, max {max(errs):.2f} % over {len(errs)}"
-        )
+    Console(width=260).print(t)
+    for line in bars(results):
+        print(line)
     return 0
 
 

@@ -103,11 +103,14 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
-def orb_features(gray: np.ndarray, n: int = 1000) -> tuple[np.ndarray, np.ndarray | None]:
-    """ORB keypoint positions [K, 2] and descriptors of a grayscale frame."""
+def orb_features(
+    gray: np.ndarray, n: int = 1000, static: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """ORB keypoint positions [K, 2] and descriptors of a grayscale frame, none where `static` [H, W] bool is set."""
     import cv2
 
-    k, d = cv2.ORB_create(n).detectAndCompute(gray, None)
+    keep = None if static is None else np.where(static, 0, 255).astype(np.uint8)
+    k, d = cv2.ORB_create(n).detectAndCompute(gray, keep)
     return np.array([p.pt for p in k], np.float64).reshape(-1, 2), d
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from camless_wild.data.frames import plan_cover_crop
 from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 from camless_wild.errors import DataError
+from camless_wild.video_cameras import camera_K
 
 if TYPE_CHECKING:
     from camless_wild.inference import LoadedModel
@@ -128,8 +129,8 @@ def net_cameras_of_run(loaded: LoadedModel, max_pairs: int = 100) -> list[dict]:
 def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: float = 10.0, threads: int = 0) -> dict:
     """The self-calibration of a video file, exactly as `camless ingest` makes it: decoded at fps, resized and cropped to
     size, static frames dropped, into a temporary shard whose frames selfcalib reads. The camera's fields (status,
-    reason, f_norm of the stored frames, f_norm_spread, windows, seconds) and fx, fy, cx, cy in pixels of the original
-    video (None when undetermined); a video ingest refuses is `undetermined` with the reason, a file that is not a video
+    reason, f_norm of the stored frames, f_norm_spread, windows, seconds, lens, k1, principal point) and fx, fy, cx, cy
+    in pixels of the original video (None when undetermined; k1 is the same in the original's normalised coordinates); a video ingest refuses is `undetermined` with the reason, a file that is not a video
     at all a DataError."""
     import os
     import tempfile
@@ -170,7 +171,7 @@ def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: f
         x0, y0, w, h = attrs["crop"]
         out.update(source_size=[w0, h0], crop=[x0, y0, w, h], frames=int(attrs["n_frames"]))
         if cam["f_norm"] is not None:
-            k = np.array([[cam["f_norm"], cam["f_norm"] * w / h, (w - 1) / 2 / w, (h - 1) / 2 / h]])
+            k = np.array([camera_K(cam, (w, h))])
             scale = (attrs["resized_size"][0] / w0, attrs["resized_size"][1] / h0)
             src = crop_to_source(k, (w0, h0), scale, (x0, y0, w, h))[0]
             out.update(fx=float(src[0] * w0), fy=float(src[1] * h0), cx=float(src[2] * w0), cy=float(src[3] * h0))
@@ -200,6 +201,7 @@ def run_camera_of_video(cam, video: Path) -> dict:
         "f_norm_spread": cam.f_norm_spread,
         "windows": cam.calib_windows,
         "windows_agreeing": cam.windows,
+        "k1": cam.k1,
         "seconds": cam.calib_seconds,
         "K_norm": list(cam.K_norm),
         "size": list(cam.size),
@@ -231,7 +233,6 @@ def self_calibrate_images(
     cam = self_calibrate(jpeg, np.zeros(n, np.int32), size, threads or os.cpu_count() or 1).as_dict()
     out = {**cam, "normalized": None}
     if cam["f_norm"] is not None:
-        w, h = size
-        k = np.array([[cam["f_norm"], cam["f_norm"] * w / h, (w - 1) / 2 / w, (h - 1) / 2 / h]])
+        k = np.array([camera_K(cam, size)])
         out["normalized"] = [float(x) for x in crop_to_source(k, (w0, h0), plan.scale, plan.crop)[0]]
     return out

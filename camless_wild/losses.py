@@ -109,13 +109,16 @@ def total_loss(
     options: LossOptions = LossOptions(),
     generator: torch.Generator | None = None,
     kernels: str = "fast",
+    valid: torch.Tensor | None = None,
 ) -> LossOutput:
     """Multi-scale total: per scale s, mean(mu * L_p*) + (lambda / 2^s) L_s; summed and divided by the number of scales.
 
     target [B,3,H,W] (un-augmented I_t); sources {offset: [B,3,H,W]}; warped[s] {offset: I_{s->t} at full size}
     from the disparity of scale s upsampled to the input size; disps[s] [B,1,h_s,w_s] at the decoder's own size;
     uncertainties[s] likewise, or None (no uncertainty weighting at that scale). kernels: fast (loss_kernels.py) or
-    reference (the formulas above).
+    reference (the formulas above). valid [B,1,H,W]: 0 where the video never moves (a bonnet, an overlay:
+    static_mask.py), kept out of the photometric term as the auto-mask keeps its pixels out (the mean is still over all
+    pixels, as monodepth2's).
     """
     if kernels not in KERNELS:
         raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, not {kernels}")
@@ -145,7 +148,7 @@ def total_loss(
             pix = uncertainty_loss(min_pe, sigma, options.sigma_min)
         else:
             pix = min_pe
-        photo = (mask * pix).mean()
+        photo = (mask * pix if valid is None else mask * valid * pix).mean()
         disp = disps[s]
         img = (
             target if disp.shape[-2:] == target.shape[-2:] else F.interpolate(target, size=disp.shape[-2:], mode="area")

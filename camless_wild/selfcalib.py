@@ -33,11 +33,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
 from camless_wild import sfm
+from camless_wild.calib_lens import fit_dict, lens_estimate, lens_of, principal_point
+from camless_wild.calib_long import decide_long, long_can_decide, long_frames, reconstruct_long
 from camless_wild.calib_windows import (
     GUESS_F_NORM,
     MIN_IMAGES,
@@ -51,6 +53,7 @@ from camless_wild.calib_windows import (
     thumbnail,
     window_score,
 )
+from camless_wild.feature_store import FrameStore, sequential_pairs
 
 MIN_REGISTERED = sfm.MIN_REGISTERED
 MIN_ROTATION_DEG = 8.0  # measured: windows turning 5-6 degrees were 4.5-5 % off, 12-14 degrees within 3.4 %
@@ -79,6 +82,13 @@ class VideoCamera:
     seconds: float = 0.0
     windows: list[dict] = field(default_factory=list)
     engine: str = ""
+    lens: str = "pinhole"  # or "radial": k1 below (calib_lens.lens_of); the numbers above are that lens's fits
+    k1: float = 0.0  # lens.py's radial coefficient in the normalised coordinates of the frames (0 for a pinhole)
+    principal_point: list[float] | None = None  # (cx, cy) in pixels of the frames, geometry.py's convention
+    principal_point_from: str = "centre"  # "refined" (its reconstructions agree on it) or "centre"
+    decided_by: str = ""  # "windows" or "long reconstruction" (determined videos)
+    long: list[dict] | None = None  # the long reconstruction's starts (calib_long), when one was made
+    static_fraction: float = 0.0  # the share of the frame that never moves (static_mask.py), kept out
 
     def __post_init__(self):
         if self.status not in STATUSES:
@@ -225,16 +235,107 @@ def decide(windows: list[dict], size: tuple[int, int], seconds: float) -> VideoC
     )
 
 
+def lens_numbers(fits: dict, lens: str) -> dict:
+    """The numbers a window is judged on, from the fit of the given lens ('pinhole' or 'radial'): f_norm (None when the
+    fit is missing or does not fit within sfm.MAX_REPROJECTION_PX), reprojection_px, principal_point, k1."""
+    fit = fits.get(lens)
+    rep = None if fit is None else fit["reprojection_px"]
+    ok = rep is not None and 0 <= rep <= sfm.MAX_REPROJECTION_PX and np.isfinite(fit["f_norm"])
+    return {
+        "lens": lens,
+        "f_norm": fit["f_norm"] if ok else None,
+        "reprojection_px": rep if ok else None,
+        "principal_point": None if fit is None else fit["principal_point"],
+        "k1": None if fit is None else fit["k1"],
+    }
+
+
+def judge(windows: list[dict], size: tuple[int, int], seconds: float = 0.0) -> VideoCamera:
+    """The lens the windows show (calib_lens.lens_of over the radial fits of the windows that registered enough),
+    each window's numbers set from it (in place), then `decide`; a determined camera gets the agreeing windows' median
+    k1 (radial) and their principal point where they agree on it."""
+    radial = [w["fits"]["radial"] for w in windows if w["registered_fraction"] >= MIN_REGISTERED]
+    lens = lens_of(radial)
+    for w in windows:
+        w.update(lens_numbers(w["fits"], lens))
+    camera = decide(windows, size, seconds)
+    camera.lens = lens
+    if camera.determined:
+        agree = [w for w in windows if w.get("agrees")]
+        camera.k1 = float(np.median([w["k1"] for w in agree])) if lens == "radial" else 0.0
+        camera.principal_point, camera.principal_point_from = principal_point([w["fits"][lens] for w in agree], size)
+        camera.decided_by = "windows"
+    return camera
+
+
+def undistorted(jpegs: Callable[[int], bytes], mask, size, f_norm: float, k1: float, pp: list[float]):
+    """(jpegs(i) of the frames undistorted to the pinhole of focal f_norm * W and principal point pp (lens.py), the
+    mask undistorted alike)."""
+    from camless_wild.data.frames import decode_jpeg, encode_jpeg
+    from camless_wild.lens import undistort_image, undistortion_maps
+
+    maps = undistortion_maps(size, f_norm * size[0], pp[0], pp[1], k1)
+
+    def jpeg(i: int) -> bytes:
+        return encode_jpeg(undistort_image(decode_jpeg(jpegs(i), rgb=False), maps)).tobytes()
+
+    m = None if mask is None else undistort_image(mask.astype(np.uint8), maps, 0).astype(bool)  # 0: nearest
+    return jpeg, m
+
+
+def from_long(
+    windows_camera: VideoCamera, starts: list[dict], frames: list[int], size, seconds: float, bend=None
+) -> VideoCamera:
+    """The video's camera from its long reconstruction's starts (calib_long.decide_long) where the windows did not
+    decide; undetermined with both reasons otherwise. bend: the (f/W, k1, principal point) of the windows whose frames
+    the long reconstruction saw undistorted; its own k1 is then what remained of the bend."""
+    chosen, why = decide_long(starts)
+    c = windows_camera
+    if bend is not None:
+        for s in starts:
+            s["undistorted_with"] = {"f_norm": bend[0], "k1": bend[1], "principal_point": bend[2]}
+    if chosen is None:
+        reason = f"{c.reason}; one long reconstruction of {len(frames)} frames ({frames[0]}-{frames[-1]}) does not decide: {why}"
+        return replace(c, reason=reason, seconds=seconds, long=starts)
+    fit = chosen["fit"]
+    pp, pp_from = principal_point([s["fit"] for s in starts if s["counts"]], size)
+    if len([s for s in starts if s["counts"]]) < 2 and fit.get("pp_refined"):
+        pp, pp_from = list(fit["principal_point"]), "refined"
+    return replace(
+        c,
+        status="determined",
+        reason="",
+        f_px=fit["f_norm"] * size[0],
+        f_norm=fit["f_norm"],
+        f_norm_spread=float(np.ptp([s["fit"]["f_norm"] for s in starts if s["counts"]])),
+        seconds=seconds,
+        lens="radial" if bend is not None else chosen["lens"],
+        k1=(0.0 if bend is None else bend[1]) + (float(fit["k1"]) if chosen["lens"] == "radial" else 0.0),
+        principal_point=pp,
+        principal_point_from=pp_from,
+        decided_by="long reconstruction",
+        long=starts,
+    )
+
+
 def self_calibrate(
     jpegs: Callable[[int], bytes],
     segments: np.ndarray,
     size: tuple[int, int],
     threads: int = 2,
     on_window: Callable[[int, int], None] | None = None,
+    mask: np.ndarray | None = None,
 ) -> VideoCamera:
     """The camera of one video from its stored frames: `jpegs(i)` the JPEG bytes of frame i, `segments` [N] the segment
-    of each frame, `size` (W, H). on_window(done, total) reports progress. Never raises for a video that cannot be
+    of each frame, `size` (W, H); mask [H, W] bool: what never moves (static_mask.py), no features taken there.
+    on_window(done, total) reports progress. Never raises for a video that cannot be
     calibrated (its status says why); sfm.SfmUnavailable when pycolmap cannot be loaded."""
+    camera = _self_calibrate(jpegs, segments, size, threads, on_window, mask)
+    camera.static_fraction = 0.0 if mask is None else float(np.mean(mask))
+    return camera
+
+
+def _self_calibrate(jpegs, segments, size, threads, on_window, mask) -> VideoCamera:
     import cv2
 
     sfm.load_pycolmap()
@@ -268,7 +369,7 @@ def self_calibrate(
 
         def features(i: int) -> tuple:
             if i not in cache:
-                cache[i] = orb_features(gray_frame(jpegs(i)))
+                cache[i] = orb_features(gray_frame(jpegs(i)), static=mask)
             return cache[i]
 
         scores = [window_score(features, c, size, GUESS_F_NORM * size[0]) for c in cands]
@@ -279,33 +380,43 @@ def self_calibrate(
         score_of = {c: float(s) for c, s in zip(cands, scores)}
 
         def run(win: Window, starts: tuple[float, ...] = sfm.STARTS) -> dict:
-            rec = sfm.reconstruct([jpegs(i) for i in win.frames], size, 1, starts)
+            rec = sfm.map_frames(store, list(win.frames), starts, 1)
+            w = size[0]
+            fits = {"pinhole": fit_dict(rec.pinhole, w), "radial": fit_dict(rec.radial, w)}
             return {
                 "frames": list(win.span),
                 "stride": win.frames[1] - win.frames[0],
                 "images": len(win.frames),
                 "score_deg": score_of[win],
-                "f_norm": rec.f_px / size[0] if rec.valid else None,
-                "principal_point": None if rec.principal_point is None else list(rec.principal_point),
                 "rotation_deg": rec.rotation_deg,
+                "axes_deg": list(rec.axes_deg),
                 "registered_fraction": rec.registered_fraction,
-                "reprojection_px": rec.reprojection_px if rec.valid else None,
                 "f_norm_start": rec.start,
+                "fits": fits,
                 "starts": [r.as_dict() for r in (rec, *rec.alternatives)],
                 "seconds": rec.seconds,
+                **lens_numbers(fits, "pinhole"),
             }
 
         from concurrent.futures import ThreadPoolExecutor
 
+        longf = long_frames(segments)
+        frames = {i for win in chosen for i in range(*win.span)} | set(longf)
         # with 2 or more threads every window at once, one thread each (each is single-threaded for determinism; on 2
-        # cores 3 windows take about 1.5 windows' time)
-        with sfm.quiet_native_stderr(), ThreadPoolExecutor(len(chosen) if threads >= 2 else 1) as pool:
+        # cores 3 windows take about 1.5 windows' time); their features and matches first, on every thread
+        with (
+            FrameStore(jpegs, size, frames, threads, mask) as store,
+            sfm.quiet_native_stderr(),
+            ThreadPoolExecutor(len(chosen) if threads >= 2 else 1) as pool,
+        ):
+            store.match([p for win in chosen for p in sequential_pairs(list(win.frames))])
             windows = list(pool.map(run, chosen))
             sparse = [i for i, w in enumerate(windows) if not _valid(w) and w["stride"] > 1]
             # only where it can change the answer (measured: the gentle and straight streets paid 14-20 s for it)
-            if sparse and not decide(windows, size, 0.0).determined and denser_round_can_determine(windows, sparse):
+            if sparse and not judge(windows, size).determined and denser_round_can_determine(windows, sparse):
                 denser = [dense(chosen[i]) for i in sparse]
                 score_of.update({d: score_of[chosen[i]] for i, d in zip(sparse, denser)})
+                store.match([p for d in denser for p in sequential_pairs(list(d.frames))])
                 for i, d, w in zip(sparse, denser, pool.map(run, denser)):
                     chosen[i] = d
                     windows[i] = {**w, "denser_than": windows[i]}
@@ -313,8 +424,9 @@ def self_calibrate(
             # 0.25 at 0.95 px beside 0.62 at 0.44 px; the same window started at 0.9 W: 0.61 at 0.45 px, started at 0.62 W
             # or 0.7 W: 0.25 again): it is mapped again from the other starts, then from the best window's focal length,
             # and replaced by the first that fits as well as the rule asks; its own answer may still disagree
+            lens = judge(windows, size).lens
             again = worse_fitting(windows)
-            if again and not decide(windows, size, 0.0).determined:  # a determined video keeps its answer and time
+            if again and not judge(windows, size).determined:  # a determined video keeps its answer and time
                 best = min((w for w in windows if _valid(w)), key=lambda w: w["reprojection_px"])
                 bar = REPROJECTION_RATIO * best["reprojection_px"]
                 tries = [
@@ -323,13 +435,28 @@ def self_calibrate(
                     for start in dict.fromkeys([*sfm.STARTS, best["f_norm"]])
                     if start != windows[i]["f_norm_start"]
                 ]
-                redo = list(pool.map(lambda t: run(chosen[t[0]], (t[1],)), tries))  # at once: one round on 2 cores
+                redo = [
+                    {**w, **lens_numbers(w["fits"], lens)}
+                    for w in pool.map(lambda t: run(chosen[t[0]], (t[1],)), tries)
+                ]
                 for i in again:
                     fits = [w for (j, _), w in zip(tries, redo) if j == i and _valid(w) and w["reprojection_px"] <= bar]
                     if fits:  # the first start, in order, that fits
                         windows[i] = {**fits[0], "restarted_from": fits[0]["f_norm_start"], "first_try": windows[i]}
-        if on_window:
-            on_window(len(windows), len(chosen))
-        return decide(windows, size, time.time() - t0)
+            if on_window:
+                on_window(len(windows), len(chosen))
+            camera = judge(windows, size, time.time() - t0)
+            if camera.determined or not longf or not long_can_decide(windows):
+                return camera
+            # the windows do not decide: one long reconstruction over the longest segment (calib_long), on the frames
+            # undistorted with the lens the windows show (calib_lens), if they show one
+            bend = lens_estimate([w["fits"]["radial"] for w in windows if w["registered_fraction"] >= MIN_REGISTERED])
+            if bend is None:
+                starts = reconstruct_long(store, longf)
+        if bend is not None:
+            jpeg_u, mask_u = undistorted(jpegs, mask, size, *bend)
+            with sfm.quiet_native_stderr(), FrameStore(jpeg_u, size, longf, threads, mask_u) as ustore:
+                starts = reconstruct_long(ustore, longf)
+        return from_long(camera, starts, longf, size, time.time() - t0, bend)
     finally:
         cv2.setNumThreads(threads_before)

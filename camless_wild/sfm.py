@@ -41,8 +41,6 @@ import numpy as np
 from camless_wild.errors import CamlessError
 
 SEED = 0
-MAX_FEATURES = 2048  # SIFT features per frame (640x192 frames rarely have more that survive matching)
-OVERLAP = 10  # each frame is matched with the next 10 (and COLMAP's quadratic overlap beyond)
 STARTS = (0.5, 0.9)  # f / W the mapper starts from, the next only when the previous registers too few frames
 MIN_REGISTERED = 0.8  # a start counts when its model holds this share of the frames
 INIT_MIN_TRI_ANGLE = 8.0  # degrees (COLMAP: 16)
@@ -50,6 +48,8 @@ INIT_MAX_FORWARD_MOTION = 0.99  # (COLMAP: 0.95)
 MAX_REPROJECTION_PX = 2.0  # COLMAP drops observations beyond 4 px; a mean beyond 2 px is a broken model
 PP_MAX_SHIFT = 0.15  # of the image size: a principal point refined further from the centre is not believed
 MAX_MODELS = 3  # per start (COLMAP: 50); measured: at most 2 on every window of benchmarks/calibrate.py
+LONG_BA_ITERATIONS = 5  # global adjustments while mapping a long reconstruction (~80 % of its mapping time at 20)
+FINAL_BA_ITERATIONS = 100  # the final adjustments (Ceres' default); `Fit.converged` says whether that was enough
 
 
 class SfmUnavailable(CamlessError):
@@ -108,8 +108,35 @@ def quiet_native_stderr() -> Iterator[None]:
 
 
 @dataclass(frozen=True)
+class Fit:
+    """One final bundle adjustment of a model: the camera it ends at and how well it is determined."""
+
+    f_px: float
+    principal_point: tuple[float, float]  # (cx, cy) in pixels, geometry.py's convention (centres at integers)
+    k1: float  # 0 for the pinhole fit (k held)
+    reprojection_px: float
+    converged: bool  # Ceres ended by convergence, not by the iteration bound or a failure
+    sigma_f: float | None  # the focal length's standard deviation over f, from the adjustment's covariance
+    sigma_k1: float | None  # k1's standard deviation (radial fits)
+    pp_refined: bool  # the principal point was free and stayed within PP_MAX_SHIFT (else held at the centre)
+
+    def as_dict(self) -> dict:
+        return {
+            "f_px": self.f_px,
+            "principal_point": list(self.principal_point),
+            "k1": self.k1,
+            "reprojection_px": self.reprojection_px if np.isfinite(self.reprojection_px) else None,
+            "converged": self.converged,
+            "sigma_f": self.sigma_f,
+            "sigma_k1": self.sigma_k1,
+            "pp_refined": self.pp_refined,
+        }
+
+
+@dataclass(frozen=True)
 class Reconstruction:
-    """The largest model COLMAP made of one window from one start."""
+    """The largest model COLMAP made of one set of frames from one start; its numbers are the pinhole fit's (k1 held
+    at 0), the radial fit (k1 free) beside them."""
 
     n_images: int  # frames given
     n_registered: int  # frames in the largest model
@@ -125,6 +152,9 @@ class Reconstruction:
     pp_refined: bool = False  # the final adjustment with the principal point free converged (else: held at the centre)
     alternatives: tuple = ()  # the other starts' Reconstructions
     rotations: tuple = field(default=(), repr=False)  # world-to-camera rotation [3, 3] of each registered frame
+    pinhole: Fit | None = None
+    radial: Fit | None = None
+    axes_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the range of pitch, yaw and roll over the frames
 
     @property
     def registered_fraction(self) -> float:
@@ -142,6 +172,7 @@ class Reconstruction:
             "f_px": self.f_px,
             "principal_point": None if self.principal_point is None else list(self.principal_point),
             "rotation_deg": self.rotation_deg,
+            "axes_deg": list(self.axes_deg),
             "step_deg": self.step_deg,
             "registered": self.n_registered,
             "images": self.n_images,
@@ -150,6 +181,8 @@ class Reconstruction:
             "reprojection_px": self.reprojection_px if np.isfinite(self.reprojection_px) else None,
             "valid": self.valid,
             "pp_refined": self.pp_refined,
+            "pinhole": None if self.pinhole is None else self.pinhole.as_dict(),
+            "radial": None if self.radial is None else self.radial.as_dict(),
         }
 
 
@@ -171,18 +204,9 @@ def choose(recs: list[Reconstruction]) -> Reconstruction:
     return max(recs, key=lambda r: r.n_registered)
 
 
-def _options(pycolmap, plain: bool = False, threads: int = 1):
-    """The options of each stage: one thread each, fixed seeds; plain: COLMAP's own mapper settings otherwise."""
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = 1
-    extraction.sift.max_num_features = MAX_FEATURES
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = 1
-    pairing = pycolmap.SequentialPairingOptions()
-    pairing.overlap = OVERLAP
-    pairing.num_threads = 1
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = SEED
+def _mapping_options(pycolmap, plain: bool = False, threads: int = 1, long: bool = False):
+    """The incremental mapper's options: one thread, fixed seeds; plain: COLMAP's own settings otherwise (on `threads`
+    threads); long: the cheap global bundle adjustments of a long reconstruction."""
     mapping = pycolmap.IncrementalPipelineOptions()
     mapping.num_threads = 1
     mapping.mapper.num_threads = 1
@@ -191,20 +215,22 @@ def _options(pycolmap, plain: bool = False, threads: int = 1):
     mapping.triangulation.random_seed = SEED
     mapping.extract_colors = False
     if plain:  # the anchor: COLMAP's settings, on every thread given
-        for o in (extraction, matching, pairing, mapping, mapping.mapper):
-            o.num_threads = threads
-        return extraction, matching, pairing, verification, mapping
+        mapping.num_threads = mapping.mapper.num_threads = threads
+        return mapping
     # driving video moves forward: COLMAP's defaults (an initial pair with 16 degrees of triangulation and at most 95 %
     # forward motion) left 2-4 of 30 frames registered on a third of our benchmark's windows
     mapping.mapper.init_min_tri_angle = INIT_MIN_TRI_ANGLE
     mapping.mapper.init_max_forward_motion = INIT_MAX_FORWARD_MOTION
+    # the mapper holds k1 at 0 (freed only in the final adjustment): refined from the first pair on, it ran to 2.5 on a
+    # pinhole street and the window registered 2 of 30 frames
+    mapping.ba_refine_extra_params = False
     # bounded bundle adjustments: on a real clip without rotation (ill-conditioned) the defaults took 29 s for 30 frames
-    mapping.ba_global_max_num_iterations = 20
+    mapping.ba_global_max_num_iterations = LONG_BA_ITERATIONS if long else 20
     mapping.ba_local_max_num_iterations = 10
-    mapping.ba_global_max_refinements = 2
+    mapping.ba_global_max_refinements = 1 if long else 2
     mapping.ba_local_max_refinements = 1
     mapping.max_num_models = MAX_MODELS  # no max_runtime_seconds: a time bound makes the answer the machine's
-    return extraction, matching, pairing, verification, mapping
+    return mapping
 
 
 WORK_PREFIX = "camless-sfm-"
@@ -231,44 +257,162 @@ def work_folder(root: Path | None = None) -> Path:
     return Path(tempfile.mkdtemp(prefix=f"{WORK_PREFIX}{os.getpid()}-", dir=root))
 
 
-def _summary(model, n_images: int, seconds: float, start: float | None, n_models: int) -> Reconstruction:
+def axes_ranges_deg(rotations: list[np.ndarray]) -> tuple[float, float, float]:
+    """World-to-camera rotations [3, 3] -> the range (max - min, degrees) of each component of the rotation vector of
+    every frame's orientation relative to the first, in the first camera's axes: (pitch, yaw, roll) for x right, y down,
+    z forward."""
+    if len(rotations) < 2:
+        return (0.0, 0.0, 0.0)
+    import cv2
+
+    r0 = rotations[0]
+    vecs = np.array([cv2.Rodrigues(np.asarray(r @ r0.T, np.float64))[0].ravel() for r in rotations])
+    return tuple(float(v) for v in np.degrees(vecs.max(0) - vecs.min(0)))
+
+
+def _summary(
+    model, fit: Fit | None, n_images: int, seconds: float, start: float | None, n_models: int
+) -> Reconstruction:
     if model is None or model.num_reg_images() == 0:
         return Reconstruction(n_images, 0, n_models, None, None, 0.0, 0.0, 0, float("nan"), seconds, start)
-    cam = next(iter(model.cameras.values()))
     reg = sorted(model.images.values(), key=lambda im: im.name)
     rotations = [np.asarray(im.cam_from_world().rotation.matrix()) for im in reg]
+    if fit is None:  # the plain anchor: the model as the mapper left it
+        cam = next(iter(model.cameras.values()))
+        f, pp, rep = float(cam.params[0]), (float(cam.params[1]) - 0.5, float(cam.params[2]) - 0.5), None
+    else:
+        f, pp, rep = fit.f_px, fit.principal_point, fit.reprojection_px
     return Reconstruction(
         n_images=n_images,
         n_registered=model.num_reg_images(),
         n_models=n_models,
-        f_px=float(cam.params[0]),
-        principal_point=(float(cam.params[1]) - 0.5, float(cam.params[2]) - 0.5),
+        f_px=f,
+        principal_point=pp,
         rotation_deg=largest_angle_deg(rotations),
         step_deg=max((largest_angle_deg([a, b]) for a, b in zip(rotations, rotations[1:])), default=0.0),
         n_points=model.num_points3D(),
-        reprojection_px=float(model.compute_mean_reprojection_error()),
+        reprojection_px=float(model.compute_mean_reprojection_error()) if rep is None else rep,
         seconds=seconds,
         start=start,
+        pp_refined=False if fit is None else fit.pp_refined,
         rotations=tuple(rotations),
+        axes_deg=axes_ranges_deg(rotations),
     )
 
 
-def _refine_principal_point(pycolmap, model, w: int, h: int):
-    """One global bundle adjustment with the principal point free too -> (model, True); (the model as it was, False)
-    when that diverges (seen on windows without rotation, and on windows the mapper got wrong: the mean reprojection
-    error went to 1e151 px) or moves the principal point more than PP_MAX_SHIFT of the image size from the centre."""
-    before = pycolmap.Reconstruction(model)  # (pp_refined: False)
+def _adjust(pycolmap, model, radial: bool, principal_point: bool, covariance: bool):
+    """One global bundle adjustment of a copy of model with f free, the principal point free or held, k1 free (radial) or
+    held at 0 -> (the copy, converged, (sigma_f / f, sigma_k1) or Nones)."""
+    m = pycolmap.Reconstruction(model)
+    cam = next(iter(m.cameras.values()))
+    if not radial:
+        params = np.array(cam.params)
+        params[3] = 0.0
+        cam.params = params
     ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_principal_point = True
+    ba.refine_principal_point = principal_point
+    ba.refine_extra_params = radial
     ba.print_summary = False
-    pycolmap.bundle_adjustment(model, ba)
-    cam = next(iter(model.cameras.values()))
-    rep = float(model.compute_mean_reprojection_error())
+    ba.ceres.solver_options.max_num_iterations = FINAL_BA_ITERATIONS
+    # one thread: above 50,000 residuals (a long reconstruction) Ceres sums in threads, and the same frames gave f/W
+    # 0.6192 and 0.6218 on two runs
+    ba.ceres.solver_options.num_threads = 1
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in m.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, m)
+    summary = adjuster.solve()
+    m.update_point_3d_errors()  # compute_mean_reprojection_error reads the errors stored per point
+    converged = summary.termination_type == pycolmap.BundleAdjustmentTerminationType.CONVERGENCE
+    sigma = (None, None)
+    if covariance and converged:
+        cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), m, adjuster)
+        c = None if cov is None else cov.get_other_params_cov(cam.params)  # the free parameters: f, (cx, cy), (k)
+        d = None if c is None else np.diag(c)
+        if d is not None and np.isfinite(d).all() and (d >= 0).all():
+            sigma = (float(np.sqrt(d[0]) / cam.params[0]), float(np.sqrt(d[-1])) if radial else None)
+    return m, converged, sigma
+
+
+def _final_fit(pycolmap, model, w: int, h: int, radial: bool, covariance: bool) -> Fit:
+    """The final adjustment of a mapped model (k1 free or held at 0), the principal point free too (measured: holding it
+    at the centre when the truth is 4 % off biased f by +6 to +12 %); held at the centre when the free one diverges
+    (seen on windows without rotation, and on windows the mapper got wrong: the mean reprojection error went to 1e151
+    px) or moves the principal point more than PP_MAX_SHIFT of the image size."""
+    m, converged, sigma = _adjust(pycolmap, model, radial, True, covariance)
+    cam = next(iter(m.cameras.values()))
+    rep = float(m.compute_mean_reprojection_error())
     cx, cy = float(cam.params[1]), float(cam.params[2])
     shifted = abs(cx / w - 0.5) > PP_MAX_SHIFT or abs(cy / h - 0.5) > PP_MAX_SHIFT
-    if not (np.isfinite(rep) and rep <= MAX_REPROJECTION_PX and np.isfinite(cam.params).all()) or shifted:
-        return before, False
-    return model, True
+    refined = np.isfinite(rep) and rep <= MAX_REPROJECTION_PX and np.isfinite(cam.params).all() and not shifted
+    if not refined:
+        m, converged, sigma = _adjust(pycolmap, model, radial, False, covariance)
+        cam = next(iter(m.cameras.values()))
+        rep = float(m.compute_mean_reprojection_error())
+    p = [float(v) for v in cam.params]
+    return Fit(p[0], (p[1] - 0.5, p[2] - 0.5), p[3] if radial else 0.0, rep, bool(converged), *sigma, bool(refined))
+
+
+def map_frames(
+    store,
+    frames: list[int],
+    starts: tuple[float | None, ...] = STARTS,
+    threads: int = 1,
+    plain: bool = False,
+    long: bool = False,
+    every_start: bool = False,
+) -> Reconstruction:
+    """Frames of a FrameStore (feature_store.py; their pairs matched here if not yet) -> the chosen reconstruction
+    (`choose`) of the mapper started from the focal lengths start * W: the first, and the others (in `threads` threads)
+    when every_start or when the first registers fewer than MIN_REGISTERED of the frames; those tried and not chosen in
+    `alternatives`. Each model ends with two final adjustments, with the covariance of f (and k1): k1 held at 0 (the
+    Reconstruction's numbers) and k1 free (`radial`). long: cheap global adjustments while mapping.
+    plain: COLMAP as it comes (its mapper settings and start, no final adjustment; the benchmark's anchor)."""
+    from camless_wild.feature_store import sequential_pairs
+
+    pycolmap = load_pycolmap()
+    t0 = time.time()
+    w, h = store.size
+    store.match(sequential_pairs(frames))
+    shared = time.time() - t0
+    if plain:
+        starts = (None,)
+
+    def run(k: int) -> Reconstruction:
+        t1 = time.time()
+        db = store.copy_database()
+        database = pycolmap.Database.open(db)
+        for cam in database.read_all_cameras():
+            f = 1.2 * max(w, h) if starts[k] is None else starts[k] * w  # None: COLMAP's own start, no prior
+            cam.params = [f, w / 2, h / 2, 0.0]
+            cam.has_prior_focal_length = starts[k] is not None
+            database.update_camera(cam)
+        database.close()
+        mapping = _mapping_options(pycolmap, plain, threads, long)
+        mapping.image_names = [store.name(i) for i in frames]
+        with quiet_native_stderr():
+            models = pycolmap.incremental_mapping(db, store.images, db.with_suffix(""), options=mapping)
+            best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+            fit = radial = None
+            if best is not None and best.num_reg_images() >= 2 and not plain:
+                fit = _final_fit(pycolmap, best, w, h, False, True)
+                radial = _final_fit(pycolmap, best, w, h, True, True)
+        rec = _summary(best, fit, len(frames), shared + time.time() - t1, starts[k], len(models))
+        return replace(rec, pinhole=fit, radial=radial)
+
+    if every_start:
+        with ThreadPoolExecutor(max(1, min(threads, len(starts)))) as pool:
+            recs = list(pool.map(run, range(len(starts))))
+    else:
+        recs = [run(0)]
+        first = recs[0]
+        if len(starts) > 1 and (not first.valid or first.registered_fraction < MIN_REGISTERED or not first.pp_refined):
+            with ThreadPoolExecutor(max(1, min(threads, len(starts) - 1))) as pool:
+                recs += pool.map(run, range(1, len(starts)))
+    best = choose(recs)
+    others = tuple(r for r in recs if r is not best)
+    return replace(best, seconds=time.time() - t0, alternatives=others)
 
 
 def reconstruct(
@@ -278,74 +422,9 @@ def reconstruct(
     starts: tuple[float | None, ...] = STARTS,
     plain: bool = False,
 ) -> Reconstruction:
-    """JPEG-coded frames of one camera, in time order, all of `size` (W, H) -> the chosen reconstruction (`choose`) of
-    the mapper started from the focal lengths start * W: the first, and the others (in `threads` threads) only when
-    the first registers fewer than MIN_REGISTERED of the frames; those tried and not chosen in `alternatives`.
-    plain: COLMAP as it comes (its mapper settings and start, no principal point refinement; the benchmark's anchor).
+    """JPEG-coded frames of one camera, in time order, all of `size` (W, H) -> map_frames on all of them (features on
+    `threads` threads)."""
+    from camless_wild.feature_store import FrameStore
 
-    Features and matches are computed once; the mapper re-estimates the initial pair with each start's camera."""
-    pycolmap = load_pycolmap()
-    t0 = time.time()
-    w, h = size
-    extraction, matching, pairing, verification, mapping = _options(pycolmap, plain, threads)
-    if plain:
-        starts = (None,)
-    work = work_folder()
-    try:
-        images = work / "images"
-        images.mkdir()
-        names = [f"{i:06d}.jpg" for i in range(len(jpegs))]
-        for name, data in zip(names, jpegs):
-            (images / name).write_bytes(bytes(data))
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "SIMPLE_PINHOLE"
-        features = work / "features.db"
-        with quiet_native_stderr():
-            pycolmap.extract_features(
-                features,
-                images,
-                image_names=names,
-                camera_mode=pycolmap.CameraMode.SINGLE,
-                reader_options=reader,
-                extraction_options=extraction,
-                device=pycolmap.Device.cpu,
-            )
-            pycolmap.match_sequential(
-                features,
-                matching_options=matching,
-                pairing_options=pairing,
-                verification_options=verification,
-                device=pycolmap.Device.cpu,
-            )
-        shared = time.time() - t0
-
-        def run(k: int) -> Reconstruction:
-            t1 = time.time()
-            db = work / f"start{k}.db"
-            shutil.copyfile(features, db)
-            if starts[k] is not None:
-                database = pycolmap.Database.open(db)
-                for cam in database.read_all_cameras():
-                    cam.params = [starts[k] * w, w / 2, h / 2]
-                    cam.has_prior_focal_length = True
-                    database.update_camera(cam)
-                database.close()
-            with quiet_native_stderr():
-                models = pycolmap.incremental_mapping(db, images, work / f"sparse{k}", options=mapping)
-                best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
-                refined = False
-                if best is not None and best.num_reg_images() >= 2 and not plain:
-                    best, refined = _refine_principal_point(pycolmap, best, w, h)
-            rec = _summary(best, len(jpegs), shared + time.time() - t1, starts[k], len(models))
-            return replace(rec, pp_refined=refined)
-
-        recs = [run(0)]
-        first = recs[0]
-        if len(starts) > 1 and (not first.valid or first.registered_fraction < MIN_REGISTERED or not first.pp_refined):
-            with ThreadPoolExecutor(max(1, min(threads, len(starts) - 1))) as pool:
-                recs += pool.map(run, range(1, len(starts)))
-        best = choose(recs)
-        others = tuple(r for r in recs if r is not best)
-        return replace(best, seconds=time.time() - t0, alternatives=others)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
+    with FrameStore(lambda i: jpegs[i], size, range(len(jpegs)), threads) as store:
+        return map_frames(store, list(range(len(jpegs))), starts, threads, plain)

@@ -3,8 +3,10 @@ for a video whose camera is undetermined, or one f/W for all (--focal); saved as
 which evaluation, calibrate and predict read.
 
 K is normalised to the stored frames (fx/W, fy/H, cx/W, cy/H): square pixels, so fy/H = f_norm * W / H, and the
-principal point at the image centre, (W - 1) / 2 with pixel centres at integers (geometry's convention; COLMAP's W / 2
-with centres at half-integers is the same point). The trainer's resize to the training size adjusts it with the stretch.
+principal point where the self-calibration's reconstructions agreed on it, else at the image centre, (W - 1) / 2 with
+pixel centres at integers (geometry's convention; COLMAP's W / 2 with centres at half-integers is the same point). The
+trainer's resize to the training size adjusts it with the stretch. A video whose lens bends (k1, lens.py) is trained on
+its frames undistorted to the pinhole of the same K (datasets.ShardTriplets), so the warp stays a pinhole's.
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ class VideoK:
     calib_windows: list = field(default_factory=list)  # the self-calibration's windows, as `camless calibrate` gives
     source_video: str = ""
     refined_scale: float | None = None  # --refine-focal: K_norm's fx, fy are the assigned ones times this
+    k1: float = 0.0  # the lens (lens.py) the self-calibration found; the trainer undistorts the video's frames with it
+    principal_point_from: str = "centre"  # refined: the self-calibration's reconstructions agreed on it
 
     @property
     def f_norm(self) -> float:
@@ -122,6 +126,17 @@ def centred_K(f_norm: float, size: tuple[int, int]) -> tuple[float, float, float
     return (float(f_norm), float(f_norm) * w / h, (w - 1) / (2 * w), (h - 1) / (2 * h))
 
 
+def camera_K(camera: dict, size: tuple[int, int]) -> tuple[float, float, float, float]:
+    """Normalised K of a determined self-calibration (selfcalib.VideoCamera.as_dict): square pixels, its principal
+    point where its reconstructions agreed on it (principal_point_from 'refined'), the image centre otherwise."""
+    w, h = size
+    f = float(camera["f_norm"])
+    pp = camera.get("principal_point")
+    if camera.get("principal_point_from") != "refined" or not pp:
+        return centred_K(f, size)
+    return (f, f * w / h, float(pp[0]) / w, float(pp[1]) / h)
+
+
 def pooled_focal(f_norms: list[float]) -> float:
     """The median f/W of the determined videos (the middle two averaged for an even count)."""
     if not f_norms:
@@ -167,7 +182,14 @@ def assign(videos: list[VideoInput], mode: str, focal: float | None = None) -> R
         if v in determined:
             out.append(
                 VideoK(
-                    v.dataset, v.video, v.size, centred_K(v.camera["f_norm"], v.size), "self-calibration", **_calib(v)
+                    v.dataset,
+                    v.video,
+                    v.size,
+                    camera_K(v.camera, v.size),
+                    "self-calibration",
+                    **_calib(v),
+                    k1=float(v.camera.get("k1") or 0.0) if v.camera.get("lens") == "radial" else 0.0,
+                    principal_point_from=str(v.camera.get("principal_point_from") or "centre"),
                 )
             )
         else:

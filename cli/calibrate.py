@@ -85,13 +85,14 @@ def calibrate(
 
 def _run_cameras(run: Path, cams, json_path: Optional[Path]) -> None:
     t = Table(title=f"cameras of the {len(cams.videos)} video(s) {run} trained on (--camera {cams.mode})")
-    for c in ("dataset", "video", "f/W", "fy/H", "cx/W", "cy/H", "found by", "status", "windows"):
+    for c in ("dataset", "video", "f/W", "fy/H", "cx/W", "cy/H", "k1", "found by", "status", "windows"):
         t.add_column(c)
     for v in cams.videos:
         t.add_row(
             v.dataset,
             v.video,
             *[f"{x:.4f}" for x in v.K_norm],
+            f"{v.k1:+.3f}",
             v.found_by + (f", refined x{v.refined_scale:.4f}" if v.refined_scale is not None else ""),
             v.status + (f" ({v.reason})" if v.reason else ""),
             v.windows,
@@ -107,12 +108,13 @@ def _stored(run: Path, cam, video: Path, json_path: Optional[Path]) -> None:
 
     res = run_camera_of_video(cam, video)
     t = Table(title=f"camera of {video.name} in {run}: {cam.found_by}" + (f", {cam.status}" if cam.status else ""))
-    for c in ("", "f/W", "fx", "fy", "cx", "cy", "windows agreeing"):
+    for c in ("", "f/W", "fx", "fy", "cx", "cy", "k1", "windows agreeing"):
         t.add_column(c, justify="right" if c else "left")
     t.add_row(
         f"stored ({cam.size[0]}x{cam.size[1]} frames; pixels of the video)",
         f"{res['f_norm']:.4f}",
         *[f"{res[k]:.1f}" for k in ("fx", "fy", "cx", "cy")],
+        f"{res['k1']:+.3f}",
         cam.windows,
     )
     emit(res, json_path, [t])
@@ -126,13 +128,15 @@ def _video(video: Path, size: str, fps: float, json_path: Optional[Path], source
     with err.status(f"self-calibrating {escape(video.name)} (structure from motion on the windows that turn)"):
         res = {"source": source, **self_calibrate_video(video, (w, h), fps)}
     t = Table(title=f"camera of {video.name}: {res['status']}" + (f" ({res['reason']})" if res["reason"] else ""))
-    for c in ("", "f/W", "± spread", "fx", "fy", "cx", "cy", "windows agreeing", "s"):
+    for c in ("", "f/W", "± spread", "fx", "fy", "cx", "cy", "k1", "windows agreeing", "s"):
         t.add_column(c, justify="right" if c else "left")
+    determined = res["f_norm"] is not None
     t.add_row(
-        f"self-calibration ({w}x{h} frames)",
+        f"self-calibration ({w}x{h} frames)" + (f", by the {res['decided_by']}" if determined else ""),
         _fmt(res["f_norm"], ".4f"),
         _fmt(res["f_norm_spread"], ".4f"),
         *[_fmt(res[k], ".1f") for k in ("fx", "fy", "cx", "cy")],
+        f"{res['k1']:+.3f} ({res['lens']})" if determined else "-",
         f"{res['n_agreeing']} of {res['n_windows']}",
         f"{res['seconds']:.1f}",
     )
@@ -145,10 +149,30 @@ def _video(video: Path, size: str, fps: float, json_path: Optional[Path], source
             "",
             "",
             "",
+            _fmt(x.get("k1"), "+.3f"),
             "agrees" if x["agrees"] else ("counts" if x["counts"] else "-"),
             f"{x['seconds']:.1f}",
         )
-    emit(res, json_path, [t])
+    for x in res.get("long") or []:
+        fit = x["fit"] or {}
+        t.add_row(
+            f"  long reconstruction from {x['f_norm_start']} W",
+            _fmt(fit.get("f_norm"), ".4f"),
+            f"turns {x['rotation_deg']:.1f}°",
+            f"{x['registered_fraction']:.0%} registered",
+            "-" if fit.get("sigma_f") is None else f"sigma {fit['sigma_f']:.1%}",
+            "",
+            "",
+            _fmt(fit.get("k1"), "+.3f"),
+            "counts" if x["counts"] else x["why_not"],
+            f"{x['seconds']:.1f}",
+        )
+    pp = (
+        ""
+        if not determined
+        else f"principal point {res['principal_point_from']} (cx {res['cx']:.1f}, cy {res['cy']:.1f})"
+    )
+    emit(res, json_path, [t, pp] if pp else [t])
 
 
 def _dataset(folder: Path, force: bool, json_path: Optional[Path]) -> None:

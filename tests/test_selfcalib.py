@@ -157,10 +157,12 @@ def test_the_denser_window_is_the_middle_of_the_stretch_at_every_frame():
 def test_the_mappers_bounds_count_work_not_seconds():
     """A bound in seconds makes the answer depend on the machine's speed (a 10 s bound cut a window's mapping on a slow
     day): every bound of the mapper counts iterations or models."""
-    mapping = sfm._options(sfm.load_pycolmap())[4]
-    assert mapping.max_runtime_seconds <= 0  # COLMAP: -1, no time bound
-    assert mapping.max_num_models == sfm.MAX_MODELS and mapping.init_num_trials > 0
-    assert 0 < mapping.ba_global_max_num_iterations <= 50 and 0 < mapping.ba_local_max_num_iterations <= 50
+    for long in (False, True):
+        mapping = sfm._mapping_options(sfm.load_pycolmap(), long=long)
+        assert mapping.max_runtime_seconds <= 0  # COLMAP: -1, no time bound
+        assert mapping.max_num_models == sfm.MAX_MODELS and mapping.init_num_trials > 0
+        assert 0 < mapping.ba_global_max_num_iterations <= 50 and 0 < mapping.ba_local_max_num_iterations <= 50
+        assert not mapping.ba_refine_extra_params  # k1 is held while mapping, freed in the final fits
 
 
 def test_the_work_folders_of_processes_that_are_gone_are_removed(tmp_path):
@@ -228,7 +230,14 @@ def test_calibrate_video_finds_the_turning_streets_camera(streets, tmp_path):
     for k in ("reason", "f_norm_spread", "windows", "seconds", "fx", "fy", "cx", "cy"):
         assert k in c
     assert c["fx"] == pytest.approx(c["f_norm"] * 640) and c["fy"] == pytest.approx(c["fx"])  # square, same size
-    assert c["cx"] == pytest.approx(319.5) and c["cy"] == pytest.approx(95.5)  # the centre (pixel centres at integers)
+    # the principal point: the windows' where they agree on it (truth 0.51 W, 0.49 H), else the centre (pixel centres at
+    # integers); the output says which
+    if c["principal_point_from"] == "refined":
+        assert abs(c["cx"] - (0.51 * 640 - 0.5)) < 0.02 * 640 and abs(c["cy"] - (0.49 * 192 - 0.5)) < 0.02 * 192
+        assert [c["cx"], c["cy"]] == pytest.approx(c["principal_point"])  # stored and original frames are one size
+    else:
+        assert c["principal_point_from"] == "centre" and (c["cx"], c["cy"]) == pytest.approx((319.5, 95.5))
+    assert c["lens"] == "pinhole" and c["k1"] == 0.0 and c["decided_by"] == "windows"
     assert c["n_agreeing"] >= 2 and sum(w["agrees"] for w in c["windows"]) == c["n_agreeing"]
     spans = sorted(
         w["frames"] for w in c["windows"]
@@ -270,7 +279,7 @@ def test_ingest_stores_the_camera_and_a_kill_during_calibration_costs_only_the_c
     with ShardReader(shard) as rd:
         cam = rd.video_camera
         assert (rd.attrs["seconds"], rd.n_frames) == decoded  # the frames were not decoded again
-        assert rd.attrs["schema_version"] == 2 and rd.attrs["video_camera_status"] == "undetermined"
+        assert rd.attrs["schema_version"] == 3 and rd.attrs["video_camera_status"] == "undetermined"
     assert cam["status"] == "undetermined" and cam["f_norm"] is None, cam
     assert cam["reason"].split(":")[0] in ("reconstruction failed", "no turn"), cam["reason"]
     m = pd.read_csv(out / "manifest.csv", keep_default_na=False)
@@ -293,7 +302,7 @@ def test_calibrate_a_dataset_folder_without_decoding_again(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     (shard,) = list_shards(out)
     with ShardReader(shard) as rd:
-        assert rd.video_camera is None and rd.attrs["schema_version"] == 2
+        assert rd.video_camera is None and rd.attrs["schema_version"] == 3
     r = camless("calibrate", out, "--json", "-")
     assert r.returncode == 0, r.stderr[-2000:]
     (row,) = json.loads(r.stdout)["calibrated"]
@@ -421,3 +430,67 @@ def test_eval_intrinsics_on_an_odometry_layout_reports_each_sequences_self_calib
     assert r.returncode == 0, r.stderr[-1500:]
     (v,) = json.loads(r.stdout)["videos"]
     assert v["dataset"] == "wild" and v["n_pairs"] == TURNING["frames"] - 1 and abs(v["fx"]["mean"] - 0.5) < 0.01
+
+
+# -- gentle driving through a lens that bends, a bonnet and an overlay: the long reconstruction (calib_long.py) -------
+GENTLE_BENT = dict(seed=21, fx_norm=0.62, cx_norm=0.51, cy_norm=0.49, frames=120, yaw_amplitude=0.05,
+                   pitch_amplitude=0.01, roll_amplitude=0.008, k1=-0.15, bonnet=0.15, overlay=True)  # fmt: skip
+BENT_SIZE = (320, 96)
+
+
+@pytest.fixture(scope="module")
+def gentle_bent(tmp_path_factory) -> Path:
+    from camless_wild.data.synth import write_synthetic
+
+    def build(out: Path) -> None:
+        cfg = replace(SynthConfig(), width=BENT_SIZE[0], height=BENT_SIZE[1], **GENTLE_BENT)
+        write_synthetic(out, cfg, "gentle_bent", workers=2)[1].unlink()
+
+    return built_once(tmp_path_factory, "gentle_bent", build)
+
+
+def test_a_gently_turning_bent_street_with_a_bonnet_is_found_by_the_long_reconstruction_after_a_kill(
+    gentle_bent, tmp_path
+):
+    """Windows of 30 frames turn ~3-6 degrees here (undetermined); the long reconstruction over all 120 frames, on the
+    frames undistorted with the windows' lens, decides. Ingest is killed (-9) while the long reconstruction runs (its
+    own COLMAP folder exists beside the windows'), then run again: the shard is kept and gets its camera, k1, static
+    mask; the manifest carries them."""
+    import signal
+    import time
+
+    import pandas as pd
+
+    from camless_wild.data.car import bonnet_mask
+    from camless_wild.data.shards import ShardReader, list_shards
+
+    out = tmp_path / "data"
+    size = f"{BENT_SIZE[0]}x{BENT_SIZE[1]}"
+    cmd = [CAMLESS, "ingest", str(gentle_bent / "gentle_bent.mp4"), "--out", str(out), "--size", size]
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    folders = lambda: list(Path(tempfile.gettempdir()).glob(f"{sfm.WORK_PREFIX}{p.pid}-*"))  # noqa: E731
+    deadline = time.time() + 600
+    while time.time() < deadline and p.poll() is None and len(folders()) < 2:  # the long reconstruction's store
+        time.sleep(0.05)
+    assert p.poll() is None, "the kill must land during the long reconstruction"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    (shard,) = list_shards(out)
+    with ShardReader(shard) as r:
+        assert r.valid() and r.video_camera is None and r.static_mask is None
+    r = camless(*cmd[1:])
+    assert r.returncode == 0, r.stderr[-2000:]
+    with ShardReader(shard) as rd:
+        cam, mask = rd.video_camera, rd.static_mask
+        assert rd.attrs["schema_version"] == 3
+    assert cam["status"] == "determined" and cam["decided_by"] == "long reconstruction", cam["reason"]
+    assert abs(cam["f_norm"] / GENTLE_BENT["fx_norm"] - 1) <= 0.03, cam["f_norm"]
+    assert cam["lens"] == "radial" and abs(cam["k1"] - GENTLE_BENT["k1"]) <= 0.03, cam["k1"]
+    assert cam["long"] and any(s["counts"] for s in cam["long"]) and all("undistorted_with" in s for s in cam["long"])
+    truth = bonnet_mask(*BENT_SIZE, GENTLE_BENT["bonnet"])
+    assert mask is not None and mask[truth].mean() > 0.9 and mask[~truth].mean() < 0.1
+    assert cam["static_fraction"] == pytest.approx(mask.mean())
+    m = pd.read_csv(out / "manifest.csv", keep_default_na=False)
+    assert len(m) == 1 and m.calib_status[0] == "determined" and m.calib_by[0] == "long reconstruction"
+    assert float(m.k1[0]) == pytest.approx(cam["k1"], abs=1e-6) and float(m.f_norm[0]) == pytest.approx(cam["f_norm"])
+    assert not list(Path(tempfile.gettempdir()).glob(f"{sfm.WORK_PREFIX}{p.pid}-*"))

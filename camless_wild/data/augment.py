@@ -134,8 +134,9 @@ def apply(sample: dict, p: AugmentParams) -> dict:
             sample["K_norm"] = flip_intrinsics(sample["K_norm"], sample["color"][0].shape[-1])
         if "T" in sample:
             sample["T"] = {k: (FLIP @ t.double() @ FLIP).to(t.dtype) for k, t in sample["T"].items()}
-        if "depth" in sample:
-            sample["depth"] = sample["depth"].flip(-1)
+        for k in ("depth", "valid"):
+            if k in sample:
+                sample[k] = sample[k].flip(-1)
     sample["color_aug"] = {k: jitter(v, p) for k, v in sample["color"].items()}
     sample["flipped"] = torch.tensor(p.flip)
     return sample

@@ -20,13 +20,16 @@ def has_camera(attrs: dict) -> bool:
 
 
 def calibrate_shard(path: Path, threads: int = 2) -> dict:
-    """Self-calibrate the video of a committed shard from its stored frames and store the camera in the shard; the
-    camera as a dict (VideoCamera.as_dict). sfm.SfmUnavailable when pycolmap cannot be loaded."""
+    """Self-calibrate the video of a committed shard from its stored frames, its static parts (static_mask.py) kept out,
+    and store the camera and the mask in the shard; the camera as a dict (VideoCamera.as_dict). sfm.SfmUnavailable when pycolmap cannot be loaded."""
+    from camless_wild.calib_windows import gray_frame
     from camless_wild.selfcalib import self_calibrate
+    from camless_wild.static_mask import find_static
 
     with ShardReader(path) as r:
-        camera = self_calibrate(r.jpeg, r.array("segment"), r.size, threads=threads).as_dict()
-    write_camera(path, camera)
+        mask = find_static(lambda i: gray_frame(r.jpeg(i)), r.n_frames)
+        camera = self_calibrate(r.jpeg, r.array("segment"), r.size, threads=threads, mask=mask).as_dict()
+    write_camera(path, camera, mask)
     return camera
 
 

@@ -38,10 +38,13 @@ class ShardTriplets:
         k = r.intrinsics
         self.metadata_K = None if k is None else tuple(float(x) for x in k)  # KITTI's calibration, the synthetic truth
         self.video_camera = r.video_camera  # the self-calibration (None: made before it, or --calibrate off)
+        self.static = r.static_mask  # what never moves in the video (static_mask.py), kept out of the loss
         self.source = str(r.attrs.get("source", ""))
         # the K a sample carries (normalised to the stored frames): the metadata's until the trainer assigns the run's
         self.K_norm = None if k is None else np.asarray(k, dtype=np.float32)
         self.video_index: int | None = None  # the video's place in the run's cameras (set by the trainer)
+        self.k1 = 0.0  # the video's lens (set by the trainer): its frames are undistorted to the pinhole of K_norm
+        self._maps = None
         r.close()  # reopened in the process that loads
         n = len(seg)
         ok = np.zeros(n, bool)
@@ -52,19 +55,40 @@ class ShardTriplets:
     def __len__(self) -> int:
         return len(self.centres)
 
+    def _undistorted(self, img: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+        """A stored frame through the video's lens -> the pinhole frame of K_norm (one remap; the maps are made once per
+        process). Undistorting the frames once costs one remap a frame and keeps the warp a pinhole's; a
+        distortion-aware warp would invert the lens at every pixel of every scale and step."""
+        if not self.k1:
+            return img
+        if self._maps is None:
+            from camless_wild.lens import undistortion_maps
+
+            h, w = img.shape[:2]
+            fx, _, cx, cy = (float(v) for v in self.K_norm)
+            self._maps = undistortion_maps((w, h), fx * w, cx * w, cy * h, self.k1)
+        from camless_wild.lens import undistort_image
+
+        return undistort_image(img, self._maps, interpolation)
+
     def load(self, i: int, width: int, height: int) -> dict:
         r = self.reader
         c = int(self.centres[i])
         color = {}
         aspect = 1.0
         for k in OFFSETS:
-            img = r.frame(c + k)
+            img = self._undistorted(r.frame(c + k))
             h0, w0 = img.shape[:2]
             aspect = (height / img.shape[0]) / (
                 width / img.shape[1]
             )  # the stretch of the direct resize (1: aspect kept)
             color[k] = image_to_tensor(img, (width, height))
         out = {"color": color, "pixel_aspect": torch.tensor(aspect, dtype=torch.float32)}
+        if self.static is not None:  # 0 where the video never moves: out of the photometric loss
+            still = self._undistorted(self.static.astype(np.uint8), cv2.INTER_NEAREST)
+            if still.shape != (height, width):
+                still = cv2.resize(still, (width, height), interpolation=cv2.INTER_NEAREST)
+            out["valid"] = torch.from_numpy(1.0 - still.astype(np.float32))[None]
         if self.K_norm is not None:
             k = self.K_norm
             if (w0, h0) != (width, height):  # the direct resize moves the principal point by half a pixel of each size
@@ -112,6 +136,8 @@ class NamedDataset:
         for s in self.shards:
             s.K_norm = np.asarray(cameras.K_of(self.name, s.path.stem), dtype=np.float32)
             s.video_index = cameras.index_of(self.name, s.path.stem)
+            s.k1 = float(cameras.videos[s.video_index].k1)
+            s._maps = None
 
     @property
     def has_calibration(self) -> bool:
@@ -243,6 +269,8 @@ class TripletDataset(Dataset):
         self.augment_on = augment_on
         self.flip_p, self.jitter_p = flip_p, jitter_p
         # a batch mixes datasets: keep only the optional keys that every mixed dataset provides
+        # a batch where some video has a static part carries `valid` for every sample (ones where nothing is static)
+        self.valid = any(s.static is not None for d in datasets for s in d.shards)
         self.drop = {
             k
             for k, ok in (
@@ -268,6 +296,8 @@ class TripletDataset(Dataset):
         d, i, seed = key
         shard, j = self.datasets[d].locate(i)
         sample = shard.load(j, self.width, self.height)
+        if self.valid and "valid" not in sample:
+            sample["valid"] = torch.ones(1, self.height, self.width)
         for k in self.drop:
             sample.pop(k, None)
         if self.augment_on and seed >= 0:

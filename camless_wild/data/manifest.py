@@ -42,6 +42,8 @@ class ManifestRow:
     f_norm_spread: float | None = None
     calib_windows: str = ""  # "agreeing/reconstructed" windows
     calib_seconds: float = 0.0
+    k1: float | None = None  # the lens's radial coefficient (0 for a pinhole), determined videos only
+    calib_by: str = ""  # windows | long reconstruction (determined videos)
     extra: dict[str, str] = field(default_factory=dict)  # the source's other columns in its URL table
 
     def __post_init__(self):
@@ -55,6 +57,8 @@ class ManifestRow:
         self.f_norm, self.f_norm_spread = camera.get("f_norm"), camera.get("f_norm_spread")
         self.calib_windows = f"{camera.get('n_agreeing', 0)}/{camera.get('n_windows', 0)}" if camera else ""
         self.calib_seconds = float(camera.get("seconds", 0.0))
+        self.k1 = camera.get("k1") if self.f_norm is not None else None
+        self.calib_by = str(camera.get("decided_by", "") or "")
 
 
 COLUMNS = [f.name for f in fields(ManifestRow) if f.name != "extra"]
@@ -92,6 +96,8 @@ def read_manifest(path: Path) -> dict[str, ManifestRow]:
                 f_norm_spread=_float_or_none(r.get("f_norm_spread", "")),
                 calib_windows=r.get("calib_windows", "") or "",
                 calib_seconds=float(r.get("calib_seconds") or 0),
+                k1=_float_or_none(r.get("k1", "")),
+                calib_by=r.get("calib_by", "") or "",
                 extra={c: r[c] for c in extra_cols if r.get(c, "") != ""},
             )
         except (KeyError, ValueError):
@@ -108,7 +114,7 @@ def write_manifest(path: Path, rows: list[ManifestRow]) -> None:
         d = {k: v for k, v in asdict(r).items() if k != "extra"}
         d["seconds"] = f"{r.seconds:.3f}"
         d["calib_seconds"] = f"{r.calib_seconds:.3f}" if r.calib_status else ""
-        for k in ("f_norm", "f_norm_spread"):
+        for k in ("f_norm", "f_norm_spread", "k1"):
             d[k] = "" if d[k] is None else f"{d[k]:.6f}"
         w.writerow({**d, **{k: r.extra.get(k, "") for k in extra_cols}})
     write_text_atomic(path, buf.getvalue())

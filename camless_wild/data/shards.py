@@ -10,6 +10,12 @@ f_norm = f / W, f_norm_spread, n_windows, n_agreeing, seconds, windows, engine; 
 point at the centre of the stored frames) and `video_camera_status`. A shard without it (schema 1, or ingest
 --calibrate off) reads as `video_camera` None. `intrinsics_normalized` stays the calibration a dataset ships with
 (KITTI, synthetic), which only evaluation and given-camera training read.
+
+Schema 3 adds to the camera its lens (`lens` pinhole | radial, `k1` in normalised coordinates of the stored frames,
+lens.py), its principal point (`principal_point` [cx, cy] in pixels of the stored frames, `principal_point_from`
+refined | centre) and `decided_by` (windows | long reconstruction), with the long reconstruction's starts (`long`).
+A schema-2 camera reads as a pinhole with its principal point at the centre. The dataset `static_mask` (uint8 [H, W],
+written with the camera) marks what never moves in the video (static_mask.py).
 """
 
 from __future__ import annotations
@@ -28,7 +34,8 @@ from camless_wild import __version__
 from camless_wild.errors import DataError
 from camless_wild.io import atomic_replace
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
+STATIC_MASK = "static_mask"  # uint8 [H, W], 1 where the video never moves (schema 3; absent: nothing static)
 VIDEO_CAMERA = "video_camera"  # the attribute holding the self-calibrated camera (schema 2; KITTI's `camera` is 2 or 3)
 KINDS = ("wild", "kitti", "synthetic")
 CORE = {"frames": None, "timestamp": "f8", "source_index": "i8", "segment": "i4", "motion": "f4"}  # None: vlen uint8
@@ -251,6 +258,12 @@ class ShardReader:
         c = self.attrs.get(VIDEO_CAMERA)
         return c if isinstance(c, dict) else None
 
+    @property
+    def static_mask(self) -> np.ndarray | None:
+        """[H, W] bool: the pixels that never move (a bonnet, an overlay; static_mask.py), None when the shard has none."""
+        f = self._file()
+        return f[STATIC_MASK][:].astype(bool) if STATIC_MASK in f else None
+
     def has(self, name: str) -> bool:
         return name in self._file()
 
@@ -310,9 +323,10 @@ def read_attrs(path: Path) -> dict:
             ) from None
 
 
-def write_camera(path: Path, camera: dict) -> None:
-    """Store a video's camera in its committed shard: a copy gets the attributes and is renamed over the shard, so a kill
-    at any moment leaves the shard as it was or with the camera, never half-written."""
+def write_camera(path: Path, camera: dict, static_mask: np.ndarray | None = None) -> None:
+    """Store a video's camera (and the static_mask [H, W] bool of what never moves in it, static_mask.py; None: nothing)
+    in its committed shard: a copy gets them and is renamed over the shard, so a kill at any moment leaves the shard as
+    it was or with the camera, never half-written."""
     import shutil
 
     path = Path(path)
@@ -324,6 +338,10 @@ def write_camera(path: Path, camera: dict) -> None:
             f.attrs[VIDEO_CAMERA] = json.dumps(camera)
             f.attrs[VIDEO_CAMERA + "_status"] = str(camera.get("status", ""))
             f.attrs["schema_version"] = SCHEMA_VERSION
+            if STATIC_MASK in f:
+                del f[STATIC_MASK]
+            if static_mask is not None:
+                f.create_dataset(STATIC_MASK, data=np.asarray(static_mask, np.uint8), compression="gzip")
         atomic_replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

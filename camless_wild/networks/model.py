@@ -253,5 +253,13 @@ class CamLessModel(nn.Module):
         sources = {k: color[k] for k in SOURCE_OFFSETS if k in color}
         uncert = outputs["uncertainty"] if outputs["uncertainty"] is not None else [None] * len(outputs["disp"])
         return total_loss(
-            color[0], sources, outputs["warped"], outputs["disp"], uncert, opts, generator, kernels=self.kernels
+            color[0],
+            sources,
+            outputs["warped"],
+            outputs["disp"],
+            uncert,
+            opts,
+            generator,
+            kernels=self.kernels,
+            valid=batch.get("valid"),
         )

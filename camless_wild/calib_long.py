@@ -1,0 +1,109 @@
+"""The long reconstruction of a video whose windows do not decide (selfcalib.py; METHOD.md 2d): gentle driving turns too
+little within any 30-frame window, but several of its swings seen in one reconstruction fix the focal length.
+
+One reconstruction over the video's longest segment, subsampled to at most LONG_IMAGES frames (the cost is bounded
+whatever the video's length), from the same FrameStore as the windows (their features and matches are reused), mapped
+from both starts with cheap global bundle adjustments (sfm.LONG_BA_ITERATIONS), each ended by the two final
+fits (k1 held, k1 free) with their covariance. A start counts when its chosen fit (calib_lens) converged with
+sigma_f / f <= MAX_SIGMA_F, its model holds MIN_REGISTERED of the frames and turns by MIN_ROTATION_DEG; the video is
+determined when one start counts and the other does not contradict it (it counts too and agrees within AGREE, or it
+does not count). Measured on `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from camless_wild import calib_lens, sfm
+
+LONG_IMAGES = 200
+MIN_SEGMENT = 60  # a shorter longest segment gives no long reconstruction (the windows have seen all of it)
+MAX_SIGMA_F = 0.015
+MIN_REGISTERED = 0.8
+MIN_ROTATION_DEG = 3.0
+AGREE = 0.02
+# no long reconstruction where the windows that reconstructed all turn less (measured: the straight street's turn
+# 0.1-0.3 degrees, the gentle street's 3.2-5.7; its two long reconstructions cost 53-75 s and did not converge)
+GATE_ROTATION_DEG = 1.5
+
+
+def long_frames(segments: np.ndarray, max_images: int = LONG_IMAGES) -> list[int]:
+    """The frames of the longest segment (a run of equal values; the first of equal length), evenly subsampled to at
+    most max_images; [] when it has fewer than MIN_SEGMENT frames."""
+    seg = np.asarray(segments)
+    if not len(seg):
+        return []
+    starts = np.r_[0, np.nonzero(np.diff(seg))[0] + 1]
+    ends = np.r_[starts[1:], len(seg)]
+    k = int(np.argmax(ends - starts))
+    a, b = int(starts[k]), int(ends[k])
+    if b - a < MIN_SEGMENT:
+        return []
+    step = int(np.ceil((b - a) / max_images))
+    return list(range(a, b, step))[:max_images]
+
+
+def start_summary(rec: sfm.Reconstruction, width: int) -> dict:
+    """One start's long reconstruction as numbers: both fits, the lens it shows and the fit of that lens."""
+    fits = {"pinhole": calib_lens.fit_dict(rec.pinhole, width), "radial": calib_lens.fit_dict(rec.radial, width)}
+    lens = calib_lens.lens_of([fits["radial"]])
+    return {
+        "f_norm_start": rec.start,
+        "registered_fraction": rec.registered_fraction,
+        "rotation_deg": rec.rotation_deg,
+        "axes_deg": list(rec.axes_deg),
+        "lens": lens,
+        "fit": fits[lens],
+        "fits": fits,
+        "seconds": rec.seconds,
+    }
+
+
+def why_not(start: dict) -> str:
+    """'' when a start counts, else what it lacks."""
+    fit = start["fit"]
+    if fit is None:
+        return "no model"
+    if start["registered_fraction"] < MIN_REGISTERED:
+        return f"registered {start['registered_fraction']:.0%}"
+    if not fit["converged"]:
+        return "the final adjustment did not converge"
+    if fit["reprojection_px"] is None or fit["reprojection_px"] > sfm.MAX_REPROJECTION_PX:
+        return f"reprojection {fit['reprojection_px']} px"
+    if fit["sigma_f"] is None or fit["sigma_f"] > MAX_SIGMA_F:
+        sig = "unknown" if fit["sigma_f"] is None else f"{fit['sigma_f']:.1%}"
+        return f"sigma_f/f {sig}"
+    if start["rotation_deg"] < MIN_ROTATION_DEG:
+        return f"turns {start['rotation_deg']:.1f} degrees"
+    return ""
+
+
+def decide_long(starts: list[dict]) -> tuple[dict | None, str]:
+    """The starts of one long reconstruction -> (the start that decides, '') or (None, why not), by the module's rule;
+    marks each start's 'counts' and 'why_not'."""
+    for s in starts:
+        s["why_not"] = why_not(s)
+        s["counts"] = not s["why_not"]
+    counting = [s for s in starts if s["counts"]]
+    if not counting:
+        return None, "; ".join(f"from {s['f_norm_start']} W: {s['why_not']}" for s in starts)
+    f = [s["fit"]["f_norm"] for s in counting]
+    if max(f) / min(f) - 1 > AGREE:
+        return None, "its starts disagree: f/W " + ", ".join(f"{v:.4f}" for v in f)
+    return min(counting, key=lambda s: s["fit"]["reprojection_px"]), ""
+
+
+def long_can_decide(windows: list[dict]) -> bool:
+    """Whether a long reconstruction is worth its cost: some window reconstructed and turns by GATE_ROTATION_DEG, or no
+    window reconstructed at all (the windows then say nothing about the rotation)."""
+    built = [w for w in windows if w["registered_fraction"] >= MIN_REGISTERED and w["f_norm"] is not None]
+    return not built or max(w["rotation_deg"] for w in built) >= GATE_ROTATION_DEG
+
+
+def reconstruct_long(store, frames: list[int]) -> list[dict]:
+    """Map the frames of a FrameStore from every start, one after the other -> each start's start_summary. (Mapped at
+    once in two threads, the second start's answer moved in the third digit from run to run, as the windows' do not:
+    COLMAP's mapper shares some state between threads that only a long model reaches.)"""
+    rec = sfm.map_frames(store, frames, sfm.STARTS, 1, long=True, every_start=True)
+    recs = sorted((rec, *rec.alternatives), key=lambda r: sfm.STARTS.index(r.start))
+    return [start_summary(r, store.size[0]) for r in recs]

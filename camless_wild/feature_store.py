@@ -1,0 +1,150 @@
+"""The frames of one video in one COLMAP database, for every reconstruction of its self-calibration: each frame is
+imported once (so image ids are fixed before any extraction: then COLMAP's multi-threaded SIFT extraction gives the same
+features every time), its features extracted once, and each pair of frames matched once, when a reconstruction first
+asks for them. The windows and the long reconstruction (selfcalib.py) map subsets of the same database.
+
+One camera for all frames: COLMAP's SIMPLE_RADIAL (f, cx, cy, k), whose k is lens.py's k1.
+"""
+
+from __future__ import annotations
+
+import shutil
+import threading
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from camless_wild import sfm
+
+MAX_FEATURES = 2048  # SIFT features per frame (640x192 frames rarely have more that survive matching)
+OVERLAP = 10  # each frame is matched with the next OVERLAP, and (COLMAP's quadratic overlap) the 2^j-th next ones
+
+
+def sequential_pairs(frames: Sequence[int], overlap: int = OVERLAP) -> list[tuple[int, int]]:
+    """COLMAP's sequential pairing of frames in time order: each with the next 1..overlap and the 2^j-th next
+    (j < overlap), as pairs of frame numbers."""
+    offsets = sorted(set(range(1, overlap + 1)) | {2**j for j in range(overlap)})
+    n = len(frames)
+    return [(frames[a], frames[a + k]) for a in range(n) for k in offsets if a + k < n]
+
+
+class FrameStore:
+    """jpegs(i): the JPEG bytes of stored frame i, of `size` (W, H); `frames`: every frame any reconstruction may use;
+    mask [H, W] bool: where no feature is taken (what never moves). Use as a context manager (the work folder goes at
+    the end)."""
+
+    def __init__(
+        self,
+        jpegs: Callable[[int], bytes],
+        size: tuple[int, int],
+        frames: Iterable[int],
+        threads: int = 2,
+        mask: np.ndarray | None = None,
+    ):
+        self.pycolmap = sfm.load_pycolmap()
+        self.size = size
+        self.threads = max(1, threads)
+        self.frames = sorted(set(frames))
+        self.work = sfm.work_folder()
+        self.images = self.work / "images"
+        self.images.mkdir()
+        self.db = self.work / "features.db"
+        self._extracted: set[int] = set()
+        self._matched: set[tuple[int, int]] = set()
+        self._lock = threading.Lock()
+        self._db_lock = threading.Lock()
+        self._copies = 0
+        for i in self.frames:
+            (self.images / self.name(i)).write_bytes(bytes(jpegs(i)))
+        w, h = size
+        reader = self.pycolmap.ImageReaderOptions()
+        reader.camera_model = "SIMPLE_RADIAL"
+        reader.camera_params = f"{0.7 * w},{w / 2},{h / 2},0"  # replaced by each start's focal length (sfm.map_frames)
+        if mask is not None and mask.any():  # no features where the video never moves (static_mask.py)
+            import cv2
+
+            masks = self.work / "masks"
+            masks.mkdir()
+            keep = np.where(mask, 0, 255).astype(np.uint8)  # COLMAP: no features where its mask is 0
+            for i in self.frames:
+                cv2.imwrite(str(masks / f"{self.name(i)}.png"), keep)
+            reader.mask_path = str(masks)
+        self.reader = reader
+        self.pycolmap.Database.open(self.db).close()
+        with sfm.quiet_native_stderr():
+            self.pycolmap.import_images(
+                self.db, self.images, self.pycolmap.CameraMode.SINGLE, [self.name(i) for i in self.frames], reader
+            )
+
+    @staticmethod
+    def name(i: int) -> str:
+        return f"{i:06d}.jpg"
+
+    def extract(self, frames: Iterable[int]) -> None:
+        """SIFT features of the given frames that have none yet."""
+        todo = [self.name(i) for i in sorted(set(frames) - self._extracted)]
+        if not todo:
+            return
+        pc = self.pycolmap
+        extraction = pc.FeatureExtractionOptions()
+        extraction.num_threads = self.threads
+        extraction.sift.max_num_features = MAX_FEATURES
+        with sfm.quiet_native_stderr():
+            pc.extract_features(
+                self.db,
+                self.images,
+                image_names=todo,
+                camera_mode=pc.CameraMode.SINGLE,
+                reader_options=self.reader,
+                extraction_options=extraction,
+                device=pc.Device.cpu,
+            )
+        self._extracted |= set(frames)
+
+    def match(self, pairs: Iterable[tuple[int, int]]) -> None:
+        """Match and verify the given pairs of frames that are not matched yet (their features first); one caller at a
+        time (the windows' threads may ask at once)."""
+        with self._db_lock:
+            self._match(pairs)
+
+    def _match(self, pairs: Iterable[tuple[int, int]]) -> None:
+        todo = sorted({(min(a, b), max(a, b)) for a, b in pairs} - self._matched)
+        if not todo:
+            return
+        self.extract({i for p in todo for i in p})
+        pc = self.pycolmap
+        listing = self.work / "pairs.txt"
+        listing.write_text("".join(f"{self.name(a)} {self.name(b)}\n" for a, b in todo))
+        matching = pc.FeatureMatchingOptions()
+        matching.num_threads = self.threads
+        pairing = pc.ImportedPairingOptions()
+        pairing.match_list_path = str(listing)
+        verification = pc.TwoViewGeometryOptions()
+        verification.ransac.random_seed = sfm.SEED
+        with sfm.quiet_native_stderr():
+            pc.match_image_pairs(
+                self.db,
+                matching_options=matching,
+                pairing_options=pairing,
+                verification_options=verification,
+                device=pc.Device.cpu,
+            )
+        self._matched |= set(todo)
+
+    def copy_database(self) -> Path:
+        """A copy of the database for one mapping (each start sets its own camera in its copy; safe from threads)."""
+        with self._lock:
+            self._copies += 1
+            dest = self.work / f"map{self._copies}.db"
+        shutil.copyfile(self.db, dest)
+        return dest
+
+    def close(self) -> None:
+        shutil.rmtree(self.work, ignore_errors=True)
+
+    def __enter__(self) -> FrameStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
