@@ -17,7 +17,7 @@ import numpy as np
 from camless_wild import calib_lens, sfm
 
 LONG_IMAGES = 200
-MIN_SEGMENT = 60  # a shorter longest segment gives no long reconstruction (the windows have seen all of it)
+MIN_SEGMENT = 40  # a shorter longest segment gives no long reconstruction
 MAX_SIGMA_F = 0.015
 MIN_REGISTERED = 0.8
 MIN_ROTATION_DEG = 3.0

@@ -52,7 +52,9 @@ def candidate_windows(segments: np.ndarray) -> list[Window]:
             continue
         # every STRIDE-th frame where two such windows fit in the segment, else every frame
         stride = STRIDE if n >= 2 * ((WINDOW_IMAGES - 1) * STRIDE + 1) else 1
-        count = min(WINDOW_IMAGES, (n + stride - 1) // stride)
+        # a short segment gives two windows of half its frames (at least MIN_IMAGES each): a real clip of 51 frames
+        # had no two independent windows of 30
+        count = min(WINDOW_IMAGES, (n + stride - 1) // stride, max(MIN_IMAGES, n // 2))
         span = (count - 1) * stride + 1
         starts = list(range(s0, s1 - span + 1, CANDIDATE_STEP))
         if starts[-1] != s1 - span:

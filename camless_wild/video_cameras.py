@@ -31,6 +31,7 @@ class VideoInput:
     camera: dict | None  # the shard's self-calibration (selfcalib.VideoCamera.as_dict), None before schema 2
     metadata_K: tuple[float, float, float, float] | None = None  # KITTI's calibration / the synthetic truth
     source: str = ""  # the shard's source: the video's path or URL, the KITTI drive
+    metadata_k1: float = 0.0  # the synthetic lens's truth beside metadata_K
 
 
 @dataclass
@@ -150,7 +151,12 @@ def assign(videos: list[VideoInput], mode: str, focal: float | None = None) -> R
     if mode == "given":  # the data carries its calibration (datasets.check_given)
         return RunCameras(
             "given",
-            [VideoK(v.dataset, v.video, v.size, tuple(v.metadata_K), "given", source_video=v.source) for v in videos],
+            [
+                VideoK(
+                    v.dataset, v.video, v.size, tuple(v.metadata_K), "given", source_video=v.source, k1=v.metadata_k1
+                )
+                for v in videos
+            ],
         )
     if mode != "video":
         raise ConfigError(f"a run's cameras are assigned for --camera video or given, not '{mode}'")

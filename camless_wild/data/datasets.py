@@ -37,6 +37,7 @@ class ShardTriplets:
         self.kind = r.kind
         k = r.intrinsics
         self.metadata_K = None if k is None else tuple(float(x) for x in k)  # KITTI's calibration, the synthetic truth
+        self.metadata_k1 = r.distortion[0]  # the synthetic lens's truth (0 for KITTI)
         self.video_camera = r.video_camera  # the self-calibration (None: made before it, or --calibrate off)
         self.static = r.static_mask  # what never moves in the video (static_mask.py), kept out of the loss
         self.source = str(r.attrs.get("source", ""))
@@ -129,7 +130,10 @@ class NamedDataset:
         """What each shard says about its video's camera (video_cameras.assign's input)."""
         from camless_wild.video_cameras import VideoInput
 
-        return [VideoInput(self.name, s.path.stem, s.size, s.video_camera, s.metadata_K, s.source) for s in self.shards]
+        return [
+            VideoInput(self.name, s.path.stem, s.size, s.video_camera, s.metadata_K, s.source, s.metadata_k1)
+            for s in self.shards
+        ]
 
     def use_cameras(self, cameras) -> None:
         """Each sample carries the K the run assigned to its video (video_cameras.RunCameras)."""

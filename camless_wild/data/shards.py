@@ -253,6 +253,12 @@ class ShardReader:
         return None if k is None else tuple(float(v) for v in k)
 
     @property
+    def distortion(self) -> tuple[float, float]:
+        """The lens (k1, k2) a dataset ships with beside its intrinsics (synthetic; (0, 0): a pinhole, or unknown)."""
+        d = self.attrs.get("distortion")
+        return (0.0, 0.0) if d is None else (float(d[0]), float(d[1]))
+
+    @property
     def video_camera(self) -> dict | None:
         """The self-calibrated camera of the video (see the module docstring), None when the shard has none."""
         c = self.attrs.get(VIDEO_CAMERA)

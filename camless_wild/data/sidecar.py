@@ -44,12 +44,14 @@ def attrs_for(video: Path, plan: CropPlan) -> dict:
     with np.load(p, allow_pickle=False) as z:
         k = tuple(float(v) for v in z["K_normalized"])
         w, h = (int(v) for v in z["size"])
+        lens = [float(v) for v in z["distortion"]] if "distortion" in z else [0.0, 0.0]
     from camless_wild.geometry import adjust_intrinsics  # imports torch (~1.6 s): only videos with a sidecar pay it
 
     return {
         "kind": "synthetic",
         "intrinsics_normalized": list(adjust_intrinsics(k, (w, h), plan.scale, plan.crop)),
         "intrinsics_source_normalized": list(k),
+        "distortion": lens,  # the renderer's lens (k1, k2), the truth beside intrinsics_normalized
         "ground_truth": str(p),
     }
 

@@ -255,6 +255,7 @@ def write_synthetic(
         poses=poses,
         K=cfg.K,
         K_normalized=np.array(cfg.K_norm),
+        distortion=np.array([cfg.k1, cfg.k2]),  # lens.py's k1, k2 (normalised coordinates: unchanged by a resize)
         fps=np.array(cfg.fps),
         size=np.array([cfg.width, cfg.height]),
         config=np.array(json.dumps(asdict(cfg))),

@@ -16,7 +16,7 @@ from camless_wild.errors import DataError
 from camless_wild.eval.depth import METRIC_KEYS, disp_to_gt_size, evaluate_depth
 from camless_wild.eval.pose import ate_windows, local_from_global
 from camless_wild.inference import LoadedModel, describe, intrinsics_summary, predict_disparity, predict_pairs
-from camless_wild.video_cameras import centred_K
+from camless_wild.video_cameras import camera_K
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -193,7 +193,17 @@ def kitti_odometry(
             res["self_calibration"] = {
                 **{
                     k: cam[k]
-                    for k in ("status", "reason", "f_norm", "f_norm_spread", "n_windows", "n_agreeing", "seconds")
+                    for k in (
+                        "status",
+                        "reason",
+                        "f_norm",
+                        "f_norm_spread",
+                        "n_windows",
+                        "n_agreeing",
+                        "seconds",
+                        "lens",
+                        "k1",
+                    )
                 },
                 "intrinsics": None
                 if cam["normalized"] is None
@@ -261,7 +271,7 @@ def shards(
                 calibrated.append(trained.K_norm)
                 found.add("run")
             elif cam and cam.get("status") == "determined":
-                calibrated.append(centred_K(cam["f_norm"], shard.size))
+                calibrated.append(camera_K(cam, shard.size))
                 found.add("self-calibration")
             with ShardReader(shard.path) as r:
                 frames = r.frames()
