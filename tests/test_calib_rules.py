@@ -55,7 +55,7 @@ def test_the_long_reconstructions_frames_are_bounded_and_in_one_segment():
     seg = np.r_[np.zeros(100, int), np.ones(700, int), np.full(50, 2)]
     f = calib_long.long_frames(seg, 200)
     assert len(f) <= 200 and f[0] == 100 and f[-1] < 800 and np.all(np.diff(f) == 4)
-    assert calib_long.long_frames(np.zeros(40, int)) == []  # shorter than MIN_SEGMENT
+    assert calib_long.long_frames(np.zeros(calib_long.MIN_SEGMENT - 1, int)) == []  # shorter than MIN_SEGMENT
     assert calib_long.long_frames(np.zeros(150, int), 200) == list(range(150))
 
 
