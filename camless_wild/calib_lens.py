@@ -14,7 +14,7 @@ too (k1 is in normalised coordinates: a start's wrong focal length bends the mod
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -83,3 +83,21 @@ def principal_point(fits: Sequence[dict], size: tuple[int, int]) -> tuple[list[f
     if len(pts) >= 2 and np.ptp(pts[:, 0]) <= PP_AGREE * w and np.ptp(pts[:, 1]) <= PP_AGREE * h:
         return [float(v) for v in np.median(pts, axis=0)], "refined"
     return [(w - 1) / 2, (h - 1) / 2], "centre"
+
+
+def undistorted(jpegs: Callable[[int], bytes], mask, size, f_norm: float, k1: float, pp: list[float]):
+    """(jpegs(i) of the frames undistorted to the pinhole of focal f_norm * W and principal point pp (lens.py), the
+    mask undistorted alike)."""
+    import cv2
+
+    from camless_wild.lens import undistort_image, undistortion_maps
+
+    maps = undistortion_maps(size, f_norm * size[0], pp[0], pp[1], k1)
+
+    def jpeg(i: int) -> bytes:
+        bgr = cv2.imdecode(np.frombuffer(bytes(jpegs(i)), np.uint8), cv2.IMREAD_COLOR)
+        ok, buf = cv2.imencode(".jpg", undistort_image(bgr, maps), [cv2.IMWRITE_JPEG_QUALITY, 95])  # ingest's quality
+        return buf.tobytes()
+
+    m = None if mask is None else undistort_image(mask.astype(np.uint8), maps, 0).astype(bool)  # 0: nearest
+    return jpeg, m

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from camless_wild import sfm
+from camless_wild import colmap
 
 MAX_FEATURES = 2048  # SIFT features per frame (640x192 frames rarely have more that survive matching)
 OVERLAP = 10  # each frame is matched with the next OVERLAP, and (COLMAP's quadratic overlap) the 2^j-th next ones
@@ -42,11 +42,11 @@ class FrameStore:
         threads: int = 2,
         mask: np.ndarray | None = None,
     ):
-        self.pycolmap = sfm.load_pycolmap()
+        self.pycolmap = colmap.load_pycolmap()
         self.size = size
         self.threads = max(1, threads)
         self.frames = sorted(set(frames))
-        self.work = sfm.work_folder()
+        self.work = colmap.work_folder()
         self.images = self.work / "images"
         self.images.mkdir()
         self.db = self.work / "features.db"
@@ -72,7 +72,7 @@ class FrameStore:
             reader.mask_path = str(masks)
         self.reader = reader
         self.pycolmap.Database.open(self.db).close()
-        with sfm.quiet_native_stderr():
+        with colmap.quiet_native_stderr():
             self.pycolmap.import_images(
                 self.db, self.images, self.pycolmap.CameraMode.SINGLE, [self.name(i) for i in self.frames], reader
             )
@@ -90,7 +90,7 @@ class FrameStore:
         extraction = pc.FeatureExtractionOptions()
         extraction.num_threads = self.threads
         extraction.sift.max_num_features = MAX_FEATURES
-        with sfm.quiet_native_stderr():
+        with colmap.quiet_native_stderr():
             pc.extract_features(
                 self.db,
                 self.images,
@@ -121,8 +121,8 @@ class FrameStore:
         pairing = pc.ImportedPairingOptions()
         pairing.match_list_path = str(listing)
         verification = pc.TwoViewGeometryOptions()
-        verification.ransac.random_seed = sfm.SEED
-        with sfm.quiet_native_stderr():
+        verification.ransac.random_seed = colmap.SEED
+        with colmap.quiet_native_stderr():
             pc.match_image_pairs(
                 self.db,
                 matching_options=matching,
