@@ -1,13 +1,17 @@
 """Self-calibration on cameras it has never seen: `camless calibrate VIDEO` (selfcalib.py) against the truth, beside COLMAP
-run plainly on all frames (the anchor), on synthetic streets and on the real driving clips of ../shared/data/videos.
+run plainly on all frames (the anchor), on synthetic streets and on real sequences with published calibrations.
 
     python benchmarks/calibrate.py [--out bench_calibrate] [--frames 200] [--only NAME,..] [--no-plain] [--repeat]
 
 Renders (once, cached in --out) the synthetic streets of STREETS at 640x192 with square pixels: five focal lengths with
-principal points up to 4 % off the centre, streets that turn gently, normally and strongly, and one that does not turn
-at all. Each video goes through the self-calibration exactly as ingest runs it, and through sfm.reconstruct on every
-stored frame (COLMAP's largest model; its rotation says how much the reconstruction turns). --repeat calibrates each
-video a second time and checks that the answer is the same. Prints one table; writes calibrate.json into --out.
+principal points up to 4 % off the centre, streets that turn gently, normally and strongly, one that does not turn at
+all, two lenses that bend (k1 -0.10 at f/W 0.70, k1 -0.25 at f/W 0.90) and the fx0.70 street with a bonnet and a
+burned-in overlay. The real rows are every sequence of benchmarks/data (cameras.json: the truth) and of
+../shared/data/videos (truth unknown). Each video goes through the self-calibration exactly as ingest runs it, and
+through sfm.reconstruct on every stored frame (COLMAP's largest model). The machine's speed
+(../shared/tools/machine_speed.py) is read before and after the run and around each video; `ref. s` is the video's
+wall seconds at the reference speed. --repeat calibrates each video a second time and checks that the answer is the
+same. Prints one table and the issue's bars, each checked on it; writes calibrate.json into --out.
 """
 
 from __future__ import annotations
