@@ -60,7 +60,9 @@ class FrameStore:
         w, h = size
         reader = self.pycolmap.ImageReaderOptions()
         reader.camera_model = "SIMPLE_RADIAL"
-        reader.camera_params = f"{0.7 * w},{w / 2},{h / 2},0"  # replaced by each start's focal length (sfm.map_frames)
+        # no camera parameters at import: without a focal length prior COLMAP verifies pairs uncalibrated (fundamental
+        # matrices); with one (a prior of 0.7 W) it verified them calibrated, and a window of the acceptance street
+        # registered 8 of 30 frames where it had registered all 30. Each mapping sets its start (sfm.map_frames).
         if mask is not None and mask.any():  # no features where the video never moves (static_mask.py)
             import cv2
 
