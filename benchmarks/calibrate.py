@@ -10,8 +10,10 @@ burned-in overlay. The real rows are every sequence of benchmarks/data (cameras.
 ../shared/data/videos (truth unknown). Each video goes through the self-calibration exactly as ingest runs it, and
 through sfm.reconstruct on every stored frame (COLMAP's largest model). The machine's speed
 (../shared/tools/machine_speed.py) is read before and after the run and around each video; `ref. s` is the video's
-wall seconds at the reference speed. --repeat calibrates each video a second time and checks that the answer is the
-same. Prints one table and the issue's bars, each checked on it; writes calibrate.json into --out.
+wall seconds at the reference speed. --repeat calibrates each video a second time, as a user would, in a new process
+(`camless calibrate VIDEO --json -`), and checks that the answer is the same. Prints one table and the issue's bars,
+each checked on it; writes calibrate.json into --out after each video, and a run started again with the same --out
+goes on after the videos it has (--fresh: start over).
 """
 
 from __future__ import annotations
@@ -145,6 +147,17 @@ def plain_colmap(video: Path) -> dict:
     }
 
 
+def calibrate_in_a_new_process(video: Path) -> dict:
+    """`camless calibrate VIDEO --json -` in a new process: the camera as a user gets it."""
+    import subprocess
+
+    camless = Path(sys.executable).with_name("camless")
+    out = subprocess.run([str(camless), "calibrate", str(video), "--json", "-"], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"camless calibrate {video} failed: {out.stderr[-500:]}")
+    return json.loads(out.stdout)
+
+
 def error(answer: float | None, truth: float | None) -> float | None:
     return None if answer is None or truth is None else 100 * (answer / truth - 1)
 
@@ -230,6 +243,7 @@ def main() -> int:
     ap.add_argument("--no-plain", action="store_true", help="skip the plain COLMAP anchor")
     ap.add_argument("--repeat", action="store_true", help="calibrate each video twice (same answer?)")
     ap.add_argument("--table", action="store_true", help="print the table of the last run (--out/calibrate.json)")
+    ap.add_argument("--fresh", action="store_true", help="calibrate every video again (not only those not in --out)")
     a = ap.parse_args()
 
     from rich.console import Console
@@ -239,11 +253,13 @@ def main() -> int:
 
     a.out.mkdir(parents=True, exist_ok=True)
     only = set(a.only.split(",")) if a.only else None
-    saved = json.loads((a.out / "calibrate.json").read_text()) if a.table else {}
+    saved_file = a.out / "calibrate.json"
+    saved = json.loads(saved_file.read_text()) if saved_file.exists() and not a.fresh else {}
     results, speed = saved.get("rows", []), saved.get("speed", {})
     if not a.table:
-        todo = videos(a.out, a.frames, only)
-        speed["before"] = machine_gflops()
+        done = {r["name"] for r in results}
+        todo = [v for v in videos(a.out, a.frames, only) if v["name"] not in done]
+        speed.setdefault("before", machine_gflops())
         for v in todo:
             g0 = machine_gflops()
             res = self_calibrate_video(v["video"])
@@ -251,7 +267,7 @@ def main() -> int:
             row = {**v, "video": str(v["video"]), "camless": res, "gflops": (g0 + g1) / 2}
             row["reference_seconds"] = res["seconds"] * row["gflops"] / REFERENCE_GFLOPS
             if a.repeat:
-                again = self_calibrate_video(v["video"])
+                again = calibrate_in_a_new_process(v["video"])
                 row["same_twice"] = all(again[k] == res[k] for k in ("status", "f_norm", "k1"))
             if not a.no_plain:
                 row["plain"] = plain_colmap(v["video"])
@@ -263,7 +279,9 @@ def main() -> int:
                 flush=True,
             )
             speed["after"] = machine_gflops()
-            (a.out / "calibrate.json").write_text(json.dumps({"rows": results, "speed": speed}, indent=2, default=str))
+            tmp = saved_file.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps({"rows": results, "speed": speed}, indent=2, default=str))
+            tmp.replace(saved_file)
 
     t = Table(
         title=f"self-calibration on unseen cameras, 640x192 ({a.frames} synthetic frames at 10 fps; real clips as ingest "

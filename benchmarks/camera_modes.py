@@ -2,7 +2,12 @@
 self-calibration from ingest), `--camera given` (the true K) and `--camera net` (the paper's camera net).
 
     python benchmarks/camera_modes.py [--seeds 0,1,2,3,4] [--modes video,given,net] [--steps 500] [--frames 200] [--val-frames 40]
-        [--out bench_modes]
+        [--street k1=-0.25,fx_norm=0.9] [--out bench_modes]
+
+A mode may end in +pinhole (`--lens pinhole`: frames as stored, the lens's k1 ignored). --street sets SynthConfig fields
+of both streets (e.g. a lens that bends: `--street k1=-0.25,fx_norm=0.9,cx_norm=0.51,cy_norm=0.48 --modes
+video,given,given+pinhole`, issue 38's trainer on a lens that bends); the held-out street is then undistorted with the
+run's lens before the model sees it (eval.protocols.shard_lens), as the trainer undistorts its training street.
 
 Per seed, the demo's world (`camless demo --seed S`: the training street of seed S rendered at 640x192 and calibrated at
 ingest, the held-out street S + 100) is made once and every mode trains on it with the demo's recipe
@@ -29,6 +34,7 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=None, help="default: the demo's")
     ap.add_argument("--frames", type=int, default=None, help="frames of the training street; default: the demo's")
     ap.add_argument("--val-frames", type=int, default=None, help="frames of the held-out street; default: the demo's")
+    ap.add_argument("--street", default="", help="NAME=VALUE,..: SynthConfig fields of both streets (e.g. k1=-0.25)")
     ap.add_argument("--out", type=Path, default=Path("bench_modes"))
     ap.add_argument("--set", action="append", default=[], help="NAME=VALUE: a training option on top of the demo's")
     a = ap.parse_args()
@@ -50,8 +56,10 @@ def main() -> int:
         sizes = {"steps": a.steps, "frames": a.frames, "val_frames": a.val_frames}
         base = DemoOptions(seed=seed, **{k: v for k, v in sizes.items() if v})
         t0 = time.time()
-        render = SynthConfig(width=base.shard_width, height=base.shard_height)
+        street = {k: float(v) for k, _, v in (x.partition("=") for x in a.street.split(",") if x)}
+        render = replace(SynthConfig(width=base.shard_width, height=base.shard_height), **street)
         sized = "" if (a.frames, a.val_frames) == (None, None) else f"_{base.frames}_{base.val_frames}"
+        sized += "".join(f"_{k}{v:g}" for k, v in street.items())
         world = experiment.make_world(
             a.out / f"world_s{seed}{sized}",  # the demo's worlds keep their plain names (a cache of them is reused)
             replace(render, frames=base.frames, seed=seed),
@@ -61,10 +69,12 @@ def main() -> int:
         )
         console.print(f"seed {seed}: world ready in {time.time() - t0:.0f} s")
         for mode in a.modes.split(","):
-            o = replace(base, camera=mode)
+            camera, _, lens = mode.partition("+")
+            o = replace(base, camera=camera)
             tag = "".join(f"_{x}" for x in a.set).replace("/", "")
-            run = a.out / f"run_s{seed}_{mode}_{o.steps}{tag}"
+            run = a.out / f"run_s{seed}_{mode}_{o.steps}{sized}{tag}"
             cfg = demo_train_config(o, world)
+            cfg.model.lens = lens or "video"
             for item in a.set:
                 name, _, value = item.partition("=")
                 set_option(cfg, name, _value(value))
@@ -78,9 +88,11 @@ def main() -> int:
             seconds = time.time() - t0
             res = eval_shards(load_model(run, "cpu"), [f"{experiment.VAL}={world.val}"])["datasets"][experiment.VAL]
             cams = run_folder.load_cameras(run)
+            k1 = None
             if cams is not None:
                 k = cams.videos[0].K_norm
                 how = cams.videos[0].found_by
+                k1 = cams.videos[0].k1
             else:
                 k = [res["intrinsics"][x]["mean"] for x in ("fx", "fy", "cx", "cy")]
                 how = "camera net, mean over held-out pairs"
@@ -95,6 +107,8 @@ def main() -> int:
                 "fx_pct": 100 * (k[0] / world.truth[0] - 1),
                 "fy_pct": 100 * (k[1] / world.truth[1] - 1),
                 "K_from": how,
+                "k1": k1,
+                "truth_k1": render.k1,
                 "seconds": seconds,
             }
             rows.append(row)
@@ -106,11 +120,23 @@ def main() -> int:
     (a.out / "camera_modes.json").write_text(json.dumps(rows, indent=2) + "\n")
 
     t = Table(title=f"camera modes over seeds: the demo's configuration ({a.out})")
-    for c in ("seed", "mode", "abs_rel", "constant", "x constant", "fx/W err", "fy/H err", "K from", "train s"):
+    for c in (
+        "seed",
+        "mode",
+        "abs_rel",
+        "constant",
+        "x constant",
+        "fx/W err",
+        "fy/H err",
+        "k1",
+        "truth k1",
+        "K from",
+        "train s",
+    ):
         t.add_column(c)
     for r in rows:
         if "error" in r:
-            t.add_row(str(r["seed"]), r["mode"], "error", "", "", "", "", r["error"][:60], "")
+            t.add_row(str(r["seed"]), r["mode"], "error", "", "", "", "", "", "", r["error"][:60], "")
             continue
         t.add_row(
             str(r["seed"]),
@@ -120,6 +146,8 @@ def main() -> int:
             f"{r['ratio']:.2f}",
             f"{r['fx_pct']:+.2f} %",
             f"{r['fy_pct']:+.2f} %",
+            "-" if r.get("k1") is None else f"{r['k1']:+.3f}",
+            f"{r.get('truth_k1', 0.0):+.3f}",
             r["K_from"],
             f"{r['seconds']:.0f}",
         )

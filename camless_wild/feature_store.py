@@ -134,11 +134,12 @@ class FrameStore:
             )
         self._matched |= set(todo)
 
-    def copy_database(self) -> Path:
-        """A copy of the database for one mapping (each start sets its own camera in its copy; safe from threads)."""
+    def copy_database(self, kind: str = "map") -> Path:
+        """A copy of the database for one mapping, named kind<n>.db (each start sets its own camera in its copy; safe
+        from threads)."""
         with self._lock:
             self._copies += 1
-            dest = self.work / f"map{self._copies}.db"
+            dest = self.work / f"{kind}{self._copies}.db"
         shutil.copyfile(self.db, dest)
         return dest
 

@@ -12,6 +12,7 @@ ENCODERS = ("resnet18", "resnet34", "resnet50", "resnet101", "resnext50_32x4d", 
 CAMERA_MODES = ("video", "net", "given")  # where K comes from: METHOD.md 2c
 CAMERA_MODELS = ("square", "free")
 PRINCIPAL_POINTS = ("centre", "learned")
+LENSES = ("video", "pinhole")
 POSE_READINGS = ("plain", "focal")
 UPSAMPLES = ("espcn", "nearest")  # the decoder's: sub-pixel convolution (the paper) | monodepth2's nearest
 LEARNED_OR_GIVEN = ("learned", "given")  # --pose, --depth
@@ -56,6 +57,9 @@ class ModelOptions:
         "square"  # --camera net: square (one focal length in pixels) | free (the paper: fx, fy); METHOD.md 2b
     )
     principal_point: str = "centre"  # centre (fixed) | learned (the paper)
+    # video: a video whose lens bends (its camera's k1: self-calibrated, or the data's own) is trained on its frames
+    # undistorted to its pinhole (data/datasets.py); pinhole: every frame as stored, any k1 ignored (to compare)
+    lens: str = "video"
     pose_reading: str = (
         "plain"  # plain (the paper) | focal: pitch, yaw, t_x, t_y in units of the focal length vs its init
     )
@@ -82,6 +86,7 @@ class ModelOptions:
             ("camera", self.camera, CAMERA_MODES),
             ("camera_model", self.camera_model, CAMERA_MODELS),
             ("principal_point", self.principal_point, PRINCIPAL_POINTS),
+            ("lens", self.lens, LENSES),
             ("pose_reading", self.pose_reading, POSE_READINGS),
             ("pose", self.pose, LEARNED_OR_GIVEN),
             ("depth", self.depth, LEARNED_OR_GIVEN),

@@ -302,7 +302,7 @@ def map_frames(
 
     def run(k: int) -> Reconstruction:
         t1 = time.time()
-        db = store.copy_database()
+        db = store.copy_database("long" if long else "map")
         database = pycolmap.Database.open(db)
         for cam in database.read_all_cameras():
             f = 1.2 * max(w, h) if starts[k] is None else starts[k] * w  # None: COLMAP's own start, no prior

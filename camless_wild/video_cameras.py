@@ -145,9 +145,17 @@ def pooled_focal(f_norms: list[float]) -> float:
     return float(np.median(np.asarray(f_norms, dtype=np.float64)))
 
 
-def assign(videos: list[VideoInput], mode: str, focal: float | None = None) -> RunCameras:
-    """Each video's K for a run in `mode` (video | given: videos that carry their calibration, datasets.check_given);
-    DataError saying what to do when a video's camera is missing."""
+def assign(videos: list[VideoInput], mode: str, focal: float | None = None, lens: str = "video") -> RunCameras:
+    """Each video's K (and lens) for a run in `mode` (video | given: videos that carry their calibration,
+    datasets.check_given); lens 'pinhole': every k1 0 (frames as stored). DataError saying what to do when a video's
+    camera is missing."""
+    cams = _assign(videos, mode, focal)
+    if lens == "pinhole":
+        cams = replace(cams, videos=[replace(v, k1=0.0) for v in cams.videos])
+    return cams
+
+
+def _assign(videos: list[VideoInput], mode: str, focal: float | None) -> RunCameras:
     if mode == "given":  # the data carries its calibration (datasets.check_given)
         return RunCameras(
             "given",

@@ -17,6 +17,7 @@ from camless_wild.options import (
     KERNELS,
     KITTI_RESIZES,
     LEARNED_OR_GIVEN,
+    LENSES,
     ON_OFF,
     POSE_READINGS,
     PRINCIPAL_POINTS,
@@ -34,6 +35,7 @@ LearnedOrGiven = _choices("LearnedOrGiven", LEARNED_OR_GIVEN)  # --pose, --depth
 CameraMode = _choices("CameraMode", CAMERA_MODES)
 CameraModel = _choices("CameraModel", CAMERA_MODELS)
 PrincipalPoint = _choices("PrincipalPoint", PRINCIPAL_POINTS)
+Lens = _choices("Lens", LENSES)
 PoseReading = _choices("PoseReading", POSE_READINGS)
 ExportFormat = _choices("ExportFormat", EXPORT_FORMATS)
 ExportWhat = _choices("ExportWhat", EXPORT_PARTS)

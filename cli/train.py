@@ -17,6 +17,7 @@ from camless_cli.choices import (
     Encoder,
     Kernels,
     LearnedOrGiven,
+    Lens,
     PoseReading,
     PrincipalPoint,
     Upsample,
@@ -110,6 +111,14 @@ def train(
     ),
     principal_point: Optional[PrincipalPoint] = typer.Option(
         None, help=_h("centre (fixed at the image centre) or learned (the paper).", "principal_point")
+    ),
+    lens: Optional[Lens] = typer.Option(
+        None,
+        help=_h(
+            "video (a video whose lens bends is trained on its frames undistorted with its camera's k1) or pinhole "
+            "(every frame as stored, k1 ignored).",
+            "lens",
+        ),
     ),
     pose_reading: Optional[PoseReading] = typer.Option(
         None,

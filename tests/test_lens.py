@@ -67,3 +67,41 @@ def test_the_lens_culling_is_the_plain_formula():
     a = Renderer(cfg).render(2)
     b = Renderer(cfg, cull=False).render(2)
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_eval_undistorts_each_video_with_the_lens_it_was_trained_on():
+    """eval's lens per shard (protocols.shard_lens) by hand: the run's camera of a video it trained on, else the data's
+    (--camera given) or the shard's determined radial self-calibration; none for --lens pinhole, the camera net and a
+    pinhole lens. The bent street's depth undistorted with nearest sampling is the pinhole street's depth."""
+    from types import SimpleNamespace as NS
+
+    from camless_wild.eval.protocols import _undistorter, run_lens, shard_lens
+    from camless_wild.video_cameras import centred_K
+
+    cam = {"status": "determined", "lens": "radial", "k1": -0.2, "f_norm": 0.8, "principal_point_from": "centre"}
+    shard = NS(metadata_K=(0.9, 3.0, 0.5, 0.5), metadata_k1=-0.25, video_camera=cam, size=(320, 96))
+    cfg = lambda camera="video", lens="video": NS(model=NS(camera=camera, lens=lens))  # noqa: E731
+    trained = NS(K_norm=(0.7, 7 / 3, 0.5, 0.5), k1=-0.1)
+    assert shard_lens(cfg(), shard, trained) == ((0.7, 7 / 3, 0.5, 0.5), -0.1)
+    assert shard_lens(cfg(), shard) == (centred_K(0.8, (320, 96)), -0.2)  # its principal point: the centre
+    assert shard_lens(cfg("given"), shard) == ((0.9, 3.0, 0.5, 0.5), -0.25)
+    assert shard_lens(cfg(lens="pinhole"), shard, trained) is None
+    assert shard_lens(cfg("net"), shard) is None
+    assert shard_lens(cfg(), NS(**{**vars(shard), "video_camera": {**cam, "lens": "pinhole"}})) is None
+    held_out = NS(**{**vars(shard), "video_camera": {**cam, "status": "undetermined"}})
+    assert shard_lens(cfg(), held_out) is None
+    one = run_lens(NS(videos=[trained]))
+    assert one == ((0.7, round(7 / 3, 6), 0.5, 0.5), -0.1) and shard_lens(cfg(), held_out, None, one) == one
+    assert run_lens(NS(videos=[trained, NS(K_norm=(0.6, 2.0, 0.5, 0.5), k1=-0.1)])) is None  # two cameras
+
+    base = replace(SynthConfig(), width=320, height=96, frames=3, seed=11, fx_norm=0.8, cx_norm=0.5, cy_norm=0.5)
+    bent = replace(base, k1=-0.25)
+    _, depth_p, _ = Renderer(base).render(1)
+    _, depth_b, _ = Renderer(bent).render(1)
+    back = _undistorter((bent.K_norm, bent.k1), (320, 96))(depth_b, 0)  # 0: cv2.INTER_NEAREST
+    assert set(np.unique(back)) <= set(np.unique(depth_b))  # nearest sampling: only depths the shard holds
+    inner = (slice(8, -8), slice(16, -16))
+    close = np.isclose(back[inner], depth_p[inner], rtol=0.02)
+    assert close.mean() > 0.9  # a pixel off at depth edges only
+    assert np.isclose(depth_b[inner], depth_p[inner], rtol=0.02).mean() < close.mean() - 0.05  # the lens moved them
+    assert _undistorter(None, (320, 96))(depth_b) is depth_b

@@ -290,6 +290,67 @@ def test_ingest_stores_the_camera_and_a_kill_during_calibration_costs_only_the_c
     assert not list(Path(tempfile.gettempdir()).glob(f"{sfm.WORK_PREFIX}{p.pid}-*"))
 
 
+# a lens that bends (barrel, k1 -0.25 at f/W 0.90): its windows do not agree, its long reconstruction decides
+BENT = dict(seed=13, fx_norm=0.90, cx_norm=0.51, cy_norm=0.48, k1=-0.25, frames=120, supersample=1)
+
+
+@pytest.fixture(scope="module")
+def bent_street(tmp_path_factory) -> Path:
+    from camless_wild.data.synth import write_synthetic
+
+    def build(out: Path) -> None:
+        write_synthetic(out, replace(SynthConfig(), width=640, height=192, **BENT), "bent", workers=2)[1].unlink()
+
+    return built_once(tmp_path_factory, "bent640", build)
+
+
+def test_a_kill_during_the_long_reconstruction_and_the_bent_lens_it_finds(bent_street, tmp_path):
+    """Ingest of a street seen through a barrel lens, killed (SIGKILL) while its long reconstruction maps, then the same
+    command again: one shard, not decoded again, whose camera the long reconstruction determined, f and k1 near the
+    truth (undistorted frames: what remained of the bend is small); the shard and manifest carry lens, k1, decided_by."""
+    import signal
+    import time
+
+    import pandas as pd
+
+    from camless_wild.data.shards import ShardReader, list_shards
+
+    out = tmp_path / "data"
+    p = subprocess.Popen(
+        [CAMLESS, "ingest", str(bent_street / "bent.mp4"), "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    work = Path(tempfile.gettempdir())
+    deadline = time.time() + 600
+    while time.time() < deadline and p.poll() is None and not list(work.glob(f"{sfm.WORK_PREFIX}{p.pid}-*/long*.db")):
+        time.sleep(0.1)
+    time.sleep(1.0)
+    assert p.poll() is None, "the kill must land during the long reconstruction"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    (shard,) = list_shards(out)
+    with ShardReader(shard) as r:
+        assert r.video_camera is None
+        decoded = (r.attrs["seconds"], r.n_frames)
+    r = camless("ingest", bent_street / "bent.mp4", "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert list_shards(out) == [shard] and not list(out.rglob("*.tmp*"))
+    with ShardReader(shard) as rd:
+        cam = rd.video_camera
+        assert (rd.attrs["seconds"], rd.n_frames) == decoded
+        assert rd.attrs["schema_version"] == 3 and rd.attrs["video_camera_status"] == "determined"
+    assert cam["status"] == "determined" and cam["decided_by"] == "long reconstruction", cam["reason"]
+    assert abs(cam["f_norm"] / BENT["fx_norm"] - 1) < 0.03 and cam["lens"] == "radial"
+    assert abs(cam["k1"] - BENT["k1"]) < 0.03, cam["k1"]
+    starts = cam["long"]
+    assert len(starts) == len(sfm.STARTS) and any(s["counts"] for s in starts)
+    m = pd.read_csv(out / "manifest.csv", keep_default_na=False)
+    assert len(m) == 1 and m.calib_status[0] == "determined" and m.calib_by[0] == "long reconstruction"
+    assert float(m.k1[0]) == pytest.approx(cam["k1"], abs=1e-4) and float(m.f_norm[0]) == pytest.approx(cam["f_norm"])
+    assert not list(work.glob(f"{sfm.WORK_PREFIX}{p.pid}-*"))
+
+
 def test_calibrate_a_dataset_folder_without_decoding_again(tmp_path):
     """Shards made with --calibrate off (or before schema 2) get their camera from their stored frames."""
     from helpers import encode_mp4, moving_texture

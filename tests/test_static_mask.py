@@ -82,3 +82,35 @@ def test_the_loss_leaves_out_what_is_not_valid_by_hand():
     )
     # SSIM's windows reach one row over the edge: the top half alone differs from the masked whole only there
     assert half.total.item() == pytest.approx(top.total.item() / 2, rel=0.1)
+
+
+def test_colmap_takes_no_feature_where_the_bonnet_never_moves(tmp_path):
+    """Real pycolmap (feature_store.FrameStore with the static mask): SIFT keypoints everywhere on the moving scene,
+    none on the bonnet and the overlay; without the mask the textured bonnet gets some."""
+    import sqlite3
+
+    import cv2
+
+    from camless_wild.feature_store import FrameStore
+
+    cfg = replace(SynthConfig(), width=320, height=96, frames=2, seed=5, bonnet=0.25, overlay=True, supersample=1)
+    r = Renderer(cfg)
+    frames = [cv2.imencode(".jpg", r.render(i)[0][..., ::-1])[1].tobytes() for i in range(2)]
+    still = bonnet_mask(320, 96, 0.25)
+    x, y, bw, bh = overlay_box(320, 96)
+    still[y : y + bh, x : x + bw] = True
+
+    def keypoints(mask):
+        with FrameStore(lambda i: frames[i], (320, 96), range(2), threads=1, mask=mask) as store:
+            store.extract(range(2))
+            with sqlite3.connect(store.db) as db:
+                rows = db.execute("select rows, cols, data from keypoints").fetchall()
+        return np.concatenate([np.frombuffer(d, np.float32).reshape(n, c)[:, :2] for n, c, d in rows])
+
+    def on_still(xy):
+        px = np.clip(np.floor(xy).astype(int), 0, [319, 95])
+        return still[px[:, 1], px[:, 0]]
+
+    masked, plain = keypoints(still), keypoints(None)
+    assert len(masked) > 100 and not on_still(masked).any()
+    assert on_still(plain).sum() > 10  # the mask is what keeps them off

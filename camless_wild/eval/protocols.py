@@ -220,12 +220,58 @@ def _progress(it, progress):
         yield x
 
 
-def _shard_depth(loaded: LoadedModel, path: Path, frames, progress, batch_size: int) -> tuple[list, list]:
-    """Every frame of a shard through the model: (ground-truth depths, predictions at their size)."""
+def run_lens(cameras) -> tuple[tuple[float, float, float, float], float] | None:
+    """The one lens (K_norm, k1) of a run whose videos were all trained through the same camera (one video, or the
+    same K and k1 for each; video_cameras.RunCameras), else None."""
+    if cameras is None:
+        return None
+    lenses = {(tuple(round(float(x), 6) for x in v.K_norm), round(float(v.k1), 6)) for v in cameras.videos}
+    return next(iter(lenses)) if len(lenses) == 1 else None
+
+
+def shard_lens(config, shard, trained=None, one_lens=None) -> tuple[tuple[float, float, float, float], float] | None:
+    """The lens (K_norm, k1) a shard's frames are undistorted with before the model sees them, as the trainer does
+    (data/datasets.py): the run's own camera of the video where it trained on it (`trained`, video_cameras.VideoK),
+    else the data's calibration (--camera given) or the shard's determined self-calibration (--camera video), else
+    the run's one lens (`one_lens`, run_lens: held-out video of the camera it trained on); None (frames as stored)
+    where that lens is a pinhole, for --lens pinhole and for the camera net."""
+    m = config.model
+    if m.camera == "net" or m.lens == "pinhole":
+        return None
+    cam = shard.video_camera or {}
+    if trained is not None:
+        lens = (tuple(trained.K_norm), float(trained.k1))
+    elif m.camera == "given" and shard.metadata_K is not None:
+        lens = (shard.metadata_K, float(shard.metadata_k1))
+    elif m.camera == "video" and cam.get("status") == "determined":
+        lens = (camera_K(cam, shard.size), float(cam.get("k1") or 0.0) if cam.get("lens") == "radial" else 0.0)
+    else:
+        lens = one_lens
+    return lens if lens is not None and lens[1] else None
+
+
+def _undistorter(lens, size: tuple[int, int]):
+    """A function (image, interpolation) -> the image undistorted with lens (shard_lens), or as it is for None."""
+    if lens is None:
+        return lambda img, interpolation=None: img
+    from camless_wild.lens import undistort_image, undistortion_maps
+
+    (fx, _, cx, cy), k1 = lens
+    w, h = size
+    maps = undistortion_maps((w, h), fx * w, cx * w, cy * h, k1)
+    return lambda img, interpolation=cv2.INTER_LINEAR: undistort_image(img, maps, interpolation)
+
+
+def _shard_depth(loaded: LoadedModel, path: Path, frames, progress, batch_size: int, lens=None) -> tuple[list, list]:
+    """Every frame of a shard through the model, frames and ground truth undistorted with lens (shard_lens; depth
+    along the optical axis stays the same for the same ray): (ground-truth depths, predictions at their size)."""
     with ShardReader(path) as r:
         depth = r.array("depth")
+        size = r.size
+    undistort = _undistorter(lens, size)
     gts, preds = [], []
-    for (disp, _), gt in zip(predict_disparity(loaded, frames, batch_size), depth):
+    for (disp, _), gt in zip(predict_disparity(loaded, (undistort(f) for f in frames), batch_size), depth):
+        gt = undistort(gt, cv2.INTER_NEAREST)
         gts.append(gt)
         preds.append(disp_to_gt_size(disp, *gt.shape))
         if progress:
@@ -233,15 +279,17 @@ def _shard_depth(loaded: LoadedModel, path: Path, frames, progress, batch_size: 
     return gts, preds
 
 
-def depth_on_datasets(loaded: LoadedModel, datasets, batch_size: int = 8) -> dict:
+def depth_on_datasets(loaded: LoadedModel, datasets, batch_size: int = 8, cameras=None) -> dict:
     """Median-scaled depth metrics (0 < gt < 80, no crop) over every frame of the datasets' shards that carry depth:
-    the trainer's validation, the same measure as `eval shards`; ValueError when no frame has ground truth."""
+    the trainer's validation (cameras: the run's, video_cameras.RunCameras), the same measure as `eval shards`;
+    ValueError when no frame has ground truth."""
     gts, preds = [], []
     for ds in datasets:
         for shard in ds.shards if ds.has_depth else []:
             with ShardReader(shard.path) as r:
                 frames = r.frames()
-            g, p = _shard_depth(loaded, shard.path, frames, None, batch_size)
+            lens = shard_lens(loaded.config, shard, None, run_lens(cameras))
+            g, p = _shard_depth(loaded, shard.path, frames, None, batch_size, lens)
             gts += g
             preds += p
     return evaluate_depth(gts, preds, median_scaling=True, garg_crop=False)
@@ -250,7 +298,8 @@ def depth_on_datasets(loaded: LoadedModel, datasets, batch_size: int = 8) -> dic
 def shards(
     loaded: LoadedModel, data: list[str], progress: Callable[[int], None] | None = None, batch_size: int = 8
 ) -> dict:
-    """Depth (median scaled, 0 < gt < 80, no crop), ATE and intrinsics against shards that carry ground truth. The
+    """Depth (median scaled, 0 < gt < 80, no crop), ATE and intrinsics against shards that carry ground truth, each
+    video's frames and ground truth undistorted as the trainer undistorts them (shard_lens; "k1" lists each lens). The
     intrinsics: the camera net's over frame pairs (--camera net), else for each video the K the run trained it with
     (its cameras.json) or, for a video it did not train on, the shard's self-calibration ("source" says which)."""
     paths = resolve_data(data)
@@ -261,7 +310,7 @@ def shards(
             raise DataError(
                 f"dataset '{name}' has no ground-truth depth in its shards (only synthetic shards do); use eval kitti-*"
             )
-        gts, preds, ates, ks, refs, calibrated, found = [], [], [], [], [], [], set()
+        gts, preds, ates, ks, refs, calibrated, found, bends = [], [], [], [], [], [], set(), []
         net = loaded.config.model.camera == "net"
         cams = None if net else loaded.run_cameras()
         for shard in ds.shards:
@@ -273,12 +322,16 @@ def shards(
             elif cam and cam.get("status") == "determined":
                 calibrated.append(camera_K(cam, shard.size))
                 found.add("self-calibration")
+            lens = shard_lens(loaded.config, shard, trained, run_lens(cams))
+            bends.append(0.0 if lens is None else lens[1])
+            undistort = _undistorter(lens, shard.size)
             with ShardReader(shard.path) as r:
                 frames = r.frames()
                 seg = r.array("segment")
                 pose = r.array("pose") if r.has("pose") else None
                 ref = r.intrinsics
-            g, p = _shard_depth(loaded, shard.path, frames, progress, batch_size)
+            g, p = _shard_depth(loaded, shard.path, frames, progress, batch_size, lens)
+            frames = [undistort(f) for f in frames]
             gts += g
             preds += p
             for s in np.unique(seg):
@@ -296,6 +349,8 @@ def shards(
             "scale_median": m.get("scale_median"),
             "scale_std": m.get("scale_std"),
             "n_images": m["n_images"],
+            # the lens each video's frames and ground truth were undistorted with before the model saw them (0: none)
+            "k1": [round(k, 4) for k in bends],
         }
         if ates:
             a = np.concatenate(ates)

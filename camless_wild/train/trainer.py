@@ -117,7 +117,7 @@ class Trainer:
         )
         if cfg.model.k_from_data:
             self.cameras = video_cameras.assign(
-                [v for d in self.datasets for v in d.camera_inputs()], cfg.model.camera, cfg.focal
+                [v for d in self.datasets for v in d.camera_inputs()], cfg.model.camera, cfg.focal, cfg.model.lens
             )
             for d in self.datasets:
                 d.use_cameras(self.cameras)
@@ -350,7 +350,9 @@ class Trainer:
         self.model.eval()
         try:
             m = depth_on_datasets(
-                LoadedModel(self.model, self.cfg, self.run, self.step, self.info.device), self.val_datasets
+                LoadedModel(self.model, self.cfg, self.run, self.step, self.info.device),
+                self.val_datasets,
+                cameras=self.run_cameras(),
             )
         finally:
             self.model.train()
