@@ -484,3 +484,19 @@ def test_the_readmes_library_example_runs_as_written():
     exec(compile(code, "README.md", "exec"), scope)
     assert scope["out"]["K_norm"].shape == (2, 4) and torch.isfinite(scope["loss"].total)
     assert scope["K_learned"].shape == (2, 4)
+
+
+def test_under_cpu_autocast_the_products_step_aside():
+    """matmul_conv.cpu_autocast_enabled on this torch (the device argument came in torch 2.4; older ones have
+    is_autocast_cpu_enabled): off outside torch.autocast, on inside, and a layer the rule would give the products runs
+    oneDNN's convolution under autocast (its bfloat16 output)."""
+    from camless_wild.networks import matmul_conv
+
+    conv = matmul_conv.Conv2d(256, 512, 3, padding=1)
+    x = torch.rand(1, 256, 2, 2, requires_grad=True)
+    assert not matmul_conv.cpu_autocast_enabled() and conv.faster(x.shape)
+    assert "MatmulConv2dFunction" in str(conv(x).grad_fn)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert matmul_conv.cpu_autocast_enabled()
+        y = conv(x)
+    assert "MatmulConv2dFunction" not in str(y.grad_fn) and y.dtype == torch.bfloat16

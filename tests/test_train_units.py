@@ -286,11 +286,20 @@ def test_the_trainers_channels_last_weights_reach_the_fused_kernel_as_views_of_t
 ):
     """The guard of train/optimizer.py: in a real training step, every channels_last weight reaches torch's fused Adam
     kernel as a dense view of its own memory (the same data pointer, contiguous); if torch's Adam stops calling
-    _init_group the way ViewAdam relies on, the kernel gets the channels_last tensors and this fails."""
+    _init_group the way ViewAdam relies on, the kernel gets the channels_last tensors and this fails. On a torch whose
+    _init_group is another (optimizer.init_group_matches), the trainer steps with torch's own Adam instead."""
+    from camless_wild.train import optimizer
+
     flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
     flags.update(pose_encoder="resnet18", pretrained="none", steps=1, workers=0, camera="net")
     t = Trainer(resolve(None, None, flags), tmp_path / "run")
     assert t.model.depth.encoder.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    if not optimizer.init_group_matches():  # the fallback: torch's Adam, and the step still trains
+        assert type(t.optimizer) is torch.optim.Adam
+        before = [p.detach().clone() for p in t.model.parameters()]
+        t.fit()
+        assert any(not torch.equal(a, p) for a, p in zip(before, t.model.parameters()))
+        return
     assert all(g["fused"] for g in t.optimizer.param_groups)
     seen = []
     kernel = torch._fused_adam_
@@ -316,13 +325,16 @@ def test_the_trainers_channels_last_weights_reach_the_fused_kernel_as_views_of_t
 
 
 def test_the_optimizer_falls_back_to_torchs_adam_when_its_private_hook_changes():
+    """Whatever the torch: ViewAdam exactly where its _init_group has the parameters ViewAdam was written for, torch's
+    Adam with a warning otherwise; a hook of another shape is refused."""
     from camless_wild.train import optimizer
 
-    assert optimizer.init_group_matches() and optimizer.Adam is optimizer.ViewAdam  # the torch it was written on
+    assert (optimizer.Adam is optimizer.ViewAdam) == optimizer.init_group_matches()
     assert not optimizer.init_group_matches(lambda self, group, params, grads, state: None)
     with pytest.warns(RuntimeWarning, match="training uses torch's own Adam"):
         assert optimizer.adam_class(False) is torch.optim.Adam
-    assert optimizer.fused_supported("cpu") and not optimizer.fused_supported("meta")
+    assert optimizer.adam_class(True) is optimizer.ViewAdam
+    assert not optimizer.fused_supported("meta")
 
 
 def test_our_adam_hands_channels_last_parameters_to_the_fused_kernel_as_views_bit_for_bit():

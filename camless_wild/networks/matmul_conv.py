@@ -22,6 +22,14 @@ OUT_PER_ROW = 2
 WEIGHT_MIN = 1 << 16
 
 
+def cpu_autocast_enabled() -> bool:
+    """Whether autocast is on for the CPU (torch >= 2.4 takes the device; older torches have their own function)."""
+    try:
+        return torch.is_autocast_enabled("cpu")
+    except TypeError:  # torch < 2.4: is_autocast_enabled() takes no device
+        return torch.is_autocast_cpu_enabled()
+
+
 def _unfold(x: torch.Tensor, k: int) -> torch.Tensor:
     """NHWC [B, H, W, C] -> [B*H*W, k*k*C], the zero-padded k x k neighbourhood of each pixel (row-major taps)."""
     b, h, w, c = x.shape
@@ -120,7 +128,7 @@ class Conv2d(nn.Conv2d):
             and torch.is_grad_enabled()
             and not torch.jit.is_tracing()
             and not torch.jit.is_scripting()
-            and not torch.is_autocast_enabled("cpu")
+            and not cpu_autocast_enabled()
             and self.faster(x.shape)
         ):
             return MatmulConv2dFunction.apply(x, self.weight, self.bias)
