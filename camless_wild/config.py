@@ -152,7 +152,33 @@ class TrainConfig:
             ) from None
         if not isinstance(d, dict):
             raise ConfigError(f"config file {p} must hold a JSON object")
-        return cls.from_dict(d, f"config file {p}")
+        cfg = cls.from_dict(d, f"config file {p}")
+        # a relative data path (a config written before they were stored absolute, or by hand) is the config's folder's
+        # where it exists there, else the working directory's, as it always was
+        cfg.data = [anchored(x, p.parent, only_existing=True) for x in cfg.data]
+        cfg.val_data = [anchored(x, p.parent, only_existing=True) for x in cfg.val_data]
+        return cfg
+
+    def with_absolute_data(self, base: Path | None = None) -> TrainConfig:
+        """The config with every --data / --val path absolute (relative ones taken from base, default the working
+        directory): what RUN/config.json stores, so that a run can be resumed, reused as --config and evaluated from
+        any folder."""
+        base = Path.cwd() if base is None else Path(base)
+        return replace(
+            self, data=[anchored(x, base) for x in self.data], val_data=[anchored(x, base) for x in self.val_data]
+        )
+
+
+def anchored(item: str, base: Path, only_existing: bool = False) -> str:
+    """A --data / --val item (DIR or name=PATH) with a relative PATH made absolute against base (only where it exists
+    there, with only_existing); absolute paths as they are."""
+    name, sep, path = item.partition("=") if "=" in item else ("", "", item)
+    if not path or Path(path).is_absolute():
+        return item
+    full = Path(os.path.abspath(Path(base) / path))
+    if only_existing and not full.exists():
+        return item
+    return f"{name}{sep}{full}"
 
 
 def _allowed(annotation: str) -> tuple[type, ...]:

@@ -66,10 +66,16 @@ def train(
         ..., "--out", "-o", help="Run folder: config.json, checkpoints/, metrics.jsonl, tb/.", callback=check_out_folder
     ),
     data: Optional[list[str]] = typer.Option(
-        None, help="DIR with one sub-folder per dataset, or name=PATH (repeatable)."
+        None,
+        help="DIR with one sub-folder per dataset, or name=PATH (repeatable); config.json stores it absolute, so the "
+        "run resumes, serves as --config and evaluates from any folder.",
     ),
     mix: Optional[str] = typer.Option(None, help="kitti,wild (by size) or kitti:0.7,wild:0.3 (probabilities)."),
-    config: Optional[Path] = typer.Option(None, help="Start from this config.json; flags override it."),
+    config: Optional[Path] = typer.Option(
+        None,
+        help="Start from this config.json; flags override it. A relative data path in it is taken from the file's "
+        "folder where it exists there, else from the working directory.",
+    ),
     epochs: Optional[int] = typer.Option(None, help=_h("Epochs.", "epochs")),
     steps: Optional[int] = typer.Option(None, help="Stop after this many optimizer steps in total (smoke runs)."),
     size: Optional[str] = typer.Option(None, help=_h("Training size WxH.", "size")),

@@ -267,3 +267,26 @@ def test_kitti_drives_carry_their_camera_and_train_on_it_beside_wild(data, tmp_p
         "seconds": 0.0,
     }
     assert all(isinstance(got[k], float) for k in ("fx", "fy", "cx", "cy"))
+
+
+def test_a_run_travels_its_config_works_from_another_folder(data, tmp_path):
+    """--data typed relative to one folder: config.json stores it absolute, so from another folder the run resumes and
+    its config.json starts a new run; a config.json written with relative paths is read against its own folder."""
+    here, elsewhere = data.parent, tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    run = tmp_path / "run"
+    r = camless("train", "--data", data.name, "--mix", "wild", *SMALL, "--steps", "1", "--out", run, cwd=here)
+    assert r.returncode == 0, r.stderr[-2000:]
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["data"] == [str(data)]
+    r = camless("train", "--resume", "--out", run, "--steps", "2", cwd=elsewhere)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert run_folder.latest(run).name == "step_00000002.pt"
+    r = camless("train", "--config", run / "config.json", "--out", "again", "--steps", "1", cwd=elsewhere)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert run_folder.latest(elsewhere / "again").name == "step_00000001.pt"
+    # a config written with paths relative to its own folder (by hand, or moved with its data)
+    (tmp_path / "moved.json").write_text(json.dumps({**cfg, "data": [os.path.relpath(data, tmp_path)]}))
+    from camless_wild.config import TrainConfig
+
+    assert TrainConfig.load(tmp_path / "moved.json").data == [str(data)]

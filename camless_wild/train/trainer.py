@@ -71,7 +71,7 @@ class Trainer:
         self.run = Path(run)
         self.on_event = on_event or (lambda kind, d: None)
         cfg.validate()
-        self.cfg = cfg
+        self.cfg = cfg = cfg.with_absolute_data()  # config.json: a run that travels (resumed, reused, from any folder)
         self.resume_from = self._run_to_resume(resume)
         self._open_data()
         self._seed()
