@@ -26,6 +26,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from speed import REFERENCE_GFLOPS, machine_gflops
+
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "videos"
 # name: SynthConfig fields (square pixels: fy follows fx); seeds are not used by any test or the demo
@@ -67,20 +69,6 @@ CLIPS = {  # ../shared/data/videos: real clips whose calibration is not known he
     "static_slides": "video2dataset_test_video_static_slides.mp4",
 }
 OURS = REPO / "benchmarks" / "data"  # real sequences with published calibrations (SOURCES.md, cameras.json)
-
-
-def machine_gflops() -> float:
-    """The machine's speed now (../shared/tools/machine_speed.py: a 2048^2 float32 matmul on 2 threads, GF/s)."""
-    import importlib.util
-
-    tool = REPO.parent / "shared" / "tools" / "machine_speed.py"
-    spec = importlib.util.spec_from_file_location("machine_speed", tool)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return float(mod.gflops(2))
-
-
-REFERENCE_GFLOPS = 300.0
 
 
 def videos(out: Path, frames: int, only: set[str] | None) -> list[dict]:

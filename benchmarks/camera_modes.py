@@ -37,11 +37,13 @@ def main() -> int:
     ap.add_argument("--street", default="", help="NAME=VALUE,..: SynthConfig fields of both streets (e.g. k1=-0.25)")
     ap.add_argument("--out", type=Path, default=Path("bench_modes"))
     ap.add_argument("--set", action="append", default=[], help="NAME=VALUE: a training option on top of the demo's")
+    ap.add_argument("--table", action="store_true", help="print the table of the last run (--out/camera_modes.json)")
     a = ap.parse_args()
 
     import numpy as np
     from rich.console import Console
     from rich.table import Table
+    from speed import machine_gflops, reference_seconds
 
     from camless_wild import experiment, run_folder
     from camless_wild.config import set_option
@@ -51,8 +53,12 @@ def main() -> int:
     from camless_wild.inference import load_model
 
     console = Console(stderr=True)
-    rows = []
-    for seed in [int(s) for s in a.seeds.split(",")]:
+    saved = json.loads((a.out / "camera_modes.json").read_text()) if a.table else {}
+    saved = {"rows": saved, "speed": {}} if isinstance(saved, list) else saved  # files written before the speed
+    rows, speed = saved.get("rows", []), saved.get("speed", {})
+    if not a.table:
+        speed["before"] = machine_gflops()
+    for seed in [] if a.table else [int(s) for s in a.seeds.split(",")]:
         sizes = {"steps": a.steps, "frames": a.frames, "val_frames": a.val_frames}
         base = DemoOptions(seed=seed, **{k: v for k, v in sizes.items() if v})
         t0 = time.time()
@@ -78,14 +84,14 @@ def main() -> int:
             for item in a.set:
                 name, _, value = item.partition("=")
                 set_option(cfg, name, _value(value))
-            t0 = time.time()
+            t0, g0 = time.time(), machine_gflops()
             try:
                 experiment.train(cfg, run)
             except Exception as e:  # a mode that cannot train on this world (e.g. its camera undetermined): say so
                 console.print(f"seed {seed} {mode}: {type(e).__name__}: {e}")
                 rows.append({"seed": seed, "mode": mode, "error": str(e)})
                 continue
-            seconds = time.time() - t0
+            seconds, gflops = time.time() - t0, (g0 + machine_gflops()) / 2
             res = eval_shards(load_model(run, "cpu"), [f"{experiment.VAL}={world.val}"])["datasets"][experiment.VAL]
             cams = run_folder.load_cameras(run)
             k1 = None
@@ -110,6 +116,8 @@ def main() -> int:
                 "k1": k1,
                 "truth_k1": render.k1,
                 "seconds": seconds,
+                "gflops": gflops,
+                "reference_seconds": reference_seconds(seconds, gflops),
             }
             rows.append(row)
             console.print(
@@ -117,26 +125,21 @@ def main() -> int:
                 f"fx {row['fx_pct']:+.2f} %"
             )
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "camera_modes.json").write_text(json.dumps(rows, indent=2) + "\n")
+    if not a.table:
+        speed["after"] = machine_gflops()
+        (a.out / "camera_modes.json").write_text(json.dumps({"rows": rows, "speed": speed}, indent=2) + "\n")
 
-    t = Table(title=f"camera modes over seeds: the demo's configuration ({a.out})")
-    for c in (
-        "seed",
-        "mode",
-        "abs_rel",
-        "constant",
-        "x constant",
-        "fx/W err",
-        "fy/H err",
-        "k1",
-        "truth k1",
-        "K from",
-        "train s",
-    ):
+    t = Table(
+        title=f"camera modes over seeds: the demo's configuration ({a.out}); machine "
+        + (f"{speed['before']:.0f} GF/s before, {speed['after']:.0f} after" if speed else "speed not read by this run")
+        + " (reference 300)"
+    )
+    cols = ("seed", "mode", "abs_rel", "constant", "x constant", "fx/W err", "fy/H err", "k1", "truth k1", "K from")
+    for c in (*cols, "train s", "GF/s", "ref. s"):
         t.add_column(c)
     for r in rows:
         if "error" in r:
-            t.add_row(str(r["seed"]), r["mode"], "error", "", "", "", "", "", "", r["error"][:60], "")
+            t.add_row(str(r["seed"]), r["mode"], "error", "", "", "", "", "", "", r["error"][:60], "", "", "")
             continue
         t.add_row(
             str(r["seed"]),
@@ -150,8 +153,10 @@ def main() -> int:
             f"{r.get('truth_k1', 0.0):+.3f}",
             r["K_from"],
             f"{r['seconds']:.0f}",
+            "-" if "gflops" not in r else f"{r['gflops']:.0f}",
+            "-" if "gflops" not in r else f"{r['reference_seconds']:.0f}",
         )
-    Console().print(t)
+    Console(width=200).print(t)
     ok = [r for r in rows if "error" not in r]
     mean = {m: np.mean([r["abs_rel"] for r in ok if r["mode"] == m]) for m in {r["mode"] for r in ok}}
     Console().print("mean abs_rel: " + ", ".join(f"{m} {v:.4f}" for m, v in sorted(mean.items())))

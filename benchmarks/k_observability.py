@@ -4,7 +4,7 @@
 
 For target frames of a rendered street (192x64), with the TRUE depth and the pose re-fitted by Adam for each camera
 (the pose can absorb part of a wrong K, e.g. a rotation scaled by f/f'), prints
-1. the best photometric error (pe, METHOD.md eq. 1) with fx or fy scaled by 0.6 ... 1.5 (the loss landscape), and
+1. the best photometric error (pe, docs/method.md eq. 1) with fx or fy scaled by 0.6 ... 1.5 (the loss landscape), and
 2. the gradient of pe w.r.t. (fx/W, fy/H) at the paper's init (0.5, 0.5) and at 0.9 / 1.1 x the truth, with the true
    pose and with the re-fitted one: the fraction of targets where it points towards the truth.
 Focal lengths are observable only through rotation: raise --yaw/--pitch/--roll to see the landscape sharpen.

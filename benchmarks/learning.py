@@ -4,7 +4,7 @@
         [--yaw A --pitch A --roll A] [--camera-lr LR] [--camera-warmup STEPS] [--encoder NAME --pose-encoder NAME]
         [--camera net|given] [--camera-model square|free] [--principal-point centre|learned] [--pose-reading plain|focal]
 
-    the run recorded in session 2 (BENCHMARKS.md), with the paper's camera:
+    the run recorded in docs/history/learning.md, with the paper's camera:
         --steps 1300 --camera-lr 3e-3 --camera-warmup 600 --camera-model free --principal-point learned
 
 Renders a training street (seed 0) and a held-out one (seed 100), ingests both through the real ingest path, trains the

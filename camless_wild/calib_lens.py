@@ -1,6 +1,6 @@
 """Whether a video's lens bends, and where its principal point is: rules over the final fits of its reconstructions
 (sfm.Fit, as dicts: `fits_of`), so that a pinhole video stays pinhole and a principal point is reported only where
-independent reconstructions agree on it (METHOD.md 2d).
+independent reconstructions agree on it (docs/method.md 2d).
 
 Each reconstruction is fitted twice at the end, k1 held at 0 and k1 free (COLMAP's SIMPLE_RADIAL, lens.py). Measured on
 the windows of `benchmarks/calibrate.py` (30 frames at stride 2): a pinhole street's k1 -0.003 +- 0.011, the k1 -0.10

@@ -1,4 +1,4 @@
-"""The long reconstruction of a video whose windows do not decide (selfcalib.py; METHOD.md 2d): gentle driving turns too
+"""The long reconstruction of a video whose windows do not decide (selfcalib.py; docs/method.md 2d): gentle driving turns too
 little within any 30-frame window, but several of its swings seen in one reconstruction fix the focal length.
 
 One reconstruction over the video's longest segment, subsampled to at most LONG_IMAGES frames (the cost is bounded
@@ -7,7 +7,7 @@ from both starts with cheap global bundle adjustments (sfm.LONG_BA_ITERATIONS), 
 fits (k1 held, k1 free) with their covariance. A start counts when its chosen fit (calib_lens) converged with
 sigma_f / f <= MAX_SIGMA_F, its model holds MIN_REGISTERED of the frames and turns by MIN_ROTATION_DEG; the video is
 determined when one start counts and the other does not contradict it (it counts too and agrees within AGREE, or it
-does not count). Measured on `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration").
+does not count). Measured on `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration on unseen cameras"; its history: docs/history/camera.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The training configuration: every METHOD.md knob, saved as RUN/config.json; defaults are the paper's.
+"""The training configuration: every docs/method.md knob, saved as RUN/config.json; defaults are the paper's.
 
 Nested: `model` (the networks, networks/model.py ModelOptions) and `loss` (losses.py LossOptions) are the options of
 their owners; the rest is data, optimisation and logging. `resolve` turns --resume / --config / flags into one config.

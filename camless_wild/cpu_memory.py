@@ -5,7 +5,7 @@ glibc serves an allocation above its mmap threshold (128 KB at first, raised on 
 mmap and unmaps it on free, and trims the top of its heap beyond 128 KB: a tensor of a few MB made every step is then
 page-faulted in again every step, 4 KB at a time. At small training sizes that is a large share of a step: the weight
 gradients of ResNet's last stage (512x512x3x3, 9.4 MB each) cost the same whatever the image size. Measured (2 cores,
-R18/R18, batch 4, one model step; BENCHMARKS.md "Large freed tensors kept"): 0.48 -> 0.36 s at 96x32, 0.72 -> 0.65 s
+R18/R18, batch 4, one model step; docs/history/training-step.md "Large freed tensors kept"): 0.48 -> 0.36 s at 96x32, 0.72 -> 0.65 s
 at 192x64 (the demo's size; medians of four interleaved pairs), no change at 640x192 (batch 2). The numbers are
 untouched (only where the memory comes from changes); the cost is that the process keeps its peak heap.
 """

@@ -30,10 +30,10 @@ class DemoOptions:
     workers: int = 1
     # off by default here, on in `camless train` (monodepth2's protocol): the demo's street has no static frames
     # and no objects moving with the camera, which is what the mask is for, and from scratch the mask shut the
-    # regions the first steps got wrong out of the loss for good (BENCHMARKS.md, "The demo's recipe without
+    # regions the first steps got wrong out of the loss for good (docs/history/learning.md, "The demo's recipe without
     # monodepth2's auto-mask")
     automask: bool = False
-    # video: the training street is rendered at the shard size (self-calibration needs its pixels: METHOD.md 2c),
+    # video: the training street is rendered at the shard size (self-calibration needs its pixels: docs/method.md 2c),
     # calibrated at ingest and trained at width x height with that camera; net: the paper's camera net learns K (free
     # model, learned principal point) from streets rendered at the training size
     camera: str = "video"

@@ -25,7 +25,7 @@ class World:
 
 
 def best_constant(gts: list[np.ndarray]) -> float:
-    """abs_rel of a constant depth under per-image median scaling (0 < gt < 80, no crop)."""
+    """abs_rel of a constant depth under per-image median scaling (1e-3 < gt < 80, no crop)."""
     from camless_wild.eval.depth import evaluate_depth
 
     return evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]

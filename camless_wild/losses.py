@@ -1,4 +1,4 @@
-"""Self-supervised losses of CamLessMonoDepth (METHOD.md section 3), as formulas: the photometric error (monodepth2's
+"""Self-supervised losses of CamLessMonoDepth (docs/method.md section 3), as formulas: the photometric error (monodepth2's
 SSIM with avg_pool2d, and L1), the minimum reprojection and auto-mask, the uncertainty loss, the smoothness loss and the
 multi-scale total. `total_loss(kernels="fast")` computes the photometric error with loss_kernels.py instead."""
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from camless_wild.errors import ConfigError, WeightsError
 
 ENCODERS = ("resnet18", "resnet34", "resnet50", "resnet101", "resnext50_32x4d", "resnext101_32x8d")
-CAMERA_MODES = ("video", "net", "given")  # where K comes from: METHOD.md 2c
+CAMERA_MODES = ("video", "net", "given")  # where K comes from: docs/method.md 2c
 CAMERA_MODELS = ("square", "free")
 PRINCIPAL_POINTS = ("centre", "learned")
 LENSES = ("video", "pinhole")
@@ -54,7 +54,7 @@ class ModelOptions:
     # camera net on the pose features; given: the K of the data's metadata (KITTI's calibration, the synthetic truth)
     camera: str = "video"
     camera_model: str = (
-        "square"  # --camera net: square (one focal length in pixels) | free (the paper: fx, fy); METHOD.md 2b
+        "square"  # --camera net: square (one focal length in pixels) | free (the paper: fx, fy); docs/method.md 2b
     )
     principal_point: str = "centre"  # centre (fixed) | learned (the paper)
     # video: a video whose lens bends (its camera's k1: self-calibrated, or the data's own) is trained on its frames

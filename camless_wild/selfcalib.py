@@ -1,7 +1,7 @@
-"""The camera of one video, self-calibrated from its own frames (METHOD.md 2c): structure from motion on the windows
+"""The camera of one video, self-calibrated from its own frames (docs/method.md 2c): structure from motion on the windows
 of the video that turn, and a measured rule for when the answer is determined.
 
-A focal length shows in driving video only through rotation (METHOD.md 2b): forward motion alone is absorbed by depth
+A focal length shows in driving video only through rotation (docs/method.md 2b): forward motion alone is absorbed by depth
 and speed, and structure from motion then still returns a confident focal length, a wrong one (on a street without
 turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
 
@@ -10,7 +10,7 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
    (ORB matches, essential matrix at a guessed focal length) sees across it, and the best MAX_WINDOWS that do not
    overlap and do not repeat one another's images (a looped clip gave three windows of the same 16 frames, agreeing
    to the last digit) are kept (at most MAX_CANDIDATES are scored: the cost per video is bounded whatever its length);
-2. each window is reconstructed by sfm.reconstruct (COLMAP: one camera, focal length free, principal point refined
+2. each window is mapped by sfm.map_frames from the video's FrameStore (COLMAP: one camera, focal length free, principal point refined
    at the end), all windows at once in threads. A window taking every STRIDE-th frame that registers too few of
    them (its images turned too far apart to be matched: seen on a strongly turning wide-angle street) is mapped again,
    when the video is undetermined without it and could be determined with it (denser_round_can_determine), on the
@@ -26,7 +26,7 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
 
 One window's number is never `determined`. An undetermined video has no focal length (f_norm None): its windows'
 numbers stay in `windows` for inspection, and the trainer gives it the pooled focal length of the run's determined
-videos. The thresholds are measured on `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration").
+videos. The thresholds are measured on `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration on unseen cameras"; its history: docs/history/camera.md).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 The only module that imports pycolmap. One camera for all frames (SIMPLE_PINHOLE: one focal length, square pixels),
 SIFT features, sequential matching, incremental mapping, then one global bundle adjustment that also refines the
 principal point (measured: holding it at the centre when the truth is 4 % off biased f by +6 to +12 %). Where COLMAP's
-defaults fail on driving video, measured on the windows of `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration"):
+defaults fail on driving video, measured on the windows of `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration on unseen cameras"; its history: docs/history/camera.md):
 - the mapper starts from f = STARTS[0] * W with that focal length as a prior, and from the next start only when the
   first model registers too few frames or its principal point does not converge: COLMAP's own start (1.2 max(W, H), no prior) ended 20-40 % off on half of the
   windows, in reconstructions that turn 2-3 times more than the camera did; of several models the one with the lowest

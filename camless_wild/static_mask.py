@@ -1,4 +1,4 @@
-"""What never moves in a video while its scene does: a bonnet, a dashboard edge, a logo, a burned-in timestamp (METHOD.md
+"""What never moves in a video while its scene does: a bonnet, a dashboard edge, a logo, a burned-in timestamp (docs/method.md
 2d). Found from the stored frames, stored with the shard (shards.write_camera), kept out of the self-calibration's
 features (COLMAP's masks, feature_store.py) and out of the photometric loss (losses.total_loss's `valid`).
 

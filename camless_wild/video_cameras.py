@@ -1,4 +1,4 @@
-"""The camera of every video a run trains on (METHOD.md 2c): its self-calibration from the shard, the pooled focal length
+"""The camera of every video a run trains on (docs/method.md 2c): its self-calibration from the shard, the pooled focal length
 for a video whose camera is undetermined, or one f/W for all (--focal); saved as RUN/cameras.json (run_folder.py),
 which evaluation, calibrate and predict read.
 

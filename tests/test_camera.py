@@ -1,4 +1,4 @@
-"""Camera models (METHOD.md 2b): square pixels kept exactly, the paper's free camera at its init, the focal-scaled pose
+"""Camera models (docs/method.md 2b): square pixels kept exactly, the paper's free camera at its init, the focal-scaled pose
 reading against the hand formula, and the stretch of a direct resize carried as the pixel aspect."""
 
 import numpy as np

@@ -99,7 +99,7 @@ def test_rung1_true_depth_and_pose_fed_the_square_camera_reaches_the_truth(world
     """The first rung of the K ladder: only the camera net learns (true depth and pose fed). fx/W must travel from 0.50 to
     within 2 % of the street's camera (0.70) by step 44 (measured: step 40), approaching it at every logged step; fy
     follows fx in pixels. It does not *stay* within 2 % (issue 11 bar 6): at camera lr 1e-2 it overshoots (+5.6 % at step
-    50; ~0.76 and +-5 % wobbles later, BENCHMARKS.md, the ladder), so the test bounds the overshoot at 8 %."""
+    50; ~0.76 and +-5 % wobbles later, docs/history/camera.md, "The K ladder"), so the test bounds the overshoot at 8 %."""
     truth = SynthConfig(width=192, height=64).K_norm
     t = Trainer(
         _cfg(

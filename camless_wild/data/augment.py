@@ -1,4 +1,4 @@
-"""Augmentation (METHOD.md section 4): one draw per sample shared by its three frames.
+"""Augmentation (docs/method.md section 4): one draw per sample shared by its three frames.
 
 Horizontal flip (p = 0.5) applies to every frame of the sample, the network input and the loss frames alike
 (geometry must stay consistent); colour jitter (brightness, contrast, saturation +-0.2, hue +-0.1, in a random

@@ -348,7 +348,7 @@ def ingest(
         busy = max(1, min(workers, len(work.todo) or 1))
         cores = os.cpu_count() or 1
         # one worker alone: a frame thread more than the cores (FFmpeg's own auto) keeps the decoder going while the
-        # filter runs; on 2 cores 2.88 -> 2.56 s for the benchmark clip (BENCHMARKS.md, "ingest at the decode limit")
+        # filter runs; on 2 cores 2.88 -> 2.56 s for the benchmark clip (docs/history/ingest.md, "Ingest at the decode limit")
         threads = cores + 1 if busy == 1 else max(1, cores // busy)
         options = replace(options, decode_threads=threads, prefetch=options.prefetch and busy < cores)
         if options.calib_threads == 0:

@@ -1,1 +1,1 @@
-"""Evaluation protocols: KITTI Eigen depth, improved ground truth, odometry ATE, intrinsics (METHOD.md section 5)."""
+"""Evaluation protocols: KITTI Eigen depth, improved ground truth, odometry ATE, intrinsics (docs/method.md section 5)."""

@@ -64,7 +64,7 @@ def kitti_depth(
     median_scaling: bool = True,
     on_total: Callable[[int], None] | None = None,
 ) -> dict:
-    """Eigen protocol (METHOD.md section 5): direct resize to the train size, disparity resized to the GT size, Garg crop,
+    """Eigen protocol (docs/method.md section 5): direct resize to the train size, disparity resized to the GT size, Garg crop,
     1e-3 < gt < 80, per-image median scaling, clamp. benchmark=True uses the annotated (improved) ground truth with
     monodepth2's mask for it: gt > 0, no crop, no cap on the mask (the prediction is still clamped to [1e-3, 80]).
     predictions: evaluate external disparities (1/depth, any size) instead of a model."""
@@ -280,7 +280,7 @@ def _shard_depth(loaded: LoadedModel, path: Path, frames, progress, batch_size: 
 
 
 def depth_on_datasets(loaded: LoadedModel, datasets, batch_size: int = 8, cameras=None) -> dict:
-    """Median-scaled depth metrics (0 < gt < 80, no crop) over every frame of the datasets' shards that carry depth:
+    """Median-scaled depth metrics (1e-3 < gt < 80, no crop) over every frame of the datasets' shards that carry depth:
     the trainer's validation (cameras: the run's, video_cameras.RunCameras), the same measure as `eval shards`;
     ValueError when no frame has ground truth."""
     gts, preds = [], []
@@ -298,7 +298,7 @@ def depth_on_datasets(loaded: LoadedModel, datasets, batch_size: int = 8, camera
 def shards(
     loaded: LoadedModel, data: list[str], progress: Callable[[int], None] | None = None, batch_size: int = 8
 ) -> dict:
-    """Depth (median scaled, 0 < gt < 80, no crop), ATE and intrinsics against shards that carry ground truth, each
+    """Depth (median scaled, 1e-3 < gt < 80, no crop), ATE and intrinsics against shards that carry ground truth, each
     video's frames and ground truth undistorted as the trainer undistorts them (shard_lens; "k1" lists each lens). The
     intrinsics: the camera net's over frame pairs (--camera net), else for each video the K the run trained it with
     (its cameras.json) or, for a video it did not train on, the shard's self-calibration ("source" says which)."""

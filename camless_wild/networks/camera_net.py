@@ -1,6 +1,6 @@
 """Camera network: pose-encoder features -> normalised intrinsics (fx/W, fy/H, cx/W, cy/H).
 
-Camera models (METHOD.md section 2b, a departure from the paper):
+Camera models (docs/method.md section 2b, a departure from the paper):
 - `square` (default): one focal length in pixels, fy_px = fx_px * pixel_aspect, initialised at fx = W/2, so fy starts at
   W/2 too. pixel_aspect is the stretch the training resize puts on square pixels (1 when the aspect is kept).
 - `free` (the paper): fx and fy separate, initialised at W/2 and H/2.

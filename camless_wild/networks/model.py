@@ -40,7 +40,7 @@ class DepthNet(nn.Module):
 class PoseCameraNet(nn.Module):
     """pair [B,6,H,W] (earlier frame first) -> (axis-angle [B,3], translation [B,3], normalised K [B,4]), as read.
 
-    pose_reading "focal" (METHOD.md 2b): the decoder's pitch and yaw and its lateral translation are in units of the
+    pose_reading "focal" (docs/method.md 2b): the decoder's pitch and yaw and its lateral translation are in units of the
     current focal length relative to the initial one (omega_x = rho_x fy0/fy, omega_y = rho_y fx0/fx, t_x = tau_x fx0/fx,
     t_y = tau_y fy0/fy), so a change of focal leaves the first-order image motion unchanged. "plain" reads them as output.
     pixel_aspect (float or [B]): fy_px / fx_px of a square-pixel scene in the input (the training resize's stretch).

@@ -24,7 +24,7 @@ def load_velodyne(path: Path) -> np.ndarray:
 
 
 def velodyne_depth(calib_dir: Path, velo_path: Path, cam: int = 2, depth: str = "velodyne_x") -> np.ndarray:
-    """Eigen ground truth (METHOD.md section 5, the monodepth2/devkit convention) at the original image size.
+    """Eigen ground truth (docs/method.md section 5, the monodepth2/devkit convention) at the original image size.
 
     Points behind the camera (velodyne x < 0) dropped; P_rect_0cam * R_rect_00 * T_velo_cam; pixel = round(u) - 1;
     nearest point per pixel; depth = velodyne x (`depth="velodyne_x"`, the published protocol) or camera z (`"camera_z"`).
