@@ -328,3 +328,31 @@ def test_total_loss_reference_kernels_equal_the_fast_ones():
         assert (a - b).abs().max().item() <= 1e-12 * max(1.0, b.abs().max().item())
     with pytest.raises(ValueError, match="kernels must be one of fast, reference"):
         L.total_loss(target, sources, warped, disps, uncs, kernels="quick")
+
+
+def test_each_kernels_setting_reaches_its_own_photometric_error_and_ssim(monkeypatch):
+    """--kernels reference computes every photometric error with the plain formula and monodepth2's SSIM, and never
+    the fast kernel; fast the reverse (counted calls: the agreement test above would pass with either path)."""
+    calls = {"plain pe": 0, "plain ssim": 0, "fast pe": 0}
+
+    def counted(name, fn):
+        def wrapper(*a, **k):
+            calls[name] += 1
+            return fn(*a, **k)
+
+        return wrapper
+
+    monkeypatch.setattr(L, "photometric_error_reference", counted("plain pe", L.photometric_error_reference))
+    monkeypatch.setattr(L, "ssim_reference", counted("plain ssim", L.ssim_reference))
+    monkeypatch.setattr(L.loss_kernels, "photometric_error", counted("fast pe", L.loss_kernels.photometric_error))
+    g = torch.Generator().manual_seed(7)
+    target = torch.rand(1, 3, 8, 12, generator=g)
+    sources = {k: torch.rand(1, 3, 8, 12, generator=g) for k in (-1, 1)}
+    warped = [dict(sources)]
+    disps = [torch.rand(1, 1, 8, 12, generator=g)]
+    # automask on: identity errors of both sources, then the warped ones: 4 photometric errors
+    for kernels, want in (("reference", {"plain pe": 4, "plain ssim": 4, "fast pe": 0}),
+                          ("fast", {"plain pe": 0, "plain ssim": 0, "fast pe": 4})):  # fmt: skip
+        calls.update(dict.fromkeys(calls, 0))
+        L.total_loss(target, sources, warped, disps, [None], L.LossOptions(), torch.Generator().manual_seed(0), kernels)
+        assert calls == want, (kernels, calls)
