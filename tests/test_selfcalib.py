@@ -246,33 +246,43 @@ def test_calibrate_video_finds_the_turning_streets_camera(streets, tmp_path):
     assert all(w["stride"] == 1 and w["images"] == calib_windows.WINDOW_IMAGES for w in c["windows"])
 
 
+def ingest_killed_when(video: Path, out: Path, ready, timeout: float, during: str):
+    """`camless ingest VIDEO --out OUT` killed (SIGKILL) a second after ready(process) is true -> (the process, its one
+    shard, (decode seconds, frames) of that shard, which has no camera yet)."""
+    import signal
+    import time
+
+    from camless_wild.data.shards import ShardReader, list_shards
+
+    p = subprocess.Popen(
+        [CAMLESS, "ingest", str(video), "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    deadline = time.time() + timeout
+    while time.time() < deadline and p.poll() is None and not ready(p):
+        time.sleep(0.1)
+    time.sleep(1.0)
+    assert p.poll() is None, f"the kill must land during {during}"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    (shard,) = list_shards(out)
+    with ShardReader(shard) as r:
+        assert r.valid() and r.video_camera is None
+        return p, shard, (r.attrs["seconds"], r.n_frames)
+
+
 def test_ingest_stores_the_camera_and_a_kill_during_calibration_costs_only_the_calibration(streets, tmp_path):
     """The straight street: ingest killed while it calibrates, then the same command again; the shard is kept (not
     decoded again) and gets the camera, `undetermined`; the manifest has one row with the calibration columns."""
-    import signal
-    import time
 
     import pandas as pd
 
     from camless_wild.data.shards import ShardReader, list_shards
 
     out = tmp_path / "data"
-    p = subprocess.Popen(
-        [CAMLESS, "ingest", str(streets / "straight.mp4"), "--out", str(out)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+    # the shard is committed: calibration starts
+    p, shard, decoded = ingest_killed_when(
+        streets / "straight.mp4", out, lambda p: list_shards(out), 300, "calibration"
     )
-    deadline = time.time() + 300
-    while time.time() < deadline and not list_shards(out):  # the shard is committed, calibration starts
-        time.sleep(0.1)
-    time.sleep(1.0)
-    assert p.poll() is None, "the kill must land during calibration"
-    os.kill(p.pid, signal.SIGKILL)
-    p.wait()
-    (shard,) = list_shards(out)
-    with ShardReader(shard) as r:
-        assert r.valid() and r.video_camera is None
-        decoded = (r.attrs["seconds"], r.n_frames)
     r = camless("ingest", streets / "straight.mp4", "--out", out)
     assert r.returncode == 0, r.stderr[-2000:]
     assert list_shards(out) == [shard] and not list(out.rglob("*.tmp*"))
@@ -308,31 +318,20 @@ def test_a_kill_during_the_long_reconstruction_and_the_bent_lens_it_finds(bent_s
     """Ingest of a street seen through a barrel lens, killed (SIGKILL) while its long reconstruction maps, then the same
     command again: one shard, not decoded again, whose camera the long reconstruction determined, f and k1 near the
     truth (undistorted frames: what remained of the bend is small); the shard and manifest carry lens, k1, decided_by."""
-    import signal
-    import time
 
     import pandas as pd
 
     from camless_wild.data.shards import ShardReader, list_shards
 
     out = tmp_path / "data"
-    p = subprocess.Popen(
-        [CAMLESS, "ingest", str(bent_street / "bent.mp4"), "--out", str(out)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
     work = Path(tempfile.gettempdir())
-    deadline = time.time() + 600
-    while time.time() < deadline and p.poll() is None and not list(work.glob(f"{sfm.WORK_PREFIX}{p.pid}-*/long*.db")):
-        time.sleep(0.1)
-    time.sleep(1.0)
-    assert p.poll() is None, "the kill must land during the long reconstruction"
-    os.kill(p.pid, signal.SIGKILL)
-    p.wait()
-    (shard,) = list_shards(out)
-    with ShardReader(shard) as r:
-        assert r.video_camera is None
-        decoded = (r.attrs["seconds"], r.n_frames)
+    p, shard, decoded = ingest_killed_when(
+        bent_street / "bent.mp4",
+        out,
+        lambda p: list(work.glob(f"{sfm.WORK_PREFIX}{p.pid}-*/long*.db")),  # a long reconstruction's start maps
+        600,
+        "the long reconstruction",
+    )
     r = camless("ingest", bent_street / "bent.mp4", "--out", out)
     assert r.returncode == 0, r.stderr[-2000:]
     assert list_shards(out) == [shard] and not list(out.rglob("*.tmp*"))
