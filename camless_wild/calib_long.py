@@ -101,9 +101,8 @@ def long_can_decide(windows: list[dict]) -> bool:
 
 
 def reconstruct_long(store, frames: list[int]) -> list[dict]:
-    """Map the frames of a FrameStore from every start, one after the other -> each start's start_summary. (Mapped at
-    once in two threads, the second start's answer moved in the third digit from run to run, as the windows' do not:
-    COLMAP's mapper shares some state between threads that only a long model reaches.)"""
-    rec = sfm.map_frames(store, frames, sfm.STARTS, 1, long=True, every_start=True)
+    """Map the frames of a FrameStore from every start, store.threads starts at once (each in its own process:
+    sfm.map_frames) -> each start's start_summary."""
+    rec = sfm.map_frames(store, frames, sfm.STARTS, store.threads, long=True, every_start=True)
     recs = sorted((rec, *rec.alternatives), key=lambda r: sfm.STARTS.index(r.start))
     return [start_summary(r, store.size[0]) for r in recs]

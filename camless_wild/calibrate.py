@@ -170,6 +170,7 @@ def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: f
         w0, h0 = attrs["source_size"]
         x0, y0, w, h = attrs["crop"]
         out.update(source_size=[w0, h0], crop=[x0, y0, w, h], frames=int(attrs["n_frames"]))
+        out.update(damaged_packets=int(attrs.get("decode_errors", 0)), segments=int(attrs.get("n_segments", 0)))
         if cam["f_norm"] is not None:
             k = np.array([camera_K(cam, (w, h))])
             scale = (attrs["resized_size"][0] / w0, attrs["resized_size"][1] / h0)

@@ -14,9 +14,11 @@ defaults fail on driving video, measured on the windows of `benchmarks/calibrate
   bounds count iterations, not seconds, so that the answer does not depend on the machine's speed (a wall-time bound
   of 10 s cut a window's mapping on a slow day and moved the answer in the fourth digit).
 
-Seeds are fixed and every stage runs on one thread, so the same frames give the same answer (COLMAP's RANSAC and mapper
-draw random numbers; with several extraction threads it stores features in arrival order and the answer moved).
-Parallelism is across windows instead: pycolmap releases the GIL, so they run in threads.
+Seeds are fixed and every mapping runs on one thread, in a new process of its own (map_start through fresh_process.py),
+so the same frames give the same answer: COLMAP's RANSAC and mapper draw random numbers, and its mapper keeps state
+between mappings of one process (a long reconstruction mapped after the windows in the same process moved in the fifth
+digit from run to run; in a new process it gave the same answer to the last digit every time). Parallelism is across
+mappings: the windows' threads each wait on their own process.
 
 COLMAP's pixel convention puts the image's top-left corner at (0, 0) (pixel centres at +0.5): its principal point
 (cx, cy) is (cx - 0.5, cy - 0.5) in geometry.py's convention (centres at integers). A focal length in pixels is the same
@@ -28,9 +30,11 @@ from __future__ import annotations
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
+from camless_wild import fresh_process
 from camless_wild.colmap import (  # noqa: F401 (the names sfm has always given)
     SEED,
     WORK_PREFIX,
@@ -275,6 +279,40 @@ def _final_fit(pycolmap, model, w: int, h: int, radial: bool, covariance: bool) 
     return Fit(p[0], (p[1] - 0.5, p[2] - 0.5), p[3] if radial else 0.0, rep, bool(converged), *sigma, bool(refined))
 
 
+def map_start(
+    db: Path,
+    images: Path,
+    names: list[str],
+    size: tuple[int, int],
+    start: float | None,
+    plain: bool = False,
+    threads: int = 1,
+    long: bool = False,
+) -> Reconstruction:
+    """One mapping of the named images of a database (a copy: its camera is set here) from the focal length start * W
+    (None: COLMAP's own start, no prior), ended by the two final fits -> its Reconstruction (seconds: its own)."""
+    pycolmap = load_pycolmap()
+    t1 = time.time()
+    w, h = size
+    database = pycolmap.Database.open(db)
+    for cam in database.read_all_cameras():
+        cam.params = [1.2 * max(w, h) if start is None else start * w, w / 2, h / 2, 0.0]
+        cam.has_prior_focal_length = start is not None
+        database.update_camera(cam)
+    database.close()
+    mapping = _mapping_options(pycolmap, plain, threads, long)
+    mapping.image_names = list(names)
+    with quiet_native_stderr():
+        models = pycolmap.incremental_mapping(db, images, Path(db).with_suffix(""), options=mapping)
+        best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+        fit = radial = None
+        if best is not None and best.num_reg_images() >= 2 and not plain:
+            fit = _final_fit(pycolmap, best, w, h, False, True)
+            radial = _final_fit(pycolmap, best, w, h, True, True)
+    rec = _summary(best, fit, len(names), time.time() - t1, start, len(models))
+    return replace(rec, pinhole=fit, radial=radial)
+
+
 def map_frames(
     store,
     frames: list[int],
@@ -288,39 +326,22 @@ def map_frames(
     (`choose`) of the mapper started from the focal lengths start * W: the first, and the others (in `threads` threads)
     when every_start or when the first registers fewer than MIN_REGISTERED of the frames; those tried and not chosen in
     `alternatives`. Each model ends with two final adjustments, with the covariance of f (and k1): k1 held at 0 (the
-    Reconstruction's numbers) and k1 free (`radial`). long: cheap global adjustments while mapping.
+    Reconstruction's numbers) and k1 free (`radial`). long: cheap global adjustments while mapping. Each start maps
+    in a new process (map_start through fresh_process.py: no state of earlier mappings reaches it).
     plain: COLMAP as it comes (its mapper settings and start, no final adjustment; the benchmark's anchor)."""
     from camless_wild.feature_store import sequential_pairs
 
-    pycolmap = load_pycolmap()
     t0 = time.time()
-    w, h = store.size
     store.match(sequential_pairs(frames))
     shared = time.time() - t0
     if plain:
         starts = (None,)
+    names = [store.name(i) for i in frames]
 
     def run(k: int) -> Reconstruction:
-        t1 = time.time()
-        db = store.copy_database("long" if long else "map")
-        database = pycolmap.Database.open(db)
-        for cam in database.read_all_cameras():
-            f = 1.2 * max(w, h) if starts[k] is None else starts[k] * w  # None: COLMAP's own start, no prior
-            cam.params = [f, w / 2, h / 2, 0.0]
-            cam.has_prior_focal_length = starts[k] is not None
-            database.update_camera(cam)
-        database.close()
-        mapping = _mapping_options(pycolmap, plain, threads, long)
-        mapping.image_names = [store.name(i) for i in frames]
-        with quiet_native_stderr():
-            models = pycolmap.incremental_mapping(db, store.images, db.with_suffix(""), options=mapping)
-            best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
-            fit = radial = None
-            if best is not None and best.num_reg_images() >= 2 and not plain:
-                fit = _final_fit(pycolmap, best, w, h, False, True)
-                radial = _final_fit(pycolmap, best, w, h, True, True)
-        rec = _summary(best, fit, len(frames), shared + time.time() - t1, starts[k], len(models))
-        return replace(rec, pinhole=fit, radial=radial)
+        job = (store.copy_database("long" if long else "map"), store.images, names, store.size, starts[k], plain)
+        rec = fresh_process.call("camless_wild.sfm:map_start", *job, threads, long, folder=store.work)
+        return replace(rec, seconds=shared + rec.seconds)
 
     if every_start:
         with ThreadPoolExecutor(max(1, min(threads, len(starts)))) as pool:

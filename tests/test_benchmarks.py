@@ -8,7 +8,9 @@ to calibrate takes the "undetermined" path, a two-step run the training, evaluat
 
 from __future__ import annotations
 
+import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -68,8 +70,74 @@ CASES = {
 }
 
 
+# per script, the columns of its table that must hold numbers, and their sane range at the tiny sizes above: every
+# number-shaped cell of the column finite and within it, and at least one there ("-", "error" and empty cells are not
+# numbers; a row name after "@" checks only the rows whose first cell starts with it)
+SPEED = {"GF/s": (1, 5000), "ref. s": (0, 3600)}
+NUMBERS = {
+    "calibrate": {**SPEED, "truth f/W": (0.1, 3), "plain COLMAP": (0.05, 20)},
+    "camera_modes": {**SPEED, "abs_rel": (0, 2), "constant": (0.05, 2), "x constant": (0, 20), "train s": (0, 3600)},
+    "cameras_mixed": {"truth f/W": (0.1, 3), "held-out abs_rel": (0, 2), "constant": (0.05, 2)},
+    "inference": {"ms": (0.01, 60000), "max diff vs eager": (0, 1e-3)},
+    "ingest": {"frames decoded": (1, 10**6), "seconds": (0, 600), "source frames/s": (0.1, 10**6)},
+    "k_learning": {"fx/W": (0.05, 5), "fy/H": (0.05, 10), "abs_rel": (0, 2)},
+    "k_observability": {"fx scaled: pe": (1e-4, 1), "fy scaled: pe": (1e-4, 1)},
+    "learning": {"value@held-out abs_rel: best constant": (0.05, 2), "value@held-out abs_rel: final": (0, 2)},
+    "loader": {"triplets/s": (0.1, 10**5), "batches/s": (0.01, 10**5)},
+    "matmul_conv": {"oneDNN ms": (1e-3, 10**5), "products ms": (1e-3, 10**5), "ratio": (1e-3, 1000)},
+    "model_step": {"params (M)": (1, 500), "median s/step": (1e-3, 600), "peak RSS MiB": (10, 10**6)},
+    "render": {"plain ms": (0.1, 10**6), "culled ms": (0.1, 10**6)},
+    "train_step": {"median s/step": (1e-3, 600), "images/s": (1e-3, 10**5), "peak RSS MiB": (10, 10**6)},
+}
+
+
+def table_cells(text: str) -> list[dict[str, str]]:
+    """The rows of every rich table in text, as {header: cell} (a header printed on several lines joined by spaces)."""
+    rows, header, pieces = [], None, []
+    for line in text.splitlines():
+        if line.startswith("┃"):
+            pieces.append([c.strip() for c in line.strip().strip("┃").split("┃")])
+        elif line.startswith("┡") and pieces:
+            header = [" ".join(p[i] for p in pieces if p[i]) for i in range(len(pieces[0]))]
+            pieces = []
+        elif line.startswith("│") and header:
+            cells = [c.strip() for c in line.strip().strip("│").split("│")]
+            if len(cells) == len(header) and cells[0]:
+                rows.append(dict(zip(header, cells)))
+        elif line.startswith("└"):
+            header = None
+    return rows
+
+
+def number_problems(text: str, columns: dict[str, tuple[float, float]]) -> list[str]:
+    """What is wrong with the numbers of the given columns of text's tables ([] when nothing is)."""
+    rows, problems = table_cells(text), []
+    for spec, (lo, hi) in columns.items():
+        column, _, row_name = spec.partition("@")
+        cells = [r[column] for r in rows if column in r and r[next(iter(r))].startswith(row_name)]
+        values = []
+        for cell in cells:
+            m = re.match(r"[+-]?(\d+\.?\d*(e[+-]?\d+)?|nan|inf)", cell.lower())
+            if m:
+                values.append(float(m.group(0)))
+        if not values:
+            problems.append(f"{spec}: no number in {cells}")
+        problems += [f"{spec}: {v} outside [{lo}, {hi}]" for v in values if not (math.isfinite(v) and lo <= v <= hi)]
+    return problems
+
+
+def test_the_number_check_fails_on_a_missing_an_infinite_or_an_absurd_number():
+    table = "┃ a ┃ b ┃\n┃   ┃ ms ┃\n┡━━━╇━━━━┩\n│ x │ 1.5 │\n│ y │ {} │\n└───┴────┘\n"
+    assert number_problems(table.format("2"), {"b ms": (0, 10), "b ms@y": (1, 3)}) == []
+    assert number_problems(table.format("nan"), {"b ms": (0, 10)}) == ["b ms: nan outside [0, 10]"]
+    assert number_problems(table.format("-"), {"b ms@y": (0, 10)}) == ["b ms@y: no number in ['-']"]
+    assert number_problems(table.format("+2e5 %"), {"b ms": (0, 10)}) == ["b ms: 200000.0 outside [0, 10]"]
+    assert number_problems(table.format("2"), {"c": (0, 10)}) == ["c: no number in []"]
+
+
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_benchmark_script_runs_at_a_tiny_size_and_prints_its_table(name, tmp_path):
+def test_benchmark_script_runs_at_a_tiny_size_and_prints_its_numbers(name, tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "250")  # rich's width where it has no terminal: whole headers, no wrapped cells
     r = cli_runner.run(
         [sys.executable, str(BENCH / f"{name}.py"), *CASES[name](tmp_path)],
         capture_output=True,
@@ -79,6 +147,12 @@ def test_benchmark_script_runs_at_a_tiny_size_and_prints_its_table(name, tmp_pat
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "┃" in r.stdout + r.stderr and "Traceback" not in r.stderr, (r.stdout + r.stderr)[-2000:]
+    problems = number_problems(r.stdout + r.stderr, NUMBERS[name])
+    assert not problems, (problems, r.stdout[-3000:])
+
+
+def test_every_benchmark_script_has_its_numbers_checked():
+    assert set(NUMBERS) == set(CASES)
 
 
 def _monodepth2_step():

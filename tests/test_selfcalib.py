@@ -383,6 +383,7 @@ def test_calibrate_a_dataset_folder_without_decoding_again(tmp_path):
 def test_bad_videos_get_a_clear_status(tmp_path):
     """A 2-frame video, a static one, a portrait one, a looped one and one with a damaged frame in the middle: a
     status and a reason, never a crash, never a focal length without `determined`."""
+    import av
     from helpers import encode_mp4, moving_texture
 
     from camless_wild.calibrate import self_calibrate_video
@@ -390,9 +391,13 @@ def test_bad_videos_get_a_clear_status(tmp_path):
     two = encode_mp4(tmp_path / "two.mp4", moving_texture(2, 640, 360))
     static = encode_mp4(tmp_path / "static.mp4", moving_texture(40, 640, 360, speed=0.0))
     portrait = encode_mp4(tmp_path / "portrait.mp4", moving_texture(30, 360, 640))
-    good = encode_mp4(tmp_path / "texture.mp4", moving_texture(60, 640, 360, speed=5.0)).read_bytes()
-    bad = bytearray(good)
-    bad[len(bad) // 2 : len(bad) // 2 + 4000] = np.random.default_rng(0).integers(0, 256, 4000, np.uint8).tobytes()
+    texture = encode_mp4(tmp_path / "texture.mp4", moving_texture(60, 640, 360, speed=5.0))
+    with av.open(str(texture)) as v:
+        packets = [(p.pos, p.size) for p in v.demux(video=0) if p.size]
+    # the middle frame's packet, past its first quarter, overwritten: the decoder rejects it (the frame is lost)
+    pos, size = packets[len(packets) // 2]
+    bad = bytearray(texture.read_bytes())
+    bad[pos + size // 4 : pos + size] = np.random.default_rng(0).integers(0, 256, size - size // 4, np.uint8).tobytes()
     damaged = tmp_path / "damaged.mp4"
     damaged.write_bytes(bytes(bad))
     # a real clip looped (as in benchmarks/ingest.py): before the windows were checked for repeats it came out
@@ -414,6 +419,11 @@ def test_bad_videos_get_a_clear_status(tmp_path):
     c = self_calibrate_video(damaged)
     assert c["status"] in selfcalib.STATUSES and c["reason"].split(":")[0] in ("",) + selfcalib.REASONS
     assert (c["f_norm"] is None) == (c["status"] == "undetermined")
+    # the damage is reported, and the frames either side of the lost one are not taken for neighbours: a new segment
+    # starts after it (windows and triplets never span the hole); the same video undamaged is one segment
+    assert c["damaged_packets"] == 1 and c["segments"] == 2, (c.get("damaged_packets"), c.get("segments"))
+    c = self_calibrate_video(texture)
+    assert c["damaged_packets"] == 0 and c["segments"] == 1
 
 
 def test_pycolmap_missing_is_one_error_line_and_keeps_the_shards(streets, tmp_path):

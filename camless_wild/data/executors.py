@@ -9,42 +9,18 @@ no item starts after it, the pool's items in flight finish (Dask's are cancelled
 
 from __future__ import annotations
 
-import os
-import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
 from camless_wild import options
+from camless_wild.fresh_process import die_with_parent
 
 Task = Callable[[Any, Callable[[int], None] | None], Any]
 
 
-def _die_with_parent() -> None:
-    """A worker must not outlive a killed parent (kill -9): it would keep writing into the output folder."""
-    parent = os.getppid()
-    try:
-        import ctypes
-        import signal
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-    def watch() -> None:  # portable fallback
-        while True:
-            if os.getppid() != parent:
-                os._exit(1)
-            time.sleep(0.5)
-
-    threading.Thread(target=watch, daemon=True).start()
-    if os.getppid() != parent:
-        os._exit(1)
-
-
 def _worker(wid: int, task: Task, tasks, results) -> None:
     """Body of a pool process (module level: importable under the spawn start method)."""
-    _die_with_parent()
+    die_with_parent()
     while True:
         item = tasks.get()
         if item is None:
