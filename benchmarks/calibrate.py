@@ -73,7 +73,7 @@ OURS = REPO / "benchmarks" / "data"  # real sequences with published calibration
 
 def videos(out: Path, frames: int, only: set[str] | None) -> list[dict]:
     """Every video of the table: name, video, truth f/W and k1 (None: unknown), whether it turns, the street's spec."""
-    from camless_wild.data.synth import SynthConfig, write_synthetic
+    from camless_wild.world.synth import SynthConfig, write_synthetic
 
     rows = []
     for name, kw in STREETS.items():
@@ -112,7 +112,7 @@ def plain_colmap(video: Path) -> dict:
     """COLMAP on every frame ingest would store (the same decode, resize and crop), its largest model."""
     import tempfile
 
-    from camless_wild import sfm
+    from camless_wild.camera import sfm
     from camless_wild.data.ingest import IngestOptions, make_shard
     from camless_wild.data.shards import ShardReader
     from camless_wild.data.sources import expand_sources

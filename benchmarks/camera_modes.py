@@ -47,10 +47,10 @@ def main() -> int:
 
     from camless_wild import experiment, run_folder
     from camless_wild.config import set_option
-    from camless_wild.data.synth import SynthConfig
     from camless_wild.demo import DemoOptions, demo_train_config
     from camless_wild.eval.protocols import shards as eval_shards
     from camless_wild.inference import load_model
+    from camless_wild.world.synth import SynthConfig
 
     console = Console(stderr=True)
     saved = json.loads((a.out / "camera_modes.json").read_text()) if a.table else {}

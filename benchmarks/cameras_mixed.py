@@ -48,10 +48,10 @@ def main() -> int:
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.shards import ShardReader, list_shards
     from camless_wild.data.sources import expand_sources
-    from camless_wild.data.synth import SynthConfig, write_synthetic
     from camless_wild.demo import DemoOptions
     from camless_wild.eval.protocols import shards as eval_shards
     from camless_wild.inference import load_model
+    from camless_wild.world.synth import SynthConfig, write_synthetic
 
     console = Console(stderr=True)
     out = a.out

@@ -21,7 +21,7 @@ import torch
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    from camless_wild.data.synth import Renderer, SynthConfig
+    from camless_wild.world.synth import Renderer, SynthConfig
 
     for axis in ("yaw", "pitch", "roll"):
         ap.add_argument(

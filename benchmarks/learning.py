@@ -46,7 +46,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     ap.add_argument("--amp", action="store_true")
-    from camless_wild.data.synth import SynthConfig
+    from camless_wild.world.synth import SynthConfig
 
     for axis in ("yaw", "pitch", "roll"):
         ap.add_argument(

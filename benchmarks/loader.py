@@ -27,7 +27,7 @@ def source_video(path: Path | None, tmp: Path) -> Path:
         return path
     if VIDEO.is_file():
         return VIDEO
-    from camless_wild.data.synth import SynthConfig, write_synthetic
+    from camless_wild.world.synth import SynthConfig, write_synthetic
 
     return write_synthetic(tmp / "street", SynthConfig(width=640, height=192, frames=240, seed=0))[0]
 

@@ -22,7 +22,7 @@ def main() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from camless_wild.data.synth import Renderer, SynthConfig
+    from camless_wild.world.synth import Renderer, SynthConfig
 
     t = Table(title=f"render ms/frame (2x2 supersampling + depth), {os.cpu_count()} cores {platform.machine()}")
     for col in ("size", "plain ms", "culled ms", "speed-up", "identical"):

@@ -8,10 +8,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from camless_wild.data.frames import plan_cover_crop
+from camless_wild.camera.video_cameras import camera_K
+from camless_wild.data.frames import crop_to_source, plan_cover_crop
 from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 from camless_wild.errors import DataError
-from camless_wild.video_cameras import camera_K
 
 if TYPE_CHECKING:
     from camless_wild.inference import LoadedModel
@@ -28,20 +28,6 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     if len(ref) != 4:
         raise ConfigError(f"--reference must be four numbers fx/W,fy/H,cx/W,cy/H, not '{text}'")
     return ref  # type: ignore[return-value]
-
-
-def crop_to_source(
-    k: np.ndarray, src_size: tuple[int, int], scale: tuple[float, float], crop: tuple[int, int, int, int]
-) -> np.ndarray:
-    """Normalised K of the stored crop [N,4] -> normalised K of the original frame (the inverse of geometry.adjust_intrinsics,
-    pixel centres at integers: u_src = (u + x0 + 1/2) / s - 1/2)."""
-    w0, h0 = src_size
-    sx, sy = scale
-    x0, y0, w, h = crop
-    fx, fy, cx, cy = k[:, 0] * w, k[:, 1] * h, k[:, 2] * w, k[:, 3] * h
-    return np.stack(
-        [fx / sx / w0, fy / sy / h0, ((cx + x0 + 0.5) / sx - 0.5) / w0, ((cy + y0 + 0.5) / sy - 0.5) / h0], 1
-    )
 
 
 def calibrate_video(
@@ -136,13 +122,13 @@ def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: f
     import tempfile
     import time
 
+    from camless_wild.camera.selfcalib import undetermined
+    from camless_wild.camera.sfm import load_pycolmap
     from camless_wild.data.camera_stage import calibrate_shard
     from camless_wild.data.ingest import IngestOptions, make_shard
     from camless_wild.data.shards import read_attrs
     from camless_wild.data.sources import expand_sources
     from camless_wild.errors import SourceError
-    from camless_wild.selfcalib import undetermined
-    from camless_wild.sfm import load_pycolmap
 
     video = Path(video)
     if not video.is_file():
@@ -212,28 +198,3 @@ def run_camera_of_video(cam, video: Path) -> dict:
         "cx": float(src[2] * info.width),
         "cy": float(src[3] * info.height),
     }
-
-
-def self_calibrate_images(
-    read_rgb, n: int, src_size: tuple[int, int], size: tuple[int, int] = (640, 192), threads: int = 0
-) -> dict:
-    """The self-calibration of an image sequence (`read_rgb(i)` the RGB frame i of n, all of src_size), on frames
-    resized to cover `size` and centre-cropped as ingest stores them; the camera's fields and `normalized`, its K
-    (fx/W, fy/H, cx/W, cy/H) in the original frames, None when undetermined. Frames are read only for the windows."""
-    import os
-
-    from camless_wild.data.frames import apply_plan, encode_jpeg
-    from camless_wild.selfcalib import self_calibrate
-
-    w0, h0 = src_size
-    plan = plan_cover_crop(w0, h0, *size)
-
-    def jpeg(i: int) -> bytes:
-        return encode_jpeg(apply_plan(np.ascontiguousarray(read_rgb(i)[..., ::-1]), plan)).tobytes()
-
-    cam = self_calibrate(jpeg, np.zeros(n, np.int32), size, threads or os.cpu_count() or 1).as_dict()
-    out = {**cam, "normalized": None}
-    if cam["f_norm"] is not None:
-        k = np.array([camera_K(cam, size)])
-        out["normalized"] = [float(x) for x in crop_to_source(k, (w0, h0), plan.scale, plan.crop)[0]]
-    return out

@@ -51,13 +51,13 @@ class DemoOptions:
 def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) -> dict:
     from camless_wild import experiment, run_folder
     from camless_wild.data.shards import ShardReader, list_shards
-    from camless_wild.data.synth import SynthConfig
     from camless_wild.eval.protocols import shards as eval_shards
     from camless_wild.eval.report import write_json
     from camless_wild.inference import intrinsics_summary, load_model
     from camless_wild.model_card import record_evaluation
     from camless_wild.networks.camera_net import initial_intrinsics
     from camless_wild.predict import predict_image
+    from camless_wild.world.synth import SynthConfig
 
     out = Path(o.out)
     t0 = time.time()

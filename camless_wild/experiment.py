@@ -11,7 +11,7 @@ import numpy as np
 
 from camless_wild.config import TrainConfig, configure
 from camless_wild.data.shards import ShardReader, list_shards
-from camless_wild.data.synth import SynthConfig
+from camless_wild.world.synth import SynthConfig
 
 TRAIN, VAL = "synthetic", "held_out"  # the dataset names a world's runs and evaluations use
 
@@ -43,8 +43,8 @@ def make_world(
     size), with or without the self-calibration of the training street's camera; cached in out."""
     from camless_wild.data.ingest import IngestOptions, ingest
     from camless_wild.data.sources import expand_sources
-    from camless_wild.data.synth import write_synthetic
     from camless_wild.errors import DataError
+    from camless_wild.world.synth import write_synthetic
 
     out = Path(out)
     w, h = size or (train.width, train.height)

@@ -14,10 +14,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+from camless_wild.camera.video_cameras import RunCameras
 from camless_wild.config import TrainConfig, resolve
 from camless_wild.errors import DataError, WeightsError
 from camless_wild.io import atomic_output, write_text_atomic
-from camless_wild.video_cameras import RunCameras
 
 CONFIG = "config.json"
 CAMERAS = "cameras.json"

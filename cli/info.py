@@ -1,4 +1,4 @@
-"""`camless info`: what this installation can do (versions, devices, encoders)."""
+"""`camless info`: what this installation can do (versions, devices, encoders, whether the CPU speed tricks hold)."""
 
 from __future__ import annotations
 
@@ -28,8 +28,10 @@ def info(
     import torchvision
     import yt_dlp
 
-    from camless_wild import __version__, sfm
+    from camless_wild import __version__
+    from camless_wild.camera import sfm
     from camless_wild.networks.encoders import ENCODERS
+    from camless_wild.speedups import status
 
     facts = {
         "camless": __version__,
@@ -46,6 +48,7 @@ def info(
         else [],
         "cpu_threads": torch.get_num_threads(),
         "encoders": list(ENCODERS),
+        "speedups": status(),
     }
     t = Table(title="camless installation", show_header=False)
     t.add_row("camless", __version__)
@@ -57,4 +60,9 @@ def info(
     t.add_row("CUDA devices", f"{len(cuda)} x {cuda[0]}" if cuda else "none")
     t.add_row("CPU threads", str(facts["cpu_threads"]))
     t.add_row("encoders", ", ".join(ENCODERS))
-    emit(facts, json_path, [t])
+    s = Table(title="CPU speed tricks on this torch (camless_wild/speedups.py)")
+    for col in ("trick", "where", "holds", "off"):
+        s.add_column(col)
+    for row in facts["speedups"]:
+        s.add_row(row["name"], row["where"], "yes" if row["holds"] else f"NO: {row['problem']}", row["off"])
+    emit(facts, json_path, [t, s])

@@ -35,7 +35,7 @@ CAMLESS = str(Path(sys.executable).with_name("camless"))
 # what the commands import; camless_cli itself is left to each command (its consoles read the terminal when made)
 PRELOAD = (
     "numpy", "pandas", "cv2", "av", "h5py", "PIL.Image", "rich.console", "typer", "pycolmap", "torch", "torchvision",
-    "camless_wild.train.trainer", "camless_wild.inference", "camless_wild.data.ingest", "camless_wild.selfcalib",
+    "camless_wild.train.trainer", "camless_wild.inference", "camless_wild.data.ingest", "camless_wild.camera.selfcalib",
     "camless_wild.calibrate", "camless_wild.eval.protocols", "camless_wild.demo", "camless_wild.export",
     "camless_wild.predict", "camless_wild.data.kitti.prepare",
 )  # fmt: skip

@@ -67,6 +67,7 @@ CASES = {
         "monodepth2",
     ],
     "loader": lambda tmp: ["--size", "192x64", "--batch", "1", "--workers", "0", "--batches", "2", "--video", _video()],
+    "torch_versions": lambda tmp: [sys.executable, "--tests", "tests/test_speedups.py"],
 }
 
 
@@ -88,6 +89,7 @@ NUMBERS = {
     "model_step": {"params (M)": (1, 500), "median s/step": (1e-3, 600), "peak RSS MiB": (10, 10**6)},
     "render": {"plain ms": (0.1, 10**6), "culled ms": (0.1, 10**6)},
     "train_step": {"median s/step": (1e-3, 600), "images/s": (1e-3, 10**5), "peak RSS MiB": (10, 10**6)},
+    "torch_versions": {"passed": (1, 10**4), "failed": (0, 0), "s": (0, 600)},
 }
 
 
@@ -152,7 +154,8 @@ def test_benchmark_script_runs_at_a_tiny_size_and_prints_its_numbers(name, tmp_p
 
 
 def test_every_benchmark_script_has_its_numbers_checked():
-    assert set(NUMBERS) == set(CASES)
+    scripts = {p.stem for p in BENCH.glob("*.py")} - {"speed"}  # speed.py: the scripts' machine-speed helper
+    assert set(NUMBERS) == set(CASES) == scripts - {"monodepth2_step"}, scripts ^ set(CASES)
 
 
 def _monodepth2_step():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from camless_wild import calib_lens, calib_long
+from camless_wild.camera import calib_lens, calib_long
 
 
 def radial(k1, sigma=0.005, converged=True, f=0.7, pp=(320.0, 96.0), refined=True):
@@ -95,3 +95,18 @@ def test_a_long_reconstruction_only_where_a_window_turns():
     assert not calib_long.long_can_decide([w(0.3), w(0.1)])
     assert calib_long.long_can_decide([w(0.3), w(3.2)])
     assert calib_long.long_can_decide([w(0.3, None), w(0.1, None)])  # none reconstructed: the windows cannot tell
+
+
+def test_sequential_pairs_are_colmaps_overlap_or_the_given_offsets():
+    from camless_wild.camera.feature_store import sequential_pairs
+
+    # overlap 2: the next 1..2 and the 2^j-th next for j < 2 (1, 2)
+    assert sequential_pairs([10, 11, 12, 13], overlap=2) == [(10, 11), (10, 12), (11, 12), (11, 13), (12, 13)]
+    assert sequential_pairs(list(range(6)), overlap=3) == [
+        (a, a + k) for a in range(6) for k in (1, 2, 3, 4) if a + k < 6
+    ]  # {1, 2, 3} and {1, 2, 4}
+    assert sequential_pairs([0, 1, 2, 3, 4], offsets=(1, 3)) == [(0, 1), (0, 3), (1, 2), (1, 4), (2, 3), (3, 4)]
+    assert (
+        len(sequential_pairs(list(range(200)))) == 2505
+        and len(sequential_pairs(list(range(200)), offsets=calib_long.LONG_OFFSETS)) == 1716
+    )

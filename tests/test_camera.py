@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from camless_wild import geometry
-from camless_wild.calibrate import crop_to_source
+from camless_wild.data.frames import crop_to_source
 from camless_wild.networks import CamLessModel, ModelOptions
 from camless_wild.networks.camera_net import CameraNet, initial_intrinsics
 from camless_wild.networks.model import PoseCameraNet

@@ -13,8 +13,7 @@ import pytest
 import torch
 from conftest import built_once, shared_data
 
-from camless_wild.calibrate import crop_to_source
-from camless_wild.data.frames import plan_width_crop
+from camless_wild.data.frames import crop_to_source, plan_width_crop
 from camless_wild.geometry import adjust_intrinsics
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
@@ -196,7 +195,7 @@ def test_calibrate_json_to_every_stdout(demo, tmp_path):
 def test_calibrate_any_aspect(demo, tmp_path, size, crop):
     """A wider, a taller and a 640x192 video (the shard size) for a run trained at 192x64: resize to cover, centre crop,
     K mapped back to the video's own pixels, where the square camera keeps fx = fy."""
-    from camless_wild.data.synth import SynthConfig, write_synthetic
+    from camless_wild.world.synth import SynthConfig, write_synthetic
 
     video, _ = write_synthetic(tmp_path, SynthConfig(width=size[0], height=size[1], frames=8, seed=5))
     r = camless("calibrate", demo / "run", video, "--json", tmp_path / "c.json")

@@ -176,7 +176,7 @@ def test_resize_moves_the_principal_point_as_a_rendered_image_does():
     import cv2
     import numpy as np
 
-    from camless_wild.data.synth import Renderer, SynthConfig
+    from camless_wild.world.synth import Renderer, SynthConfig
 
     big = SynthConfig(width=384, height=128, frames=3, seed=3)
     shrunk = cv2.resize(Renderer(big).render(1)[0], (192, 64), interpolation=cv2.INTER_AREA).astype(np.float64)

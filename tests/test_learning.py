@@ -10,9 +10,9 @@ import pytest
 from camless_wild import experiment
 from camless_wild.config import TrainConfig
 from camless_wild.data.shards import ShardReader, list_shards
-from camless_wild.data.synth import SynthConfig
 from camless_wild.eval.depth import evaluate_depth
 from camless_wild.train.trainer import Trainer
+from camless_wild.world.synth import SynthConfig
 
 
 def best_constant_abs_rel(gts: list[np.ndarray]) -> float:

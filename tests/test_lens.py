@@ -7,9 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from camless_wild import lens
-from camless_wild.data.synth import Renderer, SynthConfig
+from camless_wild.camera import lens
 from camless_wild.errors import ConfigError
+from camless_wild.world.synth import Renderer, SynthConfig
 
 
 def test_distort_by_hand_and_undistort_inverts_it():
@@ -75,8 +75,8 @@ def test_eval_undistorts_each_video_with_the_lens_it_was_trained_on():
     pinhole lens. The bent street's depth undistorted with nearest sampling is the pinhole street's depth."""
     from types import SimpleNamespace as NS
 
+    from camless_wild.camera.video_cameras import centred_K
     from camless_wild.eval.protocols import _undistorter, run_lens, shard_lens
-    from camless_wild.video_cameras import centred_K
 
     cam = {"status": "determined", "lens": "radial", "k1": -0.2, "f_norm": 0.8, "principal_point_from": "centre"}
     shard = NS(metadata_K=(0.9, 3.0, 0.5, 0.5), metadata_k1=-0.25, video_camera=cam, size=(320, 96))

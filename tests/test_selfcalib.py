@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from conftest import built_once, shared_data
 
-from camless_wild import calib_windows, selfcalib, sfm
-from camless_wild.data.synth import SynthConfig, rotation
+from camless_wild.camera import calib_windows, selfcalib, sfm
+from camless_wild.world.synth import SynthConfig, rotation
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 
@@ -184,7 +184,7 @@ def test_the_work_folders_of_processes_that_are_gone_are_removed(tmp_path):
 
 def test_two_view_rotation_against_the_renderers_poses():
     """ORB + essential matrix at the true focal length recovers the rendered camera's rotation between two frames."""
-    from camless_wild.data.synth import Renderer
+    from camless_wild.world.synth import Renderer
 
     cfg = replace(SynthConfig(), width=640, height=192, frames=9, seed=3, yaw_amplitude=0.2, supersample=1)
     r = Renderer(cfg)
@@ -209,7 +209,7 @@ STRAIGHT = dict(seed=12, fx_norm=0.62, cx_norm=0.5, cy_norm=0.5, frames=64, supe
 
 @pytest.fixture(scope="module")
 def streets(tmp_path_factory) -> Path:
-    from camless_wild.data.synth import write_synthetic
+    from camless_wild.world.synth import write_synthetic
 
     def build(out: Path) -> None:
         for name, kw in (("turning", TURNING), ("straight", STRAIGHT)):
@@ -306,7 +306,7 @@ BENT = dict(seed=13, fx_norm=0.90, cx_norm=0.51, cy_norm=0.48, k1=-0.25, frames=
 
 @pytest.fixture(scope="module")
 def bent_street(tmp_path_factory) -> Path:
-    from camless_wild.data.synth import write_synthetic
+    from camless_wild.world.synth import write_synthetic
 
     def build(out: Path) -> None:
         write_synthetic(out, replace(SynthConfig(), width=640, height=192, **BENT), "bent", workers=2)[1].unlink()

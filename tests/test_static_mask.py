@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from camless_wild.data.car import bonnet_mask, overlay_box
-from camless_wild.data.synth import Renderer, SynthConfig
 from camless_wild.losses import LossOptions, total_loss
 from camless_wild.static_mask import find_static
+from camless_wild.world.car import bonnet_mask, overlay_box
+from camless_wild.world.synth import Renderer, SynthConfig
 
 
 def moving_frames(n=30, h=48, w=96, seed=0):
@@ -91,7 +91,7 @@ def test_colmap_takes_no_feature_where_the_bonnet_never_moves(tmp_path):
 
     import cv2
 
-    from camless_wild.feature_store import FrameStore
+    from camless_wild.camera.feature_store import FrameStore
 
     cfg = replace(SynthConfig(), width=320, height=96, frames=2, seed=5, bonnet=0.25, overlay=True, supersample=1)
     r = Renderer(cfg)

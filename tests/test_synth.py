@@ -13,9 +13,9 @@ import torch
 from camless_wild import geometry as g
 from camless_wild.data import sidecar
 from camless_wild.data.frames import decode_jpeg, plan_width_crop
-from camless_wild.data.street import CAM_HEIGHT, GROUND, SKY, Noise, PixelGrid
-from camless_wild.data.synth import Renderer, SynthConfig, write_synthetic
 from camless_wild.losses import photometric_error
+from camless_wild.world.street import CAM_HEIGHT, GROUND, SKY, Noise, PixelGrid
+from camless_wild.world.synth import Renderer, SynthConfig, write_synthetic
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 

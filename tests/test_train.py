@@ -231,8 +231,8 @@ def test_kitti_drives_carry_their_camera_and_train_on_it_beside_wild(data, tmp_p
     determined camera trains on it, and the wild videos without one train on its pooled f/W (--camera video)."""
     import shutil
 
+    from camless_wild.camera.selfcalib import VideoCamera, undetermined
     from camless_wild.data.shards import ShardReader, list_shards, write_camera
-    from camless_wild.selfcalib import VideoCamera, undetermined
 
     root = tmp_path / "data"
     for name in ("kitti", "wild"):

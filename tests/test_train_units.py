@@ -20,9 +20,9 @@ from camless_wild.data import augment
 from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix
 from camless_wild.data.ingest import ingest
 from camless_wild.data.sources import expand_sources
-from camless_wild.data.synth import SynthConfig, write_synthetic
 from camless_wild.errors import CamlessError
 from camless_wild.train.trainer import Trainer
+from camless_wild.world.synth import SynthConfig, write_synthetic
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 

@@ -15,16 +15,16 @@ import torch
 from helpers import SMALL_TRAIN
 
 from camless_wild import run_folder
-from camless_wild import video_cameras as vc
+from camless_wild.camera import video_cameras as vc
+from camless_wild.camera.selfcalib import VideoCamera, undetermined
 from camless_wild.config import TrainConfig, configure
 from camless_wild.data.ingest import IngestOptions, ingest
 from camless_wild.data.shards import ShardReader, list_shards, write_camera
 from camless_wild.data.sources import expand_sources
-from camless_wild.data.synth import SynthConfig, write_synthetic
 from camless_wild.errors import CamlessError, ConfigError, DataError
 from camless_wild.geometry import adjust_intrinsics
-from camless_wild.selfcalib import VideoCamera, undetermined
 from camless_wild.train.trainer import Trainer, model_changes
+from camless_wild.world.synth import SynthConfig, write_synthetic
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
 

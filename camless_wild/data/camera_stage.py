@@ -9,6 +9,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
+from camless_wild.camera.video_cameras import camera_K
+from camless_wild.data.frames import apply_plan, crop_to_source, encode_jpeg, plan_cover_crop
 from camless_wild.data.shards import ShardReader, write_camera
 
 
@@ -22,8 +26,8 @@ def has_camera(attrs: dict) -> bool:
 def calibrate_shard(path: Path, threads: int = 2) -> dict:
     """Self-calibrate the video of a committed shard from its stored frames, its static parts (static_mask.py) kept out,
     and store the camera and the mask in the shard; the camera as a dict (VideoCamera.as_dict). sfm.SfmUnavailable when pycolmap cannot be loaded."""
-    from camless_wild.calib_windows import gray_frame
-    from camless_wild.selfcalib import self_calibrate
+    from camless_wild.camera.calib_windows import gray_frame
+    from camless_wild.camera.selfcalib import self_calibrate
     from camless_wild.static_mask import find_static
 
     with ShardReader(path) as r:
@@ -66,3 +70,27 @@ def calibrate_dataset(folder: Path, force: bool = False, threads: int = 2, on_do
             on_done(row)
     write_manifest(manifest, list(rows.values()))
     return done
+
+
+def self_calibrate_images(
+    read_rgb, n: int, src_size: tuple[int, int], size: tuple[int, int] = (640, 192), threads: int = 0
+) -> dict:
+    """The self-calibration of an image sequence (`read_rgb(i)` the RGB frame i of n, all of src_size), on frames
+    resized to cover `size` and centre-cropped as ingest stores them; the camera's fields and `normalized`, its K
+    (fx/W, fy/H, cx/W, cy/H) in the original frames, None when undetermined. Frames are read only for the windows."""
+    import os
+
+    from camless_wild.camera.selfcalib import self_calibrate
+
+    w0, h0 = src_size
+    plan = plan_cover_crop(w0, h0, *size)
+
+    def jpeg(i: int) -> bytes:
+        return encode_jpeg(apply_plan(np.ascontiguousarray(read_rgb(i)[..., ::-1]), plan)).tobytes()
+
+    cam = self_calibrate(jpeg, np.zeros(n, np.int32), size, threads or os.cpu_count() or 1).as_dict()
+    out = {**cam, "normalized": None}
+    if cam["f_norm"] is not None:
+        k = np.array([camera_K(cam, size)])
+        out["normalized"] = [float(x) for x in crop_to_source(k, (w0, h0), plan.scale, plan.crop)[0]]
+    return out

@@ -113,3 +113,17 @@ def image_to_tensor(rgb: np.ndarray, size: tuple[int, int] | None = None):
         interp = cv2.INTER_AREA if rgb.shape[1] > size[0] else cv2.INTER_LINEAR
         rgb = cv2.resize(rgb, size, interpolation=interp)
     return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+
+
+def crop_to_source(
+    k: np.ndarray, src_size: tuple[int, int], scale: tuple[float, float], crop: tuple[int, int, int, int]
+) -> np.ndarray:
+    """Normalised K of the stored crop [N,4] -> normalised K of the original frame (the inverse of geometry.adjust_intrinsics,
+    pixel centres at integers: u_src = (u + x0 + 1/2) / s - 1/2)."""
+    w0, h0 = src_size
+    sx, sy = scale
+    x0, y0, w, h = crop
+    fx, fy, cx, cy = k[:, 0] * w, k[:, 1] * h, k[:, 2] * w, k[:, 3] * h
+    return np.stack(
+        [fx / sx / w0, fy / sy / h0, ((cx + x0 + 0.5) / sx - 0.5) / w0, ((cy + y0 + 0.5) / sy - 0.5) / h0], 1
+    )

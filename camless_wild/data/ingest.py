@@ -325,7 +325,7 @@ def ingest(
     resume.clean_temporaries(out, (f"{RAW_DIR}/*.part", f"{RAW_DIR}/*.ytdl"))
     matches = None
     if options.calibrate:
-        from camless_wild import sfm
+        from camless_wild.camera import sfm
         from camless_wild.data.camera_stage import has_camera
 
         sfm.load_pycolmap()  # SfmUnavailable before any work, naming the package

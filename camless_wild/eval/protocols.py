@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from camless_wild.camera.video_cameras import camera_K
 from camless_wild.data.datasets import open_dataset, resolve_data
 from camless_wild.data.kitti.groundtruth import load_gt, read_depth_png, velodyne_depth
 from camless_wild.data.kitti.layout import KittiOdometry, KittiRaw, normalise_K, read_split
@@ -16,7 +17,6 @@ from camless_wild.errors import DataError
 from camless_wild.eval.depth import METRIC_KEYS, disp_to_gt_size, evaluate_depth
 from camless_wild.eval.pose import ate_windows, local_from_global
 from camless_wild.inference import LoadedModel, describe, intrinsics_summary, predict_disparity, predict_pairs
-from camless_wild.video_cameras import camera_K
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -166,7 +166,7 @@ def kitti_odometry(
 ) -> dict:
     """ATE over 5-frame windows per sequence (mean, std), against poses/XX.txt, plus the intrinsics against calib.txt:
     the camera net's per pair (mean, std) for a --camera net run, and with self_calibration the sequence's own
-    self-calibration (calibrate.self_calibrate_images: what --camera video would train it on)."""
+    self-calibration (data.camera_stage.self_calibrate_images: what --camera video would train it on)."""
     odom = KittiOdometry(root)
     out = {"sequences": {}, **describe(loaded)}
     for seq in seqs:
@@ -185,7 +185,7 @@ def kitti_odometry(
         if loaded.config.model.camera == "net":
             res["intrinsics"] = intrinsics_summary(Kn, calib)
         if self_calibration:
-            from camless_wild.calibrate import self_calibrate_images
+            from camless_wild.data.camera_stage import self_calibrate_images
 
             cam = self_calibrate_images(
                 lambda i, s=seq: _read_rgb(odom.image(s, i)), n, (first.shape[1], first.shape[0])
@@ -254,7 +254,7 @@ def _undistorter(lens, size: tuple[int, int]):
     """A function (image, interpolation) -> the image undistorted with lens (shard_lens), or as it is for None."""
     if lens is None:
         return lambda img, interpolation=None: img
-    from camless_wild.lens import undistort_image, undistortion_maps
+    from camless_wild.camera.lens import undistort_image, undistortion_maps
 
     (fx, _, cx, cy), k1 = lens
     w, h = size

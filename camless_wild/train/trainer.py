@@ -10,7 +10,8 @@ from pathlib import Path
 
 import torch
 
-from camless_wild import run_folder, video_cameras
+from camless_wild import run_folder
+from camless_wild.camera import video_cameras
 from camless_wild.config import TrainConfig
 from camless_wild.cpu_memory import keep_freed_memory
 from camless_wild.data.datasets import (

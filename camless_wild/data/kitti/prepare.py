@@ -268,7 +268,7 @@ def prepare(
     same = same_options(split_name, resize, w, h)
     matches = same
     if calibrate:
-        from camless_wild import sfm
+        from camless_wild.camera import sfm
         from camless_wild.data.camera_stage import has_camera
 
         sfm.load_pycolmap()  # SfmUnavailable before any work, naming the package

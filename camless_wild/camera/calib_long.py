@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from camless_wild import calib_lens, sfm
+from camless_wild.camera import calib_lens, sfm
 
 LONG_IMAGES = 200
 MIN_SEGMENT = 40  # a shorter longest segment gives no long reconstruction
@@ -25,6 +25,10 @@ AGREE = 0.02
 # no long reconstruction where the windows that reconstructed all turn less (measured: the straight street's turn
 # 0.1-0.3 degrees, the gentle street's 3.2-5.7; its two long reconstructions cost 53-75 s and did not converge)
 GATE_ROTATION_DEG = 1.5
+# each frame matched with these next ones (not COLMAP's 1-10, 16, 32, 64, 128): 1,716 pairs of 200 frames, not
+# 2,505; matching 27 s instead of 34 on the gentle street (at 122 GF/s), the answer -0.62 % instead of -0.50 %; the
+# k1-0.25 street +0.48 % instead of +0.35 % (docs/history/camera.md, "A new process for every mapping")
+LONG_OFFSETS = (1, 2, 3, 4, 6, 8, 12, 16, 32)
 
 
 def long_frames(segments: np.ndarray, max_images: int = LONG_IMAGES) -> list[int]:
@@ -103,6 +107,6 @@ def long_can_decide(windows: list[dict]) -> bool:
 def reconstruct_long(store, frames: list[int]) -> list[dict]:
     """Map the frames of a FrameStore from every start, store.threads starts at once (each in its own process:
     sfm.map_frames) -> each start's start_summary."""
-    rec = sfm.map_frames(store, frames, sfm.STARTS, store.threads, long=True, every_start=True)
+    rec = sfm.map_frames(store, frames, sfm.STARTS, store.threads, long=True, every_start=True, offsets=LONG_OFFSETS)
     recs = sorted((rec, *rec.alternatives), key=lambda r: sfm.STARTS.index(r.start))
     return [start_summary(r, store.size[0]) for r in recs]

@@ -36,10 +36,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from camless_wild import sfm
-from camless_wild.calib_lens import fit_dict, lens_estimate, undistorted
-from camless_wild.calib_long import long_can_decide, long_frames, reconstruct_long
-from camless_wild.calib_rule import (  # noqa: F401 (the rule's names, as selfcalib has always given them)
+from camless_wild.camera import sfm
+from camless_wild.camera.calib_lens import fit_dict, lens_estimate, undistorted
+from camless_wild.camera.calib_long import long_can_decide, long_frames, reconstruct_long
+from camless_wild.camera.calib_rule import (  # noqa: F401 (the rule's names, as selfcalib has always given them)
     AGREE,
     MIN_REGISTERED,
     MIN_ROTATION_DEG,
@@ -57,7 +57,7 @@ from camless_wild.calib_rule import (  # noqa: F401 (the rule's names, as selfca
     undetermined,
     worse_fitting,
 )
-from camless_wild.calib_windows import (
+from camless_wild.camera.calib_windows import (
     GUESS_F_NORM,
     MIN_IMAGES,
     Window,
@@ -70,7 +70,7 @@ from camless_wild.calib_windows import (
     thumbnail,
     window_score,
 )
-from camless_wild.feature_store import FrameStore, sequential_pairs
+from camless_wild.camera.feature_store import FrameStore, sequential_pairs
 
 
 def self_calibrate(

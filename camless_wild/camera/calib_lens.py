@@ -90,7 +90,7 @@ def undistorted(jpegs: Callable[[int], bytes], mask, size, f_norm: float, k1: fl
     mask undistorted alike)."""
     import cv2
 
-    from camless_wild.lens import undistort_image, undistortion_maps
+    from camless_wild.camera.lens import undistort_image, undistortion_maps
 
     maps = undistortion_maps(size, f_norm * size[0], pp[0], pp[1], k1)
 

@@ -15,16 +15,19 @@ from pathlib import Path
 
 import numpy as np
 
-from camless_wild import colmap
+from camless_wild.camera import colmap
 
 MAX_FEATURES = 2048  # SIFT features per frame (640x192 frames rarely have more that survive matching)
 OVERLAP = 10  # each frame is matched with the next OVERLAP, and (COLMAP's quadratic overlap) the 2^j-th next ones
 
 
-def sequential_pairs(frames: Sequence[int], overlap: int = OVERLAP) -> list[tuple[int, int]]:
+def sequential_pairs(
+    frames: Sequence[int], overlap: int = OVERLAP, offsets: Sequence[int] | None = None
+) -> list[tuple[int, int]]:
     """COLMAP's sequential pairing of frames in time order: each with the next 1..overlap and the 2^j-th next
-    (j < overlap), as pairs of frame numbers."""
-    offsets = sorted(set(range(1, overlap + 1)) | {2**j for j in range(overlap)})
+    (j < overlap), as pairs of frame numbers; offsets: each with the k-th next for k in offsets instead."""
+    if offsets is None:
+        offsets = sorted(set(range(1, overlap + 1)) | {2**j for j in range(overlap)})
     n = len(frames)
     return [(frames[a], frames[a + k]) for a in range(n) for k in offsets if a + k < n]
 

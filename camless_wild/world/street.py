@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from camless_wild.lens import distort, is_pinhole, undistort
+from camless_wild.camera.lens import distort, is_pinhole, undistort
 
 CAM_HEIGHT = 1.5
 ROAD_HALF = 5.5

@@ -9,9 +9,9 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from camless_wild import sfm
-from camless_wild.calib_lens import lens_of, principal_point
-from camless_wild.calib_long import decide_long
+from camless_wild.camera import sfm
+from camless_wild.camera.calib_lens import lens_of, principal_point
+from camless_wild.camera.calib_long import decide_long
 
 MIN_REGISTERED = sfm.MIN_REGISTERED
 MIN_ROTATION_DEG = 8.0  # measured: windows turning 5-6 degrees were 4.5-5 % off, 12-14 degrees within 3.4 %

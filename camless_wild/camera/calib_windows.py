@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from camless_wild import sfm
+from camless_wild.camera import sfm
 
 WINDOW_IMAGES = 30  # frames per window given to COLMAP
 STRIDE = 2  # take every 2nd stored frame where the segment is long enough: twice the rotation and baseline per window

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from camless_wild.data.street import PixelGrid, World
-from camless_wild.lens import covers_frame, is_pinhole, undistort
+from camless_wild.camera.lens import covers_frame, is_pinhole, undistort
+from camless_wild.world.street import PixelGrid, World
 
 
 @dataclass(frozen=True)
@@ -162,7 +162,7 @@ class Renderer:
         t, kind = hit[0][-n:], hit[1][-n:]
         depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(cfg.height, cfg.width)  # rays have z = 1
         if cfg.bonnet > 0 or cfg.overlay:
-            from camless_wild.data.car import draw_car
+            from camless_wild.world.car import draw_car
 
             draw_car(img, depth, cfg.bonnet, cfg.overlay, i / cfg.fps)
         return img, depth, kind.reshape(cfg.height, cfg.width)

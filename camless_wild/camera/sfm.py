@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from camless_wild import fresh_process
-from camless_wild.colmap import (  # noqa: F401 (the names sfm has always given)
+from camless_wild.camera.colmap import (  # noqa: F401 (the names sfm has always given)
     SEED,
     WORK_PREFIX,
     SfmUnavailable,
@@ -321,18 +321,20 @@ def map_frames(
     plain: bool = False,
     long: bool = False,
     every_start: bool = False,
+    offsets: tuple[int, ...] | None = None,
 ) -> Reconstruction:
     """Frames of a FrameStore (feature_store.py; their pairs matched here if not yet) -> the chosen reconstruction
     (`choose`) of the mapper started from the focal lengths start * W: the first, and the others (in `threads` threads)
     when every_start or when the first registers fewer than MIN_REGISTERED of the frames; those tried and not chosen in
     `alternatives`. Each model ends with two final adjustments, with the covariance of f (and k1): k1 held at 0 (the
-    Reconstruction's numbers) and k1 free (`radial`). long: cheap global adjustments while mapping. Each start maps
+    Reconstruction's numbers) and k1 free (`radial`). long: cheap global adjustments while mapping. offsets: the frame pairs matched (feature_store.sequential_pairs;
+    None: COLMAP's sequential overlap). Each start maps
     in a new process (map_start through fresh_process.py: no state of earlier mappings reaches it).
     plain: COLMAP as it comes (its mapper settings and start, no final adjustment; the benchmark's anchor)."""
-    from camless_wild.feature_store import sequential_pairs
+    from camless_wild.camera.feature_store import sequential_pairs
 
     t0 = time.time()
-    store.match(sequential_pairs(frames))
+    store.match(sequential_pairs(frames, offsets=offsets))
     shared = time.time() - t0
     if plain:
         starts = (None,)
@@ -340,7 +342,7 @@ def map_frames(
 
     def run(k: int) -> Reconstruction:
         job = (store.copy_database("long" if long else "map"), store.images, names, store.size, starts[k], plain)
-        rec = fresh_process.call("camless_wild.sfm:map_start", *job, threads, long, folder=store.work)
+        rec = fresh_process.call("camless_wild.camera.sfm:map_start", *job, threads, long, folder=store.work)
         return replace(rec, seconds=shared + rec.seconds)
 
     if every_start:
@@ -366,7 +368,7 @@ def reconstruct(
 ) -> Reconstruction:
     """JPEG-coded frames of one camera, in time order, all of `size` (W, H) -> map_frames on all of them (features on
     `threads` threads)."""
-    from camless_wild.feature_store import FrameStore
+    from camless_wild.camera.feature_store import FrameStore
 
     with FrameStore(lambda i: jpegs[i], size, range(len(jpegs)), threads) as store:
         return map_frames(store, list(range(len(jpegs))), starts, threads, plain)
