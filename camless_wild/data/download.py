@@ -1,4 +1,5 @@
-"""Downloads through the yt-dlp Python API: one single-file format, retries with backoff, errors mapped to statuses."""
+"""Downloads through the yt-dlp Python API: one single-file format, retries with backoff, errors mapped to statuses;
+and `fetch`, the reader stage of ingest (a URL downloaded into the output folder, a file checked)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from camless_wild.data.sources import Source
 from camless_wild.errors import SourceError
+
+RAW_DIR = "raw"  # an ingest output folder's downloads
 
 FORMAT = "bv*[height<=?{h}][vcodec^=?avc1]/bv*[height<=?{h}]/b[height<=?{h}]/b"
 
@@ -184,3 +188,28 @@ def download(url: str, uid: str, raw_dir: Path, options: DownloadOptions = Downl
                 raise SourceError(status, last) from None
             time.sleep(options.backoff_s * 2**attempt)
     raise SourceError("download_failed", last or f"{url}: download failed")
+
+
+@dataclass
+class Fetched:
+    """A source's video on this machine (the reader stage): its path, and the download to delete afterwards, if any."""
+
+    path: Path
+    name: str  # what messages call it (the file name of the source)
+    downloaded: Path | None = None
+
+
+def fetch(src: Source, out: Path, options: DownloadOptions) -> Fetched:
+    """The reader stage of ingest: a URL is downloaded into out/raw, a file is checked; SourceError when neither gives a video file."""
+    name = src.source.rsplit("/", 1)[-1]
+    if src.kind == "refused":
+        raise SourceError("download_failed", src.reason)
+    if src.kind == "url":
+        path = download(src.source, src.uid, out / RAW_DIR, options)
+        return Fetched(path, name, path)
+    path = Path(src.source)
+    if not path.exists():
+        raise SourceError("unavailable", f"{path} does not exist; fix the path in the list or remove it")
+    if not path.is_file():
+        raise SourceError("invalid_video", f"{path} is not a file")
+    return Fetched(path, name)

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from camless_wild.data import executors, resume
-from camless_wild.data.download import DownloadOptions, download
+from camless_wild.data.download import RAW_DIR, DownloadOptions, Fetched, fetch
 from camless_wild.data.frames import encode_jpeg
 from camless_wild.data.manifest import ManifestRow, write_stats
 from camless_wild.data.motion import MotionFilter, MotionOptions
@@ -27,8 +27,6 @@ from camless_wild.data.video import DecodeStats, check_geometry, check_truncatio
 from camless_wild.errors import ConfigError, SourceError
 from camless_wild.io import refused_write, refused_write_error
 from camless_wild.options import EXECUTORS
-
-RAW_DIR = "raw"
 
 
 @dataclass(frozen=True)
@@ -152,31 +150,6 @@ def process_source(
     return row
 
 
-@dataclass
-class Fetched:
-    """A source's video on this machine (the reader stage): its path, and the download to delete afterwards, if any."""
-
-    path: Path
-    name: str  # what messages call it (the file name of the source)
-    downloaded: Path | None = None
-
-
-def fetch(src: Source, out: Path, options: IngestOptions) -> Fetched:
-    """Reader: a URL is downloaded into out/raw, a file is checked; SourceError when neither gives a video file."""
-    name = src.source.rsplit("/", 1)[-1]
-    if src.kind == "refused":
-        raise SourceError("download_failed", src.reason)
-    if src.kind == "url":
-        path = download(src.source, src.uid, out / RAW_DIR, options.download)
-        return Fetched(path, name, path)
-    path = Path(src.source)
-    if not path.exists():
-        raise SourceError("unavailable", f"{path} does not exist; fix the path in the list or remove it")
-    if not path.is_file():
-        raise SourceError("invalid_video", f"{path} is not a file")
-    return Fetched(path, name)
-
-
 def shard_attrs(src: Source, info, plan, options: IngestOptions) -> dict:
     """What the shard records about its source and the resize-and-crop plan."""
     return {
@@ -228,71 +201,121 @@ def error_row(row: ManifestRow, e: Exception) -> None:
     )
 
 
+@dataclass
+class _Shard:
+    """One source's shard in the making: what each stage of make_shard hands to the next."""
+
+    src: Source
+    out: Path
+    options: IngestOptions
+    on_frames: Callable[[int], None] | None
+    row: ManifestRow
+    t0: float
+    fetched: Fetched | None = None
+    info: object = None  # video.VideoInfo
+    plan: object = None  # frames.CropPlan
+    stats: DecodeStats = field(default_factory=DecodeStats)
+    writer: ShardWriter | None = None
+    counts: FilterCounts | None = None
+
+
+def _fetch(s: _Shard) -> None:
+    s.fetched = fetch(s.src, s.out, s.options.download)
+    s.info = probe(s.fetched.path, s.fetched.name)
+
+
+def _plan(s: _Shard) -> None:
+    from camless_wild.data import sidecar
+
+    s.plan = check_geometry(s.info, s.fetched.name, s.options.width, s.options.height)
+    attrs = {**shard_attrs(s.src, s.info, s.plan, s.options), **sidecar.attrs_for(s.fetched.path, s.plan)}
+    s.writer = ShardWriter(resume.shard_path(s.out, s.src), attrs)
+
+
+def _decode(s: _Shard) -> None:
+    o = s.options
+    frames = iter_subsampled(s.fetched.path, o.fps, s.plan, s.stats, s.info.rotation, o.decode_threads)
+    s.counts = filter_into(prefetch(frames) if o.prefetch else frames, s.stats, o.motion, s.writer, s.on_frames)
+    s.row.n_decoded = s.stats.n_decoded
+
+
+def _check(s: _Shard) -> None:
+    check_truncation(s.info, s.stats, s.fetched.name)
+    check_counts(s.fetched.name, s.counts, s.options)
+    s.row.n_kept, s.row.n_segments = s.counts.kept, s.writer.segments
+    notes = ([f"{s.stats.decode_errors} damaged packets skipped"] if s.stats.decode_errors else []) + s.stats.notes
+    s.row.error = "; ".join(notes)
+
+
+def _ground_truth(s: _Shard) -> None:
+    from camless_wild.data import sidecar
+
+    for key, value in sidecar.datasets_for(s.fetched.path, s.plan, s.writer.source_index).items():
+        s.writer.add_dataset(key, value)
+
+
+def _commit(s: _Shard) -> None:
+    s.row.seconds = time.time() - s.t0
+    n = s.counts
+    s.writer.commit(
+        {
+            "n_decoded": s.stats.n_decoded,
+            "n_candidates": n.candidates,
+            "n_static": n.static,
+            "decode_errors": s.stats.decode_errors,
+            "seconds": s.row.seconds,
+            "note": s.row.error,
+        }
+    )
+    s.writer = None
+    s.row.shard = str(Path(SHARD_DIR) / f"{s.src.uid}.h5")
+
+
+# make_shard's stages, in order: each takes the _Shard and fills in what the next needs; the first that raises ends it
+STAGES: tuple[tuple[str, Callable[[_Shard], None]], ...] = (
+    ("fetch", _fetch),  # download or find the file; probe it
+    ("plan", _plan),  # check the geometry, plan the resize and crop, open the writer
+    ("decode", _decode),  # decode at fps, resize and crop, drop static frames, write the moving segments
+    ("check", _check),  # cut short? too short or too static? the damage noted
+    ("ground truth", _ground_truth),  # the synthetic world's sidecar datasets (none for plain videos)
+    ("commit", _commit),  # the shard renamed into place
+)
+
+
 def make_shard(
     src: Source, out: str | Path, options: IngestOptions, on_frames: Callable[[int], None] | None = None
 ) -> ManifestRow:
-    """The shard of one source, by stage: fetch (download or file) -> probe and plan the resize and crop -> decode,
-    subsample, drop static frames into the writer -> check what is left -> the sidecar's datasets (ground truth of the
-    synthetic world; none for plain videos) -> commit. Never raises for bad input: the row says what went wrong. A
-    write the disk refuses is not the video's fault: OutputError, which stops the whole ingest (executors.py)."""
+    """The shard of one source, by the named STAGES. Never raises for bad input: the row says what went wrong. A write
+    the disk refuses is not the video's fault: OutputError, which stops the whole ingest (executors.py)."""
     import cv2
-
-    from camless_wild.data import sidecar
 
     cv2.setNumThreads(1)  # determinism, and the parallelism is across sources
     out = Path(out)
-    t0 = time.time()
-    row = ManifestRow(uid=src.uid, source=src.source, status="ok", attempts=1)
-    writer = None
-    fetched: Fetched | None = None
+    s = _Shard(
+        src, out, options, on_frames, ManifestRow(uid=src.uid, source=src.source, status="ok", attempts=1), time.time()
+    )
+    row = s.row
     refused = None
     try:
-        fetched = fetch(src, out, options)
-        info = probe(fetched.path, fetched.name)
-        plan = check_geometry(info, fetched.name, options.width, options.height)
-        attrs = {**shard_attrs(src, info, plan, options), **sidecar.attrs_for(fetched.path, plan)}
-        stats = DecodeStats()
-        writer = ShardWriter(resume.shard_path(out, src), attrs)
-        frames = iter_subsampled(fetched.path, options.fps, plan, stats, info.rotation, options.decode_threads)
-        counts = filter_into(prefetch(frames) if options.prefetch else frames, stats, options.motion, writer, on_frames)
-        row.n_decoded = stats.n_decoded
-        check_truncation(info, stats, fetched.name)
-        check_counts(fetched.name, counts, options)
-        row.n_kept, row.n_segments = counts.kept, writer.segments
-        row.seconds = time.time() - t0
-        notes = ([f"{stats.decode_errors} damaged packets skipped"] if stats.decode_errors else []) + stats.notes
-        row.error = "; ".join(notes)
-        for key, value in sidecar.datasets_for(fetched.path, plan, writer.source_index).items():
-            writer.add_dataset(key, value)
-        writer.commit(
-            {
-                "n_decoded": stats.n_decoded,
-                "n_candidates": counts.candidates,
-                "n_static": counts.static,
-                "decode_errors": stats.decode_errors,
-                "seconds": row.seconds,
-                "note": row.error,
-            }
-        )
-        writer = None
-        row.shard = str(Path(SHARD_DIR) / f"{src.uid}.h5")
+        for _, stage in STAGES:
+            stage(s)
     except Exception as e:  # bad input, or a bug / an unexpected library failure: either costs only this source
         refused = refused_write(e)
         if refused is None:
             error_row(row, e)
     finally:
-        if writer is not None:
-            writer.abort()
+        if s.writer is not None:
+            s.writer.abort()
         done = refused is None and row.status in ("ok", "invalid_video", "truncated", "too_static", "too_short")
-        if fetched is not None and fetched.downloaded is not None and not options.keep_raw and done:
-            fetched.downloaded.unlink(missing_ok=True)
+        if s.fetched is not None and s.fetched.downloaded is not None and not options.keep_raw and done:
+            s.fetched.downloaded.unlink(missing_ok=True)
     if refused is not None:  # the disk's fault, not the video's: the whole ingest stops, this source stays to do
         shard = resume.shard_path(out, src)
         raise refused_write_error(shard, refused, "rerun the same command: the sources already done are kept")
     if row.status != "ok":
         row.n_kept = row.n_segments = 0
         row.shard = ""
-    row.seconds = time.time() - t0
+    row.seconds = time.time() - s.t0
     return row
 
 
