@@ -3,15 +3,22 @@ run's camera net's K over frame pairs; both mapped back to the pixels of the ori
 
 from __future__ import annotations
 
+import os
+import tempfile
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from camless_wild.camera.selfcalib import undetermined
+from camless_wild.camera.sfm import load_pycolmap
 from camless_wild.camera.video_cameras import camera_K
 from camless_wild.data.frames import crop_to_source, plan_cover_crop
+from camless_wild.data.sources import expand_sources
 from camless_wild.data.video import DecodeStats, iter_subsampled, probe
-from camless_wild.errors import DataError
+from camless_wild.errors import ConfigError, DataError, SourceError
+from camless_wild.inference import describe, intrinsics_summary, predict_pairs
 
 if TYPE_CHECKING:
     from camless_wild.inference import LoadedModel
@@ -19,7 +26,6 @@ if TYPE_CHECKING:
 
 def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     """'fx/W,fy/H,cx/W,cy/H' -> four floats; ConfigError otherwise."""
-    from camless_wild.errors import ConfigError
 
     try:
         ref = tuple(float(v) for v in text.split(","))
@@ -38,8 +44,6 @@ def calibrate_video(
     reference: tuple[float, float, float, float] | None = None,
 ) -> dict:
     """Frames resized to cover the train size and centre-cropped (any aspect), K per consecutive pair, back to the original."""
-    from camless_wild.errors import SourceError
-    from camless_wild.inference import describe, intrinsics_summary, predict_pairs
 
     video = Path(video)
     if not video.is_file():
@@ -86,9 +90,8 @@ def net_cameras_of_run(loaded: LoadedModel, max_pairs: int = 100) -> list[dict]:
     """A --camera net run's videos (the shards of its config's --data) and the camera net's K on each: mean and std of
     (fx/W, fy/H, cx/W, cy/H) over up to max_pairs consecutive pairs of its stored frames. DataError when the run's data
     is gone (then `camless calibrate RUN VIDEO` still answers for a video file)."""
-    from camless_wild.data.datasets import open_dataset, resolve_data
-    from camless_wild.data.shards import ShardReader
-    from camless_wild.inference import intrinsics_summary, predict_pairs
+    from camless_wild.data.datasets import open_dataset, resolve_data  # lazy: spares importing h5py
+    from camless_wild.data.shards import ShardReader  # lazy: spares importing h5py
 
     try:
         datasets = [open_dataset(name, root) for name, root in resolve_data(loaded.config.data).items()]
@@ -118,17 +121,10 @@ def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: f
     reason, f_norm of the stored frames, f_norm_spread, windows, seconds, lens, k1, principal point) and fx, fy, cx, cy
     in pixels of the original video (None when undetermined; k1 is the same in the original's normalised coordinates); a video ingest refuses is `undetermined` with the reason, a file that is not a video
     at all a DataError."""
-    import os
-    import tempfile
-    import time
 
-    from camless_wild.camera.selfcalib import undetermined
-    from camless_wild.camera.sfm import load_pycolmap
-    from camless_wild.data.camera_stage import calibrate_shard
-    from camless_wild.data.ingest import IngestOptions, make_shard
-    from camless_wild.data.shards import read_attrs
-    from camless_wild.data.sources import expand_sources
-    from camless_wild.errors import SourceError
+    from camless_wild.data.camera_stage import calibrate_shard  # lazy: spares importing h5py
+    from camless_wild.data.ingest import IngestOptions, make_shard  # lazy: spares importing h5py
+    from camless_wild.data.shards import read_attrs  # lazy: spares importing h5py
 
     video = Path(video)
     if not video.is_file():
@@ -168,7 +164,6 @@ def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: f
 def run_camera_of_video(cam, video: Path) -> dict:
     """The K a --camera video | given run trained a video on (video_cameras.VideoK), in the fields of
     self_calibrate_video, with fx, fy, cx, cy mapped to the pixels of the video file (ingest's resize and centre crop)."""
-    from camless_wild.errors import SourceError
 
     try:
         info = probe(Path(video))

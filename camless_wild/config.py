@@ -220,7 +220,7 @@ NOT_CONFIG = ("out", "resume", "config", "device")  # train's flags that are not
 
 def set_option(cfg: TrainConfig, name: str, value: Any) -> None:
     """Set the option a flag names: a TrainConfig field, a model or loss field (by its own name), or `size` (WxH)."""
-    from camless_wild.data.frames import parse_size
+    from camless_wild.data.frames import parse_size  # lazy: spares importing cv2
 
     value = value.value if isinstance(value, Enum) else value  # a CLI choice
     if name == "size":

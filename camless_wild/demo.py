@@ -11,6 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from camless_wild import viz
+from camless_wild.eval.depth import METRIC_KEYS
+from camless_wild.eval.report import write_json
+from camless_wild.io import write_text_atomic
+from camless_wild.model_card import record_evaluation
+from camless_wild.world.synth import SynthConfig
 
 
 @dataclass
@@ -49,15 +54,12 @@ class DemoOptions:
 
 
 def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) -> dict:
-    from camless_wild import experiment, run_folder
-    from camless_wild.data.shards import ShardReader, list_shards
-    from camless_wild.eval.protocols import shards as eval_shards
-    from camless_wild.eval.report import write_json
-    from camless_wild.inference import intrinsics_summary, load_model
-    from camless_wild.model_card import record_evaluation
-    from camless_wild.networks.camera_net import initial_intrinsics
-    from camless_wild.predict import predict_image
-    from camless_wild.world.synth import SynthConfig
+    from camless_wild import experiment, run_folder  # lazy: spares importing h5py
+    from camless_wild.data.shards import ShardReader, list_shards  # lazy: spares importing h5py
+    from camless_wild.eval.protocols import shards as eval_shards  # lazy: spares importing h5py, torch
+    from camless_wild.inference import intrinsics_summary, load_model  # lazy: spares importing torch
+    from camless_wild.networks.camera_net import initial_intrinsics  # lazy: spares importing torch
+    from camless_wild.predict import predict_image  # lazy: spares importing av, torch
 
     out = Path(o.out)
     t0 = time.time()
@@ -164,7 +166,7 @@ def run_demo(o: DemoOptions, say: Callable[[str], None] = print, on_event=None) 
 
 def demo_train_config(o: DemoOptions, world):
     """The demo's training configuration on a world (experiment.World): shared with benchmarks/camera_modes.py."""
-    from camless_wild import experiment
+    from camless_wild import experiment  # lazy: spares importing h5py
 
     return experiment.train_config(
         world,
@@ -201,8 +203,6 @@ def write_report(
     steps: int,
     cams=None,
 ) -> None:
-    from camless_wild.eval.depth import METRIC_KEYS
-    from camless_wild.io import write_text_atomic
 
     k = m.get("intrinsics", {})
     lines = [

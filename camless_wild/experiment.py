@@ -11,7 +11,9 @@ import numpy as np
 
 from camless_wild.config import TrainConfig, configure
 from camless_wild.data.shards import ShardReader, list_shards
-from camless_wild.world.synth import SynthConfig
+from camless_wild.errors import DataError
+from camless_wild.run_folder import latest
+from camless_wild.world.synth import SynthConfig, write_synthetic
 
 TRAIN, VAL = "synthetic", "held_out"  # the dataset names a world's runs and evaluations use
 
@@ -26,7 +28,7 @@ class World:
 
 def best_constant(gts: list[np.ndarray]) -> float:
     """abs_rel of a constant depth under per-image median scaling (1e-3 < gt < 80, no crop)."""
-    from camless_wild.eval.depth import evaluate_depth
+    from camless_wild.eval.depth import evaluate_depth  # lazy: spares importing cv2
 
     return evaluate_depth(gts, [np.ones_like(g) for g in gts], garg_crop=False)["abs_rel"]
 
@@ -41,10 +43,8 @@ def make_world(
 ) -> World:
     """Render both streets (`workers` processes) and ingest them through `camless ingest` at `size` (default: the render
     size), with or without the self-calibration of the training street's camera; cached in out."""
-    from camless_wild.data.ingest import IngestOptions, ingest
-    from camless_wild.data.sources import expand_sources
-    from camless_wild.errors import DataError
-    from camless_wild.world.synth import write_synthetic
+    from camless_wild.data.ingest import IngestOptions, ingest  # lazy: spares importing av, cv2
+    from camless_wild.data.sources import expand_sources  # lazy: spares importing av, cv2
 
     out = Path(out)
     w, h = size or (train.width, train.height)
@@ -86,8 +86,7 @@ def train(
     cfg: TrainConfig, run: Path, device: str | None = None, on_event: Callable[[str, dict], None] | None = None
 ) -> tuple[list[dict], int]:
     """Train (resuming a run left in `run`); the run's metrics records and the step it ended at."""
-    from camless_wild.run_folder import latest
-    from camless_wild.train.trainer import Trainer
+    from camless_wild.train.trainer import Trainer  # lazy: spares importing cv2, torch
 
     run = Path(run)
     trainer = Trainer(cfg, run, resume=latest(run) is not None, device=device, on_event=on_event)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import warnings
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
+from camless_wild import run_folder
 from camless_wild.errors import ConfigError
 from camless_wild.inference import DepthOutputs, LoadedModel
 from camless_wild.io import atomic_output
@@ -49,9 +51,6 @@ def modules(loaded: LoadedModel, what: str) -> dict[str, tuple[torch.nn.Module, 
 def export_weights(loaded: LoadedModel, out: Path) -> Path:
     """The model's weights with its options and config, loadable with weights_only=True: a fraction of a training
     checkpoint (no optimizer state), accepted wherever a run or checkpoint is."""
-    from dataclasses import asdict
-
-    from camless_wild import run_folder
 
     state = {k: v.detach().cpu() for k, v in loaded.model.state_dict().items()}
     payload = {

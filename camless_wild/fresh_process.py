@@ -13,6 +13,7 @@ have children. The call's arguments and result travel as pickles in files of a g
 
 from __future__ import annotations
 
+import ctypes
 import importlib
 import os
 import pickle
@@ -38,8 +39,6 @@ def die_with_parent(parent: int | None = None) -> None:
     write into folders of a run that is gone. parent: the pid expected (a parent that died before this call -> exit)."""
     parent = os.getppid() if parent is None else parent
     try:
-        import ctypes
-
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass

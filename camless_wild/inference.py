@@ -4,6 +4,9 @@ The one inference path under eval, predict, calibrate, export and the demo."""
 
 from __future__ import annotations
 
+import importlib.util
+import tempfile
+import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -14,8 +17,9 @@ import torch
 from camless_wild import run_folder
 from camless_wild.config import TrainConfig
 from camless_wild.data.frames import image_to_tensor
-from camless_wild.errors import WeightsError
-from camless_wild.geometry import disp_to_depth
+from camless_wild.device import resolve_device
+from camless_wild.errors import ConfigError, WeightsError
+from camless_wild.geometry import disp_to_depth, transformation_from_parameters
 from camless_wild.networks.model import CamLessModel, ModelOptions
 from camless_wild.options import BACKENDS
 
@@ -61,7 +65,6 @@ class LoadedModel:
 
     def use_backend(self, name: str) -> str:
         """torch (channels_last on the CPU), onnxruntime (CPU; needs the [export] extra) or auto; returns the one in use."""
-        from camless_wild.errors import ConfigError
 
         if name not in BACKENDS:
             raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)}, not '{name}'")
@@ -93,10 +96,8 @@ class LoadedModel:
         return out["disp"][0], out["uncertainty"][0] if out["uncertainty"] is not None else None
 
     def _onnx_session(self):
-        import tempfile
-        import warnings
 
-        import onnxruntime
+        import onnxruntime  # lazy: spares importing onnxruntime
 
         self._tmp = tempfile.TemporaryDirectory(prefix="camless_ort_")
         path = Path(self._tmp.name) / "depth.onnx"
@@ -120,7 +121,6 @@ class LoadedModel:
 
 
 def _importable(name: str) -> bool:
-    import importlib.util
 
     return importlib.util.find_spec(name) is not None
 
@@ -128,7 +128,6 @@ def _importable(name: str) -> bool:
 def load_model(run_or_checkpoint: Path, device: str | None = None, backend: str = "auto") -> LoadedModel:
     """A run folder (its latest checkpoint) or a checkpoint file -> the model in eval mode, its depth net on `backend`
     (auto: the fastest correct one here, see `LoadedModel.use_backend`); clear errors otherwise."""
-    from camless_wild.device import resolve_device
 
     dev = resolve_device(device)  # before any work
     path = run_folder.find_checkpoint(Path(run_or_checkpoint))
@@ -230,7 +229,6 @@ def predict_pairs(
 
     Frames of another size are resized directly; a square-pixel camera model then gets the stretch as pixel aspect.
     """
-    from camless_wild.geometry import transformation_from_parameters
 
     w, h = loaded.size
     Ts, Ks = [], []

@@ -10,6 +10,8 @@ import json
 from pathlib import Path
 
 from camless_wild.io import write_text_atomic
+from camless_wild.run_folder import load_cameras as load
+from camless_wild.run_folder import read_config_dict
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
 
@@ -50,7 +52,6 @@ def _datasets(specs: list[str]) -> list[str]:
 
 
 def _camera_lines(run: Path, m: dict) -> list[str]:
-    from camless_wild.run_folder import load_cameras as load
 
     mode = m.get("camera", "net") if "intrinsics" not in m else {"given": "given"}.get(m["intrinsics"], "net")
     if mode == "net":
@@ -76,7 +77,6 @@ def _camera_lines(run: Path, m: dict) -> list[str]:
 def write_model_card(run: Path) -> Path:
     """Render RUN/MODEL_CARD.md from config.json, metrics.jsonl and evaluations.json."""
     run = Path(run)
-    from camless_wild.run_folder import read_config_dict
 
     cfg = read_config_dict(run)
     m = cfg.get("model", {})

@@ -11,13 +11,14 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 import torch
 
 from camless_wild import viz
-from camless_wild.data.frames import image_to_tensor
-from camless_wild.data.video import VIDEO_EXTENSIONS
+from camless_wild.data.frames import image_to_tensor, plan_direct
+from camless_wild.data.video import VIDEO_EXTENSIONS, DecodeStats, iter_subsampled, probe
 from camless_wild.errors import DataError, SourceError
 from camless_wild.inference import LoadedModel, scaled_disparity
 from camless_wild.io import atomic_output, atomic_replace
@@ -153,8 +154,6 @@ class DepthArray:
 def video_frames(path: Path, fps: float | None) -> Iterator[tuple[int, np.ndarray, float, int]]:
     """(source frame index, RGB frame at the source size, frame rate, frames expected) for every frame, or the first at
     each 1/fps tick."""
-    from camless_wild.data.frames import plan_direct
-    from camless_wild.data.video import DecodeStats, iter_subsampled, probe
 
     info = probe(path)
     rate = info.fps or 25.0
@@ -175,7 +174,6 @@ def predict(
     on_frame: Callable[[str, int, int], None] | None = None,
 ) -> dict:
     """Every input -> files in out/; a file that cannot be read is reported and skipped. on_frame(name, done, expected)."""
-    import av
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

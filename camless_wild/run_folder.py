@@ -84,7 +84,7 @@ def save_checkpoint(path: Path, payload: dict) -> Path:
 
 
 def load_checkpoint(path: Path) -> dict:
-    import torch
+    import torch  # lazy: spares importing torch
 
     p = Path(path)
     if not p.is_file():

@@ -9,6 +9,8 @@ the matrix-product convolutions, the Adam override), so that a run can be compar
 
 from __future__ import annotations
 
+import ctypes
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -37,9 +39,9 @@ def _close(a, b, tol: float) -> str:
 
 
 def _loss_kernels() -> str:
-    import torch
+    import torch  # lazy: spares importing torch
 
-    from camless_wild.loss_kernels import photometric_error, photometric_error_plain
+    from camless_wild.loss_kernels import photometric_error, photometric_error_plain  # lazy: spares importing torch
 
     g = torch.Generator().manual_seed(0)
     pred = torch.rand(1, 3, 12, 16, generator=g, dtype=torch.float64, requires_grad=True)
@@ -51,9 +53,9 @@ def _loss_kernels() -> str:
 
 
 def _dense_grad() -> str:
-    import torch
+    import torch  # lazy: spares importing torch
 
-    from camless_wild.networks.depth_decoder import _dense_grad
+    from camless_wild.networks.depth_decoder import _dense_grad  # lazy: spares importing torch
 
     x = torch.rand(2, 6, 4, 5).contiguous(memory_format=torch.channels_last).requires_grad_()
     y = torch.cat([_dense_grad(x), torch.zeros_like(x)], 1)
@@ -64,9 +66,9 @@ def _dense_grad() -> str:
 
 
 def _matmul_conv() -> str:
-    import torch
+    import torch  # lazy: spares importing torch
 
-    from camless_wild.networks.matmul_conv import cpu_autocast_enabled
+    from camless_wild.networks.matmul_conv import cpu_autocast_enabled  # lazy: spares importing torch
 
     if cpu_autocast_enabled():
         return "autocast reads as on outside any autocast block"
@@ -77,7 +79,11 @@ def _matmul_conv() -> str:
 
 
 def _adam() -> str:
-    from camless_wild.train.optimizer import INIT_GROUP_PARAMETERS, fused_supported, init_group_matches
+    from camless_wild.train.optimizer import (  # lazy: spares importing torch
+        INIT_GROUP_PARAMETERS,
+        fused_supported,
+        init_group_matches,
+    )
 
     if not fused_supported("cpu"):
         return "this torch has no fused Adam on the CPU (torch's loop runs; the same numbers, slower)"
@@ -87,8 +93,6 @@ def _adam() -> str:
 
 
 def _glibc() -> str:
-    import ctypes
-    import sys
 
     try:
         libc = ctypes.CDLL(None) if sys.platform.startswith("linux") else None

@@ -28,7 +28,7 @@ TEXTURED = 0.05
 def find_static(gray: Callable[[int], np.ndarray], n: int) -> np.ndarray | None:
     """gray(i): stored frame i as a gray uint8 [H, W], of n frames -> the static mask [H, W] bool, None when nothing
     is static (or the video is too short or does not move to tell)."""
-    import cv2
+    import cv2  # lazy: spares importing cv2
 
     if n < GAP + 2:
         return None

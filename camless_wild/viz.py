@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import importlib.util
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from camless_wild.io import atomic_output
 
 # magma, the perceptual map monodepth2 shows disparity with (OpenCV's 256-entry table), as RGB
 LUT = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_MAGMA)[:, 0, ::-1].copy()
@@ -31,7 +35,6 @@ def gray(values: np.ndarray, vmin: float = 0.0, vmax: float = 1.0) -> np.ndarray
 
 
 def save_png(path: Path, rgb: np.ndarray) -> Path:
-    from camless_wild.io import atomic_output
 
     path = Path(path)
     with atomic_output(path) as tmp:
@@ -41,18 +44,16 @@ def save_png(path: Path, rgb: np.ndarray) -> Path:
 
 
 def have_matplotlib() -> bool:
-    import importlib.util
 
     return importlib.util.find_spec("matplotlib") is not None
 
 
 def _save_figure(fig, path: Path) -> Path:
-    from camless_wild.io import atomic_output
 
     path = Path(path)
     with atomic_output(path) as tmp:
         fig.savefig(tmp, dpi=100, format="png")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: spares importing matplotlib
 
     plt.close(fig)
     return path
@@ -70,10 +71,10 @@ def plot_curves(
     """A line plot {label: (x, y)} on shared axes, dashed reference lines `hlines`; matplotlib when installed (the
     [plots] extra; engine="auto"), else drawn with OpenCV (engine="opencv")."""
     if engine == "matplotlib" or (engine == "auto" and have_matplotlib()):
-        import matplotlib
+        import matplotlib  # lazy: spares importing matplotlib
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # lazy: spares importing matplotlib
 
         fig, ax = plt.subplots(figsize=(size[0] / 100, size[1] / 100))
         for label, (x, y) in series.items():
@@ -141,13 +142,12 @@ def plot_grid(
 ) -> Path:
     """One small plot per series, each on its own axes with its own dashed truth line, two panels a row (matplotlib when
     installed, else OpenCV)."""
-    import tempfile
 
     if engine == "matplotlib" or (engine == "auto" and have_matplotlib()):
-        import matplotlib
+        import matplotlib  # lazy: spares importing matplotlib
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # lazy: spares importing matplotlib
 
         names = list(series)
         rows = (len(names) + 1) // 2

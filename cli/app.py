@@ -38,7 +38,7 @@ def root(
 
 def _register() -> None:
     """Commands live in their own modules, which never import this one (one direction: app -> commands)."""
-    from camless_cli import calibrate, demo, eval, export, info, ingest, kitti, predict, synth, train
+    from camless_cli import calibrate, demo, eval, export, info, ingest, kitti, predict, synth, train  # after app
 
     for m in (info, ingest, synth, train, demo, predict, calibrate, export):
         app.add_typer(m.commands)
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> None:
     except CamlessError as e:
         _error(str(e), 2)
     except click_errors.NoArgsIsHelpError as e:  # `camless` or a group alone: its help, as click shows it
-        from typer import rich_utils
+        from typer import rich_utils  # lazy: only for this error
 
         rich_utils.rich_format_error(e)
         sys.exit(e.exit_code)

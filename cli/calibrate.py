@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -9,6 +10,9 @@ import typer
 from rich.table import Table
 
 from camless_cli.console import emit, err, escape, json_option, positive_finite
+from camless_wild import run_folder
+from camless_wild.errors import DataError
+from camless_wild.run_folder import CHECKPOINTS, CONFIG
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -26,7 +30,6 @@ Examples:
 
 
 def _is_run(p: Path) -> bool:
-    from camless_wild.run_folder import CHECKPOINTS, CONFIG
 
     return p.suffix == ".pt" or (p / CONFIG).is_file() or (p / CHECKPOINTS).is_dir()
 
@@ -52,7 +55,6 @@ def calibrate(
     """The camera of a video: its self-calibration from its own frames (structure from motion on the windows that turn,
     status determined or undetermined), or with a run, the run's camera net (mean ± std over frame pairs); fx, fy, cx, cy
     in pixels of the original video."""
-    from camless_wild.errors import DataError
 
     if not target.exists():
         raise DataError(f"{target} does not exist; give a video file, a dataset folder or a run folder")
@@ -62,8 +64,6 @@ def calibrate(
             f"file); for a video alone: camless calibrate VIDEO"
         )
     if video is not None or _is_run(target):
-        from camless_wild import run_folder
-
         cams = run_folder.load_cameras(target) if target.is_dir() else None
         if cams is not None and video is None:
             _run_cameras(target, cams, json_path)
@@ -104,7 +104,7 @@ def _run_cameras(run: Path, cams, json_path: Optional[Path]) -> None:
 
 
 def _stored(run: Path, cam, video: Path, json_path: Optional[Path]) -> None:
-    from camless_wild.calibrate import run_camera_of_video
+    from camless_wild.calibrate import run_camera_of_video  # lazy: spares importing av, cv2, torch
 
     res = run_camera_of_video(cam, video)
     t = Table(title=f"camera of {video.name} in {run}: {cam.found_by}" + (f", {cam.status}" if cam.status else ""))
@@ -121,8 +121,8 @@ def _stored(run: Path, cam, video: Path, json_path: Optional[Path]) -> None:
 
 
 def _video(video: Path, size: str, fps: float, json_path: Optional[Path], source: str = "self-calibration") -> None:
-    from camless_wild.calibrate import self_calibrate_video
-    from camless_wild.data.frames import parse_size
+    from camless_wild.calibrate import self_calibrate_video  # lazy: spares importing av, cv2, torch
+    from camless_wild.data.frames import parse_size  # lazy: spares importing cv2
 
     w, h = parse_size(size)
     with err.status(f"self-calibrating {escape(video.name)} (structure from motion on the windows that turn)"):
@@ -176,9 +176,8 @@ def _video(video: Path, size: str, fps: float, json_path: Optional[Path], source
 
 
 def _dataset(folder: Path, force: bool, json_path: Optional[Path]) -> None:
-    import os
 
-    from camless_wild.data.camera_stage import calibrate_dataset
+    from camless_wild.data.camera_stage import calibrate_dataset  # lazy: spares importing cv2, h5py
 
     def on_done(row) -> None:
         err.print(f"{escape(row.source)}: {row.calib_status} f/W {_fmt(row.f_norm, '.4f')} ({row.calib_seconds:.0f} s)")
@@ -201,7 +200,6 @@ def _dataset(folder: Path, force: bool, json_path: Optional[Path]) -> None:
 
 def _check_net(loaded, run: Path) -> None:
     """A run without cameras.json must be a --camera net run: its camera net is what it learned K with."""
-    from camless_wild.errors import DataError
 
     mode = loaded.config.model.camera
     if mode != "net":
@@ -212,8 +210,8 @@ def _check_net(loaded, run: Path) -> None:
 
 
 def _net_run_cameras(run: Path, json_path: Optional[Path], device: Optional[str]) -> None:
-    from camless_wild.calibrate import net_cameras_of_run
-    from camless_wild.inference import load_model
+    from camless_wild.calibrate import net_cameras_of_run  # lazy: spares importing av, cv2, torch
+    from camless_wild.inference import load_model  # lazy: spares importing cv2, torch
 
     loaded = load_model(run, device)
     _check_net(loaded, run)
@@ -229,8 +227,8 @@ def _net_run_cameras(run: Path, json_path: Optional[Path], device: Optional[str]
 
 
 def _camera_net(run: Path, video: Path, fps: float, json_path: Optional[Path], device: Optional[str]) -> None:
-    from camless_wild.calibrate import calibrate_video
-    from camless_wild.inference import load_model
+    from camless_wild.calibrate import calibrate_video  # lazy: spares importing av, cv2, torch
+    from camless_wild.inference import load_model  # lazy: spares importing cv2, torch
 
     loaded = load_model(run, device)
     _check_net(loaded, run)

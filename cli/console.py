@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import math
 import sys
+from pathlib import Path
 
+import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import (
@@ -15,6 +18,9 @@ from rich.progress import (
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
+
+from camless_wild.errors import ConfigError
+from camless_wild.io import output_folder, output_target
 
 err = Console(stderr=True, soft_wrap=True)  # a long path in a message stays on one line (logs are grepped)
 
@@ -45,8 +51,6 @@ def bar(label: str, total: int | None, *columns: ProgressColumn) -> tuple[Progre
 def _check_json_path(value):
     """--json is checked before any work: `-` (stdout) or a path the atomic writer accepts (camless_wild.io)."""
     if value is not None and str(value) != "-":
-        from camless_wild.errors import ConfigError
-
         try:
             check_out_file(value)
         except ConfigError as e:
@@ -57,19 +61,14 @@ def _check_json_path(value):
 def check_out_folder(value):
     """--out FOLDER is checked before any work (camless_wild.io.output_folder): not a file, not a system path."""
     if value is not None:
-        from camless_wild.io import output_folder
-
         output_folder(value)
     return value
 
 
 def positive_finite(ctx, param, value):
     """A number option that must be positive and finite (a rate, a scale): ConfigError otherwise (NaN, inf, 0, < 0)."""
-    import math
 
     if value is not None and not (math.isfinite(value) and value > 0):
-        from camless_wild.errors import ConfigError
-
         raise ConfigError(f"{param.opts[0]} must be a positive finite number, not {value}")
     return value
 
@@ -77,15 +76,12 @@ def positive_finite(ctx, param, value):
 def check_out_file(value):
     """--out FILE is checked before any work: a path the atomic writer accepts (camless_wild.io.output_target)."""
     if value is not None:
-        from camless_wild.io import output_target
-
         output_target(value)
     return value
 
 
 def json_option(what: str = "the result"):
     """The --json option of every command that has one."""
-    import typer
 
     return typer.Option(
         None, "--json", help=f"Write {what} as JSON to this file (- for stdout).", callback=_check_json_path
@@ -100,9 +96,8 @@ def json_to_stdout(json_path) -> bool:
 def write_result(result: dict, json_path) -> None:
     """With --json -, the JSON document on the process's own stdout (a file, a pipe or /dev/null alike); with --json FILE,
     written atomically there."""
-    from pathlib import Path
 
-    from camless_wild.eval.report import json_text, write_json
+    from camless_wild.eval.report import json_text, write_json  # lazy: spares importing cv2
 
     if json_to_stdout(json_path):
         sys.stdout.write(json_text(result))

@@ -48,8 +48,8 @@ def demo(
     ),
 ) -> None:
     """The whole path on a built-in synthetic world: render, ingest, train, evaluate, predict; writes OUT/report.md."""
-    from camless_wild.data.frames import parse_size
-    from camless_wild.demo import DemoOptions, run_demo
+    from camless_wild.data.frames import parse_size  # lazy: spares importing cv2
+    from camless_wild.demo import DemoOptions, run_demo  # lazy: spares importing cv2
 
     w, h = parse_size(size)
     console = Console(stderr=True)

@@ -8,6 +8,8 @@ from typing import Optional
 import typer
 
 from camless_cli.console import bar, emit, err, json_option
+from camless_wild.errors import ConfigError
+from camless_wild.model_card import record_evaluation
 
 group = typer.Typer(
     help="Evaluate a run or checkpoint with the published protocols.",
@@ -23,8 +25,6 @@ def _finish(
 ) -> None:
     emit(result, json_path, tables)
     if run is not None and Path(run).is_dir() and protocol:  # a run folder: its MODEL_CARD.md gets the numbers
-        from camless_wild.model_card import record_evaluation
-
         record_evaluation(Path(run), protocol, result)
 
 
@@ -42,9 +42,9 @@ def _depth(
     predictions: Optional[Path] = None,
     median_scaling: bool = True,
 ) -> None:
-    from camless_wild.eval.protocols import kitti_depth
-    from camless_wild.eval.report import depth_table
-    from camless_wild.inference import load_model
+    from camless_wild.eval.protocols import kitti_depth  # lazy: spares importing cv2, h5py, torch
+    from camless_wild.eval.report import depth_table  # lazy: spares importing cv2
+    from camless_wild.inference import load_model  # lazy: spares importing cv2, torch
 
     loaded = None if predictions is not None else load_model(run, device)
     p, task = bar("eval", None)
@@ -145,7 +145,6 @@ def kitti_eigen_benchmark(
 
 def _seqs(text: str) -> list[str]:
     """--seq "09,10" -> ["09", "10"]; ConfigError otherwise (also the options' callback: checked before any work)."""
-    from camless_wild.errors import ConfigError
 
     try:
         seqs = [f"{int(s):02d}" for s in text.split(",") if s.strip()]
@@ -172,9 +171,9 @@ def kitti_odom(
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """Absolute trajectory error over 5-frame windows (mean ± std), as published."""
-    from camless_wild.eval.protocols import kitti_odometry
-    from camless_wild.eval.report import ate_table, intrinsics_table
-    from camless_wild.inference import load_model
+    from camless_wild.eval.protocols import kitti_odometry  # lazy: spares importing cv2, h5py, torch
+    from camless_wild.eval.report import ate_table, intrinsics_table  # lazy: spares importing cv2
+    from camless_wild.inference import load_model  # lazy: spares importing cv2, torch
 
     loaded = load_model(run, device)
     p, task = bar("eval odom", None)
@@ -203,15 +202,14 @@ def intrinsics(
 ) -> None:
     """Per sequence: the self-calibrated K (what --camera video trains on) and, for a --camera net run, the camera net's
     mean ± std over pairs, against calib.txt; or a video's K by the camera net against a reference."""
-    from camless_wild.errors import ConfigError
-    from camless_wild.eval.report import intrinsics_table
-    from camless_wild.inference import load_model
+    from camless_wild.eval.report import intrinsics_table  # lazy: spares importing cv2
+    from camless_wild.inference import load_model  # lazy: spares importing cv2, torch
 
     loaded = load_model(run, device)
     if (odom is None) == (video is None):
         raise ConfigError("give either --odom ROOT (with --seq) or --video FILE")
     if video is not None:
-        from camless_wild.calibrate import calibrate_video, parse_intrinsics
+        from camless_wild.calibrate import calibrate_video, parse_intrinsics  # lazy: spares importing av, cv2, torch
 
         ref = parse_intrinsics(reference) if reference else None
         res = calibrate_video(loaded, video, reference=ref)
@@ -225,7 +223,7 @@ def intrinsics(
             ],
         )
         return
-    from camless_wild.eval.protocols import kitti_odometry
+    from camless_wild.eval.protocols import kitti_odometry  # lazy: spares importing cv2, h5py, torch
 
     p, task = bar("eval intrinsics", None)
     with p:
@@ -261,9 +259,9 @@ def shards(
     device: Optional[str] = typer.Option(None),
 ) -> None:
     """Depth metrics, ATE and intrinsics error against the ground truth stored in shards (the synthetic world)."""
-    from camless_wild.eval.protocols import shards as run_shards
-    from camless_wild.eval.report import ate_table, depth_table, intrinsics_table, shards_json
-    from camless_wild.inference import load_model
+    from camless_wild.eval.protocols import shards as run_shards  # lazy: spares importing cv2, h5py, torch
+    from camless_wild.eval.report import ate_table, depth_table, intrinsics_table, shards_json  # lazy: cv2
+    from camless_wild.inference import load_model  # lazy: spares importing cv2, torch
 
     loaded = load_model(run, device)
     p, task = bar("eval shards", None)

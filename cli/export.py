@@ -31,9 +31,9 @@ def export(
     ),
 ) -> None:
     """Export the depth net and/or the pose+camera net for deployment."""
-    from camless_wild.export import check_options
-    from camless_wild.export import export as run_export
-    from camless_wild.inference import load_model
+    from camless_wild.export import check_options  # lazy: spares importing cv2, torch
+    from camless_wild.export import export as run_export  # lazy: spares importing cv2, torch
+    from camless_wild.inference import load_model  # lazy: spares importing cv2, torch
 
     format, what = format.value, what.value
     check_options(format, what)  # before the model loads

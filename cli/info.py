@@ -9,6 +9,9 @@ import typer
 from rich.table import Table
 
 from camless_cli.console import emit, json_option
+from camless_wild import __version__
+from camless_wild.camera import sfm
+from camless_wild.speedups import status
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -21,17 +24,14 @@ def info(
 
     Example: camless info
     """
-    import av
-    import cv2
-    import h5py
-    import torch
-    import torchvision
-    import yt_dlp
+    import av  # lazy: spares importing av
+    import cv2  # lazy: spares importing cv2
+    import h5py  # lazy: spares importing h5py
+    import torch  # lazy: spares importing torch
+    import torchvision  # lazy: spares importing torchvision
+    import yt_dlp  # lazy: spares importing yt_dlp
 
-    from camless_wild import __version__
-    from camless_wild.camera import sfm
-    from camless_wild.networks.encoders import ENCODERS
-    from camless_wild.speedups import status
+    from camless_wild.networks.encoders import ENCODERS  # lazy: spares importing torch
 
     facts = {
         "camless": __version__,

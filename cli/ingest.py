@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional
 
@@ -74,14 +75,13 @@ def ingest(
     Resumable: rerunning the same command skips finished sources. Failed sources get a status and a one-line reason in
     OUT/manifest.csv. Exit status 1 when no source ended ok (with --strict: when any failed), so `ingest && train` stops.
     """
-    from dataclasses import replace
 
-    from camless_wild.data.download import DownloadOptions
-    from camless_wild.data.frames import parse_size
-    from camless_wild.data.ingest import IngestOptions
-    from camless_wild.data.ingest import ingest as run
-    from camless_wild.data.motion import MotionOptions
-    from camless_wild.data.sources import expand_sources
+    from camless_wild.data.download import DownloadOptions  # lazy: spares importing av, cv2
+    from camless_wild.data.frames import parse_size  # lazy: spares importing cv2
+    from camless_wild.data.ingest import IngestOptions  # lazy: spares importing av, cv2, h5py
+    from camless_wild.data.ingest import ingest as run  # lazy: spares importing av, cv2, h5py
+    from camless_wild.data.motion import MotionOptions  # lazy: spares importing cv2
+    from camless_wild.data.sources import expand_sources  # lazy: spares importing av, cv2
 
     w, h = parse_size(size)
     options = IngestOptions(

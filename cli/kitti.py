@@ -38,8 +38,8 @@ def prepare(
 ) -> None:
     """Shards per drive and camera from a split: each target with its -1/+1 neighbours; KITTI's intrinsics only as
     metadata (evaluation, --camera given); each drive's own camera self-calibrated from its frames."""
-    from camless_wild.data.frames import parse_size
-    from camless_wild.data.kitti.prepare import prepare as run
+    from camless_wild.data.frames import parse_size  # lazy: spares importing cv2
+    from camless_wild.data.kitti.prepare import prepare as run  # lazy: spares importing cv2, h5py, torch
 
     w, h = parse_size(size)
     progress, task = bar("kitti prepare", None)
@@ -86,7 +86,7 @@ def export_gt(
     ),
 ) -> None:
     """Ground-truth depth maps at the original image size, one per split line, as an npz."""
-    from camless_wild.data.kitti.groundtruth import export_gt as run
+    from camless_wild.data.kitti.groundtruth import export_gt as run  # lazy: spares importing cv2
 
     progress, task = bar("export-gt", None)
     with progress:

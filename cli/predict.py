@@ -10,7 +10,8 @@ from rich.console import Console
 from rich.markup import escape
 
 from camless_cli.choices import Backend
-from camless_cli.console import check_out_folder, positive_finite
+from camless_cli.console import bar, check_out_folder, positive_finite
+from camless_wild.errors import DataError
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -41,10 +42,9 @@ def predict(
 ) -> None:
     """Colour-mapped disparity and uncertainty PNGs and relative depth per image or frame, at the input resolution, and a
     side-by-side picture (images) or mp4 (videos) of input, disparity and uncertainty."""
-    from camless_cli.console import bar
-    from camless_wild.inference import load_model
-    from camless_wild.predict import parse_save
-    from camless_wild.predict import predict as run_predict
+    from camless_wild.inference import load_model  # lazy: spares importing cv2, torch
+    from camless_wild.predict import parse_save  # lazy: spares importing av, cv2, torch
+    from camless_wild.predict import predict as run_predict  # lazy: spares importing av, cv2, torch
 
     keys = parse_save(save)
     loaded = load_model(run, device)
@@ -71,6 +71,4 @@ def predict(
     for s in res["skipped"]:
         console.print(f"[yellow]skipped[/] {escape(s)}", soft_wrap=True)
     if res["files"] == 0:
-        from camless_wild.errors import DataError
-
         raise DataError(f"nothing predicted: none of the {len(inputs)} input(s) could be read (skipped above)")

@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from camless_cli.console import check_out_folder
-from camless_wild.world.synth import SynthConfig
+from camless_wild.world.synth import SynthConfig, file_stem, write_synthetic
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -46,8 +46,7 @@ def synth(
     name: str = typer.Option(None, help="File stem (default synth_s<seed>_<W>x<H>_<N>)."),
 ) -> None:
     """Render a synthetic driving sequence (known camera, depth and poses) as H.264 mp4 + npz ground truth."""
-    from camless_wild.data.frames import parse_size
-    from camless_wild.world.synth import file_stem, write_synthetic
+    from camless_wild.data.frames import parse_size  # lazy: spares importing cv2
 
     w, h = parse_size(size, multiple=2, minimum=16)  # H.264 with 4:2:0 chroma
     cfg = SynthConfig(

@@ -23,6 +23,9 @@ from camless_cli.choices import (
     Upsample,
 )
 from camless_cli.console import check_out_folder
+from camless_wild.config import default_of
+from camless_wild.errors import ConfigError
+from camless_wild.run_folder import latest, resolve_config
 
 commands = typer.Typer()  # registered by camless_cli.app
 
@@ -41,13 +44,11 @@ Examples:
 
 def _h(text: str, name: str) -> str:
     """Help with the default the run will use when neither the flag nor --config / --resume sets it."""
-    from camless_wild.config import default_of
 
     return f"{text} (default {default_of(name)}, unless --config or --resume sets it)"  # no [...]: rich markup
 
 
 def _focal(value: Optional[str]) -> Optional[float]:
-    from camless_wild.errors import ConfigError
 
     if value is None:
         return None
@@ -195,9 +196,8 @@ def train(
     """Train depth, pose and uncertainty from shards, each video with its own self-calibrated camera (the paper's recipe
     otherwise; --camera net is the paper's camera net)."""
     flags = dict(locals())  # every option by its name: a new option is one parameter here and one field in TrainConfig
-    from camless_wild.run_folder import latest, resolve_config
-    from camless_wild.train import distributed
-    from camless_wild.train.trainer import Trainer
+    from camless_wild.train import distributed  # lazy: spares importing torch
+    from camless_wild.train.trainer import Trainer  # lazy: spares importing cv2, h5py, torch
 
     cfg = resolve_config(out, resume, config, flags)
     console = Console(stderr=True)

@@ -272,3 +272,23 @@ def test_numbers_no_command_can_use_are_one_line_before_any_work(tmp_path):
         lines = [line for line in r.stderr.splitlines() if line.strip()]
         assert r.returncode == 2 and len(lines) == 1 and says in lines[0], (args, r.stderr)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_every_function_local_import_says_why_it_is_not_at_the_top():
+    """An import inside a function is there to keep a heavy library (torch, cv2, h5py, pycolmap...) out of a command's
+    start, or is a fallback in a try: every one carries its reason as a comment on its line, or sits in a try."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1]
+    bare = []
+    for path in sorted([*(root / "camless_wild").rglob("*.py"), *(root / "cli").rglob("*.py")]):
+        lines = path.read_text().splitlines()
+        tree = ast.parse("\n".join(lines))
+        for fn in (n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))):
+            tries = [t for t in ast.walk(fn) if isinstance(t, ast.Try)]
+            tried = {id(s) for t in tries for b in (*t.body, *t.handlers) for s in ast.walk(b)}
+            for node in ast.walk(fn):
+                if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in tried:
+                    if "#" not in "".join(lines[node.lineno - 1 : node.end_lineno]):
+                        bare.append(f"{path.relative_to(root)}:{node.lineno}: {lines[node.lineno - 1].strip()}")
+    assert not bare, "\n".join(sorted(set(bare)))

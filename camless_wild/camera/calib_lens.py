@@ -18,6 +18,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from camless_wild.camera.lens import undistort_image, undistortion_maps
+
 K1_SIGMAS = 4.0  # k1 counts when it is this many standard deviations from 0 ...
 K1_MIN = 0.015  # ... and at least this large (a long reconstruction's sigma is small enough to see render noise)
 K1_AGREE = 0.06  # the reconstructions showing k1 agree within this (max - min); measured: the k1 -0.10 street's
@@ -88,9 +90,7 @@ def principal_point(fits: Sequence[dict], size: tuple[int, int]) -> tuple[list[f
 def undistorted(jpegs: Callable[[int], bytes], mask, size, f_norm: float, k1: float, pp: list[float]):
     """(jpegs(i) of the frames undistorted to the pinhole of focal f_norm * W and principal point pp (lens.py), the
     mask undistorted alike)."""
-    import cv2
-
-    from camless_wild.camera.lens import undistort_image, undistortion_maps
+    import cv2  # lazy: spares importing cv2
 
     maps = undistortion_maps(size, f_norm * size[0], pp[0], pp[1], k1)
 

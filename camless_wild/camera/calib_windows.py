@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from itertools import combinations
 
 import numpy as np
 
@@ -77,7 +78,7 @@ def dense(w: Window, images: int = WINDOW_IMAGES) -> Window:
 
 def thumbnail(jpeg: bytes) -> np.ndarray:
     """A frame's 40x12 gray thumbnail [12, 40] float32 (decoded at 1/8 scale, then area-averaged)."""
-    import cv2
+    import cv2  # lazy: spares importing cv2
 
     g = cv2.imdecode(np.frombuffer(bytes(jpeg), np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
     if g is None:
@@ -93,7 +94,7 @@ def repeats(a: np.ndarray, b: np.ndarray) -> bool:
 
 
 def gray_frame(jpeg: bytes) -> np.ndarray:
-    import cv2
+    import cv2  # lazy: spares importing cv2
 
     g = cv2.imdecode(np.frombuffer(bytes(jpeg), np.uint8), cv2.IMREAD_GRAYSCALE)
     if g is None:
@@ -109,7 +110,7 @@ def orb_features(
     gray: np.ndarray, n: int = 1000, static: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """ORB keypoint positions [K, 2] and descriptors of a grayscale frame, none where `static` [H, W] bool is set."""
-    import cv2
+    import cv2  # lazy: spares importing cv2
 
     keep = None if static is None else np.where(static, 0, 255).astype(np.uint8)
     k, d = cv2.ORB_create(n).detectAndCompute(gray, keep)
@@ -125,7 +126,7 @@ def two_view_rotation(
     """The rotation from frame 0 to frame 1 from their ORB features (orb_features): ratio-tested matches and an essential
     matrix at focal f_px with the principal point at the centre of frames of `size` (W, H); None when too few matches
     survive."""
-    import cv2
+    import cv2  # lazy: spares importing cv2
 
     (p0, d0), (p1, d1) = f0, f1
     if d0 is None or d1 is None or len(p0) < 20 or len(p1) < 20:
@@ -171,7 +172,6 @@ def choose_windows(
 ) -> list[Window]:
     """The most windows (up to k) that neither overlap nor (by same_frames, e.g. `repeats` on their thumbnails) repeat
     one another, and of those sets the one with the largest total score; best-scoring first (ties keep the earlier)."""
-    from itertools import combinations
 
     n = len(candidates)
     conflict: dict[tuple[int, int], bool] = {}

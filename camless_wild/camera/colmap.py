@@ -23,7 +23,7 @@ class SfmUnavailable(CamlessError):
 def load_pycolmap():
     """The pycolmap module, quiet (only its errors reach its log); SfmUnavailable naming the package otherwise."""
     try:
-        import pycolmap
+        import pycolmap  # lazy: spares importing pycolmap
     except Exception as e:  # ImportError, or a broken binary (OSError, undefined symbols)
         raise SfmUnavailable(
             f"pycolmap cannot be imported ({type(e).__name__}: {str(e)[:160]}); self-calibration needs it: "

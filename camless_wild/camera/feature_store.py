@@ -67,7 +67,7 @@ class FrameStore:
         # matrices); with one (a prior of 0.7 W) it verified them calibrated, and a window of the acceptance street
         # registered 8 of 30 frames where it had registered all 30. Each mapping sets its start (sfm.map_frames).
         if mask is not None and mask.any():  # no features where the video never moves (static_mask.py)
-            import cv2
+            import cv2  # lazy: spares importing cv2
 
             masks = self.work / "masks"
             masks.mkdir()

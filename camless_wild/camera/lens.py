@@ -93,7 +93,7 @@ def undistortion_maps(size: tuple[int, int], f_px: float, cx: float, cy: float, 
 def undistort_image(img: np.ndarray, maps, interpolation: int | None = None) -> np.ndarray:
     """An image [H, W, C] (or [H, W]) remapped by undistortion_maps (bilinear unless told: nearest for masks), edges
     repeated."""
-    import cv2
+    import cv2  # lazy: spares importing cv2
 
     mode = cv2.INTER_LINEAR if interpolation is None else interpolation
     return cv2.remap(img, maps[0], maps[1], mode, borderMode=cv2.BORDER_REPLICATE)

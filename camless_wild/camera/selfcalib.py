@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -91,7 +92,7 @@ def self_calibrate(
 
 
 def _self_calibrate(jpegs, segments, size, threads, on_window, mask) -> VideoCamera:
-    import cv2
+    import cv2  # lazy: spares importing cv2
 
     sfm.load_pycolmap()
     t0 = time.time()
@@ -152,8 +153,6 @@ def _self_calibrate(jpegs, segments, size, threads, on_window, mask) -> VideoCam
                 "seconds": rec.seconds,
                 **lens_numbers(fits, "pinhole"),
             }
-
-        from concurrent.futures import ThreadPoolExecutor
 
         longf = long_frames(segments)
         frames = {i for win in chosen for i in range(*win.span)} | set(longf)

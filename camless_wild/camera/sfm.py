@@ -44,6 +44,7 @@ from camless_wild.camera.colmap import (  # noqa: F401 (the names sfm has always
     version,
     work_folder,
 )
+from camless_wild.camera.feature_store import FrameStore, sequential_pairs
 
 STARTS = (0.5, 0.9)  # f / W the mapper starts from, the next only when the previous registers too few frames
 MIN_REGISTERED = 0.8  # a start counts when its model holds this share of the frames
@@ -188,7 +189,7 @@ def axes_ranges_deg(rotations: list[np.ndarray]) -> tuple[float, float, float]:
     z forward."""
     if len(rotations) < 2:
         return (0.0, 0.0, 0.0)
-    import cv2
+    import cv2  # lazy: spares importing cv2
 
     r0 = rotations[0]
     vecs = np.array([cv2.Rodrigues(np.asarray(r @ r0.T, np.float64))[0].ravel() for r in rotations])
@@ -331,7 +332,6 @@ def map_frames(
     None: COLMAP's sequential overlap). Each start maps
     in a new process (map_start through fresh_process.py: no state of earlier mappings reaches it).
     plain: COLMAP as it comes (its mapper settings and start, no final adjustment; the benchmark's anchor)."""
-    from camless_wild.camera.feature_store import sequential_pairs
 
     t0 = time.time()
     store.match(sequential_pairs(frames, offsets=offsets))
@@ -368,7 +368,6 @@ def reconstruct(
 ) -> Reconstruction:
     """JPEG-coded frames of one camera, in time order, all of `size` (W, H) -> map_frames on all of them (features on
     `threads` threads)."""
-    from camless_wild.camera.feature_store import FrameStore
 
     with FrameStore(lambda i: jpegs[i], size, range(len(jpegs)), threads) as store:
         return map_frames(store, list(range(len(jpegs))), starts, threads, plain)

@@ -7,18 +7,23 @@ shard without a camera and calibrates it without decoding the video again.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
+from camless_wild.camera.calib_windows import gray_frame
+from camless_wild.camera.selfcalib import self_calibrate
 from camless_wild.camera.video_cameras import camera_K
 from camless_wild.data.frames import apply_plan, crop_to_source, encode_jpeg, plan_cover_crop
-from camless_wild.data.shards import ShardReader, write_camera
+from camless_wild.data.manifest import read_manifest, write_manifest
+from camless_wild.data.shards import SHARD_DIR, VIDEO_CAMERA, ShardReader, write_camera
+from camless_wild.errors import DataError
+from camless_wild.static_mask import find_static
 
 
 def has_camera(attrs: dict) -> bool:
     """Whether a shard's attributes hold a self-calibrated camera."""
-    from camless_wild.data.shards import VIDEO_CAMERA
 
     return isinstance(attrs.get(VIDEO_CAMERA), dict)
 
@@ -26,9 +31,6 @@ def has_camera(attrs: dict) -> bool:
 def calibrate_shard(path: Path, threads: int = 2) -> dict:
     """Self-calibrate the video of a committed shard from its stored frames, its static parts (static_mask.py) kept out,
     and store the camera and the mask in the shard; the camera as a dict (VideoCamera.as_dict). sfm.SfmUnavailable when pycolmap cannot be loaded."""
-    from camless_wild.camera.calib_windows import gray_frame
-    from camless_wild.camera.selfcalib import self_calibrate
-    from camless_wild.static_mask import find_static
 
     with ShardReader(path) as r:
         mask = find_static(lambda i: gray_frame(r.jpeg(i)), r.n_frames)
@@ -41,9 +43,6 @@ def calibrate_dataset(folder: Path, force: bool = False, threads: int = 2, on_do
     """Calibrate the shards of a dataset folder (ingest's or kitti prepare's) that have no camera yet (every one with
     force), from their stored frames, and bring manifest.csv up to date after each; resumable like ingest. The
     manifest rows of the calibrated shards; on_done(row) after each."""
-    from camless_wild.data.manifest import read_manifest, write_manifest
-    from camless_wild.data.shards import SHARD_DIR
-    from camless_wild.errors import DataError
 
     folder = Path(folder)
     manifest = folder / "manifest.csv"
@@ -78,9 +77,6 @@ def self_calibrate_images(
     """The self-calibration of an image sequence (`read_rgb(i)` the RGB frame i of n, all of src_size), on frames
     resized to cover `size` and centre-cropped as ingest stores them; the camera's fields and `normalized`, its K
     (fx/W, fy/H, cx/W, cy/H) in the original frames, None when undetermined. Frames are read only for the windows."""
-    import os
-
-    from camless_wild.camera.selfcalib import self_calibrate
 
     w0, h0 = src_size
     plan = plan_cover_crop(w0, h0, *size)

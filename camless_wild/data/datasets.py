@@ -11,6 +11,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from camless_wild.camera.lens import undistort_image, undistortion_maps
+from camless_wild.camera.video_cameras import VideoInput
 from camless_wild.data import augment
 from camless_wild.data.frames import image_to_tensor
 from camless_wild.data.shards import ShardReader
@@ -63,12 +65,9 @@ class ShardTriplets:
         if not self.k1:
             return img
         if self._maps is None:
-            from camless_wild.camera.lens import undistortion_maps
-
             h, w = img.shape[:2]
             fx, _, cx, cy = (float(v) for v in self.K_norm)
             self._maps = undistortion_maps((w, h), fx * w, cx * w, cy * h, self.k1)
-        from camless_wild.camera.lens import undistort_image
 
         return undistort_image(img, self._maps, interpolation)
 
@@ -128,7 +127,6 @@ class NamedDataset:
 
     def camera_inputs(self) -> list:
         """What each shard says about its video's camera (video_cameras.assign's input)."""
-        from camless_wild.camera.video_cameras import VideoInput
 
         return [
             VideoInput(self.name, s.path.stem, s.size, s.video_camera, s.metadata_K, s.source, s.metadata_k1)

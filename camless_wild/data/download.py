@@ -119,8 +119,8 @@ def find_download(raw_dir: Path, uid: str) -> Path | None:
 
 def download(url: str, uid: str, raw_dir: Path, options: DownloadOptions = DownloadOptions()) -> Path:
     """Download one URL to raw_dir/<uid>.<ext>; raises SourceError with a manifest status."""
-    import yt_dlp
-    from yt_dlp.networking.exceptions import HTTPError
+    import yt_dlp  # lazy: spares importing yt_dlp
+    from yt_dlp.networking.exceptions import HTTPError  # lazy: spares importing yt_dlp
 
     raw_dir.mkdir(parents=True, exist_ok=True)
     if (done := find_download(raw_dir, uid)) is not None and done.stat().st_size > 0:
@@ -146,7 +146,7 @@ def download(url: str, uid: str, raw_dir: Path, options: DownloadOptions = Downl
         opts["sleep_interval_requests"] = options.sleep_s
         opts["sleep_interval"] = options.sleep_s
     if options.rate_limit:
-        from yt_dlp.utils import parse_bytes
+        from yt_dlp.utils import parse_bytes  # lazy: spares importing yt_dlp
 
         opts["ratelimit"] = parse_bytes(options.rate_limit)
     if options.cookies:

@@ -9,10 +9,13 @@ no item starts after it, the pool's items in flight finish (Dask's are cancelled
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import queue
 from collections.abc import Callable
 from typing import Any
 
 from camless_wild import options
+from camless_wild.errors import CamlessError, ConfigError, OutputError
 from camless_wild.fresh_process import die_with_parent
 
 Task = Callable[[Any, Callable[[int], None] | None], Any]
@@ -28,8 +31,6 @@ def _worker(wid: int, task: Task, tasks, results) -> None:
         try:
             result = task(item, lambda n: results.put(("frames", wid, n)))
         except Exception as e:  # the task's own error, reported as the item's failure; the worker lives on
-            from camless_wild.errors import CamlessError, OutputError
-
             if isinstance(e, OutputError):
                 results.put(("stop", wid, str(e)))
                 return
@@ -55,8 +56,6 @@ def run_local(
     if workers <= 1:
         run_serial(task, items, on_done, on_frames)
         return
-    import multiprocessing as mp
-    import queue
 
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
@@ -122,8 +121,6 @@ def run_local(
         for p, _, _ in slots.values():
             p.join(timeout=5)
     if stop:
-        from camless_wild.errors import OutputError
-
         raise OutputError(stop[0])
 
 
@@ -137,13 +134,10 @@ def run_dask(
     key: Callable[[Any], str] = str,
 ) -> None:
     """The same task on a Dask cluster (a local one on loopback when no scheduler is given)."""
-    from camless_wild.errors import OutputError
 
     try:
-        from distributed import Client, LocalCluster, as_completed
+        from distributed import Client, LocalCluster, as_completed  # lazy: spares importing distributed
     except ImportError:
-        from camless_wild.errors import ConfigError
-
         raise ConfigError("--executor dask needs the dask extra: pip install 'camless-wild[dask]'") from None
     cluster = None
     if scheduler:
@@ -194,6 +188,4 @@ def run(
     elif executor == "dask":
         run_dask(task, items, workers, scheduler, on_done, on_failed, key)
     else:
-        from camless_wild.errors import ConfigError
-
         raise ConfigError(f"--executor must be one of {', '.join(options.EXECUTORS)}, not '{executor}'")

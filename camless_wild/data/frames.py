@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from camless_wild.errors import ConfigError
+
 JPEG_QUALITY = 95
 
 
@@ -34,7 +36,6 @@ class CropPlan:
 
 def parse_size(text: str, multiple: int = 32, minimum: int = 1) -> tuple[int, int]:
     """'640x192' -> (640, 192); both multiples of `multiple` (32: the encoder downsamples 32x) and >= minimum."""
-    from camless_wild.errors import ConfigError
 
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -107,7 +108,7 @@ def decode_jpeg(data: np.ndarray | bytes, rgb: bool = True) -> np.ndarray:
 def image_to_tensor(rgb: np.ndarray, size: tuple[int, int] | None = None):
     """HxWx3 uint8 RGB -> [3, H, W] float32 in [0, 1]; resized directly to size=(W, H) first when given and different
     (INTER_AREA when shrinking the width, INTER_LINEAR otherwise: the training loader and the KITTI protocol)."""
-    import torch
+    import torch  # lazy: spares importing torch
 
     if size is not None and rgb.shape[:2] != (size[1], size[0]):
         interp = cv2.INTER_AREA if rgb.shape[1] > size[0] else cv2.INTER_LINEAR

@@ -16,7 +16,11 @@ from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from camless_wild.data import executors, resume
+import cv2
+
+from camless_wild.camera import sfm
+from camless_wild.data import executors, resume, sidecar
+from camless_wild.data.camera_stage import calibrate_shard, has_camera
 from camless_wild.data.download import RAW_DIR, DownloadOptions, Fetched, fetch
 from camless_wild.data.frames import encode_jpeg
 from camless_wild.data.manifest import ManifestRow, write_stats
@@ -142,8 +146,6 @@ def process_source(
     if row is None:
         row = make_shard(src, out, options, on_frames)
     if row.status == "ok" and options.calibrate:
-        from camless_wild.data.camera_stage import calibrate_shard
-
         threads = options.calib_threads or os.cpu_count() or 1
         row.set_camera(calibrate_shard(Path(out) / row.shard, threads))
         row.seconds = time.time() - t0
@@ -225,7 +227,6 @@ def _fetch(s: _Shard) -> None:
 
 
 def _plan(s: _Shard) -> None:
-    from camless_wild.data import sidecar
 
     s.plan = check_geometry(s.info, s.fetched.name, s.options.width, s.options.height)
     attrs = {**shard_attrs(s.src, s.info, s.plan, s.options), **sidecar.attrs_for(s.fetched.path, s.plan)}
@@ -248,7 +249,6 @@ def _check(s: _Shard) -> None:
 
 
 def _ground_truth(s: _Shard) -> None:
-    from camless_wild.data import sidecar
 
     for key, value in sidecar.datasets_for(s.fetched.path, s.plan, s.writer.source_index).items():
         s.writer.add_dataset(key, value)
@@ -287,7 +287,6 @@ def make_shard(
 ) -> ManifestRow:
     """The shard of one source, by the named STAGES. Never raises for bad input: the row says what went wrong. A write
     the disk refuses is not the video's fault: OutputError, which stops the whole ingest (executors.py)."""
-    import cv2
 
     cv2.setNumThreads(1)  # determinism, and the parallelism is across sources
     out = Path(out)
@@ -348,9 +347,6 @@ def ingest(
     resume.clean_temporaries(out, (f"{RAW_DIR}/*.part", f"{RAW_DIR}/*.ytdl"))
     matches = None
     if options.calibrate:
-        from camless_wild.camera import sfm
-        from camless_wild.data.camera_stage import has_camera
-
         sfm.load_pycolmap()  # SfmUnavailable before any work, naming the package
         matches = has_camera  # a shard without its camera is not done: its task calibrates it
     work = resume.scan(sources, out, retry_failed, force, matches)

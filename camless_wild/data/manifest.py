@@ -71,7 +71,7 @@ def _float_or_none(v: str) -> float | None:
 
 def read_manifest(path: Path) -> dict[str, ManifestRow]:
     """uid -> row (read with pandas; columns beyond the manifest's own become the row's extra); {} when absent."""
-    import pandas as pd
+    import pandas as pd  # lazy: spares importing pandas
 
     if not path.exists():
         return {}

@@ -295,7 +295,7 @@ class ShardReader:
 
     def frame(self, i: int, rgb: bool = True) -> np.ndarray:
         """Frame i decoded, HxWx3 uint8 (RGB by default); DataError naming the shard and frame when it is damaged."""
-        from camless_wild.data.frames import decode_jpeg
+        from camless_wild.data.frames import decode_jpeg  # lazy: spares importing cv2
 
         try:
             return decode_jpeg(self.jpeg(i), rgb=rgb)
@@ -333,7 +333,6 @@ def write_camera(path: Path, camera: dict, static_mask: np.ndarray | None = None
     """Store a video's camera (and the static_mask [H, W] bool of what never moves in it, static_mask.py; None: nothing)
     in its committed shard: a copy gets them and is renamed over the shard, so a kill at any moment leaves the shard as
     it was or with the camera, never half-written."""
-    import shutil
 
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")

@@ -84,7 +84,7 @@ LISTS = (".txt", ".list")
 
 def read_table(path: Path, url_col: str = "url") -> list[tuple[str, tuple[tuple[str, str], ...]]]:
     """A URL table -> (url, other columns) per row with a url; the url column is found case-insensitively."""
-    import pandas as pd
+    import pandas as pd  # lazy: spares importing pandas
 
     suffix = path.suffix.lower()
     try:

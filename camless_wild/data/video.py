@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import queue
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -180,8 +182,6 @@ def prefetch(items: Iterator, depth: int = 16) -> Iterator:
     Decoding overlaps with the per-frame work of the consumer; exceptions reach the consumer; stopping early
     stops the producer.
     """
-    import queue
-    import threading
 
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()

@@ -8,7 +8,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from camless_wild.camera.lens import undistort_image, undistortion_maps
 from camless_wild.camera.video_cameras import camera_K
+from camless_wild.data.camera_stage import self_calibrate_images
 from camless_wild.data.datasets import open_dataset, resolve_data
 from camless_wild.data.kitti.groundtruth import load_gt, read_depth_png, velodyne_depth
 from camless_wild.data.kitti.layout import KittiOdometry, KittiRaw, normalise_K, read_split
@@ -185,8 +187,6 @@ def kitti_odometry(
         if loaded.config.model.camera == "net":
             res["intrinsics"] = intrinsics_summary(Kn, calib)
         if self_calibration:
-            from camless_wild.data.camera_stage import self_calibrate_images
-
             cam = self_calibrate_images(
                 lambda i, s=seq: _read_rgb(odom.image(s, i)), n, (first.shape[1], first.shape[0])
             )
@@ -254,7 +254,6 @@ def _undistorter(lens, size: tuple[int, int]):
     """A function (image, interpolation) -> the image undistorted with lens (shard_lens), or as it is for None."""
     if lens is None:
         return lambda img, interpolation=None: img
-    from camless_wild.camera.lens import undistort_image, undistortion_maps
 
     (fx, _, cx, cy), k1 = lens
     w, h = size

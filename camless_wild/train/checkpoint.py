@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from camless_wild.errors import CamlessError
+
 
 def rng_state() -> dict:
     st = {"torch": torch.get_rng_state(), "python": list(random.getstate()[1]), "python_pos": random.getstate()[2]}
@@ -52,7 +54,6 @@ def training_state(
 
 def restore_training_state(ck: dict, path: Path, model: torch.nn.Module, optimizer, scheduler, scaler) -> None:
     """The inverse of training_state (the counters are the caller's to read)."""
-    from camless_wild.errors import CamlessError
 
     try:
         model.load_state_dict(ck["model"])

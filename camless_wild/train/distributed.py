@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from camless_wild.device import resolve_device
+
 
 @dataclass
 class DistInfo:
@@ -24,7 +26,6 @@ class DistInfo:
 def setup(device: str | None = None) -> DistInfo:
     """Reads torchrun's RANK / WORLD_SIZE / LOCAL_RANK; NCCL on CUDA, gloo on CPU. Under torchrun each process takes
     the GPU of its LOCAL_RANK; a --device the machine lacks is a ConfigError (device.resolve_device)."""
-    from camless_wild.device import resolve_device
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import torch
 
+from camless_wild.io import write_text_atomic
+
 TAGS = {
     "loss": "loss/total",
     "lr": "train/lr",
@@ -51,14 +53,13 @@ class RunLog:
                     keep.append(line)
             except ValueError:
                 continue
-        from camless_wild.io import write_text_atomic
 
         write_text_atomic(self.path, "".join(x + "\n" for x in keep))
 
     def open(self, step: int, config: dict | None = None) -> None:
         """Start TensorBoard, purging events after `step` (the resumed run rewrites them); the config as text."""
         if self.main:
-            from torch.utils.tensorboard import SummaryWriter
+            from torch.utils.tensorboard import SummaryWriter  # lazy: tensorboard (~1 s), only in the main process
 
             self.tb = SummaryWriter(str(self.tb_dir), purge_step=step or None)
             if config is not None:
@@ -99,7 +100,7 @@ class RunLog:
         """The first sample's input [3, H, W], disparity and uncertainty [1, h, w] as TensorBoard images."""
         if self.tb is None:
             return
-        from camless_wild import viz
+        from camless_wild import viz  # lazy: spares importing cv2
 
         self.tb.add_image("disparity", viz.colorize(disp[0].detach().float().cpu().numpy()), step, dataformats="HWC")
         if uncertainty is not None:

@@ -21,7 +21,10 @@ from camless_wild.data.datasets import (
 )
 from camless_wild.device import autocast_dtype
 from camless_wild.errors import CamlessError, ConfigError, DataError, WeightsError
+from camless_wild.eval.protocols import depth_on_datasets
+from camless_wild.inference import LoadedModel
 from camless_wild.losses import LossOutput
+from camless_wild.model_card import write_model_card
 from camless_wild.train import checkpoint as ckpt
 from camless_wild.train import distributed
 from camless_wild.train.builders import build_model, build_optimizer, ddp
@@ -322,8 +325,6 @@ class Trainer:
             self.log.close()
             distributed.barrier(self.info)
         if self.info.main:
-            from camless_wild.model_card import write_model_card
-
             write_model_card(self.run)
         result = {
             "step": self.step,
@@ -345,8 +346,6 @@ class Trainer:
         """Depth on every frame of the validation shards with ground truth, through the model as `eval shards` runs it."""
         if not self.info.main or not any(d.has_depth for d in self.val_datasets):
             return
-        from camless_wild.eval.protocols import depth_on_datasets
-        from camless_wild.inference import LoadedModel
 
         self.model.eval()
         try:

@@ -36,7 +36,7 @@ def _bonnet_colour(width: int, height: int) -> np.ndarray:
 def draw_car(img: np.ndarray, depth: np.ndarray, bonnet: float, overlay: bool, seconds: float) -> None:
     """Draw the bonnet (share of H, 0: none) and the overlay (a clock showing `seconds` since the start) into a frame in
     place: RGB uint8 [H, W, 3], and depth [H, W] set to 0 (no ground truth) where they cover the scene."""
-    import cv2
+    import cv2  # lazy: spares importing cv2
 
     h, w = depth.shape
     if bonnet > 0:

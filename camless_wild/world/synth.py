@@ -9,12 +9,17 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from camless_wild.camera.lens import covers_frame, is_pinhole, undistort
+from camless_wild.errors import ConfigError
+from camless_wild.io import atomic_replace
+from camless_wild.world.car import draw_car
 from camless_wild.world.street import PixelGrid, World
 
 
@@ -45,7 +50,6 @@ class SynthConfig:
 
     def validate(self) -> SynthConfig:
         """ConfigError for a camera or a motion no video can have; returns self."""
-        from camless_wild.errors import ConfigError
 
         checks = (
             ("--fps", self.fps, math.isfinite(self.fps) and round(self.fps) >= 1, "a frame rate of 1 or more"),
@@ -155,15 +159,13 @@ class Renderer:
             acc += colour[k * n : (k + 1) * n]
         col = acc / len(self.sub_rays)
         if cfg.blur > 0:  # the lens: without it one sample a pixel aliases the textures into flicker
-            import cv2
+            import cv2  # lazy: spares importing cv2
 
             col = cv2.GaussianBlur(col.reshape(cfg.height, cfg.width, 3), (0, 0), cfg.blur).reshape(n, 3)
         img = (col * 255 + 0.5).clip(0, 255).astype(np.uint8).reshape(cfg.height, cfg.width, 3)
         t, kind = hit[0][-n:], hit[1][-n:]
         depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(cfg.height, cfg.width)  # rays have z = 1
         if cfg.bonnet > 0 or cfg.overlay:
-            from camless_wild.world.car import draw_car
-
             draw_car(img, depth, cfg.bonnet, cfg.overlay, i / cfg.fps)
         return img, depth, kind.reshape(cfg.height, cfg.width)
 
@@ -184,7 +186,6 @@ def _render_one(i: int) -> tuple[np.ndarray, np.ndarray]:
 def render_workers(cfg: SynthConfig) -> int:
     """Processes for rendering cfg: one per core for renders that take more than a few seconds (~0.6 us a ray on one
     core), one otherwise (starting a process costs ~0.5 s)."""
-    import os
 
     rays = cfg.width * cfg.height * cfg.frames * (cfg.supersample**2 + (cfg.supersample > 1))
     return 1 if rays < 2e7 else max(1, min(os.cpu_count() or 1, cfg.frames // 4))
@@ -200,7 +201,6 @@ def render_frames(cfg: SynthConfig, workers: int | None = None):
             img, depth, _ = r.render(i)
             yield img, depth
         return
-    import multiprocessing as mp
 
     with mp.get_context("spawn").Pool(workers, initializer=_render_init, initargs=(cfg,)) as pool:
         yield from pool.imap(_render_one, range(cfg.frames), chunksize=2)
@@ -209,7 +209,6 @@ def render_frames(cfg: SynthConfig, workers: int | None = None):
 def file_stem(cfg: SynthConfig, name: str | None = None) -> str:
     """The file stem of cfg's video and sidecar: `name`, or one made of the seed, size and frames; ConfigError for a
     name that is not a plain file stem (it would write outside the output folder)."""
-    from camless_wild.errors import ConfigError
 
     stem = name or f"synth_s{cfg.seed}_{cfg.width}x{cfg.height}_{cfg.frames}"
     if Path(stem).name != stem or stem in (".", "..") or "\0" in stem:
@@ -222,9 +221,7 @@ def write_synthetic(
 ) -> tuple[Path, Path]:
     """Render cfg.frames frames (in `workers` processes, see render_frames); write an H.264 mp4 (PyAV) and the
     ground-truth sidecar npz of the same stem."""
-    import av
-
-    from camless_wild.io import atomic_replace
+    import av  # lazy: spares importing av
 
     cfg.validate()
     stem = file_stem(cfg, name)

@@ -11,6 +11,7 @@ import numpy as np
 
 from camless_wild.data.kitti.layout import KittiRaw, read_calib_file, read_split
 from camless_wild.errors import DataError
+from camless_wild.io import atomic_replace
 from camless_wild.options import GROUND_TRUTHS
 
 
@@ -75,7 +76,6 @@ def export_gt(
     source: velodyne (Eigen, depth = velodyne x), annotated (improved ground truth PNGs) or auto (annotated for the
     eigen_benchmark split, velodyne otherwise).
     """
-    from camless_wild.io import atomic_replace
 
     kitti = KittiRaw(root)
     lines = read_split(split)

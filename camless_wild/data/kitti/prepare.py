@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +15,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from camless_wild.camera import sfm
 from camless_wild.data import executors, resume
+from camless_wild.data.camera_stage import calibrate_shard, has_camera
 from camless_wild.data.frames import CropPlan, apply_plan, encode_jpeg, plan_direct, plan_width_crop
 from camless_wild.data.kitti.layout import SPLITS, KittiRaw, SplitLine, normalise_K, raw_intrinsics, read_split
 from camless_wild.data.manifest import ManifestRow, write_stats
@@ -110,8 +113,6 @@ def prepare_drive(
     if row is None:
         row = drive_shard(job, on_frames, kitti_root, out, resize, width, height, split_name)
     if row.status == "ok" and calibrate:
-        from camless_wild.data.camera_stage import calibrate_shard
-
         row.set_camera(calibrate_shard(Path(out) / row.shard, calib_threads))
         row.seconds = time.time() - t0
     return row
@@ -249,7 +250,6 @@ def prepare(
     Resumable: a shard of the same split, resize and size is kept (and calibrated if it has no camera yet). on_jobs(n)
     is told the number of drives first.
     """
-    import os
 
     kitti = KittiRaw(root)
     lines = read_split(split)
@@ -268,9 +268,6 @@ def prepare(
     same = same_options(split_name, resize, w, h)
     matches = same
     if calibrate:
-        from camless_wild.camera import sfm
-        from camless_wild.data.camera_stage import has_camera
-
         sfm.load_pycolmap()  # SfmUnavailable before any work, naming the package
 
         def matches(a: dict) -> bool:
