@@ -82,6 +82,7 @@ def main() -> None:
     import torch
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
 
     from camless_wild.config import TrainConfig
     from camless_wild.inference import LoadedModel
@@ -92,6 +93,7 @@ def main() -> None:
     dev = torch.device(a.device)
     cuda = dev.type == "cuda"
     x = torch.rand(a.batch, 3, h, w, device=dev)
+    speed = Reading()
     rows = []
     if a.monodepth2 is not None and not cuda:
         rows.append(
@@ -119,17 +121,19 @@ def main() -> None:
     t = Table(
         title=f"depth inference, {a.size}, batch {a.batch}, {a.device} ({torch.get_num_threads()} CPU threads), median of {a.repeats}"
     )
-    for col in ("depth net", "how", "ms", "x monodepth2", "max diff vs eager"):
+    for col in ("depth net", "how", "ms", "ref. ms", "x monodepth2", "max diff vs eager"):
         t.add_column(col)
     for label, how, ms, diff in rows:
         t.add_row(
             label,
             how,
             f"{ms:.1f}",
+            f"{speed.ref(ms):.1f}",
             "-" if base is None else f"{base / ms:.2f}x",
             "-" if diff is None else f"{diff:.0e}",
         )
-    Console(width=160).print(t)
+    t.title += f"; {speed.title()}"
+    Console(width=200).print(t)
 
 
 if __name__ == "__main__":

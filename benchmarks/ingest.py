@@ -130,6 +130,9 @@ def main() -> None:
             ),
         ]
         # rounds, each row once a round, so that the floor and the ingest rows see the same spells of a shared machine
+        from speed import Reading
+
+        speed = Reading()
         runs: list[list[tuple[int, float]]] = [[] for _ in jobs]
         for _ in range(a.repeats):
             for i, (_, _, fn) in enumerate(jobs):
@@ -146,6 +149,7 @@ def main() -> None:
             "workers",
             "frames decoded",
             "seconds",
+            "ref. s",
             "source frames/s",
             "x floor (best threads)",
             "x floor (1 thread)",
@@ -153,7 +157,17 @@ def main() -> None:
             t.add_column(col)
         for name, w, k, dt in rows:
             fps = k / dt
-            t.add_row(name, str(w), str(k), f"{dt:.2f}", f"{fps:.0f}", f"{fps / floor:.2f}", f"{fps / floor1:.2f}")
+            t.add_row(
+                name,
+                str(w),
+                str(k),
+                f"{dt:.2f}",
+                f"{speed.ref(dt):.2f}",
+                f"{fps:.0f}",
+                f"{fps / floor:.2f}",
+                f"{fps / floor1:.2f}",
+            )
+        t.title += f"; {speed.title()}"
         Console(width=200).print(t)
         # the default ingest also self-calibrates each video from its stored frames (once, after the shard is written)
         k, dt, done = run_ingest([clip], tmp / "oc", 1, 0, calibrate=True)

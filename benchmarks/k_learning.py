@@ -59,6 +59,9 @@ def main() -> int:
 
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
+
+    speed = Reading()
 
     from camless_wild import experiment, viz
     from camless_wild.data.frames import parse_size
@@ -162,7 +165,20 @@ def main() -> int:
         title=f"K ladder: street {a.street}, camera fx/W {a.fx:g}, {a.size} (rendered {rw}x{rh}), batch {a.batch}, "
         f"{a.encoder}/{a.pose_encoder}, pose reading {a.pose_reading}, camera lr {a.camera_lr:g}"
     )
-    for c in ("camera", "rung", "steps", "s", "within 2 % from", "fx/W", "fy/H", "cx/W", "cy/H", "abs_rel", "constant"):
+    for c in (
+        "camera",
+        "rung",
+        "steps",
+        "s",
+        "ref. s",
+        "within 2 % from",
+        "fx/W",
+        "fy/H",
+        "cx/W",
+        "cy/H",
+        "abs_rel",
+        "constant",
+    ):
         t.add_column(c)
     for r in rows:
         t.add_row(
@@ -170,6 +186,7 @@ def main() -> int:
             str(r["rung"]),
             str(r["steps"]),
             f"{r['seconds']:.0f}",
+            f"{speed.ref(r['seconds']):.0f}",
             str(r["settled_2pc_step"] or "never"),
             f"{r['fx']:.4f}",
             f"{r['fy']:.4f}",
@@ -178,7 +195,8 @@ def main() -> int:
             "-" if r["abs_rel"] is None else f"{r['abs_rel']:.4f}",
             f"{r['constant_abs_rel']:.4f}",
         )
-    t.add_row("truth", "", "", "", "", *(f"{v:.4f}" for v in truth), "", "")
+    t.add_row("truth", "", "", "", "", "", *(f"{v:.4f}" for v in truth), "", "")
+    t.title += f"; {speed.title()}"
     console.print(t)
     return 0
 

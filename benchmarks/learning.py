@@ -59,6 +59,9 @@ def main() -> int:
 
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
+
+    speed = Reading()
 
     from camless_wild import experiment, viz
     from camless_wild.data.frames import parse_size
@@ -162,6 +165,7 @@ def main() -> int:
     for c in ("quantity", "value"):
         t.add_column(c)
     t.add_row("steps / wall time", f"{steps} / {res['seconds'] / 60:.1f} min")
+    t.add_row("wall time at the reference speed", f"{speed.ref(res['seconds']) / 60:.1f} min ({speed.title()})")
     t.add_row("street: yaw / pitch / roll amplitude", f"{a.yaw:g} / {a.pitch:g} / {a.roll:g} rad")
     t.add_row("K frozen for / camera lr", f"{a.camera_warmup} steps / {a.camera_lr or a.lr:g}")
     t.add_row("camera / principal point / pose reading", f"{a.camera_model} / {a.principal_point} / {a.pose_reading}")

@@ -75,16 +75,18 @@ def _table(a, w: int, h: int, wild: Path, video: Path) -> int:
     import torch
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
 
     from camless_wild.config import configure
     from camless_wild.data.datasets import MixSampler, TripletDataset
     from camless_wild.train.data_feed import load_datasets, train_loader
 
+    speed = Reading()
     t = Table(
         title=f"shard loader, {a.size}, batch {a.batch}, augmentation on, {video.name}, "
         f"{os.cpu_count()} CPUs, {platform.machine()}"
     )
-    for c in ("workers", "batches timed", "s", "triplets/s", "batches/s", "shortest step it feeds (s)"):
+    for c in ("workers", "batches timed", "s", "ref. s", "triplets/s", "batches/s", "shortest step it feeds (s)"):
         t.add_column(c)
     for workers in (int(v) for v in a.workers.split(",")):
         cfg = configure(data=[f"wild={wild}"], mix="wild", width=w, height=h, batch_size=a.batch)
@@ -101,8 +103,17 @@ def _table(a, w: int, h: int, wild: Path, video: Path) -> int:
         for _ in it:
             n += 1
         s = time.perf_counter() - t0
-        t.add_row(str(workers), str(n), f"{s:.2f}", f"{n * a.batch / s:.1f}", f"{n / s:.2f}", f"{s / n:.3f}")
-    Console(width=150).print(t)
+        t.add_row(
+            str(workers),
+            str(n),
+            f"{s:.2f}",
+            f"{speed.ref(s):.2f}",
+            f"{n * a.batch / s:.1f}",
+            f"{n / s:.2f}",
+            f"{s / n:.3f}",
+        )
+    t.title += f"; {speed.title()}"
+    Console(width=200).print(t)
     return 0
 
 

@@ -97,8 +97,10 @@ def main() -> None:
 
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
 
-    console = Console(width=140)
+    speed = Reading()
+    console = Console(width=200)
     where = f"{os.cpu_count()} cores {platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} threads"
     t = Table(
         title=f"stride-1 convolutions of the R18/R18 model at {width}x{height}, batch {a.batch}: forward + backward "
@@ -111,6 +113,7 @@ def main() -> None:
         "rows",
         "oneDNN ms",
         "products ms",
+        "ref. products ms",
         "ratio",
         "the model takes",
     ):
@@ -127,12 +130,15 @@ def main() -> None:
             str(rows),
             f"{dnn * 1e3:.2f}",
             f"{mm * 1e3:.2f}",
+            f"{speed.ref(mm * 1e3):.2f}",
             f"{mm / dnn:.2f}",
             "products" if m.faster(shape) else "oneDNN",
         )
-    console.print(t)
     if a.steps <= 0:
+        t.title += f"; {speed.title()}"
+        console.print(t)
         return
+    console.print(t)
 
     def step() -> None:
         out = model(batch)
@@ -155,10 +161,12 @@ def main() -> None:
                 ts.append(time.perf_counter() - t0)
             got[on].append(statistics.median(ts))
     off, on = statistics.median(got[False]), statistics.median(got[True])
-    t = Table(title=f"one training step (R18/R18, ESPCN, uncertainty; {where})")
-    for col in ("size", "oneDNN only s", "with the products s", "ratio"):
+    t = Table(title=f"one training step (R18/R18, ESPCN, uncertainty; {where}); {speed.title()}")
+    for col in ("size", "oneDNN only s", "with the products s", "ref. with the products s", "ratio"):
         t.add_column(col)
-    t.add_row(f"{width}x{height}, batch {a.batch}", f"{off:.3f}", f"{on:.3f}", f"{on / off:.3f}")
+    t.add_row(
+        f"{width}x{height}, batch {a.batch}", f"{off:.3f}", f"{on:.3f}", f"{speed.ref(on):.3f}", f"{on / off:.3f}"
+    )
     console.print(t)
 
 

@@ -94,7 +94,9 @@ def main() -> None:
         return
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
 
+    speed = Reading()
     t = Table(
         title=f"model step (forward+backward+Adam), {a.size}, batch {a.batch}, {a.device}{' AMP' if a.amp else ''}, "
         f"{platform.processor() or platform.machine()}"
@@ -103,6 +105,7 @@ def main() -> None:
         "configuration",
         "params (M)",
         "median s/step",
+        "ref. s/step",
         "min s/step",
         "images/s",
         "peak RSS MiB",
@@ -135,12 +138,14 @@ def main() -> None:
             name,
             f"{m['params_m']:.1f}",
             f"{m['median_s']:.2f}",
+            f"{speed.ref(m['median_s']):.2f}",
             f"{m['min_s']:.2f}",
             f"{a.batch / m['median_s']:.2f}",
             f"{m['peak_rss_mib']:.0f}",
             "-" if m["gpu_peak_mib"] is None else f"{m['gpu_peak_mib']:.0f}",
         )
-    Console(width=160).print(t)
+    t.title += f"; {speed.title()}"
+    Console(width=200).print(t)
 
 
 if __name__ == "__main__":

@@ -21,11 +21,13 @@ def main() -> None:
     a = ap.parse_args()
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
 
     from camless_wild.world.synth import Renderer, SynthConfig
 
+    speed = Reading()
     t = Table(title=f"render ms/frame (2x2 supersampling + depth), {os.cpu_count()} cores {platform.machine()}")
-    for col in ("size", "plain ms", "culled ms", "speed-up", "identical"):
+    for col in ("size", "plain ms", "culled ms", "ref. culled ms", "speed-up", "identical"):
         t.add_column(col)
     for w, h in ((192, 64), (320, 96), (640, 192)):
         cfg = SynthConfig(width=w, height=h, frames=100, seed=0)
@@ -42,8 +44,9 @@ def main() -> None:
             tp.append(t2 - t1)
             same &= all(np.array_equal(p, q) for p, q in zip(x, y))
         c, p = 1000 * np.median(tc), 1000 * np.median(tp)
-        t.add_row(f"{w}x{h}", f"{p:.0f}", f"{c:.0f}", f"{p / c:.1f}x", str(same))
-    Console(width=120).print(t)
+        t.add_row(f"{w}x{h}", f"{p:.0f}", f"{c:.0f}", f"{speed.ref(c):.0f}", f"{p / c:.1f}x", str(same))
+    t.title += f"; {speed.title()}"
+    Console(width=200).print(t)
 
 
 if __name__ == "__main__":

@@ -144,7 +144,9 @@ def against_model_step(a, names: list[str], wild) -> int:
 
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
 
+    speed = Reading()
     t = Table(
         title=f"train step ({a.workers} loader workers) against the model step, back to back, {a.size}, batch "
         f"{a.batch}, {a.device}{' AMP' if a.amp else ''}, {platform.machine()}"
@@ -172,7 +174,8 @@ def against_model_step(a, names: list[str], wild) -> int:
                 f"{ratios[-1]:.3f}",
             )
         t.add_row(name, "median", "", "", "", f"[bold]{statistics.median(ratios):.3f}[/bold]")
-    Console(width=160).print(t)
+    t.title += f"; {speed.title()}"
+    Console(width=200).print(t)
     return 0
 
 
@@ -206,12 +209,22 @@ def _table(a, wild: Path) -> int:
     """Each configuration (or the rounds against model_step.py) on the ingested clip; the table printed."""
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
 
+    speed = Reading()
     t = Table(
         title=f"train step incl. data loading ({a.workers} workers), {a.size}, batch {a.batch}, {a.device}"
         f"{' AMP' if a.amp else ''}, {platform.machine()}"
     )
-    for c in ("configuration", "median s/step", "of which compute", "images/s", "peak RSS MiB", "GPU peak MiB"):
+    for c in (
+        "configuration",
+        "median s/step",
+        "ref. s/step",
+        "of which compute",
+        "images/s",
+        "peak RSS MiB",
+        "GPU peak MiB",
+    ):
         t.add_column(c)
     names = [n for n in CONFIGS if not a.only or n.startswith(a.only)]
     if a.against_model_step:
@@ -223,12 +236,14 @@ def _table(a, wild: Path) -> int:
         t.add_row(
             name,
             f"{m['median_s']:.2f}",
+            f"{speed.ref(m['median_s']):.2f}",
             f"{m['compute_median_s']:.2f}",
             f"{m['images_per_s']:.2f}",
             f"{m['peak_rss_mib']:.0f}",
             "-" if m["gpu_peak_mib"] is None else f"{m['gpu_peak_mib']:.0f}",
         )
-    Console(width=160).print(t)
+    t.title += f"; {speed.title()}"
+    Console(width=200).print(t)
     return 0
 
 
