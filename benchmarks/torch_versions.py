@@ -30,11 +30,8 @@ CHECKS = [  # the loss, the networks and their training step, the optimizer, the
     "tests/test_losses.py",
     "tests/test_networks.py",
     "tests/test_speedups.py",
-    "tests/test_train_units.py::test_the_optimizer_falls_back_to_torchs_adam_when_its_private_hook_changes",
-    "tests/test_train_units.py::test_our_adam_hands_channels_last_parameters_to_the_fused_kernel_as_views_bit_for_bit",
-    "tests/test_train_units.py::test_without_a_fused_kernel_the_optimizer_is_torchs_adam_bit_for_bit",
-    "tests/test_train_units.py::test_kernels_reference_and_fast_train_the_same_20_steps",
-    "tests/test_train_units.py::test_amp_keeps_the_geometry_and_the_loss_in_float32",
+    "tests/test_optimizer.py",
+    "tests/test_train_step.py",
 ]
 INFO = (
     "import json, torch; from camless_wild.speedups import status; "

@@ -53,3 +53,16 @@ def built_once(tmp_path_factory, name: str, build) -> Path:
             build(out)
             done.touch()
     return out
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory) -> Path:
+    """A 16-frame synthetic street at 192x64, ingested: DATA/synthetic (the training units' and the optimizer's tests)."""
+    from camless_wild.data.ingest import ingest
+    from camless_wild.data.sources import expand_sources
+    from camless_wild.world.synth import SynthConfig, write_synthetic
+
+    root = tmp_path_factory.mktemp("syn")
+    write_synthetic(root / "video", SynthConfig(width=192, height=64, frames=16, seed=7))
+    ingest(expand_sources([str(root / "video")]), root / "data" / "synthetic")
+    return root / "data"

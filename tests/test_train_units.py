@@ -1,7 +1,6 @@
 """Training data pieces: mixing fractions, augmentation sharing, triplets, the config file, clear errors before training."""
 
 import json
-import platform
 import re
 import subprocess
 import sys
@@ -18,21 +17,10 @@ from torch.utils.data import default_collate
 from camless_wild.config import TrainConfig, configure, resolve
 from camless_wild.data import augment
 from camless_wild.data.datasets import MixSampler, TripletDataset, open_dataset, parse_mix
-from camless_wild.data.ingest import ingest
-from camless_wild.data.sources import expand_sources
 from camless_wild.errors import CamlessError
 from camless_wild.train.trainer import Trainer
-from camless_wild.world.synth import SynthConfig, write_synthetic
 
 CAMLESS = str(Path(sys.executable).with_name("camless"))
-
-
-@pytest.fixture(scope="module")
-def synthetic(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("syn")
-    write_synthetic(root / "video", SynthConfig(width=192, height=64, frames=16, seed=7))
-    ingest(expand_sources([str(root / "video")]), root / "data" / "synthetic")
-    return root / "data"
 
 
 def test_mix_with_weights_draws_the_requested_fractions():
@@ -281,154 +269,6 @@ def test_damaged_frames_are_detected_not_trained_on(synthetic, tmp_path):
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
-def test_the_trainers_channels_last_weights_reach_the_fused_kernel_as_views_of_their_memory(
-    synthetic, tmp_path, monkeypatch
-):
-    """The guard of train/optimizer.py: in a real training step, every channels_last weight reaches torch's fused Adam
-    kernel as a dense view of its own memory (the same data pointer, contiguous); if torch's Adam stops calling
-    _init_group the way ViewAdam relies on, the kernel gets the channels_last tensors and this fails. On a torch whose
-    _init_group is another (optimizer.init_group_matches), the trainer steps with torch's own Adam instead."""
-    from camless_wild.train import optimizer
-
-    flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
-    flags.update(pose_encoder="resnet18", pretrained="none", steps=1, workers=0, camera="net")
-    t = Trainer(resolve(None, None, flags), tmp_path / "run")
-    assert t.model.depth.encoder.conv1.weight.is_contiguous(memory_format=torch.channels_last)
-    if not optimizer.init_group_matches():  # the fallback: torch's Adam, and the step still trains
-        assert type(t.optimizer) is torch.optim.Adam
-        before = [p.detach().clone() for p in t.model.parameters()]
-        t.fit()
-        assert any(not torch.equal(a, p) for a, p in zip(before, t.model.parameters()))
-        return
-    assert all(g["fused"] for g in t.optimizer.param_groups)
-    seen = []
-    kernel = torch._fused_adam_
-
-    def spy(params, grads, exp_avgs, exp_avg_sqs, *args, **kwargs):
-        seen.extend((p.data_ptr(), p.is_contiguous()) for p in params)
-        return kernel(params, grads, exp_avgs, exp_avg_sqs, *args, **kwargs)
-
-    monkeypatch.setattr(torch, "_fused_adam_", spy)
-    t.fit()
-    cl = [
-        p
-        for p in t.model.parameters()
-        if p.grad is not None  # a head without a gradient this step (the principal point's) is not stepped
-        and p.dim() == 4
-        and not p.is_contiguous()
-        and p.is_contiguous(memory_format=torch.channels_last)
-    ]
-    assert len(cl) > 20 and seen
-    reached = dict(seen)
-    copied = [tuple(p.shape) for p in cl if reached.get(p.data_ptr()) is not True]
-    assert not copied, f"channels_last weights reached the kernel as copies: {copied[:5]}"
-
-
-def test_the_optimizer_falls_back_to_torchs_adam_when_its_private_hook_changes():
-    """Whatever the torch: ViewAdam exactly where its _init_group has the parameters ViewAdam was written for, torch's
-    Adam with a warning otherwise; a hook of another shape is refused."""
-    from camless_wild.train import optimizer
-
-    assert (optimizer.Adam is optimizer.ViewAdam) == optimizer.init_group_matches()
-    assert not optimizer.init_group_matches(lambda self, group, params, grads, state: None)
-    with pytest.warns(RuntimeWarning, match="training uses torch's own Adam"):
-        assert optimizer.adam_class(False) is torch.optim.Adam
-    assert optimizer.adam_class(True) is optimizer.ViewAdam
-    assert not optimizer.fused_supported("meta")
-
-
-def test_our_adam_hands_channels_last_parameters_to_the_fused_kernel_as_views_bit_for_bit():
-    """train.optimizer.Adam (the Trainer's) against torch's fused Adam: the same values and moments bit for bit, for
-    channels_last weights, a flat bias and a channels_last weight whose gradient once comes in NCHW (that parameter
-    takes torch's own copy path that step)."""
-    from camless_wild.train.optimizer import Adam
-
-    cl = torch.channels_last
-    g = torch.Generator().manual_seed(0)
-    start = [torch.randn(4, 3, 3, 3, generator=g).to(memory_format=cl), torch.randn(5, generator=g)]
-    start.append(torch.randn(6, 2, 3, 3, generator=g).to(memory_format=cl))
-    grads = [
-        [
-            torch.randn(p.shape, generator=g).to(memory_format=cl if p.dim() == 4 else torch.contiguous_format)
-            for p in start
-        ]
-        for _ in range(3)
-    ]
-    grads[1][2] = grads[1][2].contiguous()
-    finals = []
-    for cls in (torch.optim.Adam, Adam):
-        ps = [p.clone().requires_grad_() for p in start]
-        opt = cls([{"params": ps[:2]}, {"params": ps[2:], "lr": 1e-2}], lr=1e-3, fused=True)
-        for gs in grads:
-            for p, gr in zip(ps, gs):
-                p.grad = gr.clone()
-            opt.step()
-        finals.append(
-            [p.detach().clone() for p in ps] + [opt.state[p][k] for p in ps for k in ("exp_avg", "exp_avg_sq")]
-        )
-    assert (finals[1][0] - start[0]).abs().min().item() > 0  # every element moved
-    assert all(torch.equal(a, b) for a, b in zip(*finals))
-    assert finals[1][0].is_contiguous(memory_format=cl)
-
-
-def test_without_a_fused_kernel_the_optimizer_is_torchs_adam_bit_for_bit():
-    """The fallback for a torch without a fused Adam on the device (pyproject allows torch >= 2.3; the CPU's came in
-    2.4): build_optimizer then asks for fused=False, and train.optimizer.Adam steps exactly as torch's Adam does."""
-    from camless_wild.networks import CamLessModel, ModelOptions
-    from camless_wild.train.builders import build_optimizer
-    from camless_wild.train.optimizer import Adam
-
-    model = CamLessModel(ModelOptions(encoder="resnet18", pose_encoder="resnet18"))
-    opt = build_optimizer(model, TrainConfig(), torch.device("meta"))  # a device without a fused Adam
-    assert isinstance(opt, Adam) and not opt.defaults["fused"]
-    cl = torch.channels_last
-    g = torch.Generator().manual_seed(1)
-    start = [torch.randn(4, 3, 3, 3, generator=g).to(memory_format=cl), torch.randn(5, generator=g)]
-    grads = [[torch.randn(p.shape, generator=g).to(memory_format=cl if p.dim() == 4 else torch.contiguous_format)
-              for p in start] for _ in range(3)]  # fmt: skip
-    finals = []
-    for cls in (torch.optim.Adam, Adam):
-        ps = [p.clone().requires_grad_() for p in start]
-        opt = cls(ps, lr=1e-3, fused=False)
-        for gs in grads:
-            for p, gr in zip(ps, gs):
-                p.grad = gr.clone()
-            opt.step()
-        finals.append([p.detach().clone() for p in ps] + [opt.state[p]["exp_avg_sq"] for p in ps])
-    assert (finals[1][0] - start[0]).abs().min().item() > 0 and all(torch.equal(a, b) for a, b in zip(*finals))
-
-
-def test_amp_keeps_the_geometry_and_the_loss_in_float32(synthetic, tmp_path):
-    """--amp autocasts the networks only: with depth, pose and K given, the warp under bfloat16 autocast is the float32
-    warp exactly (a bfloat16 bmm would move a pixel coordinate of 192 by up to 0.5 px), and training steps stay finite."""
-    from camless_wild.networks import CamLessModel, ModelOptions
-
-    data = TripletDataset([open_dataset("synthetic", synthetic / "synthetic")], 192, 64, augment_on=False)
-    items = [data[(0, i, 0)] for i in range(2)]
-    batch = torch.utils.data.default_collate(items)
-    model = CamLessModel(
-        ModelOptions(encoder="resnet18", pose_encoder="resnet18", pretrained="none", depth="given", pose="given")
-    )
-    model.options.camera = "given"
-    with torch.no_grad():
-        plain = model(batch)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            amp = model(batch)
-            loss = model.loss(batch, amp).total
-    assert (
-        amp["disp"][0].dtype == torch.float32 and amp["K_norm"].dtype == torch.float32 and loss.dtype == torch.float32
-    )
-    for s in range(4):
-        for k in (-1, 1):
-            assert torch.equal(amp["warped"][s][k], plain["warped"][s][k])
-    flags = dict(data=[str(synthetic)], mix="synthetic", size="192x64", batch_size=2, encoder="resnet18")
-    flags.update(pose_encoder="resnet18", pretrained="none", steps=3, workers=0, amp=True, log_every=1, camera="net")
-    t = Trainer(resolve(None, None, flags), tmp_path / "run")
-    assert t.amp_dtype == torch.bfloat16 and not t.scaler.is_enabled()
-    result = t.fit()
-    assert result["step"] == 3 and result["nonfinite_skipped"] == 0 and np.isfinite(result["last"]["loss"])
-
-
 def _hue_float64(img: torch.Tensor, hue: float) -> torch.Tensor:
     """[3,H,W] float64 -> hue rotated by `hue` turns through Python's colorsys, pixel by pixel."""
     import colorsys
@@ -493,97 +333,6 @@ def test_option_names_are_unique_across_the_config_dataclasses_and_every_train_f
     for flag in flags:
         default_of(flag)  # a ConfigError for a flag no option is called
     assert {"refine_focal", "focal", "camera", "camera_model", "uncertainty", "automask"} <= set(flags)
-
-
-def test_kernels_reference_and_fast_train_the_same_20_steps(synthetic, tmp_path):
-    """--kernels reference (monodepth2's SSIM with avg_pool2d, autograd's decoder gradient, torch's Adam loop) against
-    fast: 20 training steps (the Trainer's model, optimizer, data and step) from the same start, every loss within 1e-5
-    relative. In float64: in float32 the two SSIMs differ by ~1e-6 a pixel, enough to flip auto-mask pixels whose warp
-    and identity errors tie, and one flipped pixel moves the loss by ~1e-5 already at step 1. (NCHW here: the NHWC views
-    of the fused Adam have their own test above.) Even in float64 the agreement holds only where no pixel ties: the
-    minimum over sources and the auto-mask's comparison have gradients that jump, so a rounding difference at a tie
-    becomes a weight difference of order lr; measured: with batch 1 the losses parted from step 3 (8e-6 at step 4), with
-    batch 2 (here) they stay within 1e-13 for 20 steps."""
-    losses = {}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the measurement below was made on one thread (xdist's workers run on one each)
-    try:
-        _twenty_steps(synthetic, tmp_path, losses)
-    finally:
-        torch.set_num_threads(threads)
-    assert losses["fast"][-1] < 0.95 * losses["fast"][0]  # it trained
-    rel = np.abs(losses["fast"] - losses["reference"]) / np.abs(losses["reference"])
-    assert rel.max() <= 1e-5, rel
-
-
-def _twenty_steps(synthetic, tmp_path, losses: dict) -> None:
-    from camless_wild.train import optimizer
-    from camless_wild.train.data_feed import to_device, train_loader
-
-    def double(b):
-        if isinstance(b, dict):
-            return {k: double(v) for k, v in b.items()}
-        return b.double() if isinstance(b, torch.Tensor) and b.is_floating_point() else b
-
-    for kernels in ("fast", "reference"):
-        flags = dict(data=[str(synthetic)], mix="synthetic", size="64x32", batch_size=2, encoder="resnet18")
-        flags.update(pose_encoder="resnet18", pretrained="none", steps=20, workers=0, seed=3)
-        flags.update(kernels=kernels, camera="given")
-        t = Trainer(resolve(None, None, flags), tmp_path / kernels)
-        assert t.model.depth.decoder.dense_grad == (kernels == "fast")
-        assert isinstance(t.optimizer, optimizer.ViewAdam) == (kernels == "fast")
-        t.model.double().to(memory_format=torch.contiguous_format)  # float64 convolutions are slow in NHWC
-        got = []
-        t.sampler.set_epoch(0, 0)
-        while len(got) < 20:
-            for batch in train_loader(t.dataset, t.sampler, t.cfg, t.info.device):
-                got.append(t.train_step(double(to_device(batch, t.info.device))).loss)
-                t.step += 1
-                if len(got) == 20:
-                    break
-        losses[kernels] = np.array(got)
-
-
-_FAULTS = """
-import resource, torch
-from camless_wild.cpu_memory import keep_freed_memory
-
-torch.set_num_threads(2)
-torch.manual_seed(0)
-# ResNet's last stage at a small training size, NHWC as the Trainer's model: its 9.4 MB weight gradients, made and freed
-# every step, are what page-faulted (the profile of R18/R18 at 96x32 and 192x64)
-net = torch.nn.Sequential(torch.nn.Conv2d(512, 512, 3, padding=1), torch.nn.ReLU(), torch.nn.Conv2d(512, 512, 3, padding=1))
-net = net.to(memory_format=torch.channels_last)
-x = torch.rand(4, 512, 2, 6).contiguous(memory_format=torch.channels_last)
-
-def faults(steps):
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(steps):
-        net.zero_grad(set_to_none=True)
-        net(x).square().mean().backward()
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-
-faults(2)
-plain = faults(4)
-first = keep_freed_memory()
-faults(2)
-kept = faults(4)
-print(plain, first, keep_freed_memory(), kept)
-"""
-
-
-@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
-def test_backward_steps_stop_page_faulting_freed_gradients_in_again_once_memory_is_kept(tmp_path):
-    # measured: 4 steps page-faulted 83,800 pages in plain glibc, 0 kept (1 or 2 threads); with the whole R18/R18 model
-    # at 96x32 on 2 threads, 136,000-142,000 against 20-3,500 (0.48 -> 0.36 s a step)
-    script = tmp_path / "faults.py"
-    script.write_text(_FAULTS)
-    # a fresh interpreter: a forked copy of the fork server starts from the server's heap
-    out = subprocess.run([sys.executable, script], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    plain, first, again, kept = out.stdout.split()
-    assert (first, again) == ("True", "True")
-    assert int(kept) * 10 < int(plain), (plain, kept)
 
 
 _FULL = """
