@@ -34,9 +34,15 @@ DOWNLOAD_TIMEOUT_S = 20.0
 
 def imagenet_state_dict(name: str) -> dict[str, torch.Tensor]:
     """ImageNet weights through torchvision's weights API (cached in TORCH_HOME); a clear error offline."""
-    import torchvision.models as tvm  # here only: importing torchvision costs ~2 s (networks/resnet.py)
-
     check_encoder_name(name)
+    try:
+        import torchvision.models as tvm  # here only: importing torchvision costs ~2 s (networks/resnet.py)
+    except Exception as e:  # missing, or built for another torch ("operator torchvision::nms does not exist")
+        raise WeightsError(
+            f"--pretrained imagenet needs torchvision, which cannot be imported here ({type(e).__name__}: "
+            f"{str(e).splitlines()[0] if str(e) else ''}); install the torchvision release made for torch "
+            f"{torch.__version__.split('+')[0]}, or pass a weights file with --pretrained PATH, or --pretrained none"
+        ) from None
     weights = getattr(tvm, ENCODERS[name][0]).IMAGENET1K_V1
     old = socket.getdefaulttimeout()
     socket.setdefaulttimeout(DOWNLOAD_TIMEOUT_S)
