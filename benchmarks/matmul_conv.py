@@ -104,7 +104,7 @@ def main() -> None:
     where = f"{os.cpu_count()} cores {platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} threads"
     t = Table(
         title=f"stride-1 convolutions of the R18/R18 model at {width}x{height}, batch {a.batch}: forward + backward "
-        f"({where}; OUT_PER_ROW {matmul_conv.OUT_PER_ROW}, WEIGHT_MIN {matmul_conv.WEIGHT_MIN})"
+        f"({where}; OUT_PER_ROW {matmul_conv.OUT_PER_ROW}, ROWS_MAX {matmul_conv.ROWS_MAX}, WEIGHT_MIN {matmul_conv.WEIGHT_MIN})"
     )
     for col in (
         "input (B, C, H, W)",

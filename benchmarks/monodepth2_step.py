@@ -154,7 +154,9 @@ def main() -> None:
         )
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading
 
+    speed = Reading()
     common = ["--size", a.size, "--batch", str(a.batch), "--repeats", str(a.repeats)]
     rows = []
     r = subprocess.run(
@@ -171,7 +173,7 @@ def main() -> None:
     t = Table(
         title=f"training step (forward+loss+backward+Adam), {a.size}, batch {a.batch}, CPU, median of {a.repeats}"
     )
-    for col in ("code", "params (M)", "median s/step", "min s/step", "x monodepth2", "peak RSS MiB"):
+    for col in ("code", "params (M)", "median s/step", "ref. s/step", "min s/step", "x monodepth2", "peak RSS MiB"):
         t.add_column(col)
     base = rows[0][1]["median_s"]
     for label, m in rows:
@@ -179,11 +181,13 @@ def main() -> None:
             label,
             f"{m['params_m']:.1f}",
             f"{m['median_s']:.2f}",
+            f"{speed.ref(m['median_s']):.2f}",
             f"{m['min_s']:.2f}",
             f"{m['median_s'] / base:.2f}",
             f"{m['peak_rss_mib']:.0f}",
         )
-    Console(width=170).print(t)
+    t.title += f"; {speed.title()}"
+    Console(width=200).print(t)
 
 
 if __name__ == "__main__":

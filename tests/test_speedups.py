@@ -163,7 +163,7 @@ def test_matmul_conv_equals_the_convolution(k, bias, nhwc):
 
 def test_the_training_step_takes_the_products_where_the_rule_says_and_equals_onednns():
     """A training forward of the model at 96x32 (channels_last, as the Trainer runs it) takes the products for the layers
-    the rule picks (out ch >= 2 x rows, weight >= 2^16: layer4's 512 convolutions, among others) and none else; with
+    the rule picks (out ch >= 2 x rows, rows <= 64, weight >= 2^16: layer4's 512 convolutions, among others) and none else; with
     `kernels = "reference"`, or without autograd, none. The loss and every gradient equal oneDNN's (float64, 1e-10)."""
     import copy
 
@@ -185,6 +185,7 @@ def test_the_training_step_takes_the_products_where_the_rule_says_and_equals_one
             lambda m, i, o: picked.append(
                 m.computable()
                 and i[0].shape[0] * i[0].shape[2] * i[0].shape[3] * matmul_conv.OUT_PER_ROW <= m.out_channels
+                and i[0].shape[0] * i[0].shape[2] * i[0].shape[3] <= matmul_conv.ROWS_MAX
                 and m.weight.numel() >= matmul_conv.WEIGHT_MIN
             )
         )

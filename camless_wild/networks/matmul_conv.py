@@ -6,7 +6,7 @@ small. Here the input is unfolded (im2col) in NHWC order, so that a channels_las
 without a copy, and forward, input gradient and weight gradient are one product each: forward + backward in 0.46-0.59
 of oneDNN's time at 48 rows on 2 cores (benchmarks/matmul_conv.py). `Conv2d` takes this path only where it measured
 faster: on the CPU, with autograd recording (training), outside autocast and tracing, where the weight outweighs the
-unfolded input (OUT_PER_ROW) and is not tiny (WEIGHT_MIN). Its results equal oneDNN's to float rounding
+unfolded input (OUT_PER_ROW), the rows are few (ROWS_MAX) and the weight is not tiny (WEIGHT_MIN). Its results equal oneDNN's to float rounding
 (tests/test_networks.py); `--kernels reference` turns it off."""
 
 from __future__ import annotations
@@ -20,6 +20,10 @@ import torch.nn.functional as F
 # WEIGHT_MIN elements (below it the unfold's own cost dominates: a 64x32x3x3 kernel at 48 rows is 1.2x slower as products)
 OUT_PER_ROW = 2
 WEIGHT_MIN = 1 << 16
+# and at most ROWS_MAX rows: at 192 and 240 rows the products were 1.08-1.12x oneDNN's time even where O >= 2 rows
+# (32->512 at 192x64 batch 4, 512->512 at 640x192 batch 2), and the 640x192 step 3.3 % slower with them (3.235 s against
+# 3.130 s oneDNN only, benchmarks/matmul_conv.py --size 640x192 --batch 2, 2026-12-22)
+ROWS_MAX = 64
 
 
 def cpu_autocast_enabled() -> bool:
@@ -116,9 +120,11 @@ class Conv2d(nn.Conv2d):
         )
 
     def faster(self, shape: tuple[int, ...]) -> bool:
-        """Whether the products measured faster for an input of this shape [B, C, H, W] (OUT_PER_ROW, WEIGHT_MIN)."""
+        """Whether the products measured faster for an input of this shape [B, C, H, W] (OUT_PER_ROW, WEIGHT_MIN,
+        ROWS_MAX)."""
         rows = shape[0] * shape[2] * shape[3]
-        return rows * OUT_PER_ROW <= self.out_channels and self.weight.numel() >= WEIGHT_MIN and self.computable()
+        few = rows <= ROWS_MAX and rows * OUT_PER_ROW <= self.out_channels
+        return few and self.weight.numel() >= WEIGHT_MIN and self.computable()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (
