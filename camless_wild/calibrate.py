@@ -137,7 +137,7 @@ def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: f
     t0 = time.time()
     (src,) = expand_sources([str(video)])
     with tempfile.TemporaryDirectory(prefix="camless-calibrate-") as tmp:
-        row = make_shard(src, tmp, IngestOptions(fps=fps, width=size[0], height=size[1]))
+        row = make_shard(src, tmp, IngestOptions(fps=fps, width=size[0], height=size[1], ground_truth=False))
         if row.status != "ok":
             too_few = row.status in ("too_short", "too_static")
             cam = undetermined(f"{'too few frames' if too_few else 'unusable video'}: {row.error}", size).as_dict()

@@ -298,3 +298,35 @@ def test_two_view_rotation_against_the_renderers_poses():
 # -- real pycolmap on rendered streets at 640x192 (no ground-truth sidecar: plain videos) -------------------------------
 # The turning street is rendered with 2x2 samples a pixel: with one, the textures alias into flicker and the windows'
 # focal lengths scattered 5-9 % (mean reprojection error 0.54 px against 0.46-0.50); it does not matter for the straight one.
+
+
+def test_a_store_of_undistorted_keypoints_keeps_the_features_and_matches_again(tmp_path):
+    """FrameStore.undistorted (real pycolmap): its keypoints are the parent's undistorted (undistort_keypoints), its
+    descriptors the kept rows, no matches until it matches; the parent's database untouched, its folder gone at exit."""
+    from camless_wild.camera.feature_store import FrameStore, undistort_keypoints
+    from camless_wild.data.frames import encode_jpeg
+    from camless_wild.world.synth import Renderer
+
+    cfg = replace(SynthConfig(), width=320, height=96, frames=4, seed=3, yaw_amplitude=0.2, supersample=1, k1=-0.2)
+    r = Renderer(cfg)
+    jpegs = [encode_jpeg(r.render(i)[0][..., ::-1]).tobytes() for i in range(4)]
+    f_px, pp = cfg.fx_norm * 320, (159.5, 47.5)
+    with FrameStore(lambda i: jpegs[i], (320, 96), range(4), 2) as store:
+        store.match([(0, 1)])
+        with store.undistorted(range(4), f_px, pp, cfg.k1) as child:
+            pc = store.pycolmap
+            a, b = pc.Database.open(store.db), pc.Database.open(child.db)
+            for i in range(4):
+                ia, ib = (d.read_image_with_name(store.name(i)).image_id for d in (a, b))
+                kp, keep = undistort_keypoints(a.read_keypoints(ia), (320, 96), f_px, pp, cfg.k1)
+                assert 0 < len(keep) < a.num_keypoints_for_image(ia)  # the barrel's corners dropped
+                assert np.array_equal(b.read_keypoints(ib), kp)
+                assert np.array_equal(b.read_descriptors(ib).data, a.read_descriptors(ia).data[keep])
+            assert b.num_matches() == 0 and a.num_matches() > 0
+            a.close(), b.close()
+            child.match([(0, 1), (1, 2)])
+            b = pc.Database.open(child.db)
+            assert b.num_matched_image_pairs() == 2 and b.num_verified_image_pairs() == 2
+            b.close()
+            folder = child.work
+        assert not folder.exists() and store.db.exists()

@@ -105,3 +105,20 @@ def test_eval_undistorts_each_video_with_the_lens_it_was_trained_on():
     assert close.mean() > 0.9  # a pixel off at depth edges only
     assert np.isclose(depth_b[inner], depth_p[inner], rtol=0.02).mean() < close.mean() - 0.05  # the lens moved them
     assert _undistorter(None, (320, 96))(depth_b) is depth_b
+
+
+def test_colmap_keypoints_undistorted_by_hand():
+    """feature_store.undistort_keypoints: COLMAP's corner convention (centres at +0.5) in and out, the shape kept, the
+    keypoints that land outside the frame dropped."""
+    from camless_wild.camera.feature_store import undistort_keypoints
+
+    f, pp, k1 = 400.0, (319.5, 95.5), -0.2
+    # x_u = 0.3, y_u = -0.1: r^2 = 0.1, factor 1 - 0.02 = 0.98 -> x_d 0.294, y_d -0.098
+    inside = [f * 0.294 + pp[0] + 0.5, f * -0.098 + pp[1] + 0.5, 1.5, 0.1, -0.1, 1.5]
+    centre = [pp[0] + 0.5, pp[1] + 0.5, 2.0, 0.0, 0.0, 2.0]
+    corner = [0.0, 0.0, 1.0, 0.0, 0.0, 1.0]  # barrel: the frame's corner lands further out, outside it
+    out, keep = undistort_keypoints(np.array([inside, corner, centre], np.float32), (640, 192), f, pp, k1)
+    assert keep.tolist() == [0, 2]
+    assert out[0, :2] == pytest.approx([f * 0.3 + pp[0] + 0.5, f * -0.1 + pp[1] + 0.5], abs=1e-3)
+    assert out[1, :2] == pytest.approx(centre[:2]) and np.array_equal(out[:, 2:], np.float32([inside[2:], centre[2:]]))
+    assert out.dtype == np.float32

@@ -13,6 +13,8 @@ import torch
 from camless_wild import geometry as g
 from camless_wild.data import sidecar
 from camless_wild.data.frames import decode_jpeg, plan_width_crop
+from camless_wild.data.ingest import IngestOptions, make_shard
+from camless_wild.data.sources import expand_sources
 from camless_wild.losses import photometric_error
 from camless_wild.world.street import CAM_HEIGHT, GROUND, SKY, Noise, PixelGrid
 from camless_wild.world.synth import Renderer, SynthConfig, write_synthetic
@@ -236,6 +238,14 @@ def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
             from camless_wild.data.frames import apply_plan
 
             assert np.abs(stored - apply_plan(img, plan).astype(np.float32)).mean() < 6.0
+        frames = [bytes(x) for x in f["frames"][:]]
+    # calibrate's shard: the same frames, no ground truth (IngestOptions.ground_truth)
+    (src,) = expand_sources([str(next((tmp_path / "video").glob("*.mp4")))])
+    row = make_shard(src, tmp_path / "plain", IngestOptions(width=192, height=64, ground_truth=False))
+    assert row.status == "ok", row.error
+    with h5py.File(tmp_path / "plain" / row.shard, "r") as f:
+        assert "depth" not in f and "pose" not in f
+        assert [bytes(x) for x in f["frames"][:]] == frames
 
 
 def test_synth_cli_errors(tmp_path):

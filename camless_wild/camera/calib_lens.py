@@ -7,18 +7,17 @@ the windows of `benchmarks/calibrate.py` (30 frames at stride 2): a pinhole stre
 street's -0.103 +- 0.007 and the k1 -0.25 street's -0.254 +- 0.005 (sigma from the adjustment's covariance); the mean
 reprojection error drops by only 1.4 % on the k1 -0.10 street (the pinhole fit absorbs the bend into f, +17 %, and the
 principal point), so the test is k1's own significance, not the error saved. The long reconstruction of a video
-whose windows show a bend is made on its frames undistorted with their lens (selfcalib.py): mapped as a pinhole on the
+whose windows show a bend is made on its keypoints undistorted with their lens (selfcalib.py,
+feature_store.FrameStore.undistorted): mapped as a pinhole on the
 bent frames of the k1 -0.25 street it turned 68 degrees where the camera turned 7, and holding k1 while mapping failed
 too (k1 is in normalised coordinates: a start's wrong focal length bends the model by the square of its error).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
-
-from camless_wild.camera.lens import undistort_image, undistortion_maps
 
 K1_SIGMAS = 4.0  # k1 counts when it is this many standard deviations from 0 ...
 K1_MIN = 0.015  # ... and at least this large (a long reconstruction's sigma is small enough to see render noise)
@@ -85,19 +84,3 @@ def principal_point(fits: Sequence[dict], size: tuple[int, int]) -> tuple[list[f
     if len(pts) >= 2 and np.ptp(pts[:, 0]) <= PP_AGREE * w and np.ptp(pts[:, 1]) <= PP_AGREE * h:
         return [float(v) for v in np.median(pts, axis=0)], "refined"
     return [(w - 1) / 2, (h - 1) / 2], "centre"
-
-
-def undistorted(jpegs: Callable[[int], bytes], mask, size, f_norm: float, k1: float, pp: list[float]):
-    """(jpegs(i) of the frames undistorted to the pinhole of focal f_norm * W and principal point pp (lens.py), the
-    mask undistorted alike)."""
-    import cv2  # lazy: spares importing cv2
-
-    maps = undistortion_maps(size, f_norm * size[0], pp[0], pp[1], k1)
-
-    def jpeg(i: int) -> bytes:
-        bgr = cv2.imdecode(np.frombuffer(bytes(jpegs(i)), np.uint8), cv2.IMREAD_COLOR)
-        ok, buf = cv2.imencode(".jpg", undistort_image(bgr, maps), [cv2.IMWRITE_JPEG_QUALITY, 95])  # ingest's quality
-        return buf.tobytes()
-
-    m = None if mask is None else undistort_image(mask.astype(np.uint8), maps, 0).astype(bool)  # 0: nearest
-    return jpeg, m

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from camless_wild.camera import colmap
+from camless_wild.camera.lens import undistort
 
 MAX_FEATURES = 2048  # SIFT features per frame (640x192 frames rarely have more that survive matching)
 OVERLAP = 10  # each frame is matched with the next OVERLAP, and (COLMAP's quadratic overlap) the 2^j-th next ones
@@ -30,6 +31,22 @@ def sequential_pairs(
         offsets = sorted(set(range(1, overlap + 1)) | {2**j for j in range(overlap)})
     n = len(frames)
     return [(frames[a], frames[a + k]) for a in range(n) for k in offsets if a + k < n]
+
+
+def undistort_keypoints(
+    keypoints: np.ndarray, size: tuple[int, int], f_px: float, pp: tuple[float, float], k1: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """COLMAP keypoints [N, 2 + k] (x, y with the top-left corner at 0: pixel centres at +0.5; then the affine shape)
+    seen through the lens -> (those that land inside the frame of `size` once undistorted, with x, y undistorted and
+    the shape as it was; the index [M] of each kept one)."""
+    w, h = size
+    kp = np.asarray(keypoints, np.float64)
+    xu, yu = undistort((kp[:, 0] - 0.5 - pp[0]) / f_px, (kp[:, 1] - 0.5 - pp[1]) / f_px, k1)
+    u, v = xu * f_px + pp[0] + 0.5, yu * f_px + pp[1] + 0.5
+    keep = np.flatnonzero((u >= 0) & (u <= w) & (v >= 0) & (v <= h))
+    out = kp[keep].copy()
+    out[:, 0], out[:, 1] = u[keep], v[keep]
+    return out.astype(np.float32), keep
 
 
 class FrameStore:
@@ -136,6 +153,49 @@ class FrameStore:
                 device=pc.Device.cpu,
             )
         self._matched |= set(todo)
+
+    def undistorted(self, frames: Iterable[int], f_px: float, pp: tuple[float, float], k1: float) -> FrameStore:
+        """A store of the given frames whose keypoints are this store's, undistorted to the pinhole of focal f_px and
+        principal point pp (pixel centres at integers, lens.py's SIMPLE_RADIAL), those that land outside the frame
+        dropped with their descriptors; no matches yet (each pair is matched and verified again there, on the
+        undistorted keypoints). Its features are never extracted again (they are this store's: extracted here first);
+        this store must stay open while it is used (its images). Measured against extracting the undistorted frames
+        anew (docs/method.md 2d)."""
+        frames = sorted(set(frames))
+        self.extract(frames)
+        child = object.__new__(FrameStore)
+        child.__dict__.update(
+            pycolmap=self.pycolmap,
+            size=self.size,
+            threads=self.threads,
+            frames=frames,
+            images=self.images,
+            reader=self.reader,
+            _extracted=set(frames),
+            _matched=set(),
+            _lock=threading.Lock(),
+            _db_lock=threading.Lock(),
+            _copies=0,
+        )
+        child.work = colmap.work_folder()
+        child.db = child.work / "features.db"
+        with self._db_lock:
+            shutil.copyfile(self.db, child.db)
+        db = self.pycolmap.Database.open(child.db)
+        try:
+            ids = {im.name: im.image_id for im in db.read_all_images()}
+            features = {
+                i: (db.read_keypoints(ids[self.name(i)]), db.read_descriptors(ids[self.name(i)])) for i in frames
+            }
+            for clear in (db.clear_two_view_geometries, db.clear_matches, db.clear_keypoints, db.clear_descriptors):
+                clear()
+            for i, (kp, desc) in features.items():
+                kept = undistort_keypoints(kp, self.size, f_px, pp, k1)
+                db.write_keypoints(ids[self.name(i)], kept[0])
+                db.write_descriptors(ids[self.name(i)], self.pycolmap.FeatureDescriptors(desc.type, desc.data[kept[1]]))
+        finally:
+            db.close()
+        return child
 
     def copy_database(self, kind: str = "map") -> Path:
         """A copy of the database for one mapping, named kind<n>.db (each start sets its own camera in its copy; safe

@@ -38,7 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from camless_wild.camera import sfm
-from camless_wild.camera.calib_lens import fit_dict, lens_estimate, undistorted
+from camless_wild.camera.calib_lens import fit_dict, lens_estimate
 from camless_wild.camera.calib_long import long_can_decide, long_frames, reconstruct_long
 from camless_wild.camera.calib_rule import (  # noqa: F401 (the rule's names, as selfcalib has always given them)
     AGREE,
@@ -207,10 +207,10 @@ def _self_calibrate(jpegs, segments, size, threads, on_window, mask) -> VideoCam
             bend = lens_estimate([w["fits"]["radial"] for w in windows if w["registered_fraction"] >= MIN_REGISTERED])
             if bend is None:
                 starts = reconstruct_long(store, longf)
-        if bend is not None:
-            jpeg_u, mask_u = undistorted(jpegs, mask, size, *bend)
-            with sfm.quiet_native_stderr(), FrameStore(jpeg_u, size, longf, threads, mask_u) as ustore:
-                starts = reconstruct_long(ustore, longf)
+            else:  # the same features, their keypoints undistorted (extracting the undistorted frames cost 11 s of 100)
+                f_norm, k1, pp = bend
+                with store.undistorted(longf, f_norm * size[0], pp, k1) as ustore:
+                    starts = reconstruct_long(ustore, longf)
         return from_long(camera, starts, longf, size, time.time() - t0, bend)
     finally:
         cv2.setNumThreads(threads_before)

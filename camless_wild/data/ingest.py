@@ -45,6 +45,7 @@ class IngestOptions:
     prefetch: bool = True  # decode in a thread ahead of the per-frame work (pays off when a core is spare)
     calibrate: bool = True  # self-calibrate each ok source's camera from its stored frames (data/camera_stage.py)
     calib_threads: int = 0  # per source; 0: cores / workers
+    ground_truth: bool = True  # the synthetic world's sidecar datasets into the shard (calibrate needs none: 5 s of 8)
 
     def validate(self) -> IngestOptions:
         """ConfigError for options no source could satisfy; returns self."""
@@ -249,7 +250,8 @@ def _check(s: _Shard) -> None:
 
 
 def _ground_truth(s: _Shard) -> None:
-
+    if not s.options.ground_truth:
+        return
     for key, value in sidecar.datasets_for(s.fetched.path, s.plan, s.writer.source_index).items():
         s.writer.add_dataset(key, value)
 
