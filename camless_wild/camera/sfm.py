@@ -55,9 +55,6 @@ PP_MAX_SHIFT = 0.15  # of the image size: a principal point refined further from
 MAX_MODELS = 3  # per start (COLMAP: 50); measured: at most 2 on every window of benchmarks/calibrate.py
 LONG_BA_ITERATIONS = 5  # global adjustments while mapping a long reconstruction (~80 % of its mapping time at 20)
 FINAL_BA_ITERATIONS = 100  # the final adjustments (Ceres' default); `Fit.converged` says whether that was enough
-# a long reconstruction's final adjustments: measured, those that converged took 18-40 iterations (the gentle and the
-# undistorted k1 -0.25 streets, both starts); one that did not ran to the bound, 19 s of its start's 42 at 100
-LONG_FINAL_BA_ITERATIONS = 60
 
 
 @dataclass(frozen=True)
@@ -229,7 +226,7 @@ def _summary(
     )
 
 
-def _adjust(pycolmap, model, radial: bool, principal_point: bool, covariance: bool, iterations: int):
+def _adjust(pycolmap, model, radial: bool, principal_point: bool, covariance: bool):
     """One global bundle adjustment of a copy of model with f free, the principal point free or held, k1 free (radial) or
     held at 0 -> (the copy, converged, (sigma_f / f, sigma_k1) or Nones)."""
     m = pycolmap.Reconstruction(model)
@@ -242,7 +239,7 @@ def _adjust(pycolmap, model, radial: bool, principal_point: bool, covariance: bo
     ba.refine_principal_point = principal_point
     ba.refine_extra_params = radial
     ba.print_summary = False
-    ba.ceres.solver_options.max_num_iterations = iterations
+    ba.ceres.solver_options.max_num_iterations = FINAL_BA_ITERATIONS
     # one thread: above 50,000 residuals (a long reconstruction) Ceres sums in threads, and the same frames gave f/W
     # 0.6192 and 0.6218 on two runs
     ba.ceres.solver_options.num_threads = 1
@@ -264,21 +261,19 @@ def _adjust(pycolmap, model, radial: bool, principal_point: bool, covariance: bo
     return m, converged, sigma
 
 
-def _final_fit(
-    pycolmap, model, w: int, h: int, radial: bool, covariance: bool, iterations: int = FINAL_BA_ITERATIONS
-) -> Fit:
+def _final_fit(pycolmap, model, w: int, h: int, radial: bool, covariance: bool) -> Fit:
     """The final adjustment of a mapped model (k1 free or held at 0), the principal point free too (measured: holding it
     at the centre when the truth is 4 % off biased f by +6 to +12 %); held at the centre when the free one diverges
     (seen on windows without rotation, and on windows the mapper got wrong: the mean reprojection error went to 1e151
     px) or moves the principal point more than PP_MAX_SHIFT of the image size."""
-    m, converged, sigma = _adjust(pycolmap, model, radial, True, covariance, iterations)
+    m, converged, sigma = _adjust(pycolmap, model, radial, True, covariance)
     cam = next(iter(m.cameras.values()))
     rep = float(m.compute_mean_reprojection_error())
     cx, cy = float(cam.params[1]), float(cam.params[2])
     shifted = abs(cx / w - 0.5) > PP_MAX_SHIFT or abs(cy / h - 0.5) > PP_MAX_SHIFT
     refined = np.isfinite(rep) and rep <= MAX_REPROJECTION_PX and np.isfinite(cam.params).all() and not shifted
     if not refined:
-        m, converged, sigma = _adjust(pycolmap, model, radial, False, covariance, iterations)
+        m, converged, sigma = _adjust(pycolmap, model, radial, False, covariance)
         cam = next(iter(m.cameras.values()))
         rep = float(m.compute_mean_reprojection_error())
     p = [float(v) for v in cam.params]
@@ -313,9 +308,8 @@ def map_start(
         best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
         fit = radial = None
         if best is not None and best.num_reg_images() >= 2 and not plain:
-            iterations = LONG_FINAL_BA_ITERATIONS if long else FINAL_BA_ITERATIONS
-            fit = _final_fit(pycolmap, best, w, h, False, True, iterations)
-            radial = _final_fit(pycolmap, best, w, h, True, True, iterations)
+            fit = _final_fit(pycolmap, best, w, h, False, True)
+            radial = _final_fit(pycolmap, best, w, h, True, True)
     rec = _summary(best, fit, len(names), time.time() - t1, start, len(models))
     return replace(rec, pinhole=fit, radial=radial)
 
