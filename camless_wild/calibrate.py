@@ -117,7 +117,8 @@ def net_cameras_of_run(loaded: LoadedModel, max_pairs: int = 100) -> list[dict]:
 
 def self_calibrate_video(video: Path, size: tuple[int, int] = (640, 192), fps: float = 10.0, threads: int = 0) -> dict:
     """The self-calibration of a video file, exactly as `camless ingest` makes it: decoded at fps, resized and cropped to
-    size, static frames dropped, into a temporary shard whose frames selfcalib reads. The camera's fields (status,
+    size, static frames dropped, into a temporary shard whose frames selfcalib reads (without the synthetic world's ground
+    truth, which the camera does not read). The camera's fields (status,
     reason, f_norm of the stored frames, f_norm_spread, windows, seconds, lens, k1, principal point) and fx, fy, cx, cy
     in pixels of the original video (None when undetermined; k1 is the same in the original's normalised coordinates); a video ingest refuses is `undetermined` with the reason, a file that is not a video
     at all a DataError."""
