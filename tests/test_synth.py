@@ -244,7 +244,7 @@ def test_synth_then_ingest_carries_the_ground_truth(tmp_path):
     row = make_shard(src, tmp_path / "plain", IngestOptions(width=192, height=64, ground_truth=False))
     assert row.status == "ok", row.error
     with h5py.File(tmp_path / "plain" / row.shard, "r") as f:
-        assert "depth" not in f and "pose" not in f
+        assert "depth" not in f and "pose" not in f and f.attrs.get("kind") != "synthetic"
         assert [bytes(x) for x in f["frames"][:]] == frames
 
 

@@ -62,19 +62,9 @@ class FrameStore:
         threads: int = 2,
         mask: np.ndarray | None = None,
     ):
-        self.pycolmap = colmap.load_pycolmap()
-        self.size = size
-        self.threads = max(1, threads)
-        self.frames = sorted(set(frames))
-        self.work = colmap.work_folder()
+        self._state(colmap.load_pycolmap(), size, threads, frames)
         self.images = self.work / "images"
         self.images.mkdir()
-        self.db = self.work / "features.db"
-        self._extracted: set[int] = set()
-        self._matched: set[tuple[int, int]] = set()
-        self._lock = threading.Lock()
-        self._db_lock = threading.Lock()
-        self._copies = 0
         for i in self.frames:
             (self.images / self.name(i)).write_bytes(bytes(jpegs(i)))
         w, h = size
@@ -98,6 +88,20 @@ class FrameStore:
             self.pycolmap.import_images(
                 self.db, self.images, self.pycolmap.CameraMode.SINGLE, [self.name(i) for i in self.frames], reader
             )
+
+    def _state(self, pycolmap, size: tuple[int, int], threads: int, frames: Iterable[int]) -> None:
+        """What every store holds: its own work folder and database path, nothing extracted or matched yet."""
+        self.pycolmap = pycolmap
+        self.size = size
+        self.threads = max(1, threads)
+        self.frames = sorted(set(frames))
+        self.work = colmap.work_folder()
+        self.db = self.work / "features.db"
+        self._extracted: set[int] = set()
+        self._matched: set[tuple[int, int]] = set()
+        self._lock = threading.Lock()
+        self._db_lock = threading.Lock()
+        self._copies = 0
 
     @staticmethod
     def name(i: int) -> str:
@@ -163,22 +167,9 @@ class FrameStore:
         anew (docs/method.md 2d)."""
         frames = sorted(set(frames))
         self.extract(frames)
-        child = object.__new__(FrameStore)
-        child.__dict__.update(
-            pycolmap=self.pycolmap,
-            size=self.size,
-            threads=self.threads,
-            frames=frames,
-            images=self.images,
-            reader=self.reader,
-            _extracted=set(frames),
-            _matched=set(),
-            _lock=threading.Lock(),
-            _db_lock=threading.Lock(),
-            _copies=0,
-        )
-        child.work = colmap.work_folder()
-        child.db = child.work / "features.db"
+        child = object.__new__(FrameStore)  # not __init__: no images to write, no features to extract
+        child._state(self.pycolmap, self.size, self.threads, frames)
+        child.images, child.reader, child._extracted = self.images, self.reader, set(frames)
         with self._db_lock:
             shutil.copyfile(self.db, child.db)
         db = self.pycolmap.Database.open(child.db)

@@ -45,7 +45,8 @@ class IngestOptions:
     prefetch: bool = True  # decode in a thread ahead of the per-frame work (pays off when a core is spare)
     calibrate: bool = True  # self-calibrate each ok source's camera from its stored frames (data/camera_stage.py)
     calib_threads: int = 0  # per source; 0: cores / workers
-    ground_truth: bool = True  # the synthetic world's sidecar datasets into the shard (calibrate needs none: 5 s of 8)
+    ground_truth: bool = True  # the synthetic world's sidecar (attributes, depth, poses) into the shard; calibrate
+    # reads none of it (5 s of its 8 s shard on a synthetic street, and the import of torch)
 
     def validate(self) -> IngestOptions:
         """ConfigError for options no source could satisfy; returns self."""
@@ -230,7 +231,8 @@ def _fetch(s: _Shard) -> None:
 def _plan(s: _Shard) -> None:
 
     s.plan = check_geometry(s.info, s.fetched.name, s.options.width, s.options.height)
-    attrs = {**shard_attrs(s.src, s.info, s.plan, s.options), **sidecar.attrs_for(s.fetched.path, s.plan)}
+    truth = sidecar.attrs_for(s.fetched.path, s.plan) if s.options.ground_truth else {}
+    attrs = {**shard_attrs(s.src, s.info, s.plan, s.options), **truth}
     s.writer = ShardWriter(resume.shard_path(s.out, s.src), attrs)
 
 
