@@ -156,7 +156,7 @@ def _video(video: Path, size: str, fps: float, json_path: Optional[Path], source
     for x in res.get("long") or []:
         fit = x["fit"] or {}
         t.add_row(
-            f"  long reconstruction from {x['f_norm_start']} W",
+            f"  reconstruction of {x.get('of', 'the longest segment')} from {x['f_norm_start']} W",
             _fmt(fit.get("f_norm"), ".4f"),
             f"turns {x['rotation_deg']:.1f}°",
             f"{x['registered_fraction']:.0%} registered",

@@ -330,3 +330,24 @@ def test_a_store_of_undistorted_keypoints_keeps_the_features_and_matches_again(t
             b.close()
             folder = child.work
         assert not folder.exists() and store.db.exists()
+
+
+def test_all_frames_of_a_short_video_across_segments_bounded():
+    assert calib_long.all_frames(calib_long.MIN_ALL_FRAMES - 1) == []
+    assert calib_long.all_frames(17) == list(range(17))
+    f = calib_long.all_frames(450, 200)
+    assert len(f) == 150 and f[:3] == [0, 3, 6] and f[-1] == 447  # every 3rd: ceil(450 / 200)
+
+
+def test_the_whole_video_rule_asks_every_start_to_count_and_turn_as_a_window():
+    rule = dict(every_start=True, min_rotation=8.0)
+    chosen, why = calib_long.decide_long([start(0.612, rot=30.0, rep=0.51), start(0.614, rot=30.0)], **rule)
+    assert why == "" and chosen["fit"]["f_norm"] == 0.614
+    chosen, why = calib_long.decide_long([start(0.612, rot=30.0), start(0.53, rot=30.0, converged=False)], **rule)
+    assert chosen is None and why == "from 0.5 W: the final adjustment did not converge"  # the long rule takes it
+    assert calib_long.decide_long([start(0.612, rot=30.0), start(0.53, rot=30.0, converged=False)])[0] is not None
+    chosen, why = calib_long.decide_long([start(0.612, rot=6.0), start(0.612, rot=6.0)], **rule)
+    assert chosen is None and "turns 6.0 degrees" in why  # enough for the long rule (3 degrees), not for a window
+    unfitted = {**start(0.6, rot=0.8), "fit": None}  # sfm.map_start fits no model that turns less than asked
+    assert calib_long.why_not(unfitted, 8.0) == "turns 0.8 degrees"
+    assert calib_long.why_not({**unfitted, "registered_fraction": 0.0}, 8.0) == "no model"

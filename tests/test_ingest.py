@@ -158,7 +158,7 @@ def test_workers_and_dask_give_the_same_shards(tmp_path):
     www = tmp_path / "www"
     www.mkdir()
     shutil.copy(shared_data("videos", VEHICLE), www / "a.mp4")
-    encode_mp4(www / "c.mp4", moving_texture(40, 640, 360, speed=5.0))
+    encode_mp4(www / "c.mp4", moving_texture(30, 640, 360, speed=5.0))  # 12 stored: under calib_long.MIN_ALL_FRAMES
     srcs = expand_sources([str(www)])
     r1, _ = ingest(srcs, tmp_path / "w1", workers=1)
     r2, _ = ingest(srcs, tmp_path / "w2", workers=2)

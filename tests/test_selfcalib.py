@@ -213,7 +213,9 @@ def test_bad_videos_get_a_clear_status(tmp_path):
     two = encode_mp4(tmp_path / "two.mp4", moving_texture(2, 640, 360))
     static = encode_mp4(tmp_path / "static.mp4", moving_texture(40, 640, 360, speed=0.0))
     portrait = encode_mp4(tmp_path / "portrait.mp4", moving_texture(30, 360, 640))
-    texture = encode_mp4(tmp_path / "texture.mp4", moving_texture(60, 640, 360, speed=5.0))
+    # 36 frames, 14 stored: fewer than calib_long.MIN_ALL_FRAMES, so no reconstruction of all frames (on a planar
+    # texture it finds no turn, after 28 s of matching and mapping)
+    texture = encode_mp4(tmp_path / "texture.mp4", moving_texture(36, 640, 360, speed=5.0))
     with av.open(str(texture)) as v:
         packets = [(p.pos, p.size) for p in v.demux(video=0) if p.size]
     # the middle frame's packet, past its first quarter, overwritten: the decoder rejects it (the frame is lost)

@@ -7,7 +7,13 @@ from both starts with cheap global bundle adjustments (sfm.LONG_BA_ITERATIONS), 
 fits (k1 held, k1 free) with their covariance. A start counts when its chosen fit (calib_lens) converged with
 sigma_f / f <= MAX_SIGMA_F, its model holds MIN_REGISTERED of the frames and turns by MIN_ROTATION_DEG; the video is
 determined when one start counts and the other does not contradict it (it counts too and agrees within AGREE, or it
-does not count). Measured on `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration on unseen cameras"; its history: docs/history/camera.md).
+does not count).
+
+A video too short for two windows (its segments too short: a clip of a second or two, or frames a second apart, whose
+every big step the motion filter reads as a cut) gets one reconstruction of all its stored frames across segments
+(`all_frames`: a cut there is a warp that failed, and the mapping itself tells which frames belong together), judged
+by a stricter rule: every start counts, turning by the windows' MIN_ROTATION_DEG, and they agree (`decide_long` with
+every_start). Measured on `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration on unseen cameras"; its history: docs/history/camera.md).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from camless_wild.camera import calib_lens, sfm
 
 LONG_IMAGES = 200
 MIN_SEGMENT = 40  # a shorter longest segment gives no long reconstruction
+MIN_ALL_FRAMES = 16  # a video with fewer stored frames gets no reconstruction of all of them (a window's MIN_IMAGES)
 MAX_SIGMA_F = 0.015
 MIN_REGISTERED = 0.8
 MIN_ROTATION_DEG = 3.0
@@ -47,6 +54,14 @@ def long_frames(segments: np.ndarray, max_images: int = LONG_IMAGES) -> list[int
     return list(range(a, b, step))[:max_images]
 
 
+def all_frames(n: int, max_images: int = LONG_IMAGES) -> list[int]:
+    """All n stored frames, across segments, evenly subsampled to at most max_images; [] when n < MIN_ALL_FRAMES."""
+    if n < MIN_ALL_FRAMES:
+        return []
+    step = int(np.ceil(n / max_images))
+    return list(range(0, n, step))[:max_images]
+
+
 def start_summary(rec: sfm.Reconstruction, width: int) -> dict:
     """One start's long reconstruction as numbers: both fits, the lens it shows and the fit of that lens."""
     fits = {"pinhole": calib_lens.fit_dict(rec.pinhole, width), "radial": calib_lens.fit_dict(rec.radial, width)}
@@ -63,9 +78,11 @@ def start_summary(rec: sfm.Reconstruction, width: int) -> dict:
     }
 
 
-def why_not(start: dict) -> str:
-    """'' when a start counts, else what it lacks."""
+def why_not(start: dict, min_rotation: float = MIN_ROTATION_DEG) -> str:
+    """'' when a start counts (turning by min_rotation degrees), else what it lacks."""
     fit = start["fit"]
+    if fit is None and start["registered_fraction"] > 0 and start["rotation_deg"] < min_rotation:
+        return f"turns {start['rotation_deg']:.1f} degrees"  # not fitted (sfm.map_start's min_rotation)
     if fit is None:
         return "no model"
     if start["registered_fraction"] < MIN_REGISTERED:
@@ -77,20 +94,22 @@ def why_not(start: dict) -> str:
     if fit["sigma_f"] is None or fit["sigma_f"] > MAX_SIGMA_F:
         sig = "unknown" if fit["sigma_f"] is None else f"{fit['sigma_f']:.1%}"
         return f"sigma_f/f {sig}"
-    if start["rotation_deg"] < MIN_ROTATION_DEG:
+    if start["rotation_deg"] < min_rotation:
         return f"turns {start['rotation_deg']:.1f} degrees"
     return ""
 
 
-def decide_long(starts: list[dict]) -> tuple[dict | None, str]:
-    """The starts of one long reconstruction -> (the start that decides, '') or (None, why not), by the module's rule;
-    marks each start's 'counts' and 'why_not'."""
+def decide_long(
+    starts: list[dict], every_start: bool = False, min_rotation: float = MIN_ROTATION_DEG
+) -> tuple[dict | None, str]:
+    """The starts of one long reconstruction -> (the start that decides, '') or (None, why not), by the module's rule
+    (every_start: each start must count, turning by min_rotation); marks each start's 'counts' and 'why_not'."""
     for s in starts:
-        s["why_not"] = why_not(s)
+        s["why_not"] = why_not(s, min_rotation)
         s["counts"] = not s["why_not"]
     counting = [s for s in starts if s["counts"]]
-    if not counting:
-        return None, "; ".join(f"from {s['f_norm_start']} W: {s['why_not']}" for s in starts)
+    if not counting or (every_start and len(counting) < len(starts)):
+        return None, "; ".join(f"from {s['f_norm_start']} W: {s['why_not']}" for s in starts if s["why_not"])
     f = [s["fit"]["f_norm"] for s in counting]
     if max(f) / min(f) - 1 > AGREE:
         return None, "its starts disagree: f/W " + ", ".join(f"{v:.4f}" for v in f)
@@ -104,9 +123,19 @@ def long_can_decide(windows: list[dict]) -> bool:
     return not built or max(w["rotation_deg"] for w in built) >= GATE_ROTATION_DEG
 
 
-def reconstruct_long(store, frames: list[int]) -> list[dict]:
+def reconstruct_long(store, frames: list[int], min_rotation: float = MIN_ROTATION_DEG) -> list[dict]:
     """Map the frames of a FrameStore from every start, store.threads starts at once (each in its own process:
-    sfm.map_frames) -> each start's start_summary."""
-    rec = sfm.map_frames(store, frames, sfm.STARTS, store.threads, long=True, every_start=True, offsets=LONG_OFFSETS)
+    sfm.map_frames), no final fits where a model turns less than min_rotation (it could not count) -> each start's
+    start_summary."""
+    rec = sfm.map_frames(
+        store,
+        frames,
+        sfm.STARTS,
+        store.threads,
+        long=True,
+        every_start=True,
+        offsets=LONG_OFFSETS,
+        min_rotation=min_rotation,
+    )
     recs = sorted((rec, *rec.alternatives), key=lambda r: sfm.STARTS.index(r.start))
     return [start_summary(r, store.size[0]) for r in recs]

@@ -44,7 +44,7 @@ class VideoCamera:
     k1: float = 0.0  # lens.py's radial coefficient in the normalised coordinates of the frames (0 for a pinhole)
     principal_point: list[float] | None = None  # (cx, cy) in pixels of the frames, geometry.py's convention
     principal_point_from: str = "centre"  # "refined" (its reconstructions agree on it) or "centre"
-    decided_by: str = ""  # "windows" or "long reconstruction" (determined videos)
+    decided_by: str = ""  # "windows", "long reconstruction" or "whole-video reconstruction" (determined videos)
     long: list[dict] | None = None  # the long reconstruction's starts (calib_long), when one was made
     static_fraction: float = 0.0  # the share of the frame that never moves (static_mask.py), kept out
 
@@ -227,18 +227,29 @@ def judge(windows: list[dict], size: tuple[int, int], seconds: float = 0.0) -> V
 
 
 def from_long(
-    windows_camera: VideoCamera, starts: list[dict], frames: list[int], size, seconds: float, bend=None
+    windows_camera: VideoCamera,
+    starts: list[dict],
+    frames: list[int],
+    size,
+    seconds: float,
+    bend=None,
+    whole: bool = False,
 ) -> VideoCamera:
     """The video's camera from its long reconstruction's starts (calib_long.decide_long) where the windows did not
     decide; undetermined with both reasons otherwise. bend: the (f/W, k1, principal point) of the windows whose frames
-    the long reconstruction saw undistorted; its own k1 is then what remained of the bend."""
-    chosen, why = decide_long(starts)
+    the long reconstruction saw undistorted; its own k1 is then what remained of the bend. whole: the reconstruction of
+    all frames of a video too short for windows (calib_long.all_frames), judged by the stricter rule: every start
+    counts, turning by MIN_ROTATION_DEG as a window must."""
+    chosen, why = decide_long(starts, every_start=True, min_rotation=MIN_ROTATION_DEG) if whole else decide_long(starts)
     c = windows_camera
+    for s in starts:
+        s["of"] = "all frames" if whole else "the longest segment"
     if bend is not None:
         for s in starts:
             s["undistorted_with"] = {"f_norm": bend[0], "k1": bend[1], "principal_point": bend[2]}
     if chosen is None:
-        reason = f"{c.reason}; one long reconstruction of {len(frames)} frames ({frames[0]}-{frames[-1]}) does not decide: {why}"
+        what = "one reconstruction of all" if whole else "one long reconstruction of"
+        reason = f"{c.reason}; {what} {len(frames)} frames ({frames[0]}-{frames[-1]}) does not decide: {why}"
         return replace(c, reason=reason, seconds=seconds, long=starts)
     fit = chosen["fit"]
     pp, pp_from = principal_point([s["fit"] for s in starts if s["counts"]], size)
@@ -256,6 +267,6 @@ def from_long(
         k1=(0.0 if bend is None else bend[1]) + (float(fit["k1"]) if chosen["lens"] == "radial" else 0.0),
         principal_point=pp,
         principal_point_from=pp_from,
-        decided_by="long reconstruction",
+        decided_by="whole-video reconstruction" if whole else "long reconstruction",
         long=starts,
     )

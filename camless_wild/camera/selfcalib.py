@@ -24,7 +24,8 @@ turns COLMAP ends at f/W 0.27-0.31 for a truth of 0.60, from any start). So:
    MIN_ROTATION_DEG; the video is `determined` when at least two counting windows, and more than half of them, agree
    within AGREE (max / min - 1). f is the median of the agreeing windows.
 
-One window's number is never `determined`. An undetermined video has no focal length (f_norm None): its windows'
+A video too short for two windows gets one reconstruction of all its stored frames instead, judged by a stricter rule
+(calib_long.py). One window's number is never `determined`. An undetermined video has no focal length (f_norm None): its windows'
 numbers stay in `windows` for inspection, and the trainer gives it the pooled focal length of the run's determined
 videos. The thresholds are measured on `benchmarks/calibrate.py` (BENCHMARKS.md, "Self-calibration on unseen cameras"; its history: docs/history/camera.md).
 """
@@ -39,7 +40,7 @@ import numpy as np
 
 from camless_wild.camera import sfm
 from camless_wild.camera.calib_lens import fit_dict, lens_estimate
-from camless_wild.camera.calib_long import long_can_decide, long_frames, reconstruct_long
+from camless_wild.camera.calib_long import all_frames, long_can_decide, long_frames, reconstruct_long
 from camless_wild.camera.calib_rule import (  # noqa: F401 (the rule's names, as selfcalib has always given them)
     AGREE,
     MIN_REGISTERED,
@@ -110,17 +111,20 @@ def _self_calibrate(jpegs, segments, size, threads, on_window, mask) -> VideoCam
 
         if len(choose_windows(cands, [0.0] * len(cands), 2, same_frames)) < 2:
             n = len(segments)
+            short = len(choose_windows(cands, [0.0] * len(cands), 2)) < 2
             why = (
                 f"{n} moving frames give {len(cands)} window(s) of {MIN_IMAGES} or more frames in one segment"
-                if len(choose_windows(cands, [0.0] * len(cands), 2)) < 2
+                if short
                 else f"the {len(cands)} windows of {MIN_IMAGES} or more frames of {n} moving frames show the same "
                 "images again (a looped or repeated video)"
             )
-            return undetermined(
-                f"too few frames: {why}; two independent windows are needed",
-                size,
-                time.time() - t0,
-            )
+            camera = undetermined(f"too few frames: {why}; two independent windows are needed", size, time.time() - t0)
+            whole = all_frames(n) if short else []  # a looped video's frames are not two views of the camera
+            if not whole:
+                return camera
+            with FrameStore(jpegs, size, set(whole), threads, mask) as store, sfm.quiet_native_stderr():
+                starts = reconstruct_long(store, whole, MIN_ROTATION_DEG)
+            return from_long(camera, starts, whole, size, time.time() - t0, whole=True)
         cache: dict[int, tuple] = {}
 
         def features(i: int) -> tuple:

@@ -196,13 +196,18 @@ def axes_ranges_deg(rotations: list[np.ndarray]) -> tuple[float, float, float]:
     return tuple(float(v) for v in np.degrees(vecs.max(0) - vecs.min(0)))
 
 
+def _rotations(model) -> list[np.ndarray]:
+    """The world-to-camera rotation [3, 3] of each registered image of a model, by image name."""
+    reg = sorted(model.images.values(), key=lambda im: im.name)
+    return [np.asarray(im.cam_from_world().rotation.matrix()) for im in reg]
+
+
 def _summary(
     model, fit: Fit | None, n_images: int, seconds: float, start: float | None, n_models: int
 ) -> Reconstruction:
     if model is None or model.num_reg_images() == 0:
         return Reconstruction(n_images, 0, n_models, None, None, 0.0, 0.0, 0, float("nan"), seconds, start)
-    reg = sorted(model.images.values(), key=lambda im: im.name)
-    rotations = [np.asarray(im.cam_from_world().rotation.matrix()) for im in reg]
+    rotations = _rotations(model)
     if fit is None:  # the plain anchor: the model as the mapper left it
         cam = next(iter(model.cameras.values()))
         f, pp, rep = float(cam.params[0]), (float(cam.params[1]) - 0.5, float(cam.params[2]) - 0.5), None
@@ -289,9 +294,13 @@ def map_start(
     plain: bool = False,
     threads: int = 1,
     long: bool = False,
+    min_rotation: float = 0.0,
 ) -> Reconstruction:
     """One mapping of the named images of a database (a copy: its camera is set here) from the focal length start * W
-    (None: COLMAP's own start, no prior), ended by the two final fits -> its Reconstruction (seconds: its own)."""
+    (None: COLMAP's own start, no prior), ended by the two final fits -> its Reconstruction (seconds: its own). A model
+    that turns less than min_rotation degrees gets no final fits (pinhole and radial None): a caller that asks for
+    that rotation could not use them, and on a model without rotation they are the slowest part (4 adjustments that
+    do not converge: 50-65 s of a 24-frame clip)."""
     pycolmap = load_pycolmap()
     t1 = time.time()
     w, h = size
@@ -307,7 +316,8 @@ def map_start(
         models = pycolmap.incremental_mapping(db, images, Path(db).with_suffix(""), options=mapping)
         best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
         fit = radial = None
-        if best is not None and best.num_reg_images() >= 2 and not plain:
+        turns = best is not None and largest_angle_deg(_rotations(best)) >= min_rotation
+        if best is not None and best.num_reg_images() >= 2 and not plain and turns:
             fit = _final_fit(pycolmap, best, w, h, False, True)
             radial = _final_fit(pycolmap, best, w, h, True, True)
     rec = _summary(best, fit, len(names), time.time() - t1, start, len(models))
@@ -323,13 +333,14 @@ def map_frames(
     long: bool = False,
     every_start: bool = False,
     offsets: tuple[int, ...] | None = None,
+    min_rotation: float = 0.0,
 ) -> Reconstruction:
     """Frames of a FrameStore (feature_store.py; their pairs matched here if not yet) -> the chosen reconstruction
     (`choose`) of the mapper started from the focal lengths start * W: the first, and the others (in `threads` threads)
     when every_start or when the first registers fewer than MIN_REGISTERED of the frames; those tried and not chosen in
     `alternatives`. Each model ends with two final adjustments, with the covariance of f (and k1): k1 held at 0 (the
     Reconstruction's numbers) and k1 free (`radial`). long: cheap global adjustments while mapping. offsets: the frame pairs matched (feature_store.sequential_pairs;
-    None: COLMAP's sequential overlap). Each start maps
+    None: COLMAP's sequential overlap). min_rotation: no final fits of a model that turns less (map_start). Each start maps
     in a new process (map_start through fresh_process.py: no state of earlier mappings reaches it).
     plain: COLMAP as it comes (its mapper settings and start, no final adjustment; the benchmark's anchor)."""
 
@@ -342,7 +353,9 @@ def map_frames(
 
     def run(k: int) -> Reconstruction:
         job = (store.copy_database("long" if long else "map"), store.images, names, store.size, starts[k], plain)
-        rec = fresh_process.call("camless_wild.camera.sfm:map_start", *job, threads, long, folder=store.work)
+        rec = fresh_process.call(
+            "camless_wild.camera.sfm:map_start", *job, threads, long, min_rotation, folder=store.work
+        )
         return replace(rec, seconds=shared + rec.seconds)
 
     if every_start:

@@ -13,7 +13,7 @@ point at the centre of the stored frames) and `video_camera_status`. A shard wit
 
 Schema 3 adds to the camera its lens (`lens` pinhole | radial, `k1` in normalised coordinates of the stored frames,
 lens.py), its principal point (`principal_point` [cx, cy] in pixels of the stored frames, `principal_point_from`
-refined | centre) and `decided_by` (windows | long reconstruction), with the long reconstruction's starts (`long`).
+refined | centre) and `decided_by` (windows | long reconstruction | whole-video reconstruction), with the long reconstruction's starts (`long`).
 A schema-2 camera reads as a pinhole with its principal point at the centre. The dataset `static_mask` (uint8 [H, W],
 written with the camera) marks what never moves in the video (static_mask.py).
 """
