@@ -54,9 +54,14 @@ def die_with_parent(parent: int | None = None) -> None:
         os._exit(1)
 
 
-def call(function: str, *args: Any, folder: Path) -> Any:
+class Cancelled(Exception):
+    """A call whose `cancel` event was set before it ended: its process was killed."""
+
+
+def call(function: str, *args: Any, folder: Path, cancel: threading.Event | None = None) -> Any:
     """function ("package.module:name") called with args in a new Python process -> its result; its exception raised
-    here again. folder: where the call's two files go (the caller's work folder). One thread of the caller waits."""
+    here again. folder: where the call's two files go (the caller's work folder). One thread of the caller waits.
+    cancel: once set, the process is killed and Cancelled raised (a speculative call no longer needed)."""
     folder = Path(folder)
     job = folder / f"call-{os.getpid()}-{threading.get_ident()}-{time.monotonic_ns()}.pkl"
     out = job.with_suffix(".out")
@@ -64,7 +69,13 @@ def call(function: str, *args: Any, folder: Path) -> Any:
         pickle.dump({"path": list(sys.path), "function": function, "args": args}, f)
     child = subprocess.Popen([sys.executable, "-c", _BOOT, str(job), str(out), str(os.getpid())])
     try:
-        code = child.wait()
+        while True:
+            try:
+                code = child.wait(None if cancel is None else 0.1)
+                break
+            except subprocess.TimeoutExpired:
+                if cancel.is_set():
+                    raise Cancelled(function) from None
     finally:
         if child.poll() is None:  # the caller was interrupted: the child goes too
             child.kill()

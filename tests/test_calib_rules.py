@@ -351,3 +351,27 @@ def test_the_whole_video_rule_asks_every_start_to_count_and_turn_as_a_window():
     unfitted = {**start(0.6, rot=0.8), "fit": None}  # sfm.map_start fits no model that turns less than asked
     assert calib_long.why_not(unfitted, 8.0) == "turns 0.8 degrees"
     assert calib_long.why_not({**unfitted, "registered_fraction": 0.0}, 8.0) == "no model"
+
+
+def test_a_speculative_second_start_gives_the_answer_of_one_after_the_other(tmp_path):
+    """sfm.map_frames(speculate=True) on real pycolmap: the same reconstruction as without, bit for bit, where the
+    first start is enough (the second is killed) and where the second is needed (a first start at 0.05 W)."""
+    from camless_wild.camera import sfm
+    from camless_wild.camera.feature_store import FrameStore
+    from camless_wild.data.frames import encode_jpeg
+    from camless_wild.world.synth import Renderer
+
+    # (the numbers are not the truth: a 16-frame street at 480x144; what matters is that they are the same)
+    cfg = replace(SynthConfig(), width=480, height=144, frames=16, seed=3, yaw_amplitude=0.3, supersample=1)
+    r = Renderer(cfg)
+    jpegs = [encode_jpeg(r.render(i)[0][..., ::-1]).tobytes() for i in range(16)]
+
+    def numbers(rec):
+        return [(x.start, x.n_registered, x.f_px, x.reprojection_px, x.radial) for x in (rec, *rec.alternatives)]
+
+    with FrameStore(lambda i: jpegs[i], (480, 144), range(16), 2) as store, sfm.quiet_native_stderr():
+        for starts, tried in ((sfm.STARTS, 1), ((0.05, 0.5), 2)):
+            plain = sfm.map_frames(store, list(range(16)), starts, 1)
+            fast = sfm.map_frames(store, list(range(16)), starts, 1, speculate=True)
+            assert repr(numbers(fast)) == repr(numbers(plain))  # repr: exact, and nan equals nan
+            assert 1 + len(plain.alternatives) == tried, [x.start for x in plain.alternatives]

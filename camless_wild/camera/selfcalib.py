@@ -132,15 +132,17 @@ def _self_calibrate(jpegs, segments, size, threads, on_window, mask) -> VideoCam
                 cache[i] = orb_features(gray_frame(jpegs(i)), static=mask)
             return cache[i]
 
-        scores = [window_score(features, c, size, GUESS_F_NORM * size[0]) for c in cands]
+        # on every thread (OpenCV leaves the GIL; each estimate seeds its own thread's RNG): 5 s of UZH's 70 on one
+        with ThreadPoolExecutor(max(1, threads)) as pool:
+            scores = list(pool.map(lambda c: window_score(features, c, size, GUESS_F_NORM * size[0]), cands))
         cache.clear()
         chosen = choose_windows(cands, scores, same_frames=same_frames)
         thumbs.clear()
 
         score_of = {c: float(s) for c, s in zip(cands, scores)}
 
-        def run(win: Window, starts: tuple[float, ...] = sfm.STARTS) -> dict:
-            rec = sfm.map_frames(store, list(win.frames), starts, 1)
+        def run(win: Window, starts: tuple[float, ...] = sfm.STARTS, speculate: bool = False) -> dict:
+            rec = sfm.map_frames(store, list(win.frames), starts, 1, speculate=speculate)
             w = size[0]
             fits = {"pinhole": fit_dict(rec.pinhole, w), "radial": fit_dict(rec.radial, w)}
             return {
@@ -175,7 +177,9 @@ def _self_calibrate(jpegs, segments, size, threads, on_window, mask) -> VideoCam
                 denser = [dense(chosen[i]) for i in sparse]
                 score_of.update({d: score_of[chosen[i]] for i, d in zip(sparse, denser)})
                 store.match([p for d in denser for p in sequential_pairs(list(d.frames))])
-                for i, d, w in zip(sparse, denser, pool.map(run, denser)):
+                # a lone window maps its second start at once on the idle core (UZH: 9.5 s, then 19 s one after the other)
+                alone = len(denser) < threads
+                for i, d, w in zip(sparse, denser, pool.map(lambda d: run(d, speculate=alone), denser)):
                     chosen[i] = d
                     windows[i] = {**w, "denser_than": windows[i]}
             # a window that fits much worse than the best one settled in another basin of the focal length (seen: f/W

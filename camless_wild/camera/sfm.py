@@ -27,6 +27,8 @@ in both.
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -334,11 +336,13 @@ def map_frames(
     every_start: bool = False,
     offsets: tuple[int, ...] | None = None,
     min_rotation: float = 0.0,
+    speculate: bool = False,
 ) -> Reconstruction:
     """Frames of a FrameStore (feature_store.py; their pairs matched here if not yet) -> the chosen reconstruction
     (`choose`) of the mapper started from the focal lengths start * W: the first, and the others (in `threads` threads)
     when every_start or when the first registers fewer than MIN_REGISTERED of the frames; those tried and not chosen in
-    `alternatives`. Each model ends with two final adjustments, with the covariance of f (and k1): k1 held at 0 (the
+    `alternatives`. speculate: the others start at once with the first, on the cores a lone mapping leaves idle, and
+    are killed if the first is enough (the same answer as one after the other: each start maps in its own process). Each model ends with two final adjustments, with the covariance of f (and k1): k1 held at 0 (the
     Reconstruction's numbers) and k1 free (`radial`). long: cheap global adjustments while mapping. offsets: the frame pairs matched (feature_store.sequential_pairs;
     None: COLMAP's sequential overlap). min_rotation: no final fits of a model that turns less (map_start). Each start maps
     in a new process (map_start through fresh_process.py: no state of earlier mappings reaches it).
@@ -351,20 +355,38 @@ def map_frames(
         starts = (None,)
     names = [store.name(i) for i in frames]
 
-    def run(k: int) -> Reconstruction:
+    def run(k: int, cancel: threading.Event | None = None) -> Reconstruction:
         job = (store.copy_database("long" if long else "map"), store.images, names, store.size, starts[k], plain)
         rec = fresh_process.call(
-            "camless_wild.camera.sfm:map_start", *job, threads, long, min_rotation, folder=store.work
+            "camless_wild.camera.sfm:map_start", *job, threads, long, min_rotation, folder=store.work, cancel=cancel
         )
         return replace(rec, seconds=shared + rec.seconds)
+
+    def enough(first: Reconstruction) -> bool:
+        return len(starts) == 1 or (first.valid and first.registered_fraction >= MIN_REGISTERED and first.pp_refined)
 
     if every_start:
         with ThreadPoolExecutor(max(1, min(threads, len(starts)))) as pool:
             recs = list(pool.map(run, range(len(starts))))
+    elif speculate and len(starts) > 1:
+        stop = threading.Event()
+        with ThreadPoolExecutor(len(starts)) as pool:
+            later = [pool.submit(run, k, stop) for k in range(1, len(starts))]
+            try:
+                recs = [run(0)]
+            except BaseException:
+                stop.set()
+                raise
+            if enough(recs[0]):
+                stop.set()
+                for f in later:  # killed: what they would have found is not asked for
+                    with contextlib.suppress(fresh_process.Cancelled):
+                        f.result()
+            else:
+                recs += [f.result() for f in later]
     else:
         recs = [run(0)]
-        first = recs[0]
-        if len(starts) > 1 and (not first.valid or first.registered_fraction < MIN_REGISTERED or not first.pp_refined):
+        if not enough(recs[0]):
             with ThreadPoolExecutor(max(1, min(threads, len(starts) - 1))) as pool:
                 recs += pool.map(run, range(1, len(starts)))
     best = choose(recs)
