@@ -33,6 +33,7 @@ CONFIGS = {
 
 
 def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device: str, amp: bool = False) -> dict:
+    import conv_flops
     import torch
 
     from camless_wild.config import TrainConfig
@@ -65,6 +66,8 @@ def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device
             torch.cuda.synchronize()
         if i >= 2:
             times.append(time.perf_counter() - t0)
+    with conv_flops.counting() as flops, torch.autocast(torch.device(device).type, dtype=dtype, enabled=amp):
+        model(b)  # one more forward, untimed: its convolutions' work (conv_flops.py; the loss has none)
     n_params = sum(p.numel() for p in model.parameters())
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MiB (Linux reports KiB)
     gpu_peak = torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None
@@ -75,6 +78,7 @@ def measure(cfg: dict, width: int, height: int, batch: int, repeats: int, device
         "peak_rss_mib": peak,
         "gpu_peak_mib": gpu_peak,
         "threads": torch.get_num_threads(),
+        "conv_gflop": (flops["forward"] + flops["backward"]) / 1e9,
     }
 
 

@@ -14,6 +14,11 @@ ResNet constructors' arguments by keyword only: their positional `pretrained` is
 
 Then ours: benchmarks/model_step.py's monodepth2-shaped configuration in its own process, so that both rows come from
 the same machine in the same minute. Each configuration runs in its own process (peak RSS is its own).
+
+`conv GFLOP` is the work of one step's convolutions, forward and backward (conv_flops.py), the same network's in both;
+`conv floor s` that work at the machine's float32 matmul rate (the GF/s read before and after: a dense matmul is the
+fastest this machine computes), and `floor x monodepth2` that time against monodepth2's step: a step cannot be faster
+than its convolutions at that rate, whatever else it saves.
 """
 
 from __future__ import annotations
@@ -87,6 +92,7 @@ def _monodepth2_trainer(root: Path, width: int, height: int, batch: int):
 
 
 def measure_monodepth2(root: Path, width: int, height: int, batch: int, repeats: int) -> dict:
+    import conv_flops
     import numpy as np
     import torch
 
@@ -114,7 +120,10 @@ def measure_monodepth2(root: Path, width: int, height: int, batch: int, repeats:
         t.model_optimizer.step()
         if i >= 2:
             times.append(time.perf_counter() - t0)
+    with conv_flops.counting() as flops:
+        t.process_batch(dict(inputs))  # one more forward, untimed: its convolutions' work
     return {
+        "conv_gflop": (flops["forward"] + flops["backward"]) / 1e9,
         "median_s": statistics.median(times),
         "min_s": min(times),
         "params_m": sum(p.numel() for p in t.parameters_to_train) / 1e6,
@@ -124,7 +133,7 @@ def measure_monodepth2(root: Path, width: int, height: int, batch: int, repeats:
 
 
 OURS = "monodepth2-shaped (R18/R18, nearest, no unc., given K)"  # the row of model_step.CONFIGS it is compared with
-ROW_KEYS = ("median_s", "min_s", "params_m", "peak_rss_mib")  # what the table reads of each row
+ROW_KEYS = ("median_s", "min_s", "params_m", "peak_rss_mib", "conv_gflop")  # what the table reads of each row
 
 
 def measure_ours(common: list[str]) -> dict:
@@ -173,10 +182,12 @@ def main() -> None:
     t = Table(
         title=f"training step (forward+loss+backward+Adam), {a.size}, batch {a.batch}, CPU, median of {a.repeats}"
     )
-    for col in ("code", "params (M)", "median s/step", "ref. s/step", "min s/step", "x monodepth2", "peak RSS MiB"):
+    cols = ("code", "params (M)", "median s/step", "ref. s/step", "min s/step", "x monodepth2", "conv GFLOP")
+    for col in (*cols, "conv floor s", "floor x monodepth2", "peak RSS MiB"):
         t.add_column(col)
     base = rows[0][1]["median_s"]
     for label, m in rows:
+        floor = m["conv_gflop"] / speed.gflops  # the convolutions' work at the machine's matmul rate
         t.add_row(
             label,
             f"{m['params_m']:.1f}",
@@ -184,6 +195,9 @@ def main() -> None:
             f"{speed.ref(m['median_s']):.2f}",
             f"{m['min_s']:.2f}",
             f"{m['median_s'] / base:.2f}",
+            f"{m['conv_gflop']:.1f}",
+            f"{floor:.2f}",
+            f"{floor / base:.2f}",
             f"{m['peak_rss_mib']:.0f}",
         )
     t.title += f"; {speed.title()}"

@@ -173,7 +173,29 @@ TINY_STEP = ["--size", "64x32", "--batch", "1", "--repeats", "1"]
 def test_monodepth2_step_our_row_runs_at_a_tiny_size():
     m = _monodepth2_step()
     row = m.measure_ours(TINY_STEP)  # model_step.py --child OURS in its own process
-    assert set(m.ROW_KEYS) <= set(row) and row["median_s"] > 0
+    assert set(m.ROW_KEYS) <= set(row) and row["median_s"] > 0 and row["conv_gflop"] > 0
+
+
+def test_conv_flops_by_hand():
+    """conv_flops.counting against a hand count: 3 -> 4 channels 3x3 on 5x6 (120 outputs), then 4 -> 4 in 2 groups 1x1
+    with stride 2 (4 x 3 x 3 = 36 outputs); the first layer's input needs no gradient, the second's does."""
+    import torch
+
+    sys.path.insert(0, str(BENCH))
+    try:
+        from conv_flops import counting
+    finally:
+        sys.path.remove(str(BENCH))
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3, padding=1), torch.nn.Conv2d(4, 4, 1, stride=2, groups=2))
+    with counting() as c:
+        net(torch.rand(1, 3, 5, 6))
+    first, second = 2 * 120 * 3 * 9, 2 * 36 * 2 * 1
+    assert c == {"forward": first + second, "backward": first + 2 * second}
+    with counting() as c, torch.no_grad():
+        net(torch.rand(1, 3, 5, 6))
+    assert c == {"forward": first + second, "backward": 0}
+    net(torch.rand(1, 3, 5, 6))  # outside the block: the hook is gone
+    assert c["forward"] == first + second
 
 
 def test_monodepth2_step_with_a_checkout_of_monodepth2_prints_its_table(tmp_path):
