@@ -256,7 +256,7 @@ def main() -> int:
             row["reference_seconds"] = res["seconds"] * row["gflops"] / REFERENCE_GFLOPS
             if a.repeat:
                 again = calibrate_in_a_new_process(v["video"])
-                row["again"] = {k: again[k] for k in ("status", "f_norm", "k1")}
+                row["again"] = again  # all of it (windows, long starts): where a repeat differs, it shows where
                 row["same_twice"] = all(again[k] == res[k] for k in ("status", "f_norm", "k1"))
             if not a.no_plain:
                 row["plain"] = plain_colmap(v["video"])
