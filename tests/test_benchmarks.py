@@ -154,7 +154,8 @@ def test_benchmark_script_runs_at_a_tiny_size_and_prints_its_numbers(name, tmp_p
 
 
 def test_every_benchmark_script_has_its_numbers_checked():
-    scripts = {p.stem for p in BENCH.glob("*.py")} - {"speed"}  # speed.py: the scripts' machine-speed helper
+    # the scripts' helpers: speed.py (the machine's speed), conv_flops.py (a step's convolution work; tested by hand)
+    scripts = {p.stem for p in BENCH.glob("*.py")} - {"speed", "conv_flops"}
     assert set(NUMBERS) == set(CASES) == scripts - {"monodepth2_step"}, scripts ^ set(CASES)
 
 
@@ -211,4 +212,4 @@ def test_monodepth2_step_with_a_checkout_of_monodepth2_prints_its_table(tmp_path
         cwd=tmp_path,
     )
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "x monodepth2" in r.stdout and "camless " in r.stdout, r.stdout[-2000:]
+    assert "x monodepth2" in r.stdout and "camless " in r.stdout and "conv floor s" in r.stdout, r.stdout[-2000:]
