@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from camless_wild.camera import calib_lens, calib_long, calib_windows, selfcalib, sfm
+from camless_wild.camera import calib_lens, calib_long, calib_windows, rotations, selfcalib, sfm
 from camless_wild.world.synth import SynthConfig, rotation
 
 
@@ -127,10 +127,10 @@ def window(f, rot=12.0, reg=1.0, rep=0.5):
 
 def test_largest_angle_by_hand():
     rz = lambda deg: rotation(0, 0, np.radians(deg)).T  # noqa: E731 (world -> camera about the optical axis)
-    assert sfm.largest_angle_deg([rz(0), rz(10), rz(-5)]) == pytest.approx(15.0)
-    assert sfm.largest_angle_deg([rz(3)]) == 0.0
+    assert rotations.largest_angle_deg([rz(0), rz(10), rz(-5)]) == pytest.approx(15.0)
+    assert rotations.largest_angle_deg([rz(3)]) == 0.0
     yaw = rotation(np.radians(7), 0, 0)
-    assert calib_windows.rotation_angle_deg(yaw) == pytest.approx(7.0)
+    assert rotations.rotation_angle_deg(yaw) == pytest.approx(7.0)
 
 
 def test_agreeing_is_the_largest_set_within_the_tolerance():
@@ -291,8 +291,8 @@ def test_two_view_rotation_against_the_renderers_poses():
     R = calib_windows.two_view_rotation(feats[0], feats[1], (cfg.width, cfg.height), cfg.fx_norm * cfg.width)
     true = r.poses[8][:3, :3].T @ r.poses[0][:3, :3]  # camera 0 -> camera 8 (poses are camera -> world)
     assert R is not None
-    truth_deg = calib_windows.rotation_angle_deg(true)
-    assert truth_deg > 2 and calib_windows.rotation_angle_deg(R @ true.T) < 0.2 * truth_deg
+    truth_deg = rotations.rotation_angle_deg(true)
+    assert truth_deg > 2 and rotations.rotation_angle_deg(R @ true.T) < 0.2 * truth_deg
 
 
 # -- real pycolmap on rendered streets at 640x192 (no ground-truth sidecar: plain videos) -------------------------------

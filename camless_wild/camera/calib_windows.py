@@ -10,7 +10,7 @@ from itertools import combinations
 
 import numpy as np
 
-from camless_wild.camera import sfm
+from camless_wild.camera.rotations import largest_angle_deg
 
 WINDOW_IMAGES = 30  # frames per window given to COLMAP
 STRIDE = 2  # take every 2nd stored frame where the segment is long enough: twice the rotation and baseline per window
@@ -102,10 +102,6 @@ def gray_frame(jpeg: bytes) -> np.ndarray:
     return g
 
 
-def rotation_angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
-
-
 def orb_features(
     gray: np.ndarray, n: int = 1000, static: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -161,7 +157,7 @@ def window_score(
     for i, j in zip(idx, idx[1:]):
         R = two_view_rotation(features(i), features(j), size, f_px)
         Rs.append((R if R is not None else np.eye(3)) @ Rs[-1])
-    return sfm.largest_angle_deg(Rs)
+    return largest_angle_deg(Rs)
 
 
 def choose_windows(

@@ -47,6 +47,7 @@ from camless_wild.camera.colmap import (  # noqa: F401 (the names sfm has always
     work_folder,
 )
 from camless_wild.camera.feature_store import FrameStore, sequential_pairs
+from camless_wild.camera.rotations import axes_ranges_deg, largest_angle_deg
 
 STARTS = (0.5, 0.9)  # f / W the mapper starts from, the next only when the previous registers too few frames
 MIN_REGISTERED = 0.8  # a start counts when its model holds this share of the frames
@@ -138,15 +139,6 @@ class Reconstruction:
         }
 
 
-def largest_angle_deg(rotations: list[np.ndarray]) -> float:
-    """The largest rotation angle between any two of the given rotation matrices, in degrees."""
-    if len(rotations) < 2:
-        return 0.0
-    r = np.stack(rotations)  # [N, 3, 3]
-    cos = (np.einsum("aij,bij->ab", r, r) - 1) / 2  # trace(Ra Rb^T) = sum_ij Ra_ij Rb_ij
-    return float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max())
-
-
 def choose(recs: list[Reconstruction]) -> Reconstruction:
     """Of the starts whose model registers MIN_REGISTERED of the frames, the lowest mean reprojection error (ties: the
     earlier start); when none does, the one that registers the most."""
@@ -183,19 +175,6 @@ def _mapping_options(pycolmap, plain: bool = False, threads: int = 1, long: bool
     mapping.ba_local_max_refinements = 1
     mapping.max_num_models = MAX_MODELS  # no max_runtime_seconds: a time bound makes the answer the machine's
     return mapping
-
-
-def axes_ranges_deg(rotations: list[np.ndarray]) -> tuple[float, float, float]:
-    """World-to-camera rotations [3, 3] -> the range (max - min, degrees) of each component of the rotation vector of
-    every frame's orientation relative to the first, in the first camera's axes: (pitch, yaw, roll) for x right, y down,
-    z forward."""
-    if len(rotations) < 2:
-        return (0.0, 0.0, 0.0)
-    import cv2  # lazy: spares importing cv2
-
-    r0 = rotations[0]
-    vecs = np.array([cv2.Rodrigues(np.asarray(r @ r0.T, np.float64))[0].ravel() for r in rotations])
-    return tuple(float(v) for v in np.degrees(vecs.max(0) - vecs.min(0)))
 
 
 def _rotations(model) -> list[np.ndarray]:
