@@ -25,7 +25,8 @@ def children_in(folder: Path) -> list[str]:
 def test_a_call_returns_its_result_or_raises_its_exception(tmp_path):
     import os
 
-    assert fresh_process.call("os:getpid", folder=tmp_path) != os.getpid()
+    assert fresh_process.call("os:getppid", folder=tmp_path) == os.getpid()  # it ran in a child of this process
+    assert fresh_process.call("math:hypot", 3.0, 4.0, folder=tmp_path) == 5.0  # the arguments went, the result came
     with pytest.raises(ValueError):
         fresh_process.call("math:sqrt", -1.0, folder=tmp_path)
     assert list(tmp_path.iterdir()) == []  # the call's files are gone
