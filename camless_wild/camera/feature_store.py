@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from camless_wild.camera import colmap
+from camless_wild.camera.descriptor_matching import match_descriptors
 from camless_wild.camera.lens import undistort
 
 MAX_FEATURES = 2048  # SIFT features per frame (640x192 frames rarely have more that survive matching)
@@ -51,7 +52,8 @@ def undistort_keypoints(
 
 class FrameStore:
     """jpegs(i): the JPEG bytes of stored frame i, of `size` (W, H); `frames`: every frame any reconstruction may use;
-    mask [H, W] bool: where no feature is taken (what never moves). Use as a context manager (the work folder goes at
+    mask [H, W] bool: where no feature is taken (what never moves); matcher: "exact" (descriptor_matching.py: the same
+    matches every time) or "colmap" (COLMAP's own CPU matcher: approximate, the plain anchor's). Use as a context manager (the work folder goes at
     the end)."""
 
     def __init__(
@@ -61,8 +63,10 @@ class FrameStore:
         frames: Iterable[int],
         threads: int = 2,
         mask: np.ndarray | None = None,
+        matcher: str = "exact",
     ):
         self._state(colmap.load_pycolmap(), size, threads, frames)
+        self.matcher = matcher
         self.images = self.work / "images"
         self.images.mkdir()
         for i in self.frames:
@@ -102,6 +106,7 @@ class FrameStore:
         self._lock = threading.Lock()
         self._db_lock = threading.Lock()
         self._copies = 0
+        self.matcher = "exact"
 
     @staticmethod
     def name(i: int) -> str:
@@ -148,6 +153,8 @@ class FrameStore:
         pairing.match_list_path = str(listing)
         verification = pc.TwoViewGeometryOptions()
         verification.ransac.random_seed = colmap.SEED
+        if self.matcher == "exact":  # COLMAP then only verifies the pairs: their matches exist
+            self._write_exact_matches(todo, verification.min_num_inliers)
         with colmap.quiet_native_stderr():
             pc.match_image_pairs(
                 self.db,
@@ -157,6 +164,19 @@ class FrameStore:
                 device=pc.Device.cpu,
             )
         self._matched |= set(todo)
+
+    def _write_exact_matches(self, pairs: list[tuple[int, int]], min_matches: int) -> None:
+        """Each pair's exact matches (descriptor_matching.py) written to the database as COLMAP's brute-force matcher
+        would: in the pair's order, none where fewer than min_matches."""
+        db = self.pycolmap.Database.open(self.db)
+        try:
+            ids = {im.name: im.image_id for im in db.read_all_images()}
+            desc = {i: np.asarray(db.read_descriptors(ids[self.name(i)]).data) for i in {i for p in pairs for i in p}}
+            for a, b in pairs:
+                m = match_descriptors(desc[a], desc[b])
+                db.write_matches(ids[self.name(a)], ids[self.name(b)], m if len(m) >= min_matches else m[:0])
+        finally:
+            db.close()
 
     def undistorted(self, frames: Iterable[int], f_px: float, pp: tuple[float, float], k1: float) -> FrameStore:
         """A store of the given frames whose keypoints are this store's, undistorted to the pinhole of focal f_px and
@@ -170,6 +190,7 @@ class FrameStore:
         child = object.__new__(FrameStore)  # not __init__: no images to write, no features to extract
         child._state(self.pycolmap, self.size, self.threads, frames)
         child.images, child.reader, child._extracted = self.images, self.reader, set(frames)
+        child.matcher = self.matcher
         with self._db_lock:
             shutil.copyfile(self.db, child.db)
         db = self.pycolmap.Database.open(child.db)

@@ -383,5 +383,7 @@ def reconstruct(
     """JPEG-coded frames of one camera, in time order, all of `size` (W, H) -> map_frames on all of them (features on
     `threads` threads)."""
 
-    with FrameStore(lambda i: jpegs[i], size, range(len(jpegs)), threads) as store:
+    with FrameStore(
+        lambda i: jpegs[i], size, range(len(jpegs)), threads, matcher="colmap" if plain else "exact"
+    ) as store:
         return map_frames(store, list(range(len(jpegs))), starts, threads, plain)
