@@ -362,7 +362,7 @@ def test_a_speculative_second_start_gives_the_answer_of_one_after_the_other(tmp_
     from camless_wild.world.synth import Renderer
 
     # (the numbers are not the truth: a 16-frame street at 480x144; what matters is that they are the same)
-    cfg = replace(SynthConfig(), width=480, height=144, frames=16, seed=3, yaw_amplitude=0.3, supersample=1)
+    cfg = replace(SynthConfig(), width=480, height=144, frames=16, seed=4, yaw_amplitude=0.3, supersample=1)
     r = Renderer(cfg)
     jpegs = [encode_jpeg(r.render(i)[0][..., ::-1]).tobytes() for i in range(16)]
 
