@@ -97,6 +97,32 @@ def test_the_long_rule_by_hand():
     ):
         chosen, why = calib_long.decide_long([start(0.6, **bad), start(0.6, **bad)])
         assert chosen is None and words in why
+    # fitting worse than the video's best window by more than REPROJECTION_RATIO (1.25): 0.45 px -> at most 0.5625
+    chosen, why = calib_long.decide_long([start(0.612, rep=0.51), start(0.614, rep=0.56)], best_window_px=0.45)
+    assert why == "" and chosen["fit"]["f_norm"] == 0.612
+    chosen, why = calib_long.decide_long([start(0.612, rep=0.51), start(0.85, rep=0.57)], best_window_px=0.45)
+    assert chosen["fit"]["f_norm"] == 0.612  # the other does not count, so it cannot contradict
+    chosen, why = calib_long.decide_long([start(0.85, rep=1.01), start(2.3, rep=1.19)], best_window_px=0.58)
+    assert chosen is None and "fits worse than the windows: 1.01 px against at most 0.72" in why
+
+
+def test_a_long_reconstruction_is_judged_against_the_windows_fit():
+    """from_long holds each start to the best valid window's reprojection error (UZH: its only counting start fitted at
+    1.01 px where its windows fitted at 0.58; it was determined at +52 %); an invalid window sets no bar."""
+    from camless_wild.camera import calib_rule
+
+    uzh = [start(0.85, rep=1.01), start(2.33, rep=1.19, sigma=0.026)]
+    windows = [window(0.46, rep=0.58), window(0.56, rep=0.62), window(16.6, reg=0.5, rep=0.3)]
+    cam = replace(calib_rule.undetermined("windows disagree: f/W 0.46, 0.56", (640, 192)), windows=windows)
+    out = calib_rule.from_long(cam, [dict(s) for s in uzh], list(range(200)), (640, 192), 1.0)
+    assert out.status == "undetermined" and "fits worse than the windows: 1.01 px against at most 0.72" in out.reason
+    out = calib_rule.from_long(cam, [start(0.612, rep=0.62), start(0.614, rep=0.70)], list(range(200)), (640, 192), 1.0)
+    assert (
+        out.status == "determined" and out.f_norm == 0.612
+    )  # both within 0.725 px: they count, agree, the better fits
+    bare = replace(cam, windows=[window(16.6, reg=0.5, rep=0.3)])
+    out = calib_rule.from_long(bare, [dict(s) for s in uzh], list(range(200)), (640, 192), 1.0)
+    assert out.status == "determined"  # no valid window, no bar (the other rules still hold)
 
 
 def test_a_long_reconstruction_only_where_a_window_turns():

@@ -5,7 +5,8 @@ One reconstruction over the video's longest segment, subsampled to at most LONG_
 whatever the video's length), from the same FrameStore as the windows (their features and matches are reused), mapped
 from both starts with cheap global bundle adjustments (sfm.LONG_BA_ITERATIONS), each ended by the two final
 fits (k1 held, k1 free) with their covariance. A start counts when its chosen fit (calib_lens) converged with
-sigma_f / f <= MAX_SIGMA_F, its model holds MIN_REGISTERED of the frames and turns by MIN_ROTATION_DEG; the video is
+sigma_f / f <= MAX_SIGMA_F, its model holds MIN_REGISTERED of the frames, turns by MIN_ROTATION_DEG and fits about as
+well as the video's best window (REPROJECTION_RATIO); the video is
 determined when one start counts and the other does not contradict it (it counts too and agrees within AGREE, or it
 does not count).
 
@@ -29,6 +30,10 @@ MAX_SIGMA_F = 0.015
 MIN_REGISTERED = 0.8
 MIN_ROTATION_DEG = 3.0
 AGREE = 0.02
+# a start fits the same features as the windows did: a model right within 3 % had a mean reprojection error 1.05-1.11
+# times the best window's (gentle, k1-0.25, KITTI's turn); wrong ones 1.32-1.39 (the bonnet street, +9 and +10 %)
+# and 1.74 (UZH, +52 %, determined before this bar) (docs/history/camera.md, "exact matches")
+REPROJECTION_RATIO = 1.25
 # no long reconstruction where the windows that reconstructed all turn less (measured: the straight street's turn
 # 0.1-0.3 degrees, the gentle street's 3.2-5.7; its two long reconstructions cost 53-75 s and did not converge)
 GATE_ROTATION_DEG = 1.5
@@ -78,8 +83,9 @@ def start_summary(rec: sfm.Reconstruction, width: int) -> dict:
     }
 
 
-def why_not(start: dict, min_rotation: float = MIN_ROTATION_DEG) -> str:
-    """'' when a start counts (turning by min_rotation degrees), else what it lacks."""
+def why_not(start: dict, min_rotation: float = MIN_ROTATION_DEG, max_reprojection: float | None = None) -> str:
+    """'' when a start counts (turning by min_rotation degrees; fitting with a mean reprojection error of at most
+    max_reprojection px, if given), else what it lacks."""
     fit = start["fit"]
     if fit is None and start["registered_fraction"] > 0 and start["rotation_deg"] < min_rotation:
         return f"turns {start['rotation_deg']:.1f} degrees"  # not fitted (sfm.map_start's min_rotation)
@@ -91,6 +97,8 @@ def why_not(start: dict, min_rotation: float = MIN_ROTATION_DEG) -> str:
         return "the final adjustment did not converge"
     if fit["reprojection_px"] is None or fit["reprojection_px"] > sfm.MAX_REPROJECTION_PX:
         return f"reprojection {fit['reprojection_px']} px"
+    if max_reprojection is not None and fit["reprojection_px"] > max_reprojection:
+        return f"fits worse than the windows: {fit['reprojection_px']:.2f} px against at most {max_reprojection:.2f}"
     if fit["sigma_f"] is None or fit["sigma_f"] > MAX_SIGMA_F:
         sig = "unknown" if fit["sigma_f"] is None else f"{fit['sigma_f']:.1%}"
         return f"sigma_f/f {sig}"
@@ -100,12 +108,18 @@ def why_not(start: dict, min_rotation: float = MIN_ROTATION_DEG) -> str:
 
 
 def decide_long(
-    starts: list[dict], every_start: bool = False, min_rotation: float = MIN_ROTATION_DEG
+    starts: list[dict],
+    every_start: bool = False,
+    min_rotation: float = MIN_ROTATION_DEG,
+    best_window_px: float | None = None,
 ) -> tuple[dict | None, str]:
     """The starts of one long reconstruction -> (the start that decides, '') or (None, why not), by the module's rule
-    (every_start: each start must count, turning by min_rotation); marks each start's 'counts' and 'why_not'."""
+    (every_start: each start must count, turning by min_rotation; best_window_px: the best valid window's mean
+    reprojection error, which a start may exceed by REPROJECTION_RATIO at most); marks each start's 'counts' and
+    'why_not'."""
+    bar = None if best_window_px is None else REPROJECTION_RATIO * best_window_px
     for s in starts:
-        s["why_not"] = why_not(s, min_rotation)
+        s["why_not"] = why_not(s, min_rotation, bar)
         s["counts"] = not s["why_not"]
     counting = [s for s in starts if s["counts"]]
     if not counting or (every_start and len(counting) < len(starts)):

@@ -240,8 +240,13 @@ def from_long(
     the long reconstruction saw undistorted; its own k1 is then what remained of the bend. whole: the reconstruction of
     all frames of a video too short for windows (calib_long.all_frames), judged by the stricter rule: every start
     counts, turning by MIN_ROTATION_DEG as a window must."""
-    chosen, why = decide_long(starts, every_start=True, min_rotation=MIN_ROTATION_DEG) if whole else decide_long(starts)
     c = windows_camera
+    fits = [w["reprojection_px"] for w in c.windows if _valid(w) and w.get("reprojection_px") is not None]
+    best = min(fits, default=None)
+    if whole:
+        chosen, why = decide_long(starts, every_start=True, min_rotation=MIN_ROTATION_DEG, best_window_px=best)
+    else:
+        chosen, why = decide_long(starts, best_window_px=best)
     for s in starts:
         s["of"] = "all frames" if whole else "the longest segment"
     if bend is not None:
