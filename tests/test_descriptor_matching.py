@@ -91,3 +91,11 @@ def test_the_same_matches_as_colmaps_brute_force_matcher(tmp_path):
             assert ours.num_verified_image_pairs() == theirs.num_verified_image_pairs() > 0
         finally:
             ours.close(), theirs.close()
+    # the plain anchor's store keeps COLMAP's own matcher: its matches are COLMAP's, made and verified there
+    with FrameStore(lambda i: jpegs[i], (480, 144), range(8), 2, matcher="colmap") as store:
+        store.match(pairs)
+        db = store.pycolmap.Database.open(store.db)
+        try:
+            assert db.num_matched_image_pairs() > 0 and db.num_verified_image_pairs() > 0
+        finally:
+            db.close()
