@@ -42,6 +42,7 @@ def main() -> int:
 
     from rich.console import Console
     from rich.table import Table
+    from speed import Reading, reference_seconds
 
     from camless_wild import experiment, run_folder
     from camless_wild.config import configure
@@ -55,6 +56,7 @@ def main() -> int:
 
     console = Console(stderr=True)
     out = a.out
+    speed = Reading()
     t0 = time.time()
     base = SynthConfig(width=640, height=192)
     videos = out / "videos"
@@ -75,7 +77,10 @@ def main() -> int:
             ingest(expand_sources([str(videos / "val" / name)]), folder, IngestOptions(calibrate=False))
         with ShardReader(list_shards(folder)[0]) as r:
             constants[name] = experiment.best_constant(list(r.array("depth")))
-    console.print(f"data ready in {time.time() - t0:.0f} s")
+    wall = time.time() - t0
+    console.print(
+        f"data ready in {wall:.0f} s ({reference_seconds(wall, speed.before):.0f} s at the reference speed, at {speed.before:.0f} GF/s)"
+    )
     truth = {}
     for s in list_shards(out / "data" / "wild"):
         with ShardReader(s) as r:
@@ -114,7 +119,7 @@ def main() -> int:
         results[mode] = {"seconds": time.time() - t1, "eval": ev, "cameras": None if cams is None else cams.to_dict()}
     (out / "cameras_mixed.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
 
-    t = Table(title=f"several cameras in one run: 4 streets, {a.steps} steps at 192x64 ({out})")
+    t = Table(title=f"several cameras in one run: 4 streets, {a.steps} steps at 192x64 ({out}); {speed.title()}")
     for c in (
         "mode",
         "camera",
@@ -163,6 +168,10 @@ def main() -> int:
                 f"{ratio:.2f}" if e else "-",
             )
     Console().print(t)
+    for mode, res in results.items():  # a run found trained in --out takes only its evaluation here
+        Console().print(
+            f"{mode}: {res['seconds']:.0f} s wall, {speed.ref(res['seconds']):.0f} s at the reference speed"
+        )
     for name, passed in bars:
         Console().print(f"{'PASS' if passed else 'FAIL'}: {name}")
     return 0
