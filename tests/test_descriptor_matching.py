@@ -6,6 +6,7 @@ import shutil
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from camless_wild.camera.descriptor_matching import match_descriptors
 
@@ -91,6 +92,8 @@ def test_the_same_matches_as_colmaps_brute_force_matcher(tmp_path):
             assert ours.num_verified_image_pairs() == theirs.num_verified_image_pairs() > 0
         finally:
             ours.close(), theirs.close()
+    with pytest.raises(ValueError, match="matcher 'faiss'"):
+        FrameStore(lambda i: jpegs[i], (480, 144), range(8), 2, matcher="faiss")
     # the plain anchor's store keeps COLMAP's own matcher: its matches are COLMAP's, made and verified there
     with FrameStore(lambda i: jpegs[i], (480, 144), range(8), 2, matcher="colmap") as store:
         store.match(pairs)

@@ -20,6 +20,7 @@ from camless_wild.camera.descriptor_matching import match_descriptors
 from camless_wild.camera.lens import undistort
 
 MAX_FEATURES = 2048  # SIFT features per frame (640x192 frames rarely have more that survive matching)
+MATCHERS = ("exact", "colmap")
 OVERLAP = 10  # each frame is matched with the next OVERLAP, and (COLMAP's quadratic overlap) the 2^j-th next ones
 
 
@@ -52,9 +53,9 @@ def undistort_keypoints(
 
 class FrameStore:
     """jpegs(i): the JPEG bytes of stored frame i, of `size` (W, H); `frames`: every frame any reconstruction may use;
-    mask [H, W] bool: where no feature is taken (what never moves); matcher: "exact" (descriptor_matching.py: the same
-    matches every time) or "colmap" (COLMAP's own CPU matcher: approximate, the plain anchor's). Use as a context manager (the work folder goes at
-    the end)."""
+    mask [H, W] bool: where no feature is taken (what never moves); matcher: one of MATCHERS, "exact"
+    (descriptor_matching.py: the same matches every time) or "colmap" (COLMAP's own CPU matcher: approximate, the plain
+    anchor's). Use as a context manager (the work folder goes at the end)."""
 
     def __init__(
         self,
@@ -65,8 +66,9 @@ class FrameStore:
         mask: np.ndarray | None = None,
         matcher: str = "exact",
     ):
-        self._state(colmap.load_pycolmap(), size, threads, frames)
-        self.matcher = matcher
+        if matcher not in MATCHERS:
+            raise ValueError(f"matcher {matcher!r}: expected one of {', '.join(MATCHERS)}")
+        self._state(colmap.load_pycolmap(), size, threads, frames, matcher)
         self.images = self.work / "images"
         self.images.mkdir()
         for i in self.frames:
@@ -93,7 +95,7 @@ class FrameStore:
                 self.db, self.images, self.pycolmap.CameraMode.SINGLE, [self.name(i) for i in self.frames], reader
             )
 
-    def _state(self, pycolmap, size: tuple[int, int], threads: int, frames: Iterable[int]) -> None:
+    def _state(self, pycolmap, size: tuple[int, int], threads: int, frames: Iterable[int], matcher: str) -> None:
         """What every store holds: its own work folder and database path, nothing extracted or matched yet."""
         self.pycolmap = pycolmap
         self.size = size
@@ -106,7 +108,7 @@ class FrameStore:
         self._lock = threading.Lock()
         self._db_lock = threading.Lock()
         self._copies = 0
-        self.matcher = "exact"
+        self.matcher = matcher
 
     @staticmethod
     def name(i: int) -> str:
@@ -188,9 +190,8 @@ class FrameStore:
         frames = sorted(set(frames))
         self.extract(frames)
         child = object.__new__(FrameStore)  # not __init__: no images to write, no features to extract
-        child._state(self.pycolmap, self.size, self.threads, frames)
+        child._state(self.pycolmap, self.size, self.threads, frames, self.matcher)
         child.images, child.reader, child._extracted = self.images, self.reader, set(frames)
-        child.matcher = self.matcher
         with self._db_lock:
             shutil.copyfile(self.db, child.db)
         db = self.pycolmap.Database.open(child.db)
